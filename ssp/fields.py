@@ -1,0 +1,188 @@
+"""Composite fields: descriptions shared by the target encoder, the network head and the decoder.
+
+Two field types (paper III.B), both on the 64x64 cell grid (stride 4 px = 0.4 m):
+
+* Localization ``L_t`` (3 ch: ``dx, dy, p``): every cell within Manhattan radius ``d0`` cells of
+  an agent's cell holds the vector from the cell centre to the agent's exact position at step t.
+* Association ``A_t`` (5 ch: ``dx_prev, dy_prev, dx, dy, p``): every cell within ``d0`` cells of
+  the agent's position at step ``t-1`` holds the vectors from the cell centre to the agent's
+  position at ``t-1`` and at ``t``. It is anchored at ``t-1`` because that is the position the
+  decoder already knows when it links step t. At the first future step ``t-1`` is the last
+  observation.
+
+Choices (documented in the README):
+
+* Offsets are in **cell units** (1 = 4 px = 0.4 m). With ``d0 = 2`` the localization offsets lie
+  within about +-2.5 and association offsets within about +-(2.5 + one step of motion): well
+  scaled for an MSE loss without normalisation.
+* ``d0 = 2`` cells (a 13-cell diamond, 0.8 m Manhattan): enough votes per agent for the
+  ensemble (Eq. 1) while keeping neighbours 1 m apart mostly apart; when diamonds overlap the
+  nearest agent (Euclidean distance from the cell centre) wins, as in the paper.
+* Ground-truth confidence ``p = 1`` inside the diamond, 0 elsewhere (paper IV.B).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FieldMeta:
+    """One field type: its channel names, stride (px per cell) and Manhattan radius d0 (cells)."""
+
+    name: str
+    channels: tuple[str, ...]
+    stride: int = 4
+    radius: int = 2
+
+    @property
+    def n_channels(self) -> int:
+        return len(self.channels)
+
+    @property
+    def n_vectors(self) -> int:
+        """Number of (dx, dy) vector pairs before the final confidence channel."""
+        return (self.n_channels - 1) // 2
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["channels"] = list(self.channels)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> FieldMeta:
+        return cls(d["name"], tuple(d["channels"]), int(d["stride"]), int(d["radius"]))
+
+
+LOCALIZATION = FieldMeta("localization", ("dx", "dy", "p"))
+ASSOCIATION = FieldMeta("association", ("dx_prev", "dy_prev", "dx", "dy", "p"))
+
+
+def diamond_offsets(radius: int) -> np.ndarray:
+    """``[K, 2]`` integer offsets ``(dc, dr)`` with ``|dc| + |dr| <= radius``."""
+    r = np.arange(-radius, radius + 1)
+    dc, dr = np.meshgrid(r, r, indexing="xy")
+    keep = np.abs(dc) + np.abs(dr) <= radius
+    return np.stack([dc[keep], dr[keep]], axis=-1)
+
+
+def _claim_cells(anchors: np.ndarray, radius: int, grid: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Assign cells to the nearest anchor.
+
+    Args:
+        anchors: ``[S, N, 2]`` continuous cell coords per slice s (NaN = absent).
+        radius: Manhattan radius in cells around ``floor(anchor)``.
+        grid: cells per side.
+
+    Returns:
+        ``(s, flat_cell, agent)`` index arrays, one entry per claimed cell (unique per s, cell).
+    """
+    s_steps, n, _ = anchors.shape
+    offs = diamond_offsets(radius)  # [K, 2]
+    with np.errstate(invalid="ignore"):
+        base = np.floor(anchors).astype(np.int64)  # [S, N, 2]
+    cells = base[:, :, None, :] + offs[None, None]  # [S, N, K, 2]
+    finite = np.isfinite(anchors).all(-1)[:, :, None]
+    inb = (cells >= 0).all(-1) & (cells < grid).all(-1) & finite
+    centres = cells + 0.5
+    dist = np.sum((centres - anchors[:, :, None, :]) ** 2, axis=-1)  # [S, N, K]
+    s_idx = np.broadcast_to(np.arange(s_steps)[:, None, None], inb.shape)[inb]
+    a_idx = np.broadcast_to(np.arange(n)[None, :, None], inb.shape)[inb]
+    flat = cells[..., 1][inb] * grid + cells[..., 0][inb]
+    d = dist[inb]
+    key = s_idx * grid * grid + flat
+    order = np.lexsort((d, key))  # by key, then by distance: first of each key is nearest
+    key_sorted = key[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = key_sorted[1:] != key_sorted[:-1]
+    win = order[first]
+    return s_idx[win], flat[win], a_idx[win]
+
+
+def encode_localization(pos_cells: np.ndarray, grid: int = 64, meta: FieldMeta = LOCALIZATION
+                        ) -> np.ndarray:
+    """Localization targets.
+
+    Args:
+        pos_cells: ``[N, T, 2]`` agent positions in continuous cell coords (NaN = absent).
+        grid: cells per side (64).
+
+    Returns:
+        ``[T, 3, grid, grid]`` float32: ``(dx, dy)`` from cell centre to the agent (cells), ``p``.
+    """
+    pos = np.asarray(pos_cells, dtype=np.float64).transpose(1, 0, 2)  # [T, N, 2]
+    t_steps = pos.shape[0]
+    out = np.zeros((t_steps, 3, grid * grid), dtype=np.float32)
+    if pos.shape[1] == 0:
+        return out.reshape(t_steps, 3, grid, grid)
+    s, flat, a = _claim_cells(pos, meta.radius, grid)
+    cx = flat % grid + 0.5
+    cy = flat // grid + 0.5
+    out[s, 0, flat] = pos[s, a, 0] - cx
+    out[s, 1, flat] = pos[s, a, 1] - cy
+    out[s, 2, flat] = 1.0
+    return out.reshape(t_steps, 3, grid, grid)
+
+
+def encode_association(prev_cells: np.ndarray, cur_cells: np.ndarray, grid: int = 64,
+                       meta: FieldMeta = ASSOCIATION) -> np.ndarray:
+    """Association targets, anchored at the previous position.
+
+    Args:
+        prev_cells: ``[N, T, 2]`` positions at step t-1 (cell coords, NaN = absent).
+        cur_cells: ``[N, T, 2]`` positions at step t. An agent contributes at step t only if
+            it is present at both t-1 and t.
+
+    Returns:
+        ``[T, 5, grid, grid]`` float32: ``(dx_prev, dy_prev, dx, dy, p)``.
+    """
+    prev = np.asarray(prev_cells, dtype=np.float64).transpose(1, 0, 2).copy()  # [T, N, 2]
+    cur = np.asarray(cur_cells, dtype=np.float64).transpose(1, 0, 2)
+    both = np.isfinite(prev).all(-1) & np.isfinite(cur).all(-1)
+    prev[~both] = np.nan
+    t_steps = prev.shape[0]
+    out = np.zeros((t_steps, 5, grid * grid), dtype=np.float32)
+    if prev.shape[1] == 0:
+        return out.reshape(t_steps, 5, grid, grid)
+    s, flat, a = _claim_cells(prev, meta.radius, grid)
+    cx = flat % grid + 0.5
+    cy = flat // grid + 0.5
+    out[s, 0, flat] = prev[s, a, 0] - cx
+    out[s, 1, flat] = prev[s, a, 1] - cy
+    out[s, 2, flat] = cur[s, a, 0] - cx
+    out[s, 3, flat] = cur[s, a, 1] - cy
+    out[s, 4, flat] = 1.0
+    return out.reshape(t_steps, 5, grid, grid)
+
+
+def encode_targets(obs_last_cells: np.ndarray, fut_cells: np.ndarray, grid: int = 64
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Both target fields for one window.
+
+    Args:
+        obs_last_cells: ``[N, 2]`` last observed position per agent (cell coords, NaN = absent).
+        fut_cells: ``[N, T_pred, 2]`` future positions (cell coords, NaN = absent).
+
+    Returns:
+        ``(L [T_pred, 3, g, g], A [T_pred, 5, g, g])`` float32.
+    """
+    fut = np.asarray(fut_cells, dtype=np.float64)
+    prev = np.concatenate([np.asarray(obs_last_cells, np.float64)[:, None], fut[:, :-1]], axis=1)
+    return encode_localization(fut, grid), encode_association(prev, fut, grid)
+
+
+def dihedral_field(field: np.ndarray, k: int, flip: bool, meta: FieldMeta) -> np.ndarray:
+    """Apply a square symmetry to a field array ``[..., C, g, g]`` (values and positions)."""
+    from ssp.geometry import dihedral_array, dihedral_vectors
+
+    out = dihedral_array(field, k, flip).copy()
+    for v in range(meta.n_vectors):
+        vec = np.stack([out[..., 2 * v, :, :], out[..., 2 * v + 1, :, :]], axis=-1)
+        vec = dihedral_vectors(vec, k, flip)
+        out[..., 2 * v, :, :] = vec[..., 0]
+        out[..., 2 * v + 1, :, :] = vec[..., 1]
+    return out
