@@ -205,7 +205,7 @@ def _associate(assoc_t: np.ndarray, prev_px: np.ndarray, stride: int, cfg: Decod
     """
     g = assoc_t.shape[-1]
     n = len(prev_px)
-    offs = diamond_offsets(meta.radius)
+    offs = diamond_offsets(meta.radius + 1)
     with np.errstate(invalid="ignore"):
         base = np.floor(prev_px / stride).astype(np.int64)
     cells = base[:, None, :] + offs[None]  # [N, K, 2]

@@ -2,8 +2,8 @@
 
 Two field types (paper III.B), both on the 64x64 cell grid (stride 4 px = 0.4 m):
 
-* Localization ``L_t`` (3 ch: ``dx, dy, p``): every cell within Manhattan radius ``d0`` cells of
-  an agent's cell holds the vector from the cell centre to the agent's exact position at step t.
+* Localization ``L_t`` (3 ch: ``dx, dy, p``): every cell whose centre is within Manhattan
+  distance ``d0 + 0.5`` cells of an agent's exact position holds the vector from the cell centre to the agent's exact position at step t.
 * Association ``A_t`` (5 ch: ``dx_prev, dy_prev, dx, dy, p``): every cell within ``d0`` cells of
   the agent's position at step ``t-1`` holds the vectors from the cell centre to the agent's
   position at ``t-1`` and at ``t``. It is anchored at ``t-1`` because that is the position the
@@ -15,7 +15,7 @@ Choices (documented in the README):
 * Offsets are in **cell units** (1 = 4 px = 0.4 m). With ``d0 = 2`` the localization offsets lie
   within about +-2.5 and association offsets within about +-(2.5 + one step of motion): well
   scaled for an MSE loss without normalisation.
-* ``d0 = 2`` cells (a 13-cell diamond, 0.8 m Manhattan): enough votes per agent for the
+* ``d0 = 2`` cells (a 12-13 cell diamond, about 1 m Manhattan): enough votes per agent for the
   ensemble (Eq. 1) while keeping neighbours 1 m apart mostly apart; when diamonds overlap the
   nearest agent (Euclidean distance from the cell centre) wins, as in the paper.
 * Ground-truth confidence ``p = 1`` inside the diamond, 0 elsewhere (paper IV.B).
@@ -73,23 +73,30 @@ def _claim_cells(anchors: np.ndarray, radius: int, grid: int
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Assign cells to the nearest anchor.
 
+    A cell belongs to an anchor when the Manhattan distance from the cell centre to the exact
+    anchor position is at most ``radius + 0.5`` (12 or 13 cells for radius 2). Measuring from the
+    exact position (not from its cell index) makes the rule commute exactly with the square's
+    symmetries, also for positions on cell boundaries (common in data stored with 1-2 decimals).
+
     Args:
         anchors: ``[S, N, 2]`` continuous cell coords per slice s (NaN = absent).
-        radius: Manhattan radius in cells around ``floor(anchor)``.
+        radius: d0 in cells.
         grid: cells per side.
 
     Returns:
         ``(s, flat_cell, agent)`` index arrays, one entry per claimed cell (unique per s, cell).
     """
     s_steps, n, _ = anchors.shape
-    offs = diamond_offsets(radius)  # [K, 2]
+    offs = diamond_offsets(radius + 1)  # [K, 2] candidates around floor(anchor)
     with np.errstate(invalid="ignore"):
         base = np.floor(anchors).astype(np.int64)  # [S, N, 2]
     cells = base[:, :, None, :] + offs[None, None]  # [S, N, K, 2]
-    finite = np.isfinite(anchors).all(-1)[:, :, None]
-    inb = (cells >= 0).all(-1) & (cells < grid).all(-1) & finite
     centres = cells + 0.5
-    dist = np.sum((centres - anchors[:, :, None, :]) ** 2, axis=-1)  # [S, N, K]
+    diff = centres - anchors[:, :, None, :]
+    with np.errstate(invalid="ignore"):
+        inb = ((cells >= 0).all(-1) & (cells < grid).all(-1)
+               & (np.abs(diff).sum(-1) <= radius + 0.5))
+    dist = np.sum(diff ** 2, axis=-1)  # [S, N, K]
     s_idx = np.broadcast_to(np.arange(s_steps)[:, None, None], inb.shape)[inb]
     a_idx = np.broadcast_to(np.arange(n)[None, :, None], inb.shape)[inb]
     flat = cells[..., 1][inb] * grid + cells[..., 0][inb]

@@ -1,0 +1,78 @@
+"""Exception handlers: every client mistake gets a 4xx JSON body, never a 500."""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from app.batching import QueueFull
+from app.store import ModelNotFound, NotReady, SceneNotFound
+
+log = logging.getLogger(__name__)
+
+
+def _json_safe(v: Any) -> Any:
+    """Non-finite floats (which JSON cannot carry) as strings, recursively."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_json_safe(x) for x in v]
+    return v
+
+
+def validation_detail(errors: Any) -> list[dict[str, Any]]:
+    """FastAPI's 422 ``detail`` list, made JSON-safe: the offending ``input`` is kept only when
+    it is a scalar (a NaN coordinate would otherwise make the error itself unserialisable, and
+    echoing whole agent lists back bloats the answer)."""
+    out = []
+    for e in errors:
+        d = {k: v for k, v in dict(e).items() if k not in ("input", "url")}
+        inp = e.get("input") if hasattr(e, "get") else None
+        if inp is None or isinstance(inp, str | int | float | bool):
+            d["input"] = inp
+        out.append(_json_safe(jsonable_encoder(d)))
+    return out
+
+
+def install(app: FastAPI, retry_after_s: int) -> None:
+    """Register the handlers on ``app``."""
+    retry = {"Retry-After": str(retry_after_s)}
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        return JSONResponse(status_code=422, content={"detail": validation_detail(exc.errors())})
+
+    @app.exception_handler(ModelNotFound)
+    async def _model_not_found(request: Request, exc: ModelNotFound) -> JSONResponse:
+        registry = request.app.state.registry
+        return JSONResponse(status_code=404, content={
+            "detail": f"unknown model {exc.args[0]!r}; served: {sorted(registry.models)}"})
+
+    @app.exception_handler(SceneNotFound)
+    async def _scene_not_found(request: Request, exc: SceneNotFound) -> JSONResponse:
+        scenes = request.app.state.scenes
+        return JSONResponse(status_code=404, content={
+            "detail": f"unknown scene {exc.args[0]!r}; known: {sorted(scenes.scenes)}"})
+
+    @app.exception_handler(NotReady)
+    async def _not_ready(request: Request, exc: NotReady) -> JSONResponse:
+        return JSONResponse(status_code=503, headers=retry,
+                            content={"detail": f"not ready: {exc}"})
+
+    @app.exception_handler(QueueFull)
+    async def _queue_full(request: Request, exc: QueueFull) -> JSONResponse:
+        return JSONResponse(status_code=503, headers=retry,
+                            content={"detail": f"overloaded, retry later: {exc}"})
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return JSONResponse(status_code=500, content={"detail": "internal server error"})

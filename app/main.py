@@ -1,0 +1,80 @@
+"""The FastAPI application: ``create_app(settings)`` and the module-level ``app``.
+
+Entry points: ``uvicorn app.main:app`` (``make serve``), ``python -m app``, the Dockerfile.
+Models are loaded and warmed up in the lifespan, by default in a background thread so that
+``/healthz`` answers at once and ``/readyz`` answers 503 until every model is ready.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from app import errors, metrics
+from app.middleware import BodyLimitMiddleware, MetricsMiddleware
+from app.routers import health, models, predict, scenes
+from app.routers import metrics as metrics_router
+from app.settings import Settings, get_settings
+from app.store import ModelRegistry, SceneStore
+
+log = logging.getLogger(__name__)
+
+DESCRIPTION = """\
+SSP single-shot trajectory prediction: POST the observed tracks of every agent of a scene and get
+the next 12 positions (4.8 s at 0.4 s) of all of them from one forward pass. See
+`docs/service.md` for the request format, limits, settings and metrics.
+"""
+
+
+def _configure_logging(level: str) -> None:
+    root = logging.getLogger()
+    if not root.handlers:
+        logging.basicConfig(level=level.upper(),
+                            format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("app").setLevel(level.upper())
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    registry: ModelRegistry = app.state.registry
+    scene_store: SceneStore = app.state.scenes
+    await asyncio.to_thread(scene_store.load)
+    loader: asyncio.Future | None = None
+    if app.state.settings.background_load:
+        loader = asyncio.ensure_future(asyncio.to_thread(registry.load_all))
+    else:
+        await asyncio.to_thread(registry.load_all)
+    try:
+        yield
+    finally:
+        if loader is not None:
+            await loader  # a thread cannot be interrupted; loading finishes first
+        registry.close()
+        metrics.mark_process_dead(os.getpid())
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the application (nothing is loaded until the lifespan starts)."""
+    settings = settings or get_settings()
+    _configure_logging(settings.log_level)
+    app = FastAPI(title="ssp-serve", version="0.1.0", description=DESCRIPTION,
+                  lifespan=lifespan)
+    app.state.settings = settings
+    app.state.registry = ModelRegistry(settings)
+    app.state.scenes = SceneStore(app.state.registry.root)
+    errors.install(app, settings.retry_after_s)
+    for r in (predict.router, health.router, models.router, scenes.router,
+              metrics_router.router):
+        app.include_router(r)
+    # Added last = outermost: metrics see every response, including the 413s.
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(MetricsMiddleware)
+    return app
+
+
+app = create_app()

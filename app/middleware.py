@@ -1,0 +1,133 @@
+"""Pure ASGI middleware: request body limit (413) and per-request metrics.
+
+Pure ASGI (not ``BaseHTTPMiddleware``) so the request scope is shared with the route and no
+extra task is spawned per request.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+from starlette.routing import Match
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from app import metrics
+
+T0_KEY = "ssp.t0"
+AGENTS_KEY = "ssp.agents"
+_BODY_METHODS = {"POST", "PUT", "PATCH"}
+
+
+async def _send_json(send: Send, status: int, body: dict[str, Any],
+                     headers: list[tuple[bytes, bytes]] | None = None) -> None:
+    data = json.dumps(body).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"),
+                            (b"content-length", str(len(data)).encode()),
+                            (b"connection", b"close"), *(headers or [])]})
+    await send({"type": "http.response.body", "body": data})
+
+
+class BodyLimitMiddleware:
+    """Answer 413 when a request body exceeds ``max_bytes``.
+
+    The ``Content-Length`` header is checked first (no byte is read for an announced oversize
+    body); bodies without it (chunked) are counted while they stream. The accepted body is then
+    replayed to the application.
+    """
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("method") not in _BODY_METHODS:
+            await self.app(scope, receive, send)
+            return
+        too_large = {"detail": f"request body exceeds the limit of {self.max_bytes} bytes"}
+        for k, v in scope.get("headers", []):
+            if k == b"content-length":
+                try:
+                    announced = int(v)
+                except ValueError:
+                    await _send_json(send, 400, {"detail": "invalid Content-Length header"})
+                    return
+                if announced > self.max_bytes:
+                    await _send_json(send, 413, too_large)
+                    return
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            msg = await receive()
+            if msg["type"] == "http.disconnect":
+                return
+            body = msg.get("body", b"")
+            size += len(body)
+            if size > self.max_bytes:
+                await _send_json(send, 413, too_large)
+                return
+            chunks.append(body)
+            if not msg.get("more_body", False):
+                break
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+
+class MetricsMiddleware:
+    """Count every request (``ssp_requests_total{endpoint,code}``) and time /predict.
+
+    ``endpoint`` is the route template (``/v1/models/{name}``), or ``unmatched``; the arrival
+    time is put in the scope under ``ssp.t0`` for the route's own ``timing_ms.total``.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+        self._routes: list[Any] | None = None
+
+    def _endpoint(self, scope: Scope) -> str:
+        route = scope.get("route")
+        if route is None:  # answered before routing (413) or no route matched
+            app = scope.get("app")
+            for r in getattr(app, "routes", []):
+                try:
+                    if r.matches(scope)[0] == Match.FULL:
+                        route = r
+                        break
+                except Exception:  # a route that cannot match this scope
+                    continue
+        path = getattr(route, "path", None)
+        return str(path) if path else "unmatched"
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        scope[T0_KEY] = t0
+        status = 500
+
+        async def send_wrapper(msg: Message) -> None:
+            nonlocal status
+            if msg["type"] == "http.response.start":
+                status = int(msg["status"])
+            await send(msg)
+
+        try:
+            await self.app(scope, receive, send_wrapper)
+        finally:
+            endpoint = self._endpoint(scope)
+            metrics.REQUESTS.labels(endpoint=endpoint, code=str(status)).inc()
+            n = scope.get(AGENTS_KEY)
+            if endpoint == "/predict" and status == 200 and n:
+                metrics.REQUEST_DURATION.labels(agents=metrics.agents_band(int(n))).observe(
+                    time.perf_counter() - t0)

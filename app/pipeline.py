@@ -1,0 +1,222 @@
+"""Request -> windows (plan) and windows' outputs -> response (merge, fallbacks).
+
+Both functions are CPU work without I/O; the route runs them in the thread pool so the event
+loop keeps accepting requests.
+
+Fallbacks (``source: "fallback"``, always with a ``reason``; counted in ``ssp_fallbacks_total``):
+
+* one usable point: the agent stands still (``single_point``); if its raw history has two
+  points less than one model step apart, it continues at their velocity (``short_history``);
+* the decoder lost the agent's chain at step k: the decoder's own continuation (model steps
+  before k, then constant velocity from the last chained step; ``chain_lost``);
+* non-finite model output: constant velocity from the last two observed steps (``non_finite``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from app import metrics
+from app.batching import JobResult
+from app.schemas import PredictRequest
+from app.settings import Settings
+from app.store import Scene, ServedModel
+from app.tiling import Histories, TooManyWindows, plan_windows, resample_histories, window_members
+from ssp.geometry import Window
+from ssp.inference import WindowInput, last_two
+
+REASON_SINGLE = "only one observed position: standing still"
+REASON_SHORT = ("history shorter than one model step: constant velocity from the last two "
+                "points")
+REASON_NON_FINITE = "model output not finite: constant velocity from the last two steps"
+
+
+def reason_chain_lost(step: int, pred_steps: int) -> str:
+    """Reason text for an agent lost at 0-based future step ``step``."""
+    return f"chain lost at step {step + 1} of {pred_steps}: constant velocity from there"
+
+
+class PlanError(ValueError):
+    """A request that validates but cannot be served as sent (answered as a 422)."""
+
+    def __init__(self, loc: tuple[str | int, ...], msg: str, type_: str) -> None:
+        super().__init__(msg)
+        self.errors = [{"type": type_, "loc": loc, "msg": msg, "input": None}]
+
+
+@dataclass
+class ScenePlan:
+    """One scene's agents on the model grid, its windows and who is predicted where.
+
+    Attributes:
+        assign: ``[N]`` index (within the scene) of the window each agent is predicted from.
+        slot: ``[N]`` row of the agent in that window's ``tracks_m``.
+    """
+
+    scene_id: str | None
+    ids: list[str]
+    hist: Histories
+    windows: list[WindowInput] = field(default_factory=list)
+    assign: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    slot: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+@dataclass
+class RequestPlan:
+    scenes: list[ScenePlan]
+    items: list[WindowInput]
+    groups: list[int]
+    agent_count: int
+
+
+def _scene_windows(sp: ScenePlan, spec: Any, scene: Scene | None, uses_semantics: bool,
+                   margin_m: float, budget: int, index: int) -> None:
+    last = sp.hist.last_m
+    n = len(last)
+    assign = np.full(n, -1, np.int64)
+    windows: list[Window] = []
+    sems: list[np.ndarray | None] = []
+    rest = np.ones(n, bool)
+    if scene is not None:
+        w0: Window = scene.bundle.window
+        if w0.spec != spec or scene.semantics.shape[0] != 5:
+            raise PlanError(("body", "scenes", index, "scene_id"),
+                            f"scene {scene.scene_id!r} does not match the model's raster "
+                            f"({w0.spec} vs {spec})", "scene_incompatible")
+        inside = w0.contains(last)
+        if inside.any():
+            windows.append(w0)
+            sems.append(scene.semantics if uses_semantics else None)
+            assign[inside] = 0
+            rest = ~inside
+    if rest.any():
+        try:
+            wp = plan_windows(last[rest], spec, margin_m, budget - len(windows))
+        except TooManyWindows as e:
+            raise PlanError(("body", "scenes", index, "agents"),
+                            f"{e} (windows per request)", "too_many_windows") from e
+        assign[rest] = wp.assign + len(windows)
+        windows.extend(wp.windows)
+        sems.extend([None] * len(wp.windows))
+    slot = np.zeros(n, np.int64)
+    for w, (window, sem) in enumerate(zip(windows, sems, strict=True)):
+        mine = assign == w
+        members = window_members(window, sp.hist.tracks_m, mine)
+        k = int(mine.sum())
+        slot[members[:k]] = np.arange(k)
+        sp.windows.append(WindowInput(window, sp.hist.tracks_m[members], sem))
+    sp.assign, sp.slot = assign, slot
+
+
+def plan_request(req: PredictRequest, model: ServedModel, scenes: list[Scene | None],
+                 settings: Settings) -> RequestPlan:
+    """Resample every agent onto the model grid and cover each scene with windows.
+
+    Raises:
+        PlanError: the agents need more windows than ``max_windows_per_request``, or a scene
+            bundle does not fit the model.
+    """
+    pred = model.predictor
+    plans: list[ScenePlan] = []
+    items: list[WindowInput] = []
+    groups: list[int] = []
+    budget = settings.max_windows_per_request
+    for i, (s, scene) in enumerate(zip(req.scenes, scenes, strict=True)):
+        hist = resample_histories([a.positions for a in s.agents],
+                                  [a.timestamps for a in s.agents], pred.step_s, pred.obs_steps)
+        sp = ScenePlan(s.scene_id, [a.id for a in s.agents], hist)
+        _scene_windows(sp, pred.spec, scene, model.uses_semantics, settings.window_margin_m,
+                       budget, i)
+        budget -= len(sp.windows)
+        plans.append(sp)
+        items.extend(sp.windows)
+        groups.extend([i] * len(sp.windows))
+        metrics.SCENE_AGENTS.observe(len(sp.ids))
+    return RequestPlan(plans, items, groups, sum(len(p.ids) for p in plans))
+
+
+def _r(x: float) -> float:
+    return round(float(x), 3)
+
+
+def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
+                   t_start: float) -> dict[str, Any]:
+    """Merge the windows' outputs into the response body (agents in request order)."""
+    pred = model.predictor
+    t_steps = pred.pred_steps
+    steps = np.arange(1, t_steps + 1, dtype=np.float64)[None, :, None]
+    counts = {"model": 0, "fallback": 0}
+    kinds = dict.fromkeys(metrics.FALLBACK_REASONS, 0)
+    scenes_out = []
+    off = 0
+    for g, sp in enumerate(plan.scenes):
+        n = len(sp.ids)
+        pos = np.zeros((n, t_steps, 2))
+        conf = np.zeros((n, t_steps))
+        lost = np.zeros(n, bool)
+        lost_step = np.full(n, -1, np.int64)
+        for w in range(len(sp.windows)):
+            out = result.outputs[off + w]
+            a = np.nonzero(sp.assign == w)[0]
+            s = sp.slot[a]
+            pos[a] = out.positions_m[s]
+            conf[a] = out.confidence[s]
+            lost[a] = out.lost[s]
+            lost_step[a] = out.lost_step[s]
+        off += len(sp.windows)
+        last = sp.hist.last_m
+        single = sp.hist.usable <= 1
+        short = single & np.isfinite(sp.hist.raw_velocity).all(-1)
+        still = single & ~short
+        non_finite = ~single & ~(np.isfinite(pos).all((1, 2)) & np.isfinite(conf).all(1))
+        chain_lost = lost & ~single & ~non_finite
+        pos[still] = last[still][:, None, :]
+        pos[short] = last[short][:, None, :] + steps * sp.hist.raw_velocity[short][:, None, :]
+        if non_finite.any():
+            l2, p2 = last_two(sp.hist.tracks_m[non_finite])
+            vel = np.nan_to_num(l2 - p2)
+            pos[non_finite] = l2[:, None, :] + steps * vel[:, None, :]
+        conf[single | non_finite] = 0.0
+        fallback = single | non_finite | chain_lost
+        reasons: list[str | None] = [None] * n
+        for i in np.nonzero(fallback)[0]:
+            if still[i]:
+                reasons[i] = REASON_SINGLE
+            elif short[i]:
+                reasons[i] = REASON_SHORT
+            elif non_finite[i]:
+                reasons[i] = REASON_NON_FINITE
+            else:
+                reasons[i] = reason_chain_lost(int(lost_step[i]), t_steps)
+        kinds["single_point"] += int(still.sum())
+        kinds["short_history"] += int(short.sum())
+        kinds["non_finite"] += int(non_finite.sum())
+        kinds["chain_lost"] += int(chain_lost.sum())
+        counts["fallback"] += int(fallback.sum())
+        counts["model"] += int(n - fallback.sum())
+        pos_l = np.round(pos, 4).tolist()
+        conf_l = np.round(np.clip(conf, 0.0, 1.0), 4).tolist()
+        agents = [{"id": sp.ids[i], "positions": pos_l[i], "confidence": conf_l[i],
+                   "source": "fallback" if reasons[i] else "model", "reason": reasons[i]}
+                  for i in range(n)]
+        gt = result.group_timing_ms.get(g, {"rasterise": 0.0, "forward": 0.0, "decode": 0.0})
+        scenes_out.append({
+            "scene_id": sp.scene_id, "agents": agents, "windows": len(sp.windows),
+            "timing_ms": {"rasterise": _r(gt["rasterise"]), "forward": _r(gt["forward"]),
+                          "decode": _r(gt["decode"]),
+                          "total": _r(gt["rasterise"] + gt["forward"] + gt["decode"])}})
+    for source, c in counts.items():
+        if c:
+            metrics.PREDICTIONS.labels(source=source).inc(c)
+    for kind, c in kinds.items():
+        if c:
+            metrics.FALLBACKS.labels(reason=kind).inc(c)
+    tm = result.timing_ms
+    timing = {k: _r(tm.get(k, 0.0)) for k in ("queue", "rasterise", "forward", "decode")}
+    timing["total"] = _r((time.perf_counter() - t_start) * 1e3)
+    return {"model": model.ref(), "scenes": scenes_out, "agent_count": plan.agent_count,
+            "timing_ms": timing}

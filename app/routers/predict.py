@@ -1,0 +1,64 @@
+"""POST /predict: trajectories for every agent of every scene, in one forward batch."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from app import metrics
+from app.batching import Batcher
+from app.dependencies import RegistryDep, ScenesDep, SettingsDep
+from app.middleware import AGENTS_KEY, T0_KEY
+from app.pipeline import PlanError, build_response, plan_request
+from app.schemas import ErrorBody, PredictRequest, PredictResponse, limit_errors
+
+router = APIRouter(tags=["predict"])
+
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    404: {"model": ErrorBody, "description": "Unknown model or scene"},
+    413: {"model": ErrorBody, "description": "Body over the size limit"},
+    503: {"model": ErrorBody, "description": "Not ready, or queue full (see Retry-After)"},
+    504: {"model": ErrorBody, "description": "Prediction took longer than the timeout"},
+}
+
+
+@router.post("/predict", response_model=PredictResponse, responses=_ERRORS,
+             summary="Predict the next pred_steps positions of every agent")
+async def predict(body: PredictRequest, request: Request, registry: RegistryDep,
+                  scenes: ScenesDep, settings: SettingsDep) -> JSONResponse:
+    """Every agent sent comes back, in the same order (see docs/service.md)."""
+    t0 = request.scope.get(T0_KEY) or time.perf_counter()
+    errs = limit_errors(body, settings.max_scenes, settings.max_agents_per_scene)
+    if errs:
+        raise RequestValidationError(errs)
+    model = registry.get(body.model)
+    bundles = []
+    for s in body.scenes:
+        if s.scene_id is None:
+            bundles.append(None)
+            continue
+        bundles.append(scenes.get(s.scene_id))  # SceneNotFound -> 404
+    try:
+        plan = await run_in_threadpool(plan_request, body, model, bundles, settings)
+    except PlanError as e:
+        raise RequestValidationError(e.errors) from None
+    fut = model.batcher.submit(plan.items, plan.groups)
+    try:
+        result = await asyncio.wait_for(asyncio.wrap_future(fut), settings.request_timeout_s)
+    except TimeoutError:
+        Batcher.cancel(fut)
+        raise HTTPException(504, f"prediction took longer than {settings.request_timeout_s} s"
+                            ) from None
+    out = await run_in_threadpool(build_response, plan, result, model, t0)
+    band = metrics.agents_band(plan.agent_count)
+    for stage in metrics.STAGES:
+        metrics.STAGE_DURATION.labels(stage=stage, agents=band).observe(
+            result.timing_ms.get(stage, 0.0) / 1e3)
+    request.scope[AGENTS_KEY] = plan.agent_count
+    return JSONResponse(out)

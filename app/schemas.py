@@ -1,0 +1,176 @@
+"""Request and response bodies (pydantic v2).
+
+Static rules live here (finite coordinates within +-1e5 m, at least one position, timestamps as
+many as positions and strictly increasing, unique agent ids per scene, at least one agent and one
+scene); the limits that are settings (agents per scene, scenes per request) are checked by
+:func:`limit_errors` in the same error format. Every violation answers FastAPI's 422
+``{"detail": [{"loc", "msg", "type"}]}`` with ``loc`` naming the field.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic_core import PydanticCustomError
+
+MAX_ABS_COORD_M = 1e5
+MAX_ABS_TIME_S = 1e12
+
+Coord = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_ABS_COORD_M, le=MAX_ABS_COORD_M)]
+Point = tuple[Coord, Coord]
+Time = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_ABS_TIME_S, le=MAX_ABS_TIME_S)]
+
+
+class AgentIn(BaseModel):
+    """One tracked agent: its observed positions, oldest first, the last one "now"."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    id: str = Field(min_length=1, max_length=200, description="Unique within the scene.")
+    positions: list[Point] = Field(
+        min_length=1,
+        description="[[x, y], ...] metres, oldest first, the last one 'now'. 1..8 usable points "
+                    "after resampling; longer histories are cut to the newest.")
+    timestamps: list[Time] | None = Field(
+        None,
+        description="Seconds, strictly increasing, one per position (any rate, gaps allowed). "
+                    "Without them the positions are taken one model step (0.4 s) apart.")
+
+    @field_validator("timestamps")
+    @classmethod
+    def _check_timestamps(cls, v: list[float] | None, info: ValidationInfo
+                          ) -> list[float] | None:
+        if v is None:
+            return v
+        positions = info.data.get("positions")
+        if positions is not None and len(v) != len(positions):
+            raise PydanticCustomError(
+                "timestamps_length",
+                "timestamps has {got} values but positions has {want}; they must match",
+                {"got": len(v), "want": len(positions)})
+        for i in range(1, len(v)):
+            if not v[i] > v[i - 1]:
+                raise PydanticCustomError(
+                    "timestamps_not_increasing",
+                    "timestamps must be strictly increasing (index {i}: {b} after {a})",
+                    {"i": i, "a": v[i - 1], "b": v[i]})
+        return v
+
+
+class SceneIn(BaseModel):
+    """The agents of one scene, predicted together (they see each other)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    scene_id: str | None = Field(
+        None, max_length=200,
+        description="A scene of the model store (GET /v1/scenes): its window placement and "
+                    "semantic map are used. Without it the service places the window(s).")
+    agents: list[AgentIn] = Field(min_length=1)
+
+    @field_validator("agents")
+    @classmethod
+    def _unique_ids(cls, v: list[AgentIn]) -> list[AgentIn]:
+        seen: set[str] = set()
+        for a in v:
+            if a.id in seen:
+                raise PydanticCustomError("duplicate_agent_id",
+                                          "agent id {id!r} appears more than once in the scene",
+                                          {"id": a.id})
+            seen.add(a.id)
+        return v
+
+
+class PredictRequest(BaseModel):
+    """Body of ``POST /predict``."""
+
+    model_config = ConfigDict(extra="forbid", protected_namespaces=())
+
+    model: str | None = Field(None, max_length=200,
+                              description="Model name (GET /v1/models); default: the service's "
+                                          "default model.")
+    scenes: list[SceneIn] = Field(min_length=1)
+
+
+def limit_errors(req: PredictRequest, max_scenes: int, max_agents: int) -> list[dict[str, Any]]:
+    """Errors for the configurable limits, in pydantic's format (loc without ``body``)."""
+    errs: list[dict[str, Any]] = []
+    if len(req.scenes) > max_scenes:
+        errs.append({"type": "too_long", "loc": ("body", "scenes"),
+                     "msg": f"List should have at most {max_scenes} items after validation, "
+                            f"not {len(req.scenes)}",
+                     "input": None, "ctx": {"field_type": "List", "max_length": max_scenes,
+                                            "actual_length": len(req.scenes)}})
+    for i, s in enumerate(req.scenes):
+        if len(s.agents) > max_agents:
+            errs.append({"type": "too_long", "loc": ("body", "scenes", i, "agents"),
+                         "msg": f"List should have at most {max_agents} items after "
+                                f"validation, not {len(s.agents)}",
+                         "input": None, "ctx": {"field_type": "List", "max_length": max_agents,
+                                                "actual_length": len(s.agents)}})
+    return errs
+
+
+# -- responses ----------------------------------------------------------------------------
+
+class ModelRef(BaseModel):
+    """The model that answered."""
+
+    model_config = ConfigDict(protected_namespaces=())
+
+    name: str
+    version: str
+    step_s: float
+    obs_steps: int
+    pred_steps: int
+
+
+class AgentOut(BaseModel):
+    """Prediction for one agent, in the order sent."""
+
+    id: str
+    positions: list[tuple[float, float]] = Field(description="pred_steps points, metres, "
+                                                             "first one step after 'now'.")
+    confidence: list[float] = Field(description="Per step, in [0, 1]; 0 where extrapolated.")
+    source: Literal["model", "fallback"]
+    reason: str | None = Field(None, description="Why the fallback was used.")
+
+
+class SceneTiming(BaseModel):
+    rasterise: float
+    forward: float
+    decode: float
+    total: float
+
+
+class RequestTiming(BaseModel):
+    queue: float
+    rasterise: float
+    forward: float
+    decode: float
+    total: float
+
+
+class SceneOut(BaseModel):
+    scene_id: str | None
+    agents: list[AgentOut]
+    windows: int = Field(description="Raster windows used for the scene.")
+    timing_ms: SceneTiming
+
+
+class PredictResponse(BaseModel):
+    """Body of a 200 from ``POST /predict``."""
+
+    model_config = ConfigDict(protected_namespaces=())
+
+    model: ModelRef
+    scenes: list[SceneOut]
+    agent_count: int
+    timing_ms: RequestTiming
+
+
+class ErrorBody(BaseModel):
+    """Body of non-422 errors."""
+
+    detail: str

@@ -1,0 +1,74 @@
+"""Service settings: one pydantic-settings class, read from ``SSP_*`` environment variables.
+
+``HOST`` and ``PORT`` (as used by ``make serve``) are accepted as well as ``SSP_HOST`` /
+``SSP_PORT``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import AliasChoices, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """All tunables of the service (see docs/service.md for the table)."""
+
+    model_config = SettingsConfigDict(env_prefix="SSP_", extra="ignore", populate_by_name=True,
+                                      protected_namespaces=())
+
+    # -- model store ------------------------------------------------------------------------
+    model_store: Path = Field(Path("model_store"),
+                              description="Directory holding <model>/{model.pt,manifest.json} "
+                                          "and scenes/<scene_id>/ bundles.")
+    default_model: str = Field("ssp-all", description="Model used when a request names none.")
+    load_models: str = Field("*", description="Comma-separated models to load at start-up; "
+                                              "'*' = every model in the store. The default "
+                                              "model is always loaded.")
+    warmup_passes: int = Field(2, ge=0, description="Forward passes run per model at start-up.")
+    background_load: bool = Field(True, description="Load models after the server starts "
+                                                    "(/readyz answers 503 meanwhile).")
+
+    # -- request limits ---------------------------------------------------------------------
+    max_scenes: int = Field(64, ge=1, description="Scenes per request.")
+    max_agents_per_scene: int = Field(2048, ge=1, description="Agents per scene.")
+    max_windows_per_request: int = Field(64, ge=1, description="Raster windows one request "
+                                                               "may need (area it covers).")
+    max_body_bytes: int = Field(8 * 1024 * 1024, ge=1, description="Request body limit (413).")
+    window_margin_m: float = Field(3.0, ge=0, description="Distance kept between an agent's "
+                                                          "last position and its window edge.")
+
+    # -- dynamic batching -------------------------------------------------------------------
+    batching: bool = Field(True, description="Coalesce concurrent requests into one forward "
+                                             "batch (false: one request per forward).")
+    max_batch_windows: int = Field(16, ge=1, description="Windows per forward pass.")
+    batch_wait_ms: float = Field(2.0, ge=0, description="How long the worker waits for more "
+                                                        "requests once one is queued.")
+    queue_size: int = Field(64, ge=1, description="Requests waiting per model before 503.")
+    retry_after_s: int = Field(1, ge=0, description="Retry-After header on 503.")
+    request_timeout_s: float = Field(60.0, gt=0, description="Time a request may wait for its "
+                                                             "prediction (504 after).")
+    torch_threads: int = Field(0, ge=0, description="torch.set_num_threads (0 = torch default).")
+
+    # -- server -----------------------------------------------------------------------------
+    host: str = Field("127.0.0.1", validation_alias=AliasChoices("SSP_HOST", "HOST", "host"))
+    port: int = Field(8000, validation_alias=AliasChoices("SSP_PORT", "PORT", "port"))
+    workers: int = Field(1, ge=1, description="uvicorn worker processes (python -m app).")
+    log_level: str = Field("info", description="Logging level.")
+
+    def model_names_to_load(self, available: list[str]) -> list[str]:
+        """The models to load, default first, restricted to ``available``."""
+        if self.load_models.strip() == "*":
+            wanted = list(available)
+        else:
+            wanted = [m.strip() for m in self.load_models.split(",") if m.strip()]
+        names = [self.default_model] + [m for m in wanted if m != self.default_model]
+        return [m for m in names if m in available]
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """Settings from the environment (cached; ``create_app`` accepts explicit ones)."""
+    return Settings()

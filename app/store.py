@@ -1,0 +1,233 @@
+"""The model store: loaded models (each with its batch worker) and the scene bundles.
+
+Layout of ``SSP_MODEL_STORE`` (default ``model_store``; a relative path is taken from the working
+directory if it exists there, else from the repository root)::
+
+    <store>/<model name>/model.pt        TorchScript (see ssp.inference)
+    <store>/<model name>/manifest.json   name, version, variant, obs/pred steps, raster, decoder...
+    <store>/scenes/<scene_id>/           scene bundles (ssp.semantics)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from app import metrics
+from app.batching import Batcher
+from app.settings import Settings
+from ssp.inference import FieldPredictor
+
+try:  # scene bundles are optional: without ssp.semantics the service lists no scenes
+    from ssp import semantics as _semantics
+except ImportError:  # pragma: no cover - depends on the checkout
+    _semantics = None
+
+log = logging.getLogger(__name__)
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+SCENES_DIR = "scenes"
+
+
+class ModelNotFound(LookupError):
+    """No such model in the store (404)."""
+
+
+class NotReady(RuntimeError):
+    """Models are still loading, or loading failed (503)."""
+
+
+class SceneNotFound(LookupError):
+    """No such scene bundle (404)."""
+
+
+def resolve_store(path: Path) -> Path:
+    """``path`` if absolute or present in the working directory, else under the repo root."""
+    if path.is_absolute() or path.exists():
+        return path.resolve()
+    return (REPO_ROOT / path).resolve()
+
+
+@dataclass
+class ServedModel:
+    """A loaded model and its batch worker."""
+
+    name: str
+    path: Path
+    predictor: FieldPredictor
+    batcher: Batcher
+    uses_semantics: bool
+    loaded_s: float
+
+    @property
+    def manifest(self) -> dict[str, Any]:
+        return self.predictor.manifest
+
+    def ref(self) -> dict[str, Any]:
+        """The ``model`` object of a /predict response."""
+        p = self.predictor
+        return {"name": self.name, "version": p.version, "step_s": p.step_s,
+                "obs_steps": p.obs_steps, "pred_steps": p.pred_steps}
+
+
+class ModelRegistry:
+    """Finds, loads, warms up and serves the models of the store."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.root = resolve_store(settings.model_store)
+        self.models: dict[str, ServedModel] = {}
+        self.ready = False
+        self.error: str | None = None
+        self._lock = threading.Lock()
+        metrics.READY.set(0)
+
+    # -- discovery ----------------------------------------------------------------------------
+
+    def available(self) -> list[str]:
+        """Model names in the store (directories holding a manifest.json), sorted."""
+        if not self.root.is_dir():
+            return []
+        return sorted(p.name for p in self.root.iterdir()
+                      if p.is_dir() and p.name != SCENES_DIR and (p / "manifest.json").is_file())
+
+    def manifest(self, name: str) -> dict[str, Any]:
+        """Manifest of a model of the store, loaded or not."""
+        if name in self.models:
+            return self.models[name].manifest
+        if name not in self.available():
+            raise ModelNotFound(name)
+        return json.loads((self.root / name / "manifest.json").read_text())
+
+    # -- loading ------------------------------------------------------------------------------
+
+    def load_all(self) -> None:
+        """Load and warm up the configured models (blocking). Sets :attr:`ready` or
+        :attr:`error`; never raises."""
+        s = self.settings
+        try:
+            if s.torch_threads > 0:
+                torch.set_num_threads(s.torch_threads)
+            names = s.model_names_to_load(self.available())
+            if s.default_model not in names:
+                raise FileNotFoundError(
+                    f"default model {s.default_model!r} not found in {self.root} "
+                    f"(expected {self.root / s.default_model}/manifest.json and model.pt; "
+                    f"available: {self.available() or 'none'})")
+            for name in names:
+                self._load_one(name)
+            self.ready = True
+            metrics.READY.set(1)
+            log.info("ready: %s (default %s)", ", ".join(self.models), s.default_model)
+        except Exception as e:  # reported on /readyz and in the log
+            self.error = f"{type(e).__name__}: {e}"
+            log.error("model loading failed: %s", self.error)
+
+    def _load_one(self, name: str) -> None:
+        s = self.settings
+        t0 = time.perf_counter()
+        path = self.root / name
+        pred = FieldPredictor.load(path)
+        if s.warmup_passes:
+            pred.warmup(s.warmup_passes)
+        batcher = Batcher(pred, max_windows=s.max_batch_windows,
+                          max_wait_s=s.batch_wait_ms / 1e3, queue_size=s.queue_size,
+                          coalesce=s.batching, name=name)
+        batcher.start()
+        served = ServedModel(name, path, pred, batcher,
+                             bool(pred.manifest.get("uses_semantics", False)),
+                             time.perf_counter() - t0)
+        with self._lock:
+            self.models[name] = served
+        metrics.MODEL_INFO.labels(model=name, version=pred.version,
+                                  variant=str(pred.manifest.get("variant", "")),
+                                  default=str(name == s.default_model).lower()).set(1)
+        log.info("loaded model %s v%s from %s in %.2f s", name, pred.version, path,
+                 served.loaded_s)
+
+    def get(self, name: str | None) -> ServedModel:
+        """The served model ``name`` (default when None).
+
+        Raises:
+            ModelNotFound: not in the store (or not loaded by configuration).
+            NotReady: still loading or loading failed.
+        """
+        name = name or self.settings.default_model
+        m = self.models.get(name)
+        if m is not None:
+            return m
+        if not self.ready:
+            raise NotReady(self.error or "models are loading")
+        raise ModelNotFound(name)
+
+    def close(self) -> None:
+        """Stop every batch worker."""
+        for m in list(self.models.values()):
+            m.batcher.stop()
+
+
+@dataclass
+class Scene:
+    """A scene bundle prepared for serving."""
+
+    bundle: Any  # ssp.semantics.SceneBundle
+    semantics: np.ndarray  # float32 [5, S, S] in {0, 1}
+
+    @property
+    def scene_id(self) -> str:
+        return str(self.bundle.scene_id)
+
+
+class SceneStore:
+    """Scene bundles of ``<store>/scenes`` (empty when ssp.semantics is unavailable)."""
+
+    def __init__(self, store_root: Path) -> None:
+        self.root = store_root
+        self.scenes: dict[str, Scene] = {}
+        self.error: str | None = None
+
+    def load(self) -> None:
+        """Read every bundle; a broken store is logged and served as empty."""
+        if _semantics is None or not (self.root / SCENES_DIR).is_dir():
+            return
+        try:
+            bundles = _semantics.list_scene_bundles(self.root)
+        except Exception as e:
+            self.error = f"{type(e).__name__}: {e}"
+            log.error("scene bundles could not be read: %s", self.error)
+            return
+        for b in bundles:
+            sem = (np.asarray(b.mask) != 0).astype(np.float32)
+            self.scenes[str(b.scene_id)] = Scene(b, sem)
+        log.info("scenes: %s", ", ".join(self.scenes) or "none")
+
+    def get(self, scene_id: str) -> Scene:
+        try:
+            return self.scenes[scene_id]
+        except KeyError:
+            raise SceneNotFound(scene_id) from None
+
+    def describe(self, scene: Scene) -> dict[str, Any]:
+        """JSON description of a scene (no mask pixels)."""
+        b = scene.bundle
+        d = b.to_json_dict() if hasattr(b, "to_json_dict") else {}
+        d.update({"scene_id": scene.scene_id, "view": b.view, "window": b.window.to_dict(),
+                  "classes": list(b.classes),
+                  "class_shares": {c: round(float(scene.semantics[i].mean()), 6)
+                                   for i, c in enumerate(b.classes)},
+                  "map_url": f"/v1/scenes/{scene.scene_id}/map.png"})
+        return d
+
+    def map_png(self, scene: Scene) -> bytes:
+        """A PNG picture of the scene's classes (ssp.semantics.render_map_png)."""
+        if _semantics is None:  # pragma: no cover
+            raise SceneNotFound(scene.scene_id)
+        return _semantics.render_map_png(scene.bundle)

@@ -1,0 +1,249 @@
+"""Pure functions from request tracks to raster windows (no web or torch imports).
+
+Two steps, both vectorised over agents:
+
+1. :func:`resample_histories` puts every agent's history on the model's time grid: ``obs_steps``
+   points ``step_s`` apart, the last one at the agent's last timestamp ("now"). With timestamps
+   (any rate, gaps allowed) positions are linearly interpolated onto the grid; grid points before
+   the agent's first timestamp are missing (NaN) and points older than the grid only serve to
+   interpolate its first point. Without timestamps the positions are taken as already on the grid
+   and the newest ``obs_steps`` are used.
+2. :func:`plan_windows` covers the agents' last positions with 25.6 m windows: one window centred
+   on all of them when they fit inside it with ``margin_m`` to spare (agents move up to ~6 m in
+   4.8 s), otherwise a grid of overlapping windows over their bounding box, each agent assigned
+   to the window where it is most central (smallest Chebyshev distance to the window centre).
+   Empty windows are dropped, so the number of windows grows with the area covered by people, not
+   with their number. :func:`window_members` then lists, per window, every agent drawn in it:
+   its assigned agents plus neighbours whose history touches the window (context for the social
+   interaction; their predictions come from their own window).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ssp.geometry import RasterSpec, Window
+
+_T_EPS = 1e-5  # s: a grid time this close before the first timestamp still counts as observed
+
+
+class TooManyWindows(ValueError):
+    """The agents of one request are spread over more windows than allowed."""
+
+    def __init__(self, needed: int, limit: int) -> None:
+        super().__init__(f"agents are spread over an area needing {needed} windows of 25.6 m; "
+                         f"the limit is {limit}")
+        self.needed = needed
+        self.limit = limit
+
+
+@dataclass
+class Histories:
+    """Agent histories on the model's time grid.
+
+    Attributes:
+        tracks_m: ``[N, obs_steps, 2]`` metres, oldest first, the last step "now" (always finite);
+            NaN where the agent was not observed.
+        usable: ``[N]`` int, number of finite grid points per agent (1..obs_steps).
+        raw_velocity: ``[N, 2]`` metres per model step from the agent's last two *raw* points
+            (NaN when it has only one); used to extrapolate agents whose history is shorter than
+            one model step.
+    """
+
+    tracks_m: np.ndarray
+    usable: np.ndarray
+    raw_velocity: np.ndarray
+
+    @property
+    def last_m(self) -> np.ndarray:
+        """``[N, 2]`` last ("now") positions in metres."""
+        return self.tracks_m[:, -1]
+
+
+def _flatten(positions: Sequence[Sequence[Sequence[float]]]) -> tuple[np.ndarray, np.ndarray]:
+    lengths = np.fromiter((len(p) for p in positions), dtype=np.int64, count=len(positions))
+    flat = np.fromiter((c for p in positions for xy in p for c in xy), dtype=np.float64,
+                       count=int(lengths.sum()) * 2).reshape(-1, 2)
+    return flat, lengths
+
+
+def resample_histories(positions: Sequence[Sequence[Sequence[float]]],
+                       timestamps: Sequence[Sequence[float] | None],
+                       step_s: float, obs_steps: int) -> Histories:
+    """Histories of N agents on the model grid (see module docstring).
+
+    Args:
+        positions: per agent, ``P_i >= 1`` points ``(x, y)`` in metres, oldest first.
+        timestamps: per agent, ``P_i`` strictly increasing times in seconds, or None (the points
+            are then one model step apart, the last one "now").
+        step_s: model step (0.4 s).
+        obs_steps: grid length (8).
+
+    Returns:
+        :class:`Histories` for the N agents, in order.
+    """
+    n, k = len(positions), obs_steps
+    flat, lengths = _flatten(positions)
+    ends = np.cumsum(lengths)
+    starts = ends - lengths
+    tracks = np.full((n, k, 2), np.nan)
+    raw_vel = np.full((n, 2), np.nan)
+    if n == 0:
+        return Histories(tracks, np.zeros(0, np.int64), raw_vel)
+    has_t = np.fromiter((t is not None for t in timestamps), dtype=bool, count=n)
+
+    # Raw per-step velocity from the last two points.
+    two = lengths >= 2
+    last_xy = flat[ends - 1]
+    prev_xy = flat[np.maximum(ends - 2, 0)]
+    raw_vel[two] = last_xy[two] - prev_xy[two]
+
+    # -- without timestamps: the newest obs_steps points, right-aligned ---------------------
+    no_t = ~has_t
+    if no_t.any():
+        idx = np.nonzero(no_t)[0]
+        src = ends[idx, None] - k + np.arange(k)[None, :]  # [n0, k]
+        ok = src >= starts[idx, None]
+        vals = flat[np.clip(src, 0, len(flat) - 1)]
+        vals[~ok] = np.nan
+        tracks[idx] = vals
+
+    # -- with timestamps: linear interpolation onto the grid ending at the last time --------
+    if has_t.any():
+        idx = np.nonzero(has_t)[0]
+        t_flat = np.concatenate([np.asarray(timestamps[i], dtype=np.float64) for i in idx])
+        sub_len = lengths[idx]
+        sub_ends = np.cumsum(sub_len)
+        sub_starts = sub_ends - sub_len
+        xy = np.concatenate([flat[starts[i]:ends[i]] for i in idx])
+        owner = np.repeat(np.arange(len(idx)), sub_len)
+        tau = t_flat - t_flat[sub_ends - 1][owner]  # <= 0, 0 at "now"
+        grid = -(k - 1 - np.arange(k)) * step_s  # [k], relative to now
+        # One sorted key for all agents: owner-major, time-minor. Points older than the grid
+        # are clamped to one step before it (only the newest of them is ever used).
+        floor_tau = -k * step_s
+        width = 2.0 * k * step_s + 1.0
+        key = owner * width + (np.maximum(tau, floor_tau) - floor_tau)
+        gkey = np.arange(len(idx))[:, None] * width + (grid[None, :] - floor_tau)  # [m, k]
+        j = np.searchsorted(key, gkey.ravel(), side="right").reshape(gkey.shape) - 1
+        j = np.clip(j, sub_starts[:, None], sub_ends[:, None] - 1)
+        j1 = np.minimum(j + 1, sub_ends[:, None] - 1)
+        t0, t1 = tau[j], tau[j1]
+        g = np.broadcast_to(grid[None, :], j.shape)
+        span = t1 - t0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            w = np.where(span > 0, (g - t0) / span, 0.0)
+        w = np.clip(w, 0.0, 1.0)[..., None]
+        vals = xy[j] * (1.0 - w) + xy[j1] * w
+        first = tau[sub_starts][:, None]
+        vals[g < first - _T_EPS] = np.nan
+        tracks[idx] = vals
+        # Raw velocity per model step for the timestamped agents.
+        sel = sub_len >= 2
+        dt = tau[sub_ends - 1] - tau[np.maximum(sub_ends - 2, 0)]
+        v = np.full((len(idx), 2), np.nan)
+        v[sel] = (xy[sub_ends - 1][sel] - xy[np.maximum(sub_ends - 2, 0)][sel]) \
+            / dt[sel, None] * step_s
+        raw_vel[idx] = v
+
+    usable = np.isfinite(tracks).all(-1).sum(1)
+    return Histories(tracks, usable, raw_vel)
+
+
+def resample_reference(positions: np.ndarray, timestamps: np.ndarray | None, step_s: float,
+                       obs_steps: int) -> np.ndarray:
+    """Per-agent reference for :func:`resample_histories` (tests): ``[obs_steps, 2]``."""
+    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+    out = np.full((obs_steps, 2), np.nan)
+    if timestamps is None:
+        tail = pos[-obs_steps:]
+        out[obs_steps - len(tail):] = tail
+        return out
+    t = np.asarray(timestamps, dtype=np.float64)
+    grid = t[-1] - (obs_steps - 1 - np.arange(obs_steps)) * step_s
+    for d in range(2):
+        out[:, d] = np.interp(grid, t, pos[:, d])
+    out[grid < t[0] - _T_EPS] = np.nan
+    return out
+
+
+@dataclass
+class WindowPlan:
+    """Windows covering a set of agents.
+
+    Attributes:
+        windows: the raster windows, in a deterministic order.
+        assign: ``[N]`` index of the window each agent is predicted from.
+    """
+
+    windows: list[Window]
+    assign: np.ndarray
+
+
+def plan_windows(last_m: np.ndarray, spec: RasterSpec, margin_m: float,
+                 max_windows: int | None = None) -> WindowPlan:
+    """Cover agents (their last positions) with raster windows (see module docstring).
+
+    Args:
+        last_m: ``[N, 2]`` finite last positions in metres.
+        spec: raster spec of the model (window side ``spec.extent_m``).
+        margin_m: distance kept between every agent and the edge of its window.
+        max_windows: raise :class:`TooManyWindows` beyond this many windows.
+
+    Returns:
+        :class:`WindowPlan`; every agent lies inside its window shrunk by ``margin_m``.
+    """
+    pts = np.asarray(last_m, dtype=np.float64).reshape(-1, 2)
+    n = len(pts)
+    if n == 0:
+        return WindowPlan([], np.zeros(0, np.int64))
+    inner = spec.extent_m - 2.0 * margin_m
+    if inner <= 0:
+        raise ValueError(f"margin {margin_m} m leaves no room in a {spec.extent_m} m window")
+    lo, hi = pts.min(0), pts.max(0)
+    span = hi - lo
+    if np.all(span <= inner):
+        return WindowPlan([Window.centered((lo + hi) / 2.0, spec)], np.zeros(n, np.int64))
+    counts = np.maximum(np.ceil(span / inner), 1).astype(np.int64)  # cells per axis
+    cell = np.where(span > 0, span / counts, inner)
+    ij = np.clip(np.floor((pts - lo) / cell).astype(np.int64), 0, counts - 1)
+    key = ij[:, 0] * counts[1] + ij[:, 1]
+    uniq, inv = np.unique(key, return_inverse=True)
+    if max_windows is not None and len(uniq) > max_windows:
+        raise TooManyWindows(len(uniq), max_windows)
+    # Centre each non-empty cell's window on its agents (their box is at most one cell wide).
+    centres = np.empty((len(uniq), 2))
+    for w in range(len(uniq)):
+        p = pts[inv == w]
+        centres[w] = (p.min(0) + p.max(0)) / 2.0
+    # Each agent goes to the window where it is most central; it was within inner/2 of its own
+    # cell's centre, so it is still within inner/2 (inside the margin) of the chosen one.
+    cheb = np.abs(pts[:, None, :] - centres[None, :, :]).max(-1)  # [N, W]
+    assign = np.argmin(cheb, axis=1)
+    used, assign = np.unique(assign, return_inverse=True)
+    windows = [Window.centered(centres[w], spec) for w in used]
+    return WindowPlan(windows, assign.astype(np.int64))
+
+
+def window_members(window: Window, tracks_m: np.ndarray, assigned: np.ndarray) -> np.ndarray:
+    """Agents drawn in ``window``: the assigned ones first, then neighbours touching it.
+
+    Args:
+        window: the raster window.
+        tracks_m: ``[N, T, 2]`` histories (NaN = missing).
+        assigned: ``[N]`` bool, agents predicted from this window.
+
+    Returns:
+        ``[M]`` int agent indices, assigned agents first (in request order), then the others.
+    """
+    r_m = window.spec.diamond_radius * window.spec.resolution
+    lo = window.origin - r_m
+    hi = window.origin + window.spec.extent_m + r_m
+    with np.errstate(invalid="ignore"):
+        inside = ((tracks_m >= lo) & (tracks_m < hi)).all(-1).any(-1)
+    others = np.nonzero(inside & ~assigned)[0]
+    return np.concatenate([np.nonzero(assigned)[0], others]).astype(np.int64)
+

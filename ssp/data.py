@@ -1,0 +1,171 @@
+"""ETH/UCY scene windows (Social-GAN protocol) for training and evaluation.
+
+A trajectory file is turned once into a dense ``[frames, agents, 2]`` array (NaN where an agent
+is not listed in a frame; frames are the file's *listed* frames in order, so consecutive listed
+frames are consecutive 0.4 s steps, as in Social GAN). Windows are 20 consecutive listed frames
+at stride 1, sliced from that array:
+
+* ``protocol=True`` (evaluation): keep windows with at least 2 agents present in all 20 frames.
+  These are the README's reference windows.
+* ``protocol=False`` (training): keep windows with at least one agent present at the last
+  observed step (index 7) that is listed at least once in the 12 future steps.
+
+Every window carries all agents listed in at least one of its 20 frames (context agents are
+needed for rasterising and for training targets); ``eval_mask`` marks the protocol agents (present
+in all 20 steps), which are the only ones scored.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from ssp.ethucy import data_dir, load_recording, load_splits, recording_name, recording_view
+
+log = logging.getLogger(__name__)
+
+OBS_STEPS = 8
+PRED_STEPS = 12
+SEQ_LEN = OBS_STEPS + PRED_STEPS
+PARTS = ("train", "val", "test")
+
+
+@dataclass
+class SceneWindow:
+    """One 20-step window of a recording.
+
+    Attributes:
+        recording: recording name, e.g. ``"biwi_eth"`` (``_train``/``_val`` suffix removed).
+        file: trajectory file relative to the data directory, as in ``splits.json``.
+        view: camera view the recording was filmed from (eth, hotel, zara, students).
+        frame0: frame number of the window's first step.
+        agent_ids: ``[M]`` int64 agent ids as in the file.
+        tracks: ``[M, 20, 2]`` float64 world positions in metres, NaN where the agent is not
+            listed at that step. Steps 0..7 are observed, 8..19 are the future.
+        eval_mask: ``[M]`` bool, the agent is present in all 20 steps (protocol agent).
+    """
+
+    recording: str
+    file: str
+    view: str
+    frame0: int
+    agent_ids: np.ndarray
+    tracks: np.ndarray
+    eval_mask: np.ndarray
+
+    @property
+    def obs(self) -> np.ndarray:
+        """``[M, 8, 2]`` observed positions (metres, NaN gaps)."""
+        return self.tracks[:, :OBS_STEPS]
+
+    @property
+    def fut(self) -> np.ndarray:
+        """``[M, 12, 2]`` future positions (metres, NaN gaps)."""
+        return self.tracks[:, OBS_STEPS:]
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.agent_ids)
+
+    @property
+    def n_eval(self) -> int:
+        return int(self.eval_mask.sum())
+
+
+@dataclass(frozen=True)
+class _DenseFile:
+    frames: np.ndarray  # [F] int64 listed frame numbers, sorted
+    ids: np.ndarray  # [A] int64 agent ids, sorted
+    xy: np.ndarray  # [F, A, 2] float64, NaN = not listed
+    present: np.ndarray  # [F, A] bool
+
+
+@lru_cache(maxsize=64)
+def _dense_cached(path: str) -> _DenseFile:
+    rows = load_recording(path)
+    frames, fi = np.unique(rows[:, 0].astype(np.int64), return_inverse=True)
+    ids, ai = np.unique(rows[:, 1].astype(np.int64), return_inverse=True)
+    xy = np.full((len(frames), len(ids), 2), np.nan, dtype=np.float64)
+    xy[fi, ai] = rows[:, 2:4]
+    present = np.isfinite(xy).all(-1)
+    for a in (frames, ids, xy, present):
+        a.setflags(write=False)
+    return _DenseFile(frames, ids, xy, present)
+
+
+def _window_counts(present: np.ndarray, start: int, stop: int) -> np.ndarray:
+    """``[W, A]`` number of steps each agent is listed in ``[s + start, s + stop)`` per window s."""
+    c = np.concatenate([np.zeros((1, present.shape[1]), np.int32),
+                        np.cumsum(present, axis=0, dtype=np.int32)])
+    n_win = present.shape[0] - SEQ_LEN + 1
+    s = np.arange(n_win)
+    return c[s + stop] - c[s + start]
+
+
+def windows_for_file(rel_path: str, root: str | Path | None = None, protocol: bool = True
+                     ) -> list[SceneWindow]:
+    """All windows of one trajectory file, in frame order.
+
+    Args:
+        rel_path: file relative to the data directory (e.g. ``trajectories/biwi_eth.txt``).
+        root: data directory (default: :func:`ssp.ethucy.data_dir`).
+        protocol: True for the evaluation protocol, False for training windows (module doc).
+
+    Returns:
+        list of :class:`SceneWindow` (tracks are fresh writable copies).
+    """
+    root_p = data_dir(root)
+    dense = _dense_cached(str((root_p / rel_path).resolve()))
+    n_frames = len(dense.frames)
+    if n_frames < SEQ_LEN:
+        return []
+    counts = _window_counts(dense.present, 0, SEQ_LEN)  # [W, A]
+    full = counts == SEQ_LEN
+    listed = counts > 0
+    if protocol:
+        keep = full.sum(1) >= 2
+    else:
+        at_last = dense.present[OBS_STEPS - 1: OBS_STEPS - 1 + len(full)]  # [W, A]
+        has_fut = _window_counts(dense.present, OBS_STEPS, SEQ_LEN) > 0
+        keep = (at_last & has_fut).any(1)
+    recording = recording_name(rel_path)
+    view = recording_view(rel_path, root_p)
+    out: list[SceneWindow] = []
+    for s in np.nonzero(keep)[0]:
+        idx = np.nonzero(listed[s])[0]
+        out.append(SceneWindow(
+            recording=recording,
+            file=rel_path,
+            view=view,
+            frame0=int(dense.frames[s]),
+            agent_ids=dense.ids[idx].copy(),
+            tracks=dense.xy[s:s + SEQ_LEN, idx].transpose(1, 0, 2).copy(),
+            eval_mask=full[s, idx].copy(),
+        ))
+    return out
+
+
+def windows_for_split(split: str, part: str = "test", root: str | Path | None = None,
+                      protocol: bool = True) -> list[SceneWindow]:
+    """Windows of all files of ``splits.json[split][part]``, file by file.
+
+    Args:
+        split: eth, hotel, univ, zara1 or zara2.
+        part: train, val or test.
+        protocol: see :func:`windows_for_file` (True: evaluation protocol, False: training).
+    """
+    if part not in PARTS:
+        raise ValueError(f"part must be one of {PARTS}, got {part!r}")
+    root_p = data_dir(root)
+    splits = load_splits(root_p)
+    if split not in splits:
+        raise KeyError(f"unknown split {split!r}; known: {sorted(splits)}")
+    out: list[SceneWindow] = []
+    for rel in splits[split][part]:
+        out.extend(windows_for_file(rel, root_p, protocol))
+    log.debug("%s/%s: %d windows (protocol=%s)", split, part, len(out), protocol)
+    return out

@@ -1,0 +1,393 @@
+"""ETH/UCY leave-one-out evaluation: ADE/FDE of a method on the protocol windows of each split.
+
+A *method* is a callable ``method(windows: list[SceneWindow]) -> list[np.ndarray]`` returning,
+per window, ``[M, 12, 2]`` predicted positions in metres for all M agents of the window; only the
+``eval_mask`` rows are scored. A method may also have ``run(windows) -> MethodOutput``, which
+adds per-agent boolean flags (``[M]`` per window); the evaluation reports the share of eval agents
+carrying each flag. Built-in methods (:func:`make_method`):
+
+* ``cv``, ``linear``: the baselines of :mod:`ssp.baselines`.
+* ``oracle``: ground-truth futures encoded into fields (:func:`ssp.fields.encode_targets`) and
+  decoded by the real decoder: the ceiling of the representation. Reports ``chained`` (all 12
+  steps within :data:`CHAIN_TOL_M` of the agent's own ground truth and not lost), ``lost``
+  (decoder status lost) and ``swapped`` (the rest: drifted onto or swapped with a neighbour).
+* ``model``: a trained model directory through :class:`ssp.inference.FieldPredictor`, as the
+  service runs it: agents the decoder loses fall back to constant velocity (``fallback``).
+
+Metrics: ADE = mean L2 error over the 12 future steps, FDE = L2 error at the 12th step, both in
+metres, averaged over all eval agents of all windows of a split's test files; ``*_norm`` divide by
+the raster window side (``RasterSpec().extent_m`` = 25.6 m, i.e. pixels / 256). ``average`` is the
+unweighted mean over splits (as in the README table); its ``windows``/``agents`` are totals.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import logging
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ssp.baselines import constant_velocity, linear_fit
+from ssp.data import OBS_STEPS, PRED_STEPS, SceneWindow, windows_for_split
+from ssp.decoder import STATUS_LOST, DecoderConfig, decode
+from ssp.ethucy import SPLITS, data_dir, view_window
+from ssp.fields import encode_targets
+from ssp.geometry import DEFAULT_SPEC, RasterSpec
+
+log = logging.getLogger(__name__)
+
+METHODS = ("cv", "linear", "oracle", "model")
+CHAIN_TOL_M = 0.3
+CHUNK_WINDOWS = 128  # windows per method call (progress logging granularity)
+PROGRESS_EVERY_S = 5.0
+
+Method = Callable[[list[SceneWindow]], list[np.ndarray]]
+
+
+@dataclass
+class MethodOutput:
+    """Predictions plus per-agent flags.
+
+    Attributes:
+        predictions: per window ``[M, 12, 2]`` metres.
+        flags: flag name -> per window ``[M]`` bool.
+    """
+
+    predictions: list[np.ndarray]
+    flags: dict[str, list[np.ndarray]] = field(default_factory=dict)
+
+
+def _run(method: Method, windows: list[SceneWindow]) -> MethodOutput:
+    run = getattr(method, "run", None)
+    if run is not None:
+        return run(windows)
+    return MethodOutput(list(method(windows)))
+
+
+# --- baselines ------------------------------------------------------------------------------
+
+def _per_agent(fn: Callable[[np.ndarray], np.ndarray], windows: list[SceneWindow]
+               ) -> list[np.ndarray]:
+    """Apply an ``[N, 8, 2] -> [N, 12, 2]`` function to all agents of all windows at once."""
+    if not windows:
+        return []
+    obs = np.concatenate([w.obs for w in windows])
+    pred = fn(obs)
+    splits = np.cumsum([w.n_agents for w in windows])[:-1]
+    return np.split(pred, splits)
+
+
+def cv_method(windows: list[SceneWindow]) -> list[np.ndarray]:
+    """Constant velocity for every agent (metres)."""
+    return _per_agent(constant_velocity, windows)
+
+
+def linear_method(windows: list[SceneWindow]) -> list[np.ndarray]:
+    """Linear fit through the 8 observations for every agent (metres)."""
+    return _per_agent(linear_fit, windows)
+
+
+# --- oracle ---------------------------------------------------------------------------------
+
+class OracleMethod:
+    """Encode the ground-truth future into fields and decode them with the real decoder.
+
+    Per window: the view's fixed raster window; targets from all agents of the window (last
+    observation = step 7, NaN for agents not listed then); the eval agents are decoded from
+    their step-7 position (step 6 gives the continuation velocity). Other rows are constant
+    velocity (not scored).
+    """
+
+    def __init__(self, root: str | Path | None = None, cfg: DecoderConfig | None = None,
+                 spec: RasterSpec = DEFAULT_SPEC) -> None:
+        self.root = data_dir(root)
+        self.cfg = cfg if cfg is not None else DecoderConfig()
+        self.spec = spec
+
+    def run(self, windows: list[SceneWindow]) -> MethodOutput:
+        preds = cv_method(windows)
+        lost_flags: list[np.ndarray] = []
+        for w, pred in zip(windows, preds, strict=True):
+            win = view_window(w.view, self.root, self.spec)
+            cells = win.world_to_cell(w.tracks)  # [M, 20, 2]
+            loc, assoc = encode_targets(cells[:, OBS_STEPS - 1], cells[:, OBS_STEPS:],
+                                        self.spec.field_size)
+            px = win.world_to_pixel(w.tracks[w.eval_mask])
+            res = decode(loc, assoc, px[:, OBS_STEPS - 1], px[:, OBS_STEPS - 2], self.spec,
+                         self.cfg)
+            pred[w.eval_mask] = win.pixel_to_world(res.positions_px)
+            lost = np.zeros(w.n_agents, dtype=bool)
+            lost[w.eval_mask] = res.status == STATUS_LOST
+            lost_flags.append(lost)
+        return MethodOutput(preds, {"lost": lost_flags})
+
+    def __call__(self, windows: list[SceneWindow]) -> list[np.ndarray]:
+        return self.run(windows).predictions
+
+
+# --- trained model --------------------------------------------------------------------------
+
+def _load_semantics_fn() -> Callable[..., Any] | None:
+    try:
+        from ssp import semantics  # optional: written by another work package
+    except ImportError:
+        return None
+    return getattr(semantics, "load_view_mask", None)
+
+
+class ModelMethod:
+    """A trained model, run as the service runs it (see module docstring).
+
+    Agents with a finite step-7 observation are predicted by the model; the others, and those
+    the decoder reports lost, get constant velocity (flag ``fallback``).
+    """
+
+    def __init__(self, path: str | Path, root: str | Path | None = None, batch_size: int = 16,
+                 decoder_overrides: dict[str, Any] | None = None) -> None:
+        from ssp.inference import FieldPredictor  # torch is imported only for this method
+
+        self.root = data_dir(root)
+        self.batch_size = int(batch_size)
+        self.predictor = FieldPredictor.load(path)
+        if decoder_overrides:
+            self.predictor.decoder = replace(self.predictor.decoder, **decoder_overrides)
+        if (self.predictor.obs_steps, self.predictor.pred_steps) != (OBS_STEPS, PRED_STEPS):
+            raise ValueError(f"model predicts {self.predictor.obs_steps} -> "
+                             f"{self.predictor.pred_steps} steps; the benchmark is 8 -> 12")
+        self.uses_semantics = bool(self.predictor.manifest.get("uses_semantics", False))
+        self._sem_fn = _load_semantics_fn() if self.uses_semantics else None
+        if self.uses_semantics and self._sem_fn is None:
+            log.warning("model uses semantics but ssp.semantics.load_view_mask is missing: "
+                        "running with empty scene masks")
+        self._sem_cache: dict[str, np.ndarray | None] = {}
+        self.timing_ms: dict[str, float] = {"rasterise": 0.0, "forward": 0.0, "decode": 0.0}
+
+    def _semantics(self, view: str) -> np.ndarray | None:
+        if self._sem_fn is None:
+            return None
+        if view not in self._sem_cache:
+            params = inspect.signature(self._sem_fn).parameters
+            kwargs: dict[str, Any] = {}
+            if "root" in params:
+                kwargs["root"] = self.root
+            if "spec" in params:
+                kwargs["spec"] = self.predictor.spec
+            self._sem_cache[view] = self._sem_fn(view, **kwargs)
+        return self._sem_cache[view]
+
+    def run(self, windows: list[SceneWindow]) -> MethodOutput:
+        from ssp.inference import WindowInput
+
+        preds = cv_method(windows)
+        fallback = [~np.isfinite(w.tracks[:, OBS_STEPS - 1]).all(-1) for w in windows]
+        for b0 in range(0, len(windows), self.batch_size):
+            batch = list(range(b0, min(b0 + self.batch_size, len(windows))))
+            items, used = [], []
+            for i in batch:
+                w = windows[i]
+                has = ~fallback[i]
+                if not has.any():
+                    continue
+                win = view_window(w.view, self.root, self.predictor.spec)
+                items.append(WindowInput(win, w.obs[has], semantics=self._semantics(w.view)))
+                used.append((i, has))
+            if not items:
+                continue
+            out = self.predictor.predict(items)
+            for k, v in out.timing_ms.items():
+                self.timing_ms[k] = self.timing_ms.get(k, 0.0) + v
+            for (i, has), wo in zip(used, out.windows, strict=True):
+                rows = np.nonzero(has)[0]
+                ok = ~wo.lost
+                preds[i][rows[ok]] = wo.positions_m[ok]
+                fallback[i][rows[~ok]] = True
+        return MethodOutput(preds, {"fallback": fallback})
+
+    def __call__(self, windows: list[SceneWindow]) -> list[np.ndarray]:
+        return self.run(windows).predictions
+
+
+def make_method(name: str, model: str | Path | None = None, root: str | Path | None = None,
+                decoder_overrides: dict[str, Any] | None = None, batch_size: int = 16
+                ) -> Method:
+    """Build a built-in method by name (``cv``, ``linear``, ``oracle``, ``model``)."""
+    if name == "cv":
+        return cv_method
+    if name == "linear":
+        return linear_method
+    if name == "oracle":
+        return OracleMethod(root, DecoderConfig.from_dict(
+            {**DecoderConfig().to_dict(), **(decoder_overrides or {})}))
+    if name == "model":
+        if model is None:
+            raise ValueError("--method model needs --model PATH")
+        return ModelMethod(model, root, batch_size, decoder_overrides)
+    raise ValueError(f"unknown method {name!r}; choose from {METHODS}")
+
+
+# --- metrics --------------------------------------------------------------------------------
+
+def displacement_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """``[N, T, 2]`` predictions and ground truth -> ``[N, T]`` L2 errors (same unit)."""
+    return np.linalg.norm(np.asarray(pred, np.float64) - np.asarray(gt, np.float64), axis=-1)
+
+
+def evaluate_windows(method: Method, windows: list[SceneWindow],
+                     spec: RasterSpec = DEFAULT_SPEC, label: str = "") -> dict[str, Any]:
+    """Score a method on windows: ``{"ade", "fde", "ade_norm", "fde_norm", "windows",
+    "agents", <flag fractions>}`` (see module docstring)."""
+    errs: list[np.ndarray] = []
+    flags: dict[str, list[np.ndarray]] = {}
+    t0 = last_log = time.perf_counter()
+    for c0 in range(0, len(windows), CHUNK_WINDOWS):
+        chunk = windows[c0:c0 + CHUNK_WINDOWS]
+        out = _run(method, chunk)
+        if len(out.predictions) != len(chunk):
+            raise ValueError(f"method returned {len(out.predictions)} predictions for "
+                             f"{len(chunk)} windows")
+        for j, (w, p) in enumerate(zip(chunk, out.predictions, strict=True)):
+            if p.shape != (w.n_agents, PRED_STEPS, 2):
+                raise ValueError(f"prediction shape {p.shape}, expected "
+                                 f"{(w.n_agents, PRED_STEPS, 2)}")
+            errs.append(displacement_errors(p[w.eval_mask], w.fut[w.eval_mask]))
+            for name, per_window in out.flags.items():
+                flags.setdefault(name, []).append(np.asarray(per_window[j])[w.eval_mask])
+        now = time.perf_counter()
+        if now - last_log >= PROGRESS_EVERY_S:
+            last_log = now
+            log.info("%s: %d/%d windows, %.1f s", label or "eval",
+                     min(c0 + CHUNK_WINDOWS, len(windows)), len(windows), now - t0)
+    e = np.concatenate(errs) if errs else np.zeros((0, PRED_STEPS))
+    n = len(e)
+    ade = float(e.mean()) if n else float("nan")
+    fde = float(e[:, -1].mean()) if n else float("nan")
+    res: dict[str, Any] = {"ade": ade, "fde": fde, "ade_norm": ade / spec.extent_m,
+                           "fde_norm": fde / spec.extent_m, "windows": len(windows), "agents": n}
+    flag_arrays = {k: np.concatenate(v) if v else np.zeros(0, bool) for k, v in flags.items()}
+    if "lost" in flag_arrays:
+        lost = flag_arrays["lost"]
+        chained = ~lost & (e < CHAIN_TOL_M).all(1)
+        res["chained"] = float(chained.mean()) if n else float("nan")
+        res["lost"] = float(lost.mean()) if n else float("nan")
+        res["swapped"] = float((~lost & ~chained).mean()) if n else float("nan")
+    for k, v in flag_arrays.items():
+        if k not in res:
+            res[k] = float(v.mean()) if n else float("nan")
+    if not np.isfinite(e).all():
+        raise ValueError(f"{label}: method produced non-finite predictions for eval agents")
+    return res
+
+
+def evaluate(method: Method, splits: Sequence[str] = SPLITS, root: str | Path | None = None,
+             spec: RasterSpec = DEFAULT_SPEC) -> dict[str, dict[str, Any]]:
+    """Score a method on the protocol windows of each split's test files, plus ``average``."""
+    root_p = data_dir(root)
+    out: dict[str, dict[str, Any]] = {}
+    for split in splits:
+        t0 = time.perf_counter()
+        windows = windows_for_split(split, "test", root_p, protocol=True)
+        out[split] = evaluate_windows(method, windows, spec, label=split)
+        log.info("%s: %d windows, %d agents, ADE %.3f m, FDE %.3f m (%.1f s)", split,
+                 out[split]["windows"], out[split]["agents"], out[split]["ade"],
+                 out[split]["fde"], time.perf_counter() - t0)
+    out["average"] = average(out)
+    return out
+
+
+def average(per_split: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Mean over splits of the float metrics; totals of ``windows`` and ``agents``."""
+    rows = [v for k, v in per_split.items() if k != "average"]
+    avg: dict[str, Any] = {}
+    if not rows:
+        return avg
+    for k in rows[0]:
+        vals = [r[k] for r in rows if k in r]
+        if k in ("windows", "agents"):
+            avg[k] = int(sum(vals))
+        else:
+            avg[k] = float(np.mean(vals))
+    return avg
+
+
+def format_table(results: dict[str, dict[str, Any]]) -> str:
+    """Fixed-width text table of :func:`evaluate`'s result."""
+    base = ["ade", "fde", "ade_norm", "fde_norm"]
+    extra = [k for k in next(iter(results.values()), {})
+             if k not in (*base, "windows", "agents")]
+    head = ["split", "windows", "agents", "ADE m", "FDE m", "ADE norm", "FDE norm", *extra]
+    lines = ["  ".join(f"{h:>9}" for h in head)]
+    for split, r in results.items():
+        cells = [f"{split:>9}", f"{r['windows']:>9d}", f"{r['agents']:>9d}",
+                 f"{r['ade']:>9.3f}", f"{r['fde']:>9.3f}", f"{r['ade_norm']:>9.4f}",
+                 f"{r['fde_norm']:>9.4f}", *(f"{r.get(k, float('nan')):>9.4f}" for k in extra)]
+        lines.append("  ".join(cells))
+    return "\n".join(lines)
+
+
+# --- CLI: `ssp eval` ------------------------------------------------------------------------
+
+def _parse_overrides(items: list[str]) -> dict[str, Any]:
+    names = DecoderConfig.__dataclass_fields__
+    out: dict[str, Any] = {}
+    for it in items:
+        key, sep, val = it.partition("=")
+        if not sep or key not in names:
+            raise argparse.ArgumentTypeError(f"--decoder expects KEY=VALUE with KEY in "
+                                             f"{sorted(names)}, got {it!r}")
+        default = getattr(DecoderConfig(), key)
+        out[key] = type(default)(val) if not isinstance(default, str) else val
+    return out
+
+
+def _parse_splits(text: str) -> list[str]:
+    splits = [s.strip() for s in text.split(",") if s.strip()]
+    bad = [s for s in splits if s not in SPLITS]
+    if bad or not splits:
+        raise argparse.ArgumentTypeError(f"unknown split(s) {bad}; choose from {list(SPLITS)}")
+    return splits
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register the ``eval`` subcommand."""
+    p = subparsers.add_parser("eval", help="ADE/FDE on the ETH/UCY leave-one-out splits",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--method", choices=METHODS, required=True)
+    p.add_argument("--model", default=None, help="model directory (for --method model)")
+    p.add_argument("--splits", "--split", dest="splits", type=_parse_splits,
+                   default=list(SPLITS), help="comma-separated splits (default: all five)")
+    p.add_argument("--data", default=None, help="ETH/UCY directory (default: $SSP_DATA or "
+                   "../shared/datasets/ethucy)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--batch-size", type=int, default=16, help="windows per forward (model)")
+    p.add_argument("--decoder", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a DecoderConfig field (oracle, model); repeatable")
+    p.set_defaults(func=run_eval)
+    return p
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    """Entry point of ``ssp eval``."""
+    if args.method == "model" and not args.model:
+        raise SystemExit("ssp eval: --method model needs --model PATH")
+    try:
+        overrides = _parse_overrides(args.decoder)
+    except argparse.ArgumentTypeError as e:
+        raise SystemExit(f"ssp eval: {e}") from e
+    root = data_dir(args.data)
+    method = make_method(args.method, args.model, root, overrides, args.batch_size)
+    t0 = time.perf_counter()
+    results = evaluate(method, args.splits, root)
+    log.info("eval %s done in %.1f s", args.method, time.perf_counter() - t0)
+    if args.json:
+        sys.stdout.write(json.dumps(results) + "\n")
+    else:
+        sys.stdout.write(format_table(results) + "\n")
+    return 0

@@ -1,0 +1,130 @@
+"""Export: `ssp export CHECKPOINT OUT_DIR` -> ``model.pt`` (TorchScript) + ``manifest.json``.
+
+The TorchScript file loads with plain ``torch.jit.load`` (no project classes needed); its I/O
+contract is in :mod:`ssp.inference`. The manifest records everything needed to use and to
+reproduce the model: variant, steps, raster and field descriptions, decoder thresholds, split,
+training command, seed, data files, git commit, and the metrics measured at export time (ADE/FDE on
+the split's test files for a leave-one-out model; on the val files for the ``all`` model, which
+has no held-out scene).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import hashlib
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ssp.decoder import DecoderConfig
+from ssp.fields import ASSOCIATION, LOCALIZATION
+from ssp.geometry import DEFAULT_SPEC
+from ssp.network import NetConfig, SSPNet
+
+log = logging.getLogger(__name__)
+
+MANIFEST_VERSION = 1
+
+
+def load_checkpoint(path: str | Path) -> tuple[SSPNet, dict[str, Any]]:
+    """Rebuild the eager network from a training checkpoint; returns (model, checkpoint)."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    cfg = NetConfig.from_dict(ckpt["meta"]["net"])
+    model = SSPNet(cfg)
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    return model, ckpt
+
+
+def default_name(meta: dict[str, Any]) -> str:
+    return "ssp-all" if meta["split"] == "all" else f"ssp-{meta['variant']}-{meta['split']}"
+
+
+def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
+           version: str | None = None, evaluate_metrics: bool = True,
+           decoder: DecoderConfig | None = None) -> dict[str, Any]:
+    """Script the network, write ``model.pt`` and ``manifest.json``; returns the manifest."""
+    model, ckpt = load_checkpoint(checkpoint)
+    meta = ckpt["meta"]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    scripted = torch.jit.script(model)
+    pt = out / "model.pt"
+    scripted.save(str(pt))
+    cfg = model.cfg
+    manifest: dict[str, Any] = {
+        "manifest_version": MANIFEST_VERSION,
+        "name": name or default_name(meta),
+        "version": version or dt.date.today().strftime("%Y.%m.%d"),
+        "variant": cfg.variant,
+        "uses_semantics": cfg.variant == "i4",
+        "obs_steps": cfg.obs_steps,
+        "pred_steps": cfg.pred_steps,
+        "step_s": 0.4,
+        "units": "metres",
+        "raster": DEFAULT_SPEC.to_dict(),
+        "fields": {"localization": LOCALIZATION.to_dict(), "association": ASSOCIATION.to_dict()},
+        "decoder": (decoder or DecoderConfig()).to_dict(),
+        "net": cfg.to_dict(),
+        "params": sum(p.numel() for p in model.parameters()),
+        "split": meta["split"],
+        "training": {
+            "command": meta["command"], "seed": meta["seed"], "lr": meta.get("lr"),
+            "batch_size": meta.get("batch_size"), "epoch": ckpt.get("epoch"),
+            "train_files": meta["train_files"], "val_files": meta["val_files"],
+            "git_commit": meta["git_commit"], "val": ckpt.get("val"),
+        },
+        "model_sha256": hashlib.sha256(pt.read_bytes()).hexdigest(),
+        "io": {
+            "inputs": {"occupancy": [None, cfg.obs_steps, DEFAULT_SPEC.size, DEFAULT_SPEC.size],
+                       "semantics": [None, cfg.semantic_classes, DEFAULT_SPEC.size,
+                                     DEFAULT_SPEC.size],
+                       "l_obs": [None, 3, DEFAULT_SPEC.field_size, DEFAULT_SPEC.field_size]},
+            "outputs": {"loc": [None, cfg.pred_steps, 3, DEFAULT_SPEC.field_size,
+                                DEFAULT_SPEC.field_size],
+                        "assoc": [None, cfg.pred_steps, 5, DEFAULT_SPEC.field_size,
+                                  DEFAULT_SPEC.field_size]},
+        },
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    if evaluate_metrics:
+        manifest["metrics"] = measure_metrics(out, meta["split"])
+        (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    log.info("exported %s to %s", manifest["name"], out)
+    return manifest
+
+
+def measure_metrics(model_dir: Path, split: str) -> dict[str, Any]:
+    """ADE/FDE of an exported model: split's test files, or val files for ``all``."""
+    from ssp.evaluation import ModelMethod, evaluate, evaluate_windows
+
+    method = ModelMethod(model_dir)
+    if split == "all":
+        from ssp.train import load_windows
+
+        windows = load_windows("all", "val", None, protocol=True)
+        res = evaluate_windows(method, windows, label="all/val")
+        return {"val_files": res}
+    return {"test": evaluate(method, [split])[split]}
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("export", help="export a checkpoint to TorchScript + manifest.json")
+    p.add_argument("checkpoint")
+    p.add_argument("out_dir")
+    p.add_argument("--name", default=None, help="model name (default ssp-all or "
+                   "ssp-<variant>-<split>)")
+    p.add_argument("--version", default=None)
+    p.add_argument("--no-metrics", action="store_true", help="skip the test-set evaluation")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    m = export(args.checkpoint, args.out_dir, args.name, args.version,
+               evaluate_metrics=not args.no_metrics)
+    print(json.dumps({"name": m["name"], "metrics": m.get("metrics")}, indent=1))
+    return 0

@@ -1,0 +1,190 @@
+"""Inference core shared by `ssp eval --method model` and the HTTP service.
+
+A model directory holds ``model.pt`` (TorchScript) and ``manifest.json``. The TorchScript module's
+contract (what :mod:`ssp.network` exports):
+
+    forward(occupancy [B, 8, 256, 256] float32 in {0, 1},
+            semantics [B, 5, 256, 256] float32 in {0, 1} (zeros = no scene map),
+            l_obs     [B, 3, 64, 64]  float32: the localization field of the last observation)
+        -> (loc [B, 12, 3, 64, 64], assoc [B, 12, 5, 64, 64]) float32
+
+:class:`FieldPredictor` runs rasterise -> forward -> decode for a batch of windows and reports the
+time of each stage separately (network time and decode time, as openpifpaf does).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ssp.decoder import STATUS_LOST, DecoderConfig, decode
+from ssp.fields import encode_localization
+from ssp.geometry import RasterSpec, Window
+from ssp.raster import rasterize
+
+log = logging.getLogger(__name__)
+
+N_SEMANTIC_CLASSES = 5
+
+
+@dataclass
+class WindowInput:
+    """One raster window to predict.
+
+    Attributes:
+        window: where the raster sits in the world.
+        tracks_m: ``[N, obs_steps, 2]`` observed positions in metres, oldest first, the last
+            column is "now"; NaN where a step is missing. Every agent must have a finite last
+            position (the decoder chains from it).
+        semantics: ``[5, size, size]`` multi-label scene mask aligned with ``window`` or None.
+    """
+
+    window: Window
+    tracks_m: np.ndarray
+    semantics: np.ndarray | None = None
+
+
+@dataclass
+class WindowOutput:
+    """Predictions for one window.
+
+    Attributes:
+        positions_m: ``[N, pred_steps, 2]`` metres.
+        confidence: ``[N, pred_steps]`` in [0, 1].
+        lost: ``[N]`` bool: the decoder could not chain the agent (positions are then a
+            constant-velocity continuation from where the chain broke).
+        lost_step: ``[N]`` int, first step without association, -1 if none.
+    """
+
+    positions_m: np.ndarray
+    confidence: np.ndarray
+    lost: np.ndarray
+    lost_step: np.ndarray
+
+
+@dataclass
+class BatchOutput:
+    """Outputs of one forward batch and the time of each stage in milliseconds."""
+
+    windows: list[WindowOutput]
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+def last_two(tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Last observed position and the one observed before it, per agent.
+
+    Args:
+        tracks: ``[N, T, 2]`` with NaN gaps.
+
+    Returns:
+        ``(last [N, 2], prev [N, 2])``; ``prev`` is NaN when there is only one observation.
+        ``prev`` is divided back to a one-step displacement when the previous observation is
+        several steps earlier, so ``last - prev`` is always a per-step velocity.
+    """
+    n, t_steps, _ = tracks.shape
+    ok = np.isfinite(tracks).all(-1)
+    idx = np.arange(t_steps)[None, :]
+    last_i = np.where(ok, idx, -1).max(1)
+    masked = np.where(ok & (idx < last_i[:, None]), idx, -1)
+    prev_i = masked.max(1)
+    ar = np.arange(n)
+    last = np.where((last_i >= 0)[:, None], tracks[ar, np.maximum(last_i, 0)], np.nan)
+    prev_raw = np.where((prev_i >= 0)[:, None], tracks[ar, np.maximum(prev_i, 0)], np.nan)
+    gap = np.maximum(last_i - prev_i, 1)[:, None]
+    prev = last - (last - prev_raw) / gap
+    return last, prev
+
+
+class FieldPredictor:
+    """A loaded SSP model: TorchScript module, manifest, raster spec and decoder thresholds."""
+
+    def __init__(self, module: torch.jit.ScriptModule, manifest: dict[str, Any]) -> None:
+        self.module = module
+        self.manifest = manifest
+        self.spec = RasterSpec.from_dict(manifest["raster"])
+        self.decoder = DecoderConfig.from_dict(manifest.get("decoder", {}))
+        self.obs_steps = int(manifest.get("obs_steps", 8))
+        self.pred_steps = int(manifest.get("pred_steps", 12))
+        self.step_s = float(manifest.get("step_s", 0.4))
+        self.name = str(manifest.get("name", "ssp"))
+        self.version = str(manifest.get("version", "0"))
+
+    @classmethod
+    def load(cls, path: str | Path) -> FieldPredictor:
+        """Load ``model.pt`` + ``manifest.json`` from a model directory (or a model.pt path)."""
+        p = Path(path)
+        model_dir = p if p.is_dir() else p.parent
+        pt = model_dir / "model.pt" if p.is_dir() else p
+        manifest = json.loads((model_dir / "manifest.json").read_text())
+        module = torch.jit.load(str(pt), map_location="cpu")
+        module.eval()
+        return cls(module, manifest)
+
+    # -- stages ---------------------------------------------------------------------------
+
+    def rasterise(self, items: list[WindowInput]
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Inputs of the network: ``occupancy [B,8,S,S]``, ``semantics [B,5,S,S]``,
+        ``l_obs [B,3,g,g]`` (float32 tensors)."""
+        b, s, g = len(items), self.spec.size, self.spec.field_size
+        occ = np.zeros((b, self.obs_steps, s, s), dtype=np.float32)
+        sem = np.zeros((b, N_SEMANTIC_CLASSES, s, s), dtype=np.float32)
+        lobs = np.zeros((b, 3, g, g), dtype=np.float32)
+        for i, it in enumerate(items):
+            px = it.window.world_to_pixel(it.tracks_m)
+            occ[i] = rasterize(px, self.spec)
+            last, _ = last_two(px)
+            lobs[i] = encode_localization(last[:, None] / self.spec.field_stride, g)[0]
+            if it.semantics is not None:
+                sem[i] = it.semantics
+        return torch.from_numpy(occ), torch.from_numpy(sem), torch.from_numpy(lobs)
+
+    def forward(self, occ: torch.Tensor, sem: torch.Tensor, lobs: torch.Tensor
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Network pass: ``(loc [B,12,3,g,g], assoc [B,12,5,g,g])`` as numpy float32."""
+        with torch.inference_mode():
+            loc, assoc = self.module(occ, sem, lobs)
+        return loc.float().numpy(), assoc.float().numpy()
+
+    def decode(self, items: list[WindowInput], loc: np.ndarray, assoc: np.ndarray
+               ) -> list[WindowOutput]:
+        outs: list[WindowOutput] = []
+        for i, it in enumerate(items):
+            px = it.window.world_to_pixel(it.tracks_m)
+            last, prev = last_two(px)
+            res = decode(loc[i], assoc[i], last, prev, self.spec, self.decoder)
+            outs.append(WindowOutput(
+                positions_m=it.window.pixel_to_world(res.positions_px),
+                confidence=res.confidence,
+                lost=res.status == STATUS_LOST,
+                lost_step=res.lost_step,
+            ))
+        return outs
+
+    def predict(self, items: list[WindowInput]) -> BatchOutput:
+        """rasterise -> forward -> decode for a batch of windows (one forward pass)."""
+        if not items:
+            return BatchOutput([], {"rasterise": 0.0, "forward": 0.0, "decode": 0.0})
+        t0 = time.perf_counter()
+        occ, sem, lobs = self.rasterise(items)
+        t1 = time.perf_counter()
+        loc, assoc = self.forward(occ, sem, lobs)
+        t2 = time.perf_counter()
+        outs = self.decode(items, loc, assoc)
+        t3 = time.perf_counter()
+        return BatchOutput(outs, {"rasterise": (t1 - t0) * 1e3, "forward": (t2 - t1) * 1e3,
+                                  "decode": (t3 - t2) * 1e3})
+
+    def warmup(self, n: int = 2) -> None:
+        """Run a few forward passes on an empty window (TorchScript profiles on first calls)."""
+        w = Window(0.0, 0.0, self.spec)
+        item = WindowInput(w, np.full((1, self.obs_steps, 2), self.spec.extent_m / 2))
+        for _ in range(n):
+            self.predict([item])

@@ -1,0 +1,319 @@
+"""The SSP network (paper Fig. 2), sized for a 2-core CPU.
+
+Layout (B = batch, T = 8 observed steps, 12 future steps):
+
+* **Past-motion encoder.** Each occupancy map ``[B, 1, 256, 256]`` goes through three strided
+  convolutions (256 -> 128 -> 64 -> 32) shared over time, then a Conv-LSTM at 32x32 with ``C``
+  channels, followed by GroupNorm. Its hidden states form ``X_e [B, C, T, 32, 32]``.
+* **Interaction module** (``variant``):
+  ``ed`` - none, the last hidden state only; ``i1`` - the T hidden states concatenated;
+  ``i2`` - a small 3-D conv net over ``X_e``; ``i3`` - a non-local block over space-time with the
+  concatenation-form pairwise function ``f = ReLU(w^T [theta_i, phi_j])`` and a residual, attending
+  over all ``32 x 32 x T`` positions (computed exactly in O(N log N), see
+  :func:`concat_attention`); ``i4`` - ``i3`` plus the environmental branch: a 4-conv net on
+  the 5-class semantic map gives a ``32 x 32`` attention map ``J`` and ``E = X_e * J``, so
+  ``I = S(X_e) + E(X_e, psi) + X_e``.
+* **Future-motion decoder.** A Conv-LSTM at 32x32 fed at every future step with
+  ``[X_i, L_{t-1}]``; ``L_obs`` at the first step is the localization field of the last
+  observation. The gate convolution over the (static) interaction features is computed once,
+  outside the time loop. A conv + pixel-shuffle head maps each hidden state to 64x64:
+  ``L_t`` (3 ch) and ``A_t`` (5 ch). Confidences go through a sigmoid, offsets are linear (cells).
+
+All convolutions use He-normal initialisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+VARIANTS = ("ed", "i1", "i2", "i3", "i4")
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Network hyper-parameters (recorded in checkpoints and manifests)."""
+
+    variant: str = "i3"
+    obs_steps: int = 8
+    pred_steps: int = 12
+    enc_channels: int = 16
+    dec_channels: int = 16
+    nl_channels: int = 8
+    nl_pool: int = 1
+    semantic_classes: int = 5
+    head_channels: int = 16
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> NetConfig:
+        names = set(cls.__dataclass_fields__)
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+def _he_init(module: nn.Module) -> None:
+    for m in module.modules():
+        if isinstance(m, (nn.Conv2d, nn.Conv3d, nn.ConvTranspose2d)):
+            nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+
+class ConvLSTMCell(nn.Module):
+    """Conv-LSTM cell: ``gates = W_x * x + W_h * h`` (3x3), split into i, f, o, g.
+
+    The input part is exposed separately (:meth:`input_gates`) so callers can compute it for
+    all steps at once, or once for static inputs.
+    """
+
+    def __init__(self, in_ch: int, hidden: int) -> None:
+        super().__init__()
+        self.hidden = hidden
+        self.wx = nn.Conv2d(in_ch, 4 * hidden, 3, padding=1)
+        self.wh = nn.Conv2d(hidden, 4 * hidden, 3, padding=1, bias=False)
+
+    def input_gates(self, x: Tensor) -> Tensor:
+        return self.wx(x)
+
+    def step(self, gx: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+        gates = gx + self.wh(h)
+        i, f, o, g = torch.chunk(gates, 4, dim=1)
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+        return h, c
+
+
+class NonLocalBlock(nn.Module):
+    """Space-time non-local block, concatenation form (Wang et al. 2018), on a pooled grid.
+
+    Input ``[B, C, T, H, W]``; returns ``S(X_e)`` of the same shape (the residual is added by the
+    caller). Attention runs on ``[T, H/pool, W/pool]`` positions; its output is upsampled back.
+    """
+
+    def __init__(self, channels: int, inner: int, pool: int) -> None:
+        super().__init__()
+        self.pool = pool
+        self.theta = nn.Conv3d(channels, inner, 1)
+        self.phi = nn.Conv3d(channels, inner, 1)
+        self.g = nn.Conv3d(channels, inner, 1)
+        # W [theta_i, phi_j]: a 1x1 conv over the 2*inner concatenated channels -> 1 weight
+        self.w_theta = nn.Conv3d(inner, 1, 1, bias=True)
+        self.w_phi = nn.Conv3d(inner, 1, 1, bias=False)
+        self.out = nn.Conv3d(inner, channels, 1)
+        self.norm = nn.GroupNorm(4, channels)
+
+    def forward(self, x: Tensor) -> Tensor:
+        b, c, t, h, w = x.shape
+        xp = F.avg_pool3d(x, (1, self.pool, self.pool)) if self.pool > 1 else x
+        a = self.w_theta(F.relu(self.theta(xp))).flatten(1)  # [B, N]
+        bb = self.w_phi(F.relu(self.phi(xp))).flatten(1)  # [B, N]
+        gx = self.g(xp).flatten(2).transpose(1, 2)  # [B, N, inner]
+        y = concat_attention(a, bb, gx)  # [B, N, inner]
+        y = y.transpose(1, 2).reshape(b, -1, t, h // self.pool, w // self.pool)
+        s = self.norm(self.out(y))
+        if self.pool > 1:
+            s = F.interpolate(s, size=(t, h, w), mode="nearest")
+        return s
+
+
+def concat_attention(a: Tensor, b: Tensor, g: Tensor) -> Tensor:
+    """Non-local response with the concatenation pairwise function, exactly, in O(N log N).
+
+    ``y_i = 1/N sum_j ReLU(a_i + b_j) g_j`` where ``a_i = w_1 . theta_i`` and
+    ``b_j = w_2 . phi_j``. Since ``ReLU(a_i + b_j) = a_i + b_j`` exactly when ``b_j > -a_i``,
+    sorting ``b`` once and taking suffix sums of ``g`` and ``b g`` gives every ``y_i`` with one
+    binary search instead of an ``N x N`` matrix.
+
+    Args:
+        a: ``[B, N]``; b: ``[B, N]``; g: ``[B, N, C]``.
+
+    Returns:
+        ``[B, N, C]``.
+    """
+    n = b.shape[1]
+    b_sorted, order = torch.sort(b, dim=1)
+    g_sorted = torch.gather(g, 1, order.unsqueeze(-1).expand(-1, -1, g.shape[2]))
+    zero = torch.zeros(g.shape[0], 1, g.shape[2], dtype=g.dtype, device=g.device)
+    pg = torch.cat([zero, torch.cumsum(g_sorted, dim=1)], dim=1)  # [B, N+1, C]
+    pbg = torch.cat([zero, torch.cumsum(g_sorted * b_sorted.unsqueeze(-1), dim=1)], dim=1)
+    k = torch.searchsorted(b_sorted.contiguous(), (-a).contiguous(), right=True)  # [B, N]
+    idx = k.unsqueeze(-1).expand(-1, -1, g.shape[2])
+    sg = pg[:, n:n + 1] - torch.gather(pg, 1, idx)  # sum over b_j > -a_i of g_j
+    sbg = pbg[:, n:n + 1] - torch.gather(pbg, 1, idx)
+    return (a.unsqueeze(-1) * sg + sbg) / float(n)
+
+
+def concat_attention_dense(a: Tensor, b: Tensor, g: Tensor) -> Tensor:
+    """Reference ``N x N`` form of :func:`concat_attention` (tests only)."""
+    f = F.relu(a.unsqueeze(2) + b.unsqueeze(1))  # [B, N, N]
+    return torch.bmm(f, g) / float(b.shape[1])
+
+
+class SemanticNet(nn.Module):
+    """Four convolutions on the ``[B, 5, 256, 256]`` semantic map -> ``J [B, 1, 32, 32]``."""
+
+    def __init__(self, in_ch: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(in_ch, 8, 3, stride=2, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(8, 8, 3, stride=2, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(8, 8, 3, stride=2, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(8, 1, 3, padding=1),
+        )
+
+    def forward(self, sem: Tensor) -> Tensor:
+        return torch.sigmoid(self.net(sem))
+
+
+class SSPNet(nn.Module):
+    """Full network: ``forward(occupancy, semantics, l_obs) -> (loc, assoc)``.
+
+    Args (forward):
+        occupancy: ``[B, T_obs, 256, 256]`` binary maps.
+        semantics: ``[B, 5, 256, 256]`` multi-label scene mask (zeros when unmapped).
+        l_obs: ``[B, 3, 64, 64]`` localization field of the last observation.
+
+    Returns:
+        ``loc [B, T_pred, 3, 64, 64]`` (dx, dy in cells; p in [0, 1]) and
+        ``assoc [B, T_pred, 5, 64, 64]`` (dx_prev, dy_prev, dx, dy; p).
+    """
+
+    __ignored_properties__ = ["cfg"]
+
+    def __init__(self, cfg: NetConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.variant: str = cfg.variant
+        self.pred_steps: int = cfg.pred_steps
+        self.enc_channels: int = cfg.enc_channels
+        self.dec_channels: int = cfg.dec_channels
+        c = cfg.enc_channels
+        # Space-to-depth (4x4 pixels -> 16 channels at 64x64) is lossless for binary maps
+        # and far cheaper on a CPU than a strided 1-channel convolution at 256x256.
+        self.stem = nn.Sequential(
+            nn.Conv2d(16, 16, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(16, c, 3, stride=2, padding=1), nn.ReLU(inplace=True),
+        )
+        self.enc_lstm = ConvLSTMCell(c, c)
+        self.enc_norm = nn.GroupNorm(4, c)
+        t = cfg.obs_steps
+        if cfg.variant == "ed":
+            feat_ch = c
+        else:
+            feat_ch = c * t
+        self.conv3d = nn.Sequential(
+            nn.Conv3d(c, c, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv3d(c, c, 3, padding=1),
+        ) if cfg.variant == "i2" else None
+        self.nonlocal_block = (NonLocalBlock(c, cfg.nl_channels, cfg.nl_pool)
+                               if cfg.variant in ("i3", "i4") else None)
+        self.semantic = SemanticNet(cfg.semantic_classes) if cfg.variant == "i4" else None
+        d = cfg.dec_channels
+        self.dec_static = nn.Conv2d(feat_ch, 4 * d, 3, padding=1)
+        self.dec_lstm = ConvLSTMCell(12, d)  # L_{t-1} [3, 64, 64] pixel-unshuffled to 12 @ 32
+        self.dec_norm = nn.GroupNorm(4, d)
+        # Head: 3x3 conv at 32x32, then a 1x1 conv to 8 channels x (2x2) and pixel shuffle -> 64x64.
+        self.head = nn.Sequential(
+            nn.Conv2d(d, cfg.head_channels, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(cfg.head_channels, 8 * 4, 1),
+            nn.PixelShuffle(2),
+        )
+        _he_init(self)
+        # Start confidences low (empty cells dominate) so early training is stable.
+        nn.init.normal_(self.head[2].weight, std=1e-3)
+        nn.init.constant_(self.head[2].bias, 0.0)
+        with torch.no_grad():
+            # pixel shuffle: output channel k comes from input channels 4k..4k+3
+            self.head[2].bias[2 * 4:3 * 4] = -3.0
+            self.head[2].bias[7 * 4:8 * 4] = -3.0
+
+    def encode(self, occupancy: Tensor) -> Tensor:
+        """``[B, T, 256, 256]`` -> ``X_e [B, C, T, 32, 32]``."""
+        b, t, s, _ = occupancy.shape
+        z = self.stem(F.pixel_unshuffle(occupancy.reshape(b * t, 1, s, s), 4))  # [B*T,C,32,32]
+        gx = self.enc_lstm.input_gates(z)
+        gx = gx.reshape(b, t, gx.shape[1], gx.shape[2], gx.shape[3])
+        c = self.enc_channels
+        h = torch.zeros(b, c, gx.shape[3], gx.shape[4], dtype=gx.dtype, device=gx.device)
+        cell = torch.zeros_like(h)
+        hs: list[Tensor] = []
+        for i in range(t):
+            h, cell = self.enc_lstm.step(gx[:, i], h, cell)
+            hs.append(self.enc_norm(h))
+        return torch.stack(hs, dim=2)
+
+    def interact(self, xe: Tensor, semantics: Tensor) -> Tensor:
+        """``X_e [B, C, T, 32, 32]`` -> decoder features ``[B, C or C*T, 32, 32]``."""
+        b, c, t, h, w = xe.shape
+        if self.variant == "ed":
+            return xe[:, :, -1]
+        x = xe
+        if self.conv3d is not None:
+            x = xe + self.conv3d(xe)
+        nl = self.nonlocal_block
+        if nl is not None:
+            x = xe + nl(xe)
+            sn = self.semantic
+            if sn is not None:
+                j = sn(semantics)  # [B, 1, 32, 32]
+                x = x + xe * j.unsqueeze(2)
+        return x.reshape(b, c * t, h, w)
+
+    def forward(self, occupancy: Tensor, semantics: Tensor, l_obs: Tensor
+                ) -> tuple[Tensor, Tensor]:
+        xe = self.encode(occupancy)
+        xi = self.interact(xe, semantics)
+        static = self.dec_static(xi)
+        b = occupancy.shape[0]
+        d = self.dec_channels
+        h = torch.zeros(b, d, static.shape[2], static.shape[3], dtype=static.dtype,
+                        device=static.device)
+        cell = torch.zeros_like(h)
+        prev = l_obs
+        locs: list[Tensor] = []
+        assocs: list[Tensor] = []
+        for _ in range(self.pred_steps):
+            gx = static + self.dec_lstm.input_gates(F.pixel_unshuffle(prev, 2))
+            h, cell = self.dec_lstm.step(gx, h, cell)
+            out = self.head(self.dec_norm(h))  # [B, 8, 64, 64]
+            loc = torch.cat([out[:, 0:2], torch.sigmoid(out[:, 2:3])], dim=1)
+            assoc = torch.cat([out[:, 3:7], torch.sigmoid(out[:, 7:8])], dim=1)
+            locs.append(loc)
+            assocs.append(assoc)
+            prev = loc
+        return torch.stack(locs, dim=1), torch.stack(assocs, dim=1)
+
+
+def build_network(cfg: NetConfig) -> SSPNet:
+    return SSPNet(cfg)
+
+
+def count_macs(model: nn.Module, inputs: tuple[Tensor, ...]) -> int:
+    """Multiply-accumulates of the convolutions in one forward (the O(N log N) attention and
+    element-wise ops are not counted)."""
+    total = [0]
+
+    def conv_hook(m: nn.Module, inp: tuple[Tensor, ...], out: Tensor) -> None:
+        w = m.weight
+        total[0] += out.numel() * (w.numel() // w.shape[0])
+
+    handles = [m.register_forward_hook(conv_hook) for m in model.modules()
+               if isinstance(m, (nn.Conv2d, nn.Conv3d))]
+    try:
+        with torch.no_grad():
+            model(*inputs)
+    finally:
+        for hnd in handles:
+            hnd.remove()
+    return total[0]

@@ -1,0 +1,345 @@
+"""Training: `ssp train --split S --variant V ...`.
+
+Samples are scene windows of 20 listed frames with *every* agent visible in them (not only those
+present in all 20 frames, see :func:`ssp.data.windows_for_file` with ``protocol=False``), placed in
+their view's fixed raster window. Inputs: the 8 observed occupancy maps of everyone visible, the
+view's semantic mask (zeros if none), and ``L_obs`` (localization field of the agents observed at
+the last step). Targets: ``L_t``/``A_t`` of the agents observed at the last step (the ones the
+decoder chains), for as long as they stay listed.
+
+Augmentation: a random element of the square's symmetry group (flips and quarter turns about the
+window centre), applied to the tracks before rasterising and to the semantic mask as an array, so
+maps, fields and semantics stay consistent (tested in tests/test_augmentation.py).
+
+Loss (MSE on the fields, paper IV.B), per field type:
+``mean_{p*=1} (p - 1)^2 + mean_{p*=0} p^2 + mean_{p*=1} |offset - offset*|^2``.
+Confidence errors are averaged separately over positive and empty cells: the ~13 positive cells per
+agent are otherwise swamped by ~4000 empty ones and p collapses to 0. Offsets are only defined where
+``p* = 1`` and are masked elsewhere.
+
+Model selection: validation ADE (metres, protocol windows of the split's val files, decoded with the
+real decoder, constant-velocity fallback for lost agents), evaluated after every epoch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import random
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ssp.data import SceneWindow, windows_for_split
+from ssp.ethucy import SPLITS, data_dir, view_window
+from ssp.fields import encode_localization, encode_targets
+from ssp.geometry import DEFAULT_SPEC, dihedral_array, dihedral_pixels
+from ssp.network import VARIANTS, NetConfig, SSPNet
+from ssp.raster import rasterize
+
+log = logging.getLogger(__name__)
+
+TRAIN_SPLITS = (*SPLITS, "all")
+
+
+def split_files(split: str, part: str, root: Path | None = None) -> list[str]:
+    """Files of a split part; ``all`` = union over the five splits' own recordings' train/val.
+
+    For ``all`` (the production model) every recording's ``_train`` files are used for training
+    and its ``_val`` files for selection.
+    """
+    from ssp.ethucy import load_splits
+
+    splits = load_splits(root)
+    if split != "all":
+        return list(splits[split][part])
+    files: set[str] = set()
+    for s in SPLITS:
+        files.update(splits[s][part])
+    return sorted(files)
+
+
+def load_windows(split: str, part: str, root: Path | None, protocol: bool) -> list[SceneWindow]:
+    if split != "all":
+        return windows_for_split(split, part, root=root, protocol=protocol)
+    from ssp.data import windows_for_file
+
+    out: list[SceneWindow] = []
+    for f in split_files(split, part, root):
+        out.extend(windows_for_file(f, root=root, protocol=protocol))
+    return out
+
+
+def view_masks(uses_semantics: bool) -> dict[str, np.ndarray]:
+    """Per-view semantic masks ``[5, 256, 256]`` uint8 from the scene bundles (if any)."""
+    if not uses_semantics:
+        return {}
+    try:
+        from ssp.semantics import load_view_mask
+    except ImportError:
+        log.warning("ssp.semantics not available: training I4 with empty semantic maps")
+        return {}
+    out = {}
+    for v in ("eth", "hotel", "zara", "students"):
+        m = load_view_mask(v)
+        if m is not None:
+            out[v] = np.asarray(m, dtype=np.uint8)
+    log.info("semantic masks for views: %s", sorted(out))
+    return out
+
+
+@dataclass
+class Sample:
+    occupancy: np.ndarray  # [8, 256, 256] uint8
+    semantics: np.ndarray  # [5, 256, 256] uint8
+    l_obs: np.ndarray  # [3, 64, 64] float32
+    loc: np.ndarray  # [12, 3, 64, 64] float32
+    assoc: np.ndarray  # [12, 5, 64, 64] float32
+
+
+def make_sample(w: SceneWindow, masks: dict[str, np.ndarray], k: int = 0, flip: bool = False,
+                obs_steps: int = 8) -> Sample:
+    """Rasterise one window (optionally under a square symmetry ``k`` quarter turns, ``flip``)."""
+    spec = DEFAULT_SPEC
+    win = view_window(w.view)
+    px = win.world_to_pixel(w.tracks)  # [M, 20, 2]
+    if k or flip:
+        px = dihedral_pixels(px, k, flip, spec.size)
+    occ = rasterize(px[:, :obs_steps], spec)
+    last = px[:, obs_steps - 1]
+    chained = np.isfinite(last).all(-1)
+    cells = px[chained] / spec.field_stride
+    l_obs = encode_localization(cells[:, obs_steps - 1:obs_steps], spec.field_size)[0]
+    loc, assoc = encode_targets(cells[:, obs_steps - 1], cells[:, obs_steps:], spec.field_size)
+    sem = masks.get(w.view)
+    if sem is None:
+        sem = np.zeros((5, spec.size, spec.size), np.uint8)
+    elif k or flip:
+        sem = dihedral_array(sem, k, flip)
+    return Sample(occ, sem, l_obs, loc, assoc)
+
+
+def collate(samples: list[Sample]) -> tuple[torch.Tensor, ...]:
+    occ = torch.from_numpy(np.stack([s.occupancy for s in samples])).float()
+    sem = torch.from_numpy(np.stack([s.semantics for s in samples])).float()
+    lobs = torch.from_numpy(np.stack([s.l_obs for s in samples]))
+    loc = torch.from_numpy(np.stack([s.loc for s in samples]))
+    assoc = torch.from_numpy(np.stack([s.assoc for s in samples]))
+    return occ, sem, lobs, loc, assoc
+
+
+def field_loss(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``pred, target [B, T, C, g, g]`` with p last -> (confidence loss, offset loss)."""
+    p, pt = pred[:, :, -1], target[:, :, -1]
+    pos = pt > 0.5
+    neg = ~pos
+    n_pos = pos.sum().clamp(min=1)
+    n_neg = neg.sum().clamp(min=1)
+    lp = ((p - 1.0) ** 2 * pos).sum() / n_pos + (p ** 2 * neg).sum() / n_neg
+    off = ((pred[:, :, :-1] - target[:, :, :-1]) ** 2).sum(2)
+    lo = (off * pos).sum() / n_pos
+    return lp, lo
+
+
+def loss_fn(loc: torch.Tensor, assoc: torch.Tensor, loc_t: torch.Tensor, assoc_t: torch.Tensor
+            ) -> tuple[torch.Tensor, dict[str, float]]:
+    lp, lo = field_loss(loc, loc_t)
+    ap, ao = field_loss(assoc, assoc_t)
+    total = lp + lo + ap + ao
+    return total, {"loc_p": lp.item(), "loc_off": lo.item(), "assoc_p": ap.item(),
+                   "assoc_off": ao.item()}
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.check_output(["git", "rev-parse", "HEAD"], text=True,
+                                       cwd=Path(__file__).parent, stderr=subprocess.DEVNULL
+                                       ).strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def evaluate_checkpoint_model(model: SSPNet, windows: list[SceneWindow],
+                              masks: dict[str, np.ndarray], batch: int = 20
+                              ) -> dict[str, float]:
+    """Validation ADE/FDE (metres) of an eager model on protocol windows, decoded for real."""
+    from ssp.baselines import constant_velocity
+    from ssp.decoder import DecoderConfig, decode
+    from ssp.inference import last_two
+
+    spec = DEFAULT_SPEC
+    cfg = DecoderConfig()
+    ade_sum = fde_sum = 0.0
+    n = lost = 0
+    model.eval()
+    with torch.inference_mode():
+        for i in range(0, len(windows), batch):
+            chunk = windows[i:i + batch]
+            samples = [make_sample(w, masks) for w in chunk]
+            occ, sem, lobs, _, _ = collate(samples)
+            loc, assoc = model(occ, sem, lobs)
+            loc_np, assoc_np = loc.numpy(), assoc.numpy()
+            for j, w in enumerate(chunk):
+                win = view_window(w.view)
+                ev = w.eval_mask
+                px = win.world_to_pixel(w.tracks[ev, :8])
+                last, prev = last_two(px)
+                res = decode(loc_np[j], assoc_np[j], last, prev, spec, cfg)
+                pred = win.pixel_to_world(res.positions_px)
+                cv = constant_velocity(w.tracks[ev, :8])
+                is_lost = res.status != 0
+                pred[is_lost] = cv[is_lost]
+                err = np.linalg.norm(pred - w.tracks[ev, 8:], axis=-1)
+                ade_sum += float(err.mean(1).sum())
+                fde_sum += float(err[:, -1].sum())
+                n += int(ev.sum())
+                lost += int(is_lost.sum())
+    model.train()
+    n = max(n, 1)
+    return {"ade": ade_sum / n, "fde": fde_sum / n, "lost": lost / n, "agents": n}
+
+
+def train(args: argparse.Namespace) -> Path:
+    """Run (or resume) a training run; returns the path of the best checkpoint."""
+    out = Path(args.out or f"runs/{args.variant}-{args.split}")
+    out.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(out / "train.log")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    logging.getLogger().addHandler(handler)
+    logging.getLogger().setLevel(logging.INFO)
+    torch.set_num_threads(args.threads)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    root = data_dir(args.data)
+    cfg = NetConfig(variant=args.variant, enc_channels=args.channels, dec_channels=args.channels)
+    model = SSPNet(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=args.lr_step, gamma=args.lr_gamma)
+    masks = view_masks(args.variant == "i4")
+    train_w = load_windows(args.split, "train", root, protocol=False)
+    val_w = load_windows(args.split, "val", root, protocol=True)
+    if args.val_windows and len(val_w) > args.val_windows:
+        rng_v = np.random.default_rng(0)
+        val_w = [val_w[i] for i in sorted(rng_v.choice(len(val_w), args.val_windows, False))]
+    log.info("split %s: %d train windows, %d val windows; variant %s; %d params", args.split,
+             len(train_w), len(val_w), args.variant, sum(p.numel() for p in model.parameters()))
+    state_path = out / "last.pt"
+    epoch0, step, best, history = 0, 0, math.inf, []
+    elapsed0 = 0.0
+    if args.resume and state_path.exists():
+        st = torch.load(state_path, map_location="cpu", weights_only=False)
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["opt"])
+        sched.load_state_dict(st["sched"])
+        epoch0, step, best, history = st["epoch"], st["step"], st["best"], st["history"]
+        elapsed0 = st.get("elapsed_s", 0.0)
+        random.setstate(st["py_rng"])
+        np.random.set_state(st["np_rng"])
+        torch.set_rng_state(st["torch_rng"])
+        log.info("resumed from %s at epoch %d step %d (best val ADE %.4f)", state_path, epoch0,
+                 step, best)
+    meta = {
+        "split": args.split, "variant": args.variant, "net": cfg.to_dict(), "seed": args.seed,
+        "command": "ssp " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        "train_files": split_files(args.split, "train", root),
+        "val_files": split_files(args.split, "val", root),
+        "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
+    }
+    t_start = time.time() - elapsed0
+    rng = np.random.default_rng(args.seed + epoch0)
+    autocast = args.bf16
+    for epoch in range(epoch0, args.epochs):
+        if args.max_minutes and (time.time() - t_start) / 60 > args.max_minutes:
+            log.info("time budget of %.0f min reached", args.max_minutes)
+            break
+        model.train()
+        order = rng.permutation(len(train_w))
+        if args.epoch_windows:
+            order = order[: args.epoch_windows]
+        n_batches = len(order) // args.batch_size
+        bar = tqdm(range(n_batches), desc=f"epoch {epoch + 1}/{args.epochs}", file=sys.stderr,
+                   mininterval=10, disable=args.no_progress)
+        sums: dict[str, float] = {}
+        for bi in bar:
+            idx = order[bi * args.batch_size:(bi + 1) * args.batch_size]
+            samples = [make_sample(train_w[i], masks, k=int(rng.integers(4)),
+                                   flip=bool(rng.integers(2))) for i in idx]
+            occ, sem, lobs, loc_t, assoc_t = collate(samples)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+                loc, assoc = model(occ, sem, lobs)
+            loss, parts = loss_fn(loc.float(), assoc.float(), loc_t, assoc_t)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+            opt.step()
+            step += 1
+            for k_, v in parts.items():
+                sums[k_] = sums.get(k_, 0.0) + v
+            bar.set_postfix(loss=f"{loss.item():.4f}")
+            if step % 25 == 0:
+                log.info("epoch %d step %d loss %.4f %s", epoch + 1, step, loss.item(),
+                         " ".join(f"{k_}={v:.4f}" for k_, v in parts.items()))
+        sched.step()
+        train_parts = {k_: v / max(n_batches, 1) for k_, v in sums.items()}
+        val = evaluate_checkpoint_model(model, val_w, masks)
+        rec = {"epoch": epoch + 1, "step": step, "elapsed_min": (time.time() - t_start) / 60,
+               "lr": opt.param_groups[0]["lr"], "train": train_parts, "val": val}
+        history.append(rec)
+        log.info("epoch %d done: %s", epoch + 1, json.dumps(rec))
+        ckpt = {"model": model.state_dict(), "meta": meta, "epoch": epoch + 1, "val": val}
+        torch.save(ckpt, out / f"epoch{epoch + 1:03d}.pt")
+        if val["ade"] < best:
+            best = val["ade"]
+            torch.save(ckpt, out / "best.pt")
+            log.info("new best val ADE %.4f m", best)
+        torch.save({"model": model.state_dict(), "opt": opt.state_dict(),
+                    "sched": sched.state_dict(), "epoch": epoch + 1, "step": step, "best": best,
+                    "history": history, "elapsed_s": time.time() - t_start,
+                    "py_rng": random.getstate(), "np_rng": np.random.get_state(),
+                    "torch_rng": torch.get_rng_state()}, state_path)
+        (out / "history.json").write_text(json.dumps(history, indent=1))
+        rng = np.random.default_rng(args.seed + epoch + 1)
+    log.info("done: best val ADE %.4f m", best)
+    return out / "best.pt"
+
+
+def _run(args: argparse.Namespace) -> int:
+    train(args)
+    return 0
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("train", help="train an SSP network on a leave-one-out split or 'all'")
+    p.add_argument("--split", required=True, choices=TRAIN_SPLITS)
+    p.add_argument("--variant", default="i3", choices=VARIANTS)
+    p.add_argument("--out", default=None, help="run directory (default runs/<variant>-<split>)")
+    p.add_argument("--data", default=None, help="ETH/UCY directory (default: SSP_DATA)")
+    p.add_argument("--epochs", type=int, default=30)
+    p.add_argument("--epoch-windows", type=int, default=0,
+                   help="windows drawn per epoch (0 = all train windows)")
+    p.add_argument("--val-windows", type=int, default=300,
+                   help="validation windows used for model selection (0 = all)")
+    p.add_argument("--max-minutes", type=float, default=0.0, help="stop after this time budget")
+    p.add_argument("--batch-size", type=int, default=20)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr-step", type=int, default=10, help="epochs between lr decays")
+    p.add_argument("--lr-gamma", type=float, default=0.5)
+    p.add_argument("--channels", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=int(os.environ.get("SSP_THREADS", "2")))
+    p.add_argument("--bf16", action="store_true", help="bf16 autocast for the forward pass")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_run)

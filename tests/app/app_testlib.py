@@ -1,0 +1,98 @@
+"""Helpers of the service tests: small synthetic TorchScript models and request builders.
+
+The synthetic models honour the real export's I/O contract (see ``ssp.inference``) and are run
+through the real rasterise -> forward -> decode path. They copy the localization field of the
+last observation (``l_obs``) into every future step, shifted by a drift of ``drift`` cells per
+step along +x, so the decoder chains every isolated agent and its prediction is known exactly:
+``last + (k + 1) * drift * 0.4 m`` at future step k. Variants:
+
+* ``ssp-all`` (the default name): drift 0.25 cells (0.1 m) per step;
+* ``ssp-lost``: confidence 0 everywhere, so the decoder loses every agent at step 1;
+* ``ssp-sem``: ``uses_semantics: true``, drift = 0.5 cells times the mean of semantic channel 0
+  of the window (so the scene map's influence is visible in the output).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from app.settings import Settings
+from ssp.decoder import DecoderConfig
+from ssp.fields import ASSOCIATION, LOCALIZATION
+from ssp.geometry import RasterSpec, Window
+
+REPO = Path(__file__).resolve().parents[2]
+DRIFT_CELLS = 0.25
+CELL_M = RasterSpec().cell_m
+
+
+class SyntheticSSP(torch.nn.Module):
+    """Copies ``l_obs`` into each future step with a per-step drift along +x (see module doc)."""
+
+    def __init__(self, drift: float, p_scale: float = 1.0, sem_gain: float = 0.0,
+                 pred_steps: int = 12) -> None:
+        super().__init__()
+        # A real (zero-initialised) conv over occupancy + semantics, so the graph uses them.
+        self.context = torch.nn.Conv2d(8 + 5, 1, kernel_size=3, padding=1)
+        torch.nn.init.zeros_(self.context.weight)
+        torch.nn.init.zeros_(self.context.bias)
+        self.drift = drift
+        self.p_scale = p_scale
+        self.sem_gain = sem_gain
+        self.pred_steps = pred_steps
+
+    def forward(self, occupancy: torch.Tensor, semantics: torch.Tensor, l_obs: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        b = occupancy.shape[0]
+        x = torch.nn.functional.avg_pool2d(torch.cat([occupancy, semantics], 1), 4)
+        ctx = self.context(x)  # [B, 1, 64, 64], zeros
+        drift = self.drift + self.sem_gain * semantics[:, 0].mean(dim=(1, 2))  # [B]
+        steps = torch.arange(1, self.pred_steps + 1, dtype=torch.float32).view(1, -1, 1, 1)
+        dx = l_obs[:, 0:1]
+        dy = l_obs[:, 1:2].expand(b, self.pred_steps, -1, -1)
+        p = (l_obs[:, 2:3] * self.p_scale).expand(b, self.pred_steps, -1, -1) + ctx
+        shift = drift.view(b, 1, 1, 1) * steps  # [B, T, 1, 1]
+        cur_x = dx + shift
+        prev_x = dx + shift - drift.view(b, 1, 1, 1)
+        loc = torch.stack([cur_x, dy, p], dim=2)
+        assoc = torch.stack([prev_x, dy, cur_x, dy, p], dim=2)
+        return loc, assoc
+
+
+def write_model(store: Path, name: str, module: torch.nn.Module, uses_semantics: bool = False
+                ) -> Path:
+    """Script ``module`` and write ``<store>/<name>/{model.pt, manifest.json}``."""
+    d = store / name
+    d.mkdir(parents=True, exist_ok=True)
+    torch.jit.script(module.eval()).save(str(d / "model.pt"))
+    manifest = {
+        "name": name, "version": "0.0.1-test", "variant": "synthetic",
+        "obs_steps": 8, "pred_steps": 12, "step_s": 0.4,
+        "raster": RasterSpec().to_dict(), "decoder": DecoderConfig().to_dict(),
+        "fields": {"localization": LOCALIZATION.to_dict(), "association": ASSOCIATION.to_dict()},
+        "uses_semantics": uses_semantics,
+    }
+    (d / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return d
+
+
+PLAZA_WINDOW = Window(100.0, 200.0)  # the test scene bundle's placement
+
+
+def make_settings(store: Path, **overrides: object) -> Settings:
+    base: dict[str, object] = {"model_store": store, "background_load": False,
+                               "warmup_passes": 1, "batch_wait_ms": 1.0}
+    base.update(overrides)
+    return Settings(**base)
+
+
+def agent(aid: str, last: tuple[float, float], vel: tuple[float, float] = (0.3, 0.0),
+          n: int = 8) -> dict:
+    """An agent walking at ``vel`` m per step, ``n`` positions ending at ``last``."""
+    k = np.arange(n - 1, -1, -1)[:, None]
+    pos = np.asarray(last)[None, :] - k * np.asarray(vel)[None, :]
+    return {"id": aid, "positions": pos.round(4).tolist()}

@@ -1,0 +1,102 @@
+"""Dynamic batching: coalescing, splitting, bounded queue, cancellation (app.batching)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from prometheus_client import REGISTRY
+
+from app.batching import Batcher, QueueFull
+from ssp.geometry import Window
+from ssp.inference import FieldPredictor, WindowInput
+
+
+@pytest.fixture(scope="module")
+def predictor(model_store: Path) -> FieldPredictor:
+    return FieldPredictor.load(model_store / "ssp-all")
+
+
+def _item(x: float, n: int = 2) -> WindowInput:
+    tracks = np.stack([np.linspace(x - 2.1, x, 8), np.full(8, 10.0)], -1)[None].repeat(n, 0)
+    tracks[:, :, 1] += np.arange(n)[:, None] * 3.0
+    return WindowInput(Window(0.0, 0.0), tracks)
+
+
+def _batches() -> tuple[float, float]:
+    return (REGISTRY.get_sample_value("ssp_batch_windows_count") or 0.0,
+            REGISTRY.get_sample_value("ssp_batch_windows_sum") or 0.0)
+
+
+def test_concurrent_jobs_are_coalesced_into_one_forward(predictor) -> None:
+    b = Batcher(predictor, max_windows=16, max_wait_s=0.05, name="t-coalesce")
+    b.start()
+    try:
+        c0, s0 = _batches()
+        with b.paused():
+            futs = [b.submit([_item(5.0 + i)], [0]) for i in range(3)]
+        res = [f.result(timeout=30) for f in futs]
+        c1, s1 = _batches()
+        assert (c1 - c0, s1 - s0) == (1, 3)
+        assert len({r.timing_ms["forward"] for r in res}) == 1  # the same forward pass
+        direct = predictor.predict([_item(5.0 + i) for i in range(3)])
+        for r, want in zip(res, direct.windows, strict=True):
+            np.testing.assert_allclose(r.outputs[0].positions_m, want.positions_m)
+            assert r.timing_ms["queue"] >= 0
+    finally:
+        b.stop()
+
+
+def test_a_job_larger_than_the_batch_is_split_in_order(predictor) -> None:
+    b = Batcher(predictor, max_windows=2, max_wait_s=0.0, name="t-split")
+    b.start()
+    try:
+        c0, s0 = _batches()
+        items = [_item(4.0 + 2 * i, n=1 + i) for i in range(5)]
+        res = b.submit(items, [0, 0, 1, 1, 1]).result(timeout=30)
+        c1, s1 = _batches()
+        assert (c1 - c0, s1 - s0) == (3, 5)
+        direct = predictor.predict(items)
+        assert len(res.outputs) == 5
+        for got, want in zip(res.outputs, direct.windows, strict=True):
+            np.testing.assert_allclose(got.positions_m, want.positions_m)
+        assert set(res.group_timing_ms) == {0, 1}
+        assert res.group_timing_ms[1]["forward"] > 0
+    finally:
+        b.stop()
+
+
+def test_without_coalescing_each_job_gets_its_own_forward(predictor) -> None:
+    b = Batcher(predictor, max_windows=16, max_wait_s=0.05, coalesce=False, name="t-off")
+    b.start()
+    try:
+        c0, _ = _batches()
+        with b.paused():
+            futs = [b.submit([_item(6.0)]) for _ in range(3)]
+        for f in futs:
+            f.result(timeout=30)
+        assert _batches()[0] - c0 == 3
+    finally:
+        b.stop()
+
+
+def test_bounded_queue_cancellation_and_stop(predictor) -> None:
+    b = Batcher(predictor, queue_size=2, name="t-queue")
+    b.start()
+    with b.paused():
+        f1 = b.submit([_item(5.0)])
+        f2 = b.submit([_item(6.0)])
+        with pytest.raises(QueueFull):
+            b.submit([_item(7.0)])
+        assert b.depth == 2
+        Batcher.cancel(f1)
+    c0, s0 = _batches()
+    assert len(f2.result(timeout=30).outputs) == 1
+    assert f1.cancelled()
+    assert _batches()[1] - s0 == 1  # the abandoned job's window never ran
+    with b.paused():
+        f3 = b.submit([_item(5.0)])
+        b.stop()
+    with pytest.raises(RuntimeError, match="shutting down"):
+        f3.result(timeout=5)

@@ -1,0 +1,110 @@
+"""Request validation: every invalid body answers FastAPI's 422 naming the field, never a 500."""
+
+from __future__ import annotations
+
+import pytest
+from app_testlib import agent
+from pydantic import ValidationError
+
+from app.schemas import PredictRequest
+
+OK_AGENT = {"id": "a", "positions": [[1.0, 2.0], [1.3, 2.0]]}
+
+
+def _body(*agents: dict, **extra: object) -> dict:
+    return {"scenes": [{"agents": list(agents)}], **extra}
+
+
+CASES = [
+    ("nan coordinate", '{"scenes": [{"agents": [{"id": "a", "positions": [[1, NaN]]}]}]}',
+     ["body", "scenes", 0, "agents", 0, "positions", 0, 1], "finite_number"),
+    ("infinite coordinate",
+     '{"scenes": [{"agents": [{"id": "a", "positions": [[Infinity, 1]]}]}]}',
+     ["body", "scenes", 0, "agents", 0, "positions", 0, 0], "finite_number"),
+    ("absurd coordinate", _body({"id": "a", "positions": [[0, 0], [2e5, 0]]}),
+     ["body", "scenes", 0, "agents", 0, "positions", 1, 0], "less_than_equal"),
+    ("no positions", _body({"id": "a", "positions": []}),
+     ["body", "scenes", 0, "agents", 0, "positions"], "too_short"),
+    ("point with 3 numbers", _body({"id": "a", "positions": [[0, 0, 0]]}),
+     ["body", "scenes", 0, "agents", 0, "positions", 0], "too_long"),
+    ("empty scene", {"scenes": [{"agents": []}]}, ["body", "scenes", 0, "agents"], "too_short"),
+    ("no scenes", {"scenes": []}, ["body", "scenes"], "too_short"),
+    ("duplicate ids", _body(OK_AGENT, OK_AGENT), ["body", "scenes", 0, "agents"],
+     "duplicate_agent_id"),
+    ("timestamp count", _body({**OK_AGENT, "timestamps": [0.0]}),
+     ["body", "scenes", 0, "agents", 0, "timestamps"], "timestamps_length"),
+    ("non-increasing timestamps", _body({**OK_AGENT, "timestamps": [1.0, 1.0]}),
+     ["body", "scenes", 0, "agents", 0, "timestamps"], "timestamps_not_increasing"),
+    ("decreasing timestamps", _body({**OK_AGENT, "timestamps": [2.0, 1.0]}),
+     ["body", "scenes", 0, "agents", 0, "timestamps"], "timestamps_not_increasing"),
+    ("missing id", _body({"positions": [[0, 0]]}), ["body", "scenes", 0, "agents", 0, "id"],
+     "missing"),
+    ("numeric id", _body({"id": 7, "positions": [[0, 0]]}),
+     ["body", "scenes", 0, "agents", 0, "id"], "string_type"),
+    ("unknown field", _body({**OK_AGENT, "speed": 1}),
+     ["body", "scenes", 0, "agents", 0, "speed"], "extra_forbidden"),
+    ("string coordinate", _body({"id": "a", "positions": [["x", 0]]}),
+     ["body", "scenes", 0, "agents", 0, "positions", 0, 0], "float_parsing"),
+    ("not json", "{not json", ["body", 1], "json_invalid"),
+    ("body is a list", [1, 2], ["body"], "model_attributes_type"),
+]
+
+
+@pytest.mark.parametrize("name,body,loc,type_", CASES, ids=[c[0] for c in CASES])
+def test_invalid_bodies_answer_422_naming_the_field(client, name, body, loc, type_) -> None:
+    if isinstance(body, str):
+        r = client.post("/predict", content=body, headers={"content-type": "application/json"})
+    else:
+        r = client.post("/predict", json=body)
+    assert r.status_code == 422, r.text
+    detail = r.json()["detail"]
+    assert isinstance(detail, list) and detail
+    err = detail[0]
+    assert {"loc", "msg", "type"} <= set(err)
+    assert err["loc"] == loc
+    assert err["type"] == type_
+    assert err["msg"]
+
+
+def test_limits_from_settings_answer_422(make_client) -> None:
+    c = make_client(max_agents_per_scene=3, max_scenes=2)
+    many = [agent(str(i), (float(i), 0.0)) for i in range(4)]
+    r = c.post("/predict", json={"scenes": [{"agents": many}]})
+    assert r.status_code == 422
+    err = r.json()["detail"][0]
+    assert err["loc"] == ["body", "scenes", 0, "agents"] and err["type"] == "too_long"
+    assert "at most 3" in err["msg"]
+    scenes = [{"agents": [agent("a", (0.0, 0.0))]}] * 3
+    r = c.post("/predict", json={"scenes": scenes})
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["loc"] == ["body", "scenes"]
+
+
+def test_agents_spread_over_too_many_windows_answer_422(make_client) -> None:
+    c = make_client(max_windows_per_request=2)
+    far = [agent(str(i), (1000.0 * i, 0.0)) for i in range(3)]
+    r = c.post("/predict", json={"scenes": [{"agents": far}]})
+    assert r.status_code == 422
+    err = r.json()["detail"][0]
+    assert err["loc"] == ["body", "scenes", 0, "agents"]
+    assert err["type"] == "too_many_windows"
+    assert "3 windows" in err["msg"]
+
+
+def test_the_server_keeps_serving_after_bad_requests(client) -> None:
+    for body in ('{"scenes": [{"agents": [{"id": "a", "positions": [[1, NaN]]}]}]}',
+                 "\x00\xff garbage", '{"scenes": ' + "[" * 5000 + "]" * 5000 + "}"):
+        r = client.post("/predict", content=body, headers={"content-type": "application/json"})
+        assert 400 <= r.status_code < 500, (r.status_code, r.text[:200])
+    r = client.post("/predict", json=_body(agent("a", (1.0, 1.0))))
+    assert r.status_code == 200
+    assert r.json()["scenes"][0]["agents"][0]["id"] == "a"
+
+
+def test_schema_accepts_a_valid_body_with_timestamps() -> None:
+    req = PredictRequest.model_validate(
+        {"model": "ssp-all", "scenes": [{"scene_id": "plaza", "agents": [
+            {"id": "a", "positions": [[0, 0], [0.5, 0]], "timestamps": [10.0, 10.3]}]}]})
+    assert req.scenes[0].agents[0].timestamps == [10.0, 10.3]
+    with pytest.raises(ValidationError):
+        PredictRequest.model_validate({"scenes": [{"agents": [OK_AGENT, OK_AGENT]}]})

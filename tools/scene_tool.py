@@ -1,0 +1,338 @@
+"""Scene semantics tool: render scene bundles and previews from the annotations, and check them.
+
+Usage (from the repository root; any of the three forms)::
+
+    .venv/bin/python tools/scene_tool.py render              # all four views
+    .venv/bin/python -m tools.scene_tool render --views eth hotel
+    .venv/bin/python tools/scene_tool.py check --write-docs  # table -> docs/scenes.md
+    .venv/bin/python tools/scene_tool.py overlay zara --out /tmp/zara.png   # annotating aid
+
+``render`` reads ``annotations/<view>.json``, rasterises it into the view's window
+(:func:`ssp.ethucy.view_window`), writes the bundle ``model_store/scenes/<view>/`` (scene.json +
+mask.png) and the preview ``docs/scenes/<view>.png``: the reference frame warped to the top-down
+window, classes tinted, every recording of the view drawn (subsampled), +y up.
+
+``check`` computes, per recording, the share of ground-truth points on walkable or sidewalk
+pixels of the committed bundle of its view, and (with ``--write-docs``) replaces the table between
+the ``<!-- check:begin -->`` / ``<!-- check:end -->`` markers of ``docs/scenes.md``.
+
+``overlay`` draws the annotation polygons over the reference image with a labelled pixel grid, the
+recordings' trajectories (through ``world_to_image``) and, for eth/hotel, the ETH obstacle map.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make the repository importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ssp.ethucy import REPO_ROOT, VIEWS, data_dir, load_recording, load_scenes, view_window  # noqa: E402
+from ssp.geometry import Window  # noqa: E402
+from ssp.semantics import (  # noqa: E402
+    CLASS_COLORS_RGB,
+    CLASSES,
+    SceneBundle,
+    annotation_image_masks,
+    colorize_mask,
+    load_annotation,
+    load_scene_bundle,
+    project_world_to_image,
+    rasterize_annotation,
+    save_scene_bundle,
+)
+
+log = logging.getLogger("scene_tool")
+
+PREVIEW_SCALE = 2
+CHECK_BEGIN = "<!-- check:begin -->"
+CHECK_END = "<!-- check:end -->"
+TRACK_COLORS_BGR = [(0, 0, 255), (255, 0, 255), (0, 140, 255)]
+
+
+def annotation_path(view: str) -> Path:
+    return REPO_ROOT / "annotations" / f"{view}.json"
+
+
+def bundle_dir(view: str, store: Path) -> Path:
+    return store / "scenes" / view
+
+
+def view_recordings(view: str, root: Path) -> list[str]:
+    """Recording names filmed from ``view`` (e.g. crowds_zara01..03 for zara)."""
+    return sorted(r for r, v in load_scenes(root)["recording_view"].items() if v == view)
+
+
+def recording_points(rec: str, root: Path) -> np.ndarray:
+    """``[N, 2]`` world metres of every row of ``trajectories/<rec>.txt``."""
+    return np.asarray(load_recording(root / "trajectories" / f"{rec}.txt")[:, 2:4])
+
+
+def _display_transform(window: Window, scale: int) -> np.ndarray:
+    """3x3: world metres -> display pixel *index* coords of a ``scale``-times upsampled window."""
+    k = scale / window.spec.resolution
+    return np.array([[k, 0.0, -k * window.x0 - 0.5],
+                     [0.0, k, -k * window.y0 - 0.5],
+                     [0.0, 0.0, 1.0]])
+
+
+def render_preview(view: str, mask: np.ndarray, window: Window, root: Path,
+                   scale: int = PREVIEW_SCALE, max_points: int = 1500) -> np.ndarray:
+    """The preview picture of one view: BGR uint8 ``[scale*256, scale*256 + 190, 3]``.
+
+    Left: the reference frame warped to the top-down window (+y up), classes tinted and outlined,
+    the view's recordings drawn (at most ``max_points`` random points each); right: a legend.
+    """
+    v = load_scenes(root)["views"][view]
+    img = cv2.imread(str(root / v["reference_image"]), cv2.IMREAD_COLOR)
+    if img is None:
+        raise FileNotFoundError(root / v["reference_image"])
+    n = window.spec.size * scale
+    m = _display_transform(window, scale) @ np.asarray(v["image_to_world"], dtype=np.float64)
+    warped = cv2.warpPerspective(img, m, (n, n), flags=cv2.INTER_LINEAR,
+                                 borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+    # Display pixels whose world point is behind the camera would wrap around: blank them.
+    jj, ii = np.meshgrid(np.arange(n) + 0.5, np.arange(n) + 0.5, indexing="ij")
+    world = window.pixel_to_world(np.stack([ii, jj], -1) / scale)
+    uv = project_world_to_image(world, np.asarray(v["world_to_image"]))
+    w, h = v["image_size_wh"]
+    with np.errstate(invalid="ignore"):
+        inside = (np.isfinite(uv).all(-1) & (uv[..., 0] > -0.5) & (uv[..., 0] < w - 0.5)
+                  & (uv[..., 1] > -0.5) & (uv[..., 1] < h - 0.5))
+    warped[~inside] = (40, 40, 40)
+    big_mask = np.repeat(np.repeat(mask, scale, axis=1), scale, axis=2)
+    out = colorize_mask(big_mask, CLASSES, base_bgr=warped, alpha=0.35)
+    for name in ("walkable", "sidewalk", "drivable", "vegetation", "non_drivable"):
+        contours, _ = cv2.findContours(big_mask[CLASSES.index(name)], cv2.RETR_LIST,
+                                       cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(out, contours, -1, CLASS_COLORS_RGB[name][::-1], 1)
+    to_disp = _display_transform(window, scale)
+    rng = np.random.default_rng(0)
+    for i, rec in enumerate(view_recordings(view, root)):
+        pts = recording_points(rec, root)
+        if len(pts) > max_points:
+            pts = pts[np.sort(rng.choice(len(pts), max_points, replace=False))]
+        d = pts @ to_disp[:2, :2].T + to_disp[:2, 2]
+        for x, y in np.round(d).astype(int):
+            if 0 <= x < n and 0 <= y < n:
+                cv2.circle(out, (int(x), int(y)), 1, TRACK_COLORS_BGR[i % 3], -1)
+    out = np.ascontiguousarray(out[::-1])  # +y up for humans
+    panel = np.full((n, 190, 3), 30, dtype=np.uint8)
+    _legend(panel, view, window, view_recordings(view, root))
+    return np.hstack([out, panel])
+
+
+def _legend(img: np.ndarray, view: str, window: Window, recs: list[str]) -> None:
+    """Write the view name, window placement, class colours and recordings into ``img``."""
+    font, white = cv2.FONT_HERSHEY_SIMPLEX, (255, 255, 255)
+    lines = [f"view {view}", f"x0 {window.x0:.1f} m, y0 {window.y0:.1f} m",
+             f"{window.spec.extent_m:.1f} m square", "+x right, +y up"]
+    y = 6
+    for text in lines:
+        y += 16
+        cv2.putText(img, text, (8, y), font, 0.42, white, 1, cv2.LINE_AA)
+    y += 8
+    for name in CLASSES:
+        y += 16
+        cv2.rectangle(img, (8, y - 10), (20, y), CLASS_COLORS_RGB[name][::-1], -1)
+        cv2.putText(img, name, (26, y), font, 0.42, white, 1, cv2.LINE_AA)
+    y += 8
+    for i, rec in enumerate(recs):
+        y += 16
+        cv2.circle(img, (14, y - 5), 3, TRACK_COLORS_BGR[i % 3], -1)
+        cv2.putText(img, rec, (26, y), font, 0.42, white, 1, cv2.LINE_AA)
+    y += 24
+    cv2.putText(img, "grey: outside the frame", (8, y), font, 0.4, white, 1, cv2.LINE_AA)
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    root = data_dir(args.data)
+    store = Path(args.store)
+    docs = Path(args.docs)
+    for view in args.views:
+        ann_file = annotation_path(view)
+        ann = load_annotation(ann_file)
+        window = view_window(view, root)
+        mask = rasterize_annotation(ann, view, window, data_root=root)
+        preview = docs / "scenes" / f"{view}.png"
+        bundle = SceneBundle(scene_id=view, view=view, window=window, classes=list(CLASSES),
+                             mask=mask, preview=_rel(preview), annotation=_rel(ann_file))
+        out = save_scene_bundle(bundle, bundle_dir(view, store))
+        preview.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(preview), render_preview(view, mask, window, root),
+                    [cv2.IMWRITE_PNG_COMPRESSION, 9])
+        shares = ", ".join(f"{k} {v:.1%}" for k, v in bundle.class_shares().items())
+        log.info("%s: bundle %s, preview %s (%s)", view, out, preview, shares)
+    return 0
+
+
+def _rel(p: Path) -> str:
+    try:
+        return str(p.resolve().relative_to(REPO_ROOT))
+    except ValueError:
+        return str(p)
+
+
+def check_rows(store: Path, root: Path, views: list[str]) -> list[dict[str, object]]:
+    """Per recording: point counts and shares by what the mask says under each point."""
+    scenes = load_scenes(root)
+    rows = []
+    for view in views:
+        bundle = load_scene_bundle(bundle_dir(view, store))
+        v = scenes["views"][view]
+        w, h = v["image_size_wh"]
+        cidx = {c: bundle.classes.index(c) for c in CLASSES}
+        for rec in view_recordings(view, root):
+            pts = recording_points(rec, root)
+            px = np.floor(bundle.window.world_to_pixel(pts)).astype(np.int64)
+            size = bundle.window.spec.size
+            inwin = ((px >= 0) & (px < size)).all(-1)
+            labels = np.zeros((len(pts), len(CLASSES)), dtype=bool)
+            labels[inwin] = bundle.mask[:, px[inwin, 1], px[inwin, 0]].T != 0
+            uv = project_world_to_image(pts, np.asarray(v["world_to_image"]))
+            with np.errstate(invalid="ignore"):
+                r = np.floor(uv + 0.5)
+                inframe = (np.isfinite(uv).all(-1) & (r[:, 0] >= 0) & (r[:, 0] < w)
+                           & (r[:, 1] >= 0) & (r[:, 1] < h))
+            ok = labels[:, cidx["walkable"]] | labels[:, cidx["sidewalk"]]
+            miss = ~ok
+            rows.append({
+                "recording": rec, "view": view, "points": int(len(pts)),
+                "walkable": float(ok.mean()),
+                "off_frame": float((miss & ~inframe).mean()),
+                "drivable": float((miss & inframe & labels[:, cidx["drivable"]]).mean()),
+                "obstacle": float((miss & inframe & labels[:, cidx["non_drivable"]]
+                                   & ~labels[:, cidx["drivable"]]).mean()),
+                "vegetation": float((miss & inframe & labels[:, cidx["vegetation"]]
+                                     & ~labels[:, cidx["drivable"]]
+                                     & ~labels[:, cidx["non_drivable"]]).mean()),
+                "unlabelled": float((miss & inframe & ~labels.any(-1)).mean()),
+            })
+    return rows
+
+
+def format_table(rows: list[dict[str, object]]) -> str:
+    head = ("| recording | view | points | on walkable or sidewalk | misses: off frame "
+            "| on drivable | on obstacle | on vegetation only | unlabelled |")
+    lines = [head, "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(
+            f"| {r['recording']} | {r['view']} | {r['points']} | {r['walkable']:.1%} "
+            f"| {r['off_frame']:.1%} | {r['drivable']:.1%} | {r['obstacle']:.1%} "
+            f"| {r['vegetation']:.1%} | {r['unlabelled']:.1%} |")
+    tot = sum(int(r["points"]) for r in rows)  # type: ignore[arg-type]
+    if tot:
+        def wmean(k: str) -> float:
+            return sum(float(r[k]) * int(r["points"]) for r in rows) / tot  # type: ignore
+
+        lines.append(
+            f"| **all** | | {tot} | {wmean('walkable'):.1%} | {wmean('off_frame'):.1%} "
+            f"| {wmean('drivable'):.1%} | {wmean('obstacle'):.1%} | {wmean('vegetation'):.1%} "
+            f"| {wmean('unlabelled'):.1%} |")
+    return "\n".join(lines)
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    root = data_dir(args.data)
+    table = format_table(check_rows(Path(args.store), root, args.views))
+    print(table)
+    if args.write_docs:
+        doc = Path(args.docs) / "scenes.md"
+        text = doc.read_text() if doc.exists() else f"{CHECK_BEGIN}\n{CHECK_END}\n"
+        if CHECK_BEGIN not in text or CHECK_END not in text:
+            text += f"\n{CHECK_BEGIN}\n{CHECK_END}\n"
+        pre, rest = text.split(CHECK_BEGIN, 1)
+        _, post = rest.split(CHECK_END, 1)
+        cmd = "python tools/scene_tool.py check --write-docs"
+        doc.write_text(f"{pre}{CHECK_BEGIN}\n<!-- generated by `{cmd}` -->\n\n{table}\n\n"
+                       f"{CHECK_END}{post}")
+        log.info("table written to %s", doc)
+    return 0
+
+
+def cmd_overlay(args: argparse.Namespace) -> int:
+    root = data_dir(args.data)
+    view = args.view
+    v = load_scenes(root)["views"][view]
+    img = cv2.imread(str(root / v["reference_image"]), cv2.IMREAD_COLOR)
+    h, w = img.shape[:2]
+    if args.obstacles and "obstacle_map" in v:
+        obs = cv2.imread(str(root / v["obstacle_map"]), cv2.IMREAD_GRAYSCALE) > 0
+        img[obs] = (0.4 * img[obs] + 0.6 * np.array([255, 255, 0])).astype(np.uint8)
+    ann_file = Path(args.annotation) if args.annotation else annotation_path(view)
+    ann = load_annotation(ann_file) if ann_file.exists() else None
+    if ann is not None and not args.no_fill:
+        img = colorize_mask(annotation_image_masks(ann), CLASSES, base_bgr=img, alpha=0.3)
+    hmat = np.asarray(v["world_to_image"])
+    for i, rec in enumerate(view_recordings(view, root)):
+        uv = project_world_to_image(recording_points(rec, root)[:: args.every], hmat)
+        for u, vv in uv[np.isfinite(uv).all(-1)]:
+            if 0 <= u < w and 0 <= vv < h:
+                img[int(vv + 0.5) if vv + 0.5 < h else h - 1,
+                    int(u + 0.5) if u + 0.5 < w else w - 1] = TRACK_COLORS_BGR[i % 3]
+    s = args.scale
+    big = cv2.resize(img, (w * s, h * s), interpolation=cv2.INTER_NEAREST)
+    if ann is not None:
+        for poly in ann["polygons"]:
+            pts = (np.asarray(poly["points"], dtype=np.float64) * s + (s - 1) / 2).astype(np.int32)
+            col = CLASS_COLORS_RGB[poly["class"]][::-1]
+            cv2.polylines(big, [pts.reshape(-1, 1, 2)], True, col, 1, cv2.LINE_AA)
+    x0, x1, y0, y1 = args.crop if args.crop else (0, w, 0, h)
+    for x in range(0, w, args.grid):
+        cv2.line(big, (x * s, 0), (x * s, h * s), (0, 255, 0), 1)
+        for yy in range(max(y0, 0), y1, max(100, args.grid * 2)):
+            cv2.putText(big, str(x), (x * s + 2, yy * s + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                        (255, 255, 255), 1)
+    for y in range(0, h, args.grid):
+        cv2.line(big, (0, y * s), (w * s, y * s), (0, 255, 0), 1)
+        for xx in range(max(x0, 0), x1, max(100, args.grid * 2)):
+            cv2.putText(big, str(y), (xx * s + 2, y * s + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                        (255, 255, 255), 1)
+    big = big[y0 * s:y1 * s, x0 * s:x1 * s]
+    cv2.imwrite(args.out, big)
+    log.info("wrote %s", args.out)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="scene_tool", description=__doc__.split("\n")[0])
+    p.add_argument("--data", default=None, help="ETH/UCY directory (default: SSP_DATA or "
+                   "../shared/datasets/ethucy)")
+    p.add_argument("--store", default=str(REPO_ROOT / "model_store"), help="model store dir")
+    p.add_argument("--docs", default=str(REPO_ROOT / "docs"), help="docs dir")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("render", help="annotations -> bundles + previews")
+    r.add_argument("--views", nargs="+", default=list(VIEWS), choices=VIEWS)
+    r.set_defaults(func=cmd_render)
+    c = sub.add_parser("check", help="share of trajectory points on walkable/sidewalk")
+    c.add_argument("--views", nargs="+", default=list(VIEWS), choices=VIEWS)
+    c.add_argument("--write-docs", action="store_true", help="update docs/scenes.md")
+    c.set_defaults(func=cmd_check)
+    o = sub.add_parser("overlay", help="annotation + grid + trajectories over the reference image")
+    o.add_argument("view", choices=VIEWS)
+    o.add_argument("--out", required=True)
+    o.add_argument("--annotation", default=None, help="annotation JSON (default: committed one)")
+    o.add_argument("--scale", type=int, default=2)
+    o.add_argument("--grid", type=int, default=50)
+    o.add_argument("--every", type=int, default=3, help="draw every n-th trajectory point")
+    o.add_argument("--crop", type=int, nargs=4, metavar=("X0", "X1", "Y0", "Y1"), default=None)
+    o.add_argument("--obstacles", action="store_true", help="tint the ETH obstacle map (cyan)")
+    o.add_argument("--no-fill", action="store_true", help="outlines only")
+    o.set_defaults(func=cmd_overlay)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    args = build_parser().parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
