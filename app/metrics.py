@@ -33,8 +33,11 @@ from prometheus_client import (
     Counter,
     Gauge,
     Histogram,
+    disable_created_metrics,
     generate_latest,
 )
+
+disable_created_metrics()  # no *_created series: half the lines, nothing lost for dashboards
 
 AGENT_BANDS: tuple[tuple[int, str], ...] = (
     (1, "1"), (8, "2-8"), (32, "9-32"), (128, "33-128"), (512, "129-512"))

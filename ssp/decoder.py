@@ -6,20 +6,24 @@ Per future step t (paper III.B):
 2. **H map** (Eq. 1). ``H = sum p N(mu, sigma^2 I)`` on the 256x256 pixel grid, computed as a
    bilinear scatter of the votes followed by a Gaussian blur (the same sum, in O(pixels)).
 3. **Peaks.** ``H > peak_threshold`` and equal to the max of its ``(2r+1)^2`` neighbourhood
-   (2-D non-maximum suppression). Sub-pixel refinement: the p-weighted mean of the votes whose
-   nearest peak it is and that lie within ``refine_radius_px`` of it.
+   (2-D non-maximum suppression), refined to sub-pixel by fitting a Gaussian through the 3x3
+   neighbourhood (a parabola to ``log H`` per axis: exact for one Gaussian, < 0.04 px for a
+   blurred bilinear splat, and it only looks 1 px away, so close neighbours do not bias it).
 4. **Association.** For each agent, known at ``P_{t-1}``, look at the association cells around
    it (Manhattan radius d0), keep those with ``p > assoc_threshold`` and take the one whose
    ``t-1`` vector lands closest to ``P_{t-1}``; its ``t`` vector gives the estimate ``E``. The
    agent takes the nearest peak to ``E`` within ``gate_px``; when two agents claim the same peak
    the closer one wins and the other keeps ``E`` (flagged "unmatched"). An agent with no valid
-   association cell is "lost" from that step on (the service answers it by constant velocity).
+   association cell is "lost" from that step on (and continued at constant velocity, so callers
+   always get numbers; the service answers lost agents with its own fallback).
 
 Mode ``"ed"`` is the paper's ED baseline: no H; candidates are the 3x3 local maxima of the
 localization confidence, each placed at its own (highest-confidence) vote.
 
-Nearest-peak queries use one ``cv2.distanceTransformWithLabels`` per step (a Voronoi label image
-of the peaks), so the whole decode is vectorised over agents and votes.
+Speed: H maps, NMS and refinement of all future steps are done in a few whole-array OpenCV /
+numpy calls on the steps stacked vertically (with zero gaps wider than any filter); nearest-peak
+queries use a bucket grid (one bucket per field cell holds at most 4 peaks, since NMS keeps peaks
+at least ``nms_radius + 1`` px apart), so the decode is vectorised over agents, votes and steps.
 """
 
 from __future__ import annotations
@@ -30,26 +34,27 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from ssp.fields import ASSOCIATION, LOCALIZATION, FieldMeta, diamond_offsets
+from ssp.fields import ASSOCIATION, FieldMeta, diamond_offsets
 from ssp.geometry import DEFAULT_SPEC, RasterSpec
 
 STATUS_OK = 0
 STATUS_LOST = 1
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_LOST: "lost"}
+_BUCKET_DEPTH = 4
+_GAP = 8  # zero rows between stacked steps: > blur, NMS and refinement reach
 
 
 @dataclass(frozen=True)
 class DecoderConfig:
-    """Decoder thresholds (recorded in every model manifest)."""
+    """Decoder thresholds (recorded in every model manifest). Distances in pixels (0.1 m)."""
 
     mode: Literal["field", "ed"] = "field"
     sigma_px: float = 1.0
     vote_threshold: float = 0.1
     peak_threshold: float = 0.15
     nms_radius_px: int = 2
-    refine_radius_px: float = 4.0
     assoc_threshold: float = 0.2
-    gate_px: float = 8.0
+    gate_px: float = 4.0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -65,8 +70,8 @@ class DecodeResult:
     """Decoded trajectories.
 
     Attributes:
-        positions_px: ``[N, T, 2]`` pixel coords per agent and future step (NaN never: lost
-            agents are continued at constant velocity so callers always get numbers).
+        positions_px: ``[N, T, 2]`` pixel coords per agent and future step (finite for every
+            agent with a finite start; lost agents are continued at constant velocity).
         confidence: ``[N, T]`` in [0, 1]: association confidence, halved where unmatched,
             0 where lost.
         status: ``[N]`` int, :data:`STATUS_OK` or :data:`STATUS_LOST`.
@@ -83,30 +88,40 @@ class DecodeResult:
     n_peaks: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
+def _splat(votes_px: np.ndarray, weights: np.ndarray, plane: np.ndarray, height: int,
+           width: int) -> np.ndarray:
+    """Bilinear scatter of votes into a flat ``[height * width]`` map.
+
+    ``votes_px [K, 2]`` are (u, v) within their own step; ``plane [K]`` is the row offset of
+    the vote's step in the stacked map.
+    """
+    x = votes_px[:, 0] - 0.5  # pixel i has its centre at i + 0.5
+    y = votes_px[:, 1] - 0.5
+    x0 = np.floor(x).astype(np.int64)
+    y0 = np.floor(y).astype(np.int64)
+    fx, fy = x - x0, y - y0
+    xs = np.concatenate([x0, x0 + 1, x0, x0 + 1])
+    ys = np.concatenate([y0, y0, y0 + 1, y0 + 1])
+    ws = np.concatenate([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
+    ws = ws * np.tile(weights, 4)
+    rows = ys + np.tile(plane, 4)
+    size = width
+    ok = (xs >= 0) & (xs < size) & (ys >= 0) & (ys < size)
+    return np.bincount(rows[ok] * width + xs[ok], weights=ws[ok], minlength=height * width)
+
+
 def accumulate_h(votes_px: np.ndarray, weights: np.ndarray, size: int, sigma: float
                  ) -> np.ndarray:
-    """Eq. 1: ``[size, size]`` float32 map ``H = sum_k w_k N(votes_k, sigma^2 I)``.
+    """Eq. 1 for one step: ``[size, size]`` float32 ``H = sum_k w_k N(votes_k, sigma^2 I)``.
 
     Args:
         votes_px: ``[K, 2]`` continuous pixel coords ``(u, v)``.
         weights: ``[K]`` vote weights (confidences).
     """
-    h = np.zeros(size * size, dtype=np.float64)
-    if len(votes_px):
-        x = votes_px[:, 0] - 0.5  # pixel i has its centre at i + 0.5
-        y = votes_px[:, 1] - 0.5
-        x0 = np.floor(x).astype(np.int64)
-        y0 = np.floor(y).astype(np.int64)
-        fx, fy = x - x0, y - y0
-        for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)),
-                          (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
-            xi, yi = x0 + dx, y0 + dy
-            ok = (xi >= 0) & (xi < size) & (yi >= 0) & (yi < size)
-            h += np.bincount(yi[ok] * size + xi[ok], weights=(weights * w)[ok],
-                             minlength=size * size)
-    h32 = h.reshape(size, size).astype(np.float32)
-    return cv2.GaussianBlur(h32, (0, 0), sigmaX=sigma, sigmaY=sigma,
-                            borderType=cv2.BORDER_CONSTANT)
+    h = _splat(np.asarray(votes_px, np.float64).reshape(-1, 2), np.asarray(weights, np.float64),
+               np.zeros(len(votes_px), np.int64), size, size)
+    return cv2.GaussianBlur(h.reshape(size, size).astype(np.float32), (0, 0), sigmaX=sigma,
+                            sigmaY=sigma, borderType=cv2.BORDER_CONSTANT)
 
 
 def find_peaks(h: np.ndarray, threshold: float, nms_radius: int) -> np.ndarray:
@@ -117,79 +132,119 @@ def find_peaks(h: np.ndarray, threshold: float, nms_radius: int) -> np.ndarray:
     return np.stack([cols, rows], axis=-1)
 
 
-class _PeakIndex:
-    """Nearest-peak lookup on the pixel grid (a Voronoi label image of the peaks)."""
+@dataclass
+class _Peaks:
+    """Peaks of all steps: positions ``[P, 2]`` px, step ``[P]``, and a bucket grid
+    ``[T, g, g, depth]`` of peak indices (-1 = empty), one bucket per field cell."""
 
-    def __init__(self, peaks_px: np.ndarray, peak_pixels: np.ndarray, size: int) -> None:
-        self.peaks = peaks_px
-        self.size = size
-        self.n = len(peaks_px)
-        if self.n == 0:
-            self.labels = None
-            return
-        src = np.ones((size, size), np.uint8)
-        src[peak_pixels[:, 1], peak_pixels[:, 0]] = 0
-        _, labels = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 3,
-                                                    labelType=cv2.DIST_LABEL_PIXEL)
-        lab_of_peak = labels[peak_pixels[:, 1], peak_pixels[:, 0]]
-        lut = np.full(int(labels.max()) + 1, -1, dtype=np.int64)
-        lut[lab_of_peak] = np.arange(self.n)
-        self.labels = lut[labels]
+    pos: np.ndarray
+    step: np.ndarray
+    buckets: np.ndarray
+    stride: int
 
-    def nearest(self, pts_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``[Q, 2]`` points -> (peak index ``[Q]`` (-1 if none), distance ``[Q]``)."""
-        q = len(pts_px)
-        if self.n == 0 or q == 0:
+    def nearest(self, t: int, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest peak of step t to each point ``[Q, 2]`` among the 3x3 buckets around it
+        (complete within ``stride`` px). Returns (index ``[Q]``, -1 if none; distance)."""
+        q = len(pts)
+        if q == 0 or len(self.pos) == 0:
             return np.full(q, -1, np.int64), np.full(q, np.inf)
-        ij = np.clip(np.floor(pts_px).astype(np.int64), 0, self.size - 1)
-        idx = self.labels[ij[:, 1], ij[:, 0]]
-        d = np.linalg.norm(self.peaks[idx] - pts_px, axis=-1)
-        return idx, d
+        g = self.buckets.shape[1]
+        b = np.floor(pts / self.stride).astype(np.int64)
+        bx = b[:, 0:1] + _OFF3[:, 0]  # [Q, 9]
+        by = b[:, 1:2] + _OFF3[:, 1]
+        inb = (bx >= 0) & (bx < g) & (by >= 0) & (by < g)
+        flat = (np.clip(by, 0, g - 1) * g + np.clip(bx, 0, g - 1))
+        cand = self.buckets[t].reshape(g * g, _BUCKET_DEPTH)[flat]  # [Q, 9, depth]
+        cand = np.where(inb[..., None], cand, -1).reshape(q, -1)
+        safe = np.maximum(cand, 0)
+        dx = self.pos[safe, 0] - pts[:, None, 0]
+        dy = self.pos[safe, 1] - pts[:, None, 1]
+        d2 = np.where(cand >= 0, dx * dx + dy * dy, np.inf)
+        j = np.argmin(d2, axis=1)
+        ar = np.arange(q)
+        best = d2[ar, j]
+        idx = np.where(np.isfinite(best), cand[ar, j], -1)
+        return idx, np.sqrt(best)
 
 
-def _votes(loc_t: np.ndarray, stride: int, threshold: float
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``loc_t [3, g, g]`` -> (vote positions ``[K, 2]`` px, weights ``[K]``, flat cells)."""
-    g = loc_t.shape[-1]
-    p = loc_t[2].reshape(-1)
-    flat = np.nonzero(p > threshold)[0]
-    cx = flat % g + 0.5 + loc_t[0].reshape(-1)[flat]
-    cy = flat // g + 0.5 + loc_t[1].reshape(-1)[flat]
-    return np.stack([cx, cy], -1).astype(np.float64) * stride, p[flat].astype(np.float64), flat
+_OFF3 = np.array([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], dtype=np.int64)
 
 
-def _step_peaks(loc_t: np.ndarray, spec: RasterSpec, cfg: DecoderConfig
-                ) -> _PeakIndex:
+def _bucketize(pos: np.ndarray, step: np.ndarray, t_steps: int, g: int, stride: int
+               ) -> np.ndarray:
+    buckets = np.full((t_steps, g, g, _BUCKET_DEPTH), -1, dtype=np.int64)
+    if len(pos) == 0:
+        return buckets
+    b = np.clip(np.floor(pos / stride).astype(np.int64), 0, g - 1)
+    key = (step * g + b[:, 1]) * g + b[:, 0]
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    first = np.searchsorted(ks, ks, side="left")
+    rank = np.arange(len(ks)) - first
+    keep = rank < _BUCKET_DEPTH  # NMS guarantees <= 4 per bucket except on exact plateaus
+    flat = buckets.reshape(-1)
+    flat[ks[keep] * _BUCKET_DEPTH + rank[keep]] = order[keep]
+    return buckets
+
+
+def _all_votes(loc: np.ndarray, stride: int, threshold: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``loc [T, 3, g, g]`` -> votes of all steps: (pos ``[K, 2]`` px, weight, step, cell)."""
+    t_steps, _, g, _ = loc.shape
+    flat = loc.reshape(t_steps, 3, g * g)
+    st, cell = np.nonzero(flat[:, 2] > threshold)
+    cx = cell % g + 0.5 + flat[st, 0, cell]
+    cy = cell // g + 0.5 + flat[st, 1, cell]
+    pos = np.stack([cx, cy], -1).astype(np.float64) * stride
+    return pos, flat[st, 2, cell].astype(np.float64), st, cell
+
+
+def _peaks_field(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig) -> _Peaks:
+    t_steps = loc.shape[0]
     size, stride = spec.size, spec.field_stride
-    votes, w, flat = _votes(loc_t, stride, cfg.vote_threshold)
-    if cfg.mode == "ed":
-        g = loc_t.shape[-1]
-        p = loc_t[2].astype(np.float32)
-        pmax = cv2.dilate(p, np.ones((3, 3), np.uint8))
-        pk = np.nonzero(((p >= pmax) & (p > cfg.peak_threshold)).reshape(-1))[0]
-        pos = np.stack([pk % g + 0.5 + loc_t[0].reshape(-1)[pk],
-                        pk // g + 0.5 + loc_t[1].reshape(-1)[pk]], -1).astype(np.float64)
-        pos *= stride
-        pix = np.clip(np.floor(pos).astype(np.int64), 0, size - 1)
-        # Two candidates can land on one pixel: keep the first.
-        _, first = np.unique(pix[:, 1] * size + pix[:, 0], return_index=True)
-        pos, pix = pos[np.sort(first)], pix[np.sort(first)]
-        return _PeakIndex(pos, pix, size)
-    h = accumulate_h(votes, w, size, cfg.sigma_px)
-    pix = find_peaks(h, cfg.peak_threshold, cfg.nms_radius_px)
-    index = _PeakIndex(pix.astype(np.float64) + 0.5, pix, size)
-    if index.n and len(votes):
-        k, d = index.nearest(votes)
-        ok = (k >= 0) & (d <= cfg.refine_radius_px)
-        ws = np.bincount(k[ok], weights=w[ok], minlength=index.n)
-        sx = np.bincount(k[ok], weights=(w * votes[:, 0])[ok], minlength=index.n)
-        sy = np.bincount(k[ok], weights=(w * votes[:, 1])[ok], minlength=index.n)
-        has = ws > 0
-        refined = index.peaks.copy()
-        refined[has, 0] = sx[has] / ws[has]
-        refined[has, 1] = sy[has] / ws[has]
-        index.peaks = refined
-    return index
+    pitch = size + _GAP
+    height = t_steps * pitch
+    votes, w, st, _ = _all_votes(loc, stride, cfg.vote_threshold)
+    h = _splat(votes, w, st * pitch, height, size).reshape(height, size).astype(np.float32)
+    h = cv2.GaussianBlur(h, (0, 0), sigmaX=cfg.sigma_px, sigmaY=cfg.sigma_px,
+                         borderType=cv2.BORDER_CONSTANT)
+    k = 2 * cfg.nms_radius_px + 1
+    hmax = cv2.dilate(h, np.ones((k, k), np.uint8))
+    flat_idx = np.flatnonzero((h >= hmax) & (h > cfg.peak_threshold))
+    rows, cols = flat_idx // size, flat_idx % size
+    step = rows // pitch
+    # sub-pixel refinement: fit a Gaussian (a parabola to log H) through the 3x3 neighbourhood
+    hf = h.reshape(-1)
+    nb = np.stack([flat_idx, flat_idx - 1, flat_idx + 1, flat_idx - size, flat_idx + size])
+    # neighbours across the image's left/right edge or outside the stack count as empty
+    inside = np.stack([cols >= 0, cols > 0, cols < size - 1, flat_idx >= size,
+                       flat_idx < hf.size - size])
+    vals = np.where(inside, hf[np.clip(nb, 0, hf.size - 1)], 0.0)
+    c0, lx, rx, uy, dy = np.log(np.maximum(vals, 1e-12))
+    den_x, den_y = lx - 2 * c0 + rx, uy - 2 * c0 + dy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ox = np.where(den_x < 0, 0.5 * (lx - rx) / den_x, 0.0)
+        oy = np.where(den_y < 0, 0.5 * (uy - dy) / den_y, 0.0)
+    ox, oy = np.clip(ox, -0.5, 0.5), np.clip(oy, -0.5, 0.5)
+    pos = np.stack([cols + 0.5 + ox, rows - step * pitch + 0.5 + oy], -1).astype(np.float64)
+    g = spec.field_size
+    return _Peaks(pos, step, _bucketize(pos, step, t_steps, g, stride), stride)
+
+
+def _peaks_ed(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig) -> _Peaks:
+    t_steps, _, g, _ = loc.shape
+    stride = spec.field_stride
+    pitch = g + 2
+    p = np.zeros((t_steps, pitch, g), np.float32)
+    p[:, :g] = loc[:, 2]
+    p = p.reshape(-1, g)
+    pmax = cv2.dilate(p, np.ones((3, 3), np.uint8))
+    flat_idx = np.flatnonzero((p >= pmax) & (p > cfg.peak_threshold))
+    rows, cols = flat_idx // g, flat_idx % g
+    step, rr = rows // pitch, rows % pitch
+    pos = np.stack([cols + 0.5 + loc[step, 0, rr, cols], rr + 0.5 + loc[step, 1, rr, cols]],
+                   -1).astype(np.float64) * stride
+    return _Peaks(pos, step, _bucketize(pos, step, t_steps, g, stride), stride)
 
 
 def _associate(assoc_t: np.ndarray, prev_px: np.ndarray, stride: int, cfg: DecoderConfig,
@@ -205,23 +260,24 @@ def _associate(assoc_t: np.ndarray, prev_px: np.ndarray, stride: int, cfg: Decod
     """
     g = assoc_t.shape[-1]
     n = len(prev_px)
-    offs = diamond_offsets(meta.radius + 1)
-    with np.errstate(invalid="ignore"):
-        base = np.floor(prev_px / stride).astype(np.int64)
+    offs = diamond_offsets(meta.radius)
+    finite = np.isfinite(prev_px).all(-1)
+    base = np.floor(np.where(finite[:, None], prev_px, 0.0) / stride).astype(np.int64)
     cells = base[:, None, :] + offs[None]  # [N, K, 2]
-    inb = (cells >= 0).all(-1) & (cells < g).all(-1) & np.isfinite(prev_px).all(-1)[:, None]
+    inb = (cells >= 0).all(-1) & (cells < g).all(-1) & finite[:, None]
     cc = np.clip(cells, 0, g - 1)
-    vals = assoc_t[:, cc[..., 1], cc[..., 0]]  # [5, N, K]
-    centre = cc + 0.5
-    e_prev = (centre + np.stack([vals[0], vals[1]], -1)) * stride
-    e_cur = (centre + np.stack([vals[2], vals[3]], -1)) * stride
+    flat = cc[..., 1] * g + cc[..., 0]
+    vals = assoc_t.reshape(5, g * g)[:, flat]  # [5, N, K]
     p = vals[4]
     valid = inb & (p > cfg.assoc_threshold)
-    score = np.linalg.norm(e_prev - prev_px[:, None, :], axis=-1)
-    score = np.where(valid, score, np.inf)
+    ex = (cc[..., 0] + 0.5 + vals[0]) * stride - prev_px[:, None, 0]
+    ey = (cc[..., 1] + 0.5 + vals[1]) * stride - prev_px[:, None, 1]
+    score = np.where(valid, ex * ex + ey * ey, np.inf)
     best = np.argmin(score, axis=1)
     ar = np.arange(n)
-    est = e_cur[ar, best].astype(np.float64)
+    cb = cc[ar, best]
+    est = np.stack([(cb[:, 0] + 0.5 + vals[2, ar, best]) * stride,
+                    (cb[:, 1] + 0.5 + vals[3, ar, best]) * stride], -1).astype(np.float64)
     conf = p[ar, best].astype(np.float64)
     none = ~np.isfinite(score[ar, best])
     est[none] = np.nan
@@ -231,21 +287,22 @@ def _associate(assoc_t: np.ndarray, prev_px: np.ndarray, stride: int, cfg: Decod
 
 def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
            prev_obs_px: np.ndarray | None = None, spec: RasterSpec = DEFAULT_SPEC,
-           cfg: DecoderConfig = DecoderConfig(), loc_meta: FieldMeta = LOCALIZATION,
-           assoc_meta: FieldMeta = ASSOCIATION) -> DecodeResult:
+           cfg: DecoderConfig = DecoderConfig(), assoc_meta: FieldMeta = ASSOCIATION
+           ) -> DecodeResult:
     """Decode one window's fields into trajectories.
 
     Args:
         loc: ``[T, 3, g, g]`` localization fields (offsets in cells).
         assoc: ``[T, 5, g, g]`` association fields.
         last_obs_px: ``[N, 2]`` last observed position of each agent to chain (pixel coords).
-        prev_obs_px: ``[N, 2]`` the observation before it (for the constant-velocity
-            continuation of lost agents); NaN or None -> stand still.
+        prev_obs_px: ``[N, 2]`` one step before it (for the constant-velocity continuation of
+            lost agents); NaN or None -> stand still.
 
     Returns:
         :class:`DecodeResult` with positions for every agent and step.
     """
-    del loc_meta  # the layout is fixed by the meta; kept in the signature for symmetry
+    loc = np.asarray(loc, dtype=np.float32)
+    assoc = np.asarray(assoc, dtype=np.float32)
     t_steps = loc.shape[0]
     n = len(last_obs_px)
     stride = spec.field_stride
@@ -253,7 +310,6 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
     conf = np.zeros((n, t_steps), dtype=np.float64)
     unmatched = np.zeros((n, t_steps), dtype=bool)
     lost_step = np.full(n, -1, dtype=np.int64)
-    n_peaks = np.zeros(t_steps, dtype=np.int64)
     prev = np.asarray(last_obs_px, dtype=np.float64).copy()
     if prev_obs_px is None:
         vel = np.zeros_like(prev)
@@ -262,9 +318,9 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
         vel[~np.isfinite(vel).all(-1)] = 0.0
     active = np.isfinite(prev).all(-1)
     lost_step[~active] = 0
+    peaks = _peaks_ed(loc, spec, cfg) if cfg.mode == "ed" else _peaks_field(loc, spec, cfg)
+    n_peaks = np.bincount(peaks.step, minlength=t_steps)
     for t in range(t_steps):
-        index = _step_peaks(loc[t], spec, cfg)
-        n_peaks[t] = index.n
         est, c = _associate(assoc[t], np.where(active[:, None], prev, np.nan), stride, cfg,
                             assoc_meta)
         newly_lost = active & ~np.isfinite(est).all(-1)
@@ -273,7 +329,7 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
         cur = prev + vel  # constant-velocity continuation for lost agents
         ai = np.nonzero(active)[0]
         if len(ai):
-            k, d = index.nearest(est[ai])
+            k, d = peaks.nearest(t, est[ai])
             cand = (k >= 0) & (d <= cfg.gate_px)
             # One peak per agent: the closest claimant wins.
             ci = np.nonzero(cand)[0]
@@ -281,11 +337,10 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
             ks = k[ci][order]
             first = np.ones(len(order), bool)
             first[1:] = ks[1:] != ks[:-1]
-            winners = ci[order[first]]
             matched = np.zeros(len(ai), bool)
-            matched[winners] = True
+            matched[ci[order[first]]] = True
             a_pos = est[ai].copy()
-            a_pos[matched] = index.peaks[k[matched]]
+            a_pos[matched] = peaks.pos[k[matched]]
             cur[ai] = a_pos
             conf[ai, t] = np.where(matched, c[ai], 0.5 * c[ai])
             unmatched[ai, t] = ~matched

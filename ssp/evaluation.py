@@ -10,7 +10,9 @@ carrying each flag. Built-in methods (:func:`make_method`):
 * ``oracle``: ground-truth futures encoded into fields (:func:`ssp.fields.encode_targets`) and
   decoded by the real decoder: the ceiling of the representation. Reports ``chained`` (all 12
   steps within :data:`CHAIN_TOL_M` of the agent's own ground truth and not lost), ``lost``
-  (decoder status lost) and ``swapped`` (the rest: drifted onto or swapped with a neighbour).
+  (decoder status lost), ``swapped`` (the rest: drifted onto or swapped with a neighbour),
+  ``crowded`` (share of eval agents with a neighbour within :data:`CROWD_M` at some step 7..19)
+  and ``swapped_crowded`` (share of the swapped agents that are crowded).
 * ``model``: a trained model directory through :class:`ssp.inference.FieldPredictor`, as the
   service runs it: agents the decoder loses fall back to constant velocity (``fallback``).
 
@@ -46,6 +48,8 @@ log = logging.getLogger(__name__)
 
 METHODS = ("cv", "linear", "oracle", "model")
 CHAIN_TOL_M = 0.3
+CROWD_M = 0.3  # "crowded": a neighbour this close (metres) at some step 7..19
+ORACLE_AGENTS = ("all", "eval")
 CHUNK_WINDOWS = 128  # windows per method call (progress logging granularity)
 PROGRESS_EVERY_S = 5.0
 
@@ -101,36 +105,60 @@ class OracleMethod:
     """Encode the ground-truth future into fields and decode them with the real decoder.
 
     Per window: the view's fixed raster window; targets from all agents of the window (last
-    observation = step 7, NaN for agents not listed then); the eval agents are decoded from
-    their step-7 position (step 6 gives the continuation velocity). Other rows are constant
-    velocity (not scored).
+    observation = step 7, NaN for agents not listed then). ``agents="all"`` (default) decodes
+    every agent with a step-7 observation, as the service and ``--method model`` do, so agents
+    compete for peaks as they would in production; ``"eval"`` decodes only the eval agents (an
+    eval agent may then take the free peak of an undecoded neighbour: a pessimistic ceiling).
+    Chains start at step 7, step 6 gives the continuation velocity of lost agents. Rows not
+    decoded are constant velocity (not scored).
+
+    Flags: ``lost`` (decoder status) and ``crowded`` (another agent of the window is within
+    :data:`CROWD_M` of the agent at some step 7..19 in the ground truth).
     """
 
     def __init__(self, root: str | Path | None = None, cfg: DecoderConfig | None = None,
-                 spec: RasterSpec = DEFAULT_SPEC) -> None:
+                 spec: RasterSpec = DEFAULT_SPEC, agents: str = "all") -> None:
+        if agents not in ORACLE_AGENTS:
+            raise ValueError(f"agents must be one of {ORACLE_AGENTS}, got {agents!r}")
         self.root = data_dir(root)
         self.cfg = cfg if cfg is not None else DecoderConfig()
         self.spec = spec
+        self.agents = agents
 
     def run(self, windows: list[SceneWindow]) -> MethodOutput:
         preds = cv_method(windows)
         lost_flags: list[np.ndarray] = []
+        crowded_flags: list[np.ndarray] = []
         for w, pred in zip(windows, preds, strict=True):
             win = view_window(w.view, self.root, self.spec)
             cells = win.world_to_cell(w.tracks)  # [M, 20, 2]
             loc, assoc = encode_targets(cells[:, OBS_STEPS - 1], cells[:, OBS_STEPS:],
                                         self.spec.field_size)
-            px = win.world_to_pixel(w.tracks[w.eval_mask])
+            if self.agents == "all":
+                sel = np.isfinite(w.tracks[:, OBS_STEPS - 1]).all(-1)
+            else:
+                sel = w.eval_mask
+            px = win.world_to_pixel(w.tracks[sel])
             res = decode(loc, assoc, px[:, OBS_STEPS - 1], px[:, OBS_STEPS - 2], self.spec,
                          self.cfg)
-            pred[w.eval_mask] = win.pixel_to_world(res.positions_px)
+            pred[sel] = win.pixel_to_world(res.positions_px)
             lost = np.zeros(w.n_agents, dtype=bool)
-            lost[w.eval_mask] = res.status == STATUS_LOST
+            lost[sel] = res.status == STATUS_LOST
             lost_flags.append(lost)
-        return MethodOutput(preds, {"lost": lost_flags})
+            crowded_flags.append(_crowded(w.tracks[:, OBS_STEPS - 1:], CROWD_M))
+        return MethodOutput(preds, {"lost": lost_flags, "crowded": crowded_flags})
 
     def __call__(self, windows: list[SceneWindow]) -> list[np.ndarray]:
         return self.run(windows).predictions
+
+
+def _crowded(tracks: np.ndarray, radius_m: float) -> np.ndarray:
+    """``[M, T, 2]`` -> ``[M]`` bool: another agent within ``radius_m`` at some common step."""
+    d = np.linalg.norm(tracks[:, None] - tracks[None], axis=-1)  # [M, M, T], NaN if absent
+    d = np.where(np.isnan(d), np.inf, d)
+    ar = np.arange(len(tracks))
+    d[ar, ar] = np.inf
+    return (d < radius_m).any(axis=(1, 2))
 
 
 # --- trained model --------------------------------------------------------------------------
@@ -216,8 +244,8 @@ class ModelMethod:
 
 
 def make_method(name: str, model: str | Path | None = None, root: str | Path | None = None,
-                decoder_overrides: dict[str, Any] | None = None, batch_size: int = 16
-                ) -> Method:
+                decoder_overrides: dict[str, Any] | None = None, batch_size: int = 16,
+                oracle_agents: str = "all") -> Method:
     """Build a built-in method by name (``cv``, ``linear``, ``oracle``, ``model``)."""
     if name == "cv":
         return cv_method
@@ -225,7 +253,7 @@ def make_method(name: str, model: str | Path | None = None, root: str | Path | N
         return linear_method
     if name == "oracle":
         return OracleMethod(root, DecoderConfig.from_dict(
-            {**DecoderConfig().to_dict(), **(decoder_overrides or {})}))
+            {**DecoderConfig().to_dict(), **(decoder_overrides or {})}), agents=oracle_agents)
     if name == "model":
         if model is None:
             raise ValueError("--method model needs --model PATH")
@@ -278,6 +306,10 @@ def evaluate_windows(method: Method, windows: list[SceneWindow],
         res["chained"] = float(chained.mean()) if n else float("nan")
         res["lost"] = float(lost.mean()) if n else float("nan")
         res["swapped"] = float((~lost & ~chained).mean()) if n else float("nan")
+        if "crowded" in flag_arrays:
+            swapped = ~lost & ~chained
+            res["swapped_crowded"] = (float((swapped & flag_arrays["crowded"]).sum()
+                                            / swapped.sum()) if swapped.any() else 0.0)
     for k, v in flag_arrays.items():
         if k not in res:
             res[k] = float(v.mean()) if n else float("nan")
@@ -369,6 +401,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--batch-size", type=int, default=16, help="windows per forward (model)")
     p.add_argument("--decoder", action="append", default=[], metavar="KEY=VALUE",
                    help="override a DecoderConfig field (oracle, model); repeatable")
+    p.add_argument("--oracle-agents", choices=ORACLE_AGENTS, default="all",
+                   help="oracle: decode every agent seen at step 7 (as the service does) or "
+                   "only the eval agents")
     p.set_defaults(func=run_eval)
     return p
 
@@ -382,7 +417,8 @@ def run_eval(args: argparse.Namespace) -> int:
     except argparse.ArgumentTypeError as e:
         raise SystemExit(f"ssp eval: {e}") from e
     root = data_dir(args.data)
-    method = make_method(args.method, args.model, root, overrides, args.batch_size)
+    method = make_method(args.method, args.model, root, overrides, args.batch_size,
+                         args.oracle_agents)
     t0 = time.perf_counter()
     results = evaluate(method, args.splits, root)
     log.info("eval %s done in %.1f s", args.method, time.perf_counter() - t0)

@@ -225,6 +225,24 @@ def image_coverage(view: str | None, window: Window, image_size_wh: tuple[int, i
                 & (r[..., 1] >= 0) & (r[..., 1] < h))
 
 
+def labels_at(mask: np.ndarray, window: Window, xy: np.ndarray) -> np.ndarray:
+    """The classes under world points: ``[N, 2]`` metres -> ``bool [N, C]``.
+
+    Each point takes the window pixel that contains it (``floor`` of its pixel coords, as the
+    occupancy rasteriser does); points outside the window (or NaN) have no class.
+    """
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    mask = np.asarray(mask)
+    size = mask.shape[-1]
+    with np.errstate(invalid="ignore"):
+        px = np.floor(window.world_to_pixel(xy))
+        ok = np.isfinite(px).all(-1) & (px >= 0).all(-1) & (px < size).all(-1)
+    out = np.zeros((len(xy), mask.shape[0]), dtype=bool)
+    ij = px[ok].astype(np.int64)
+    out[ok] = mask[:, ij[:, 1], ij[:, 0]].T != 0
+    return out
+
+
 # --- Scene bundles ----------------------------------------------------------------------------
 
 def pack_mask(mask: np.ndarray) -> np.ndarray:

@@ -85,7 +85,7 @@ def test_round_trip_synthetic(mode: str) -> None:
     res = decode(loc, assoc, px[:, 7], px[:, 6], cfg=DecoderConfig(mode=mode))
     assert (res.status == 0).all()
     err = np.linalg.norm(res.positions_px - px[:, 8:], axis=-1)
-    tol = 0.05 if mode == "field" else 1e-4  # ED takes one exact vote; H refines sub-pixel
+    tol = 0.06 if mode == "field" else 1e-4  # ED takes one exact vote; H peaks are fitted (<6 mm)
     assert err.max() < tol
 
 

@@ -5,6 +5,7 @@ Usage (from the repository root; any of the three forms)::
     .venv/bin/python tools/scene_tool.py render              # all four views
     .venv/bin/python -m tools.scene_tool render --views eth hotel
     .venv/bin/python tools/scene_tool.py check --write-docs  # table -> docs/scenes.md
+    .venv/bin/python tools/scene_tool.py misses students --density   # explain the misses
     .venv/bin/python tools/scene_tool.py overlay zara --out /tmp/zara.png   # annotating aid
 
 ``render`` reads ``annotations/<view>.json``, rasterises it into the view's window
@@ -15,6 +16,10 @@ window, classes tinted, every recording of the view drawn (subsampled), +y up.
 ``check`` computes, per recording, the share of ground-truth points on walkable or sidewalk
 pixels of the committed bundle of its view, and (with ``--write-docs``) replaces the table between
 the ``<!-- check:begin -->`` / ``<!-- check:end -->`` markers of ``docs/scenes.md``.
+
+``misses`` lists, per recording of a view, the missed points by kind with their number of agents,
+the image cells where they gather, optionally the point density inside every polygon
+(``--density``) and a picture of them (``--out``).
 
 ``overlay`` draws the annotation polygons over the reference image with a labelled pixel grid, the
 recordings' trajectories (through ``world_to_image``) and, for eth/hotel, the ETH obstacle map.
@@ -41,6 +46,7 @@ from ssp.semantics import (  # noqa: E402
     SceneBundle,
     annotation_image_masks,
     colorize_mask,
+    labels_at,
     load_annotation,
     load_scene_bundle,
     project_world_to_image,
@@ -152,6 +158,7 @@ def _legend(img: np.ndarray, view: str, window: Window, recs: list[str]) -> None
 
 
 def cmd_render(args: argparse.Namespace) -> int:
+    """Rasterise each view's annotation into its bundle and write its preview."""
     root = data_dir(args.data)
     store = Path(args.store)
     docs = Path(args.docs)
@@ -179,68 +186,92 @@ def _rel(p: Path) -> str:
         return str(p)
 
 
+#: Per-point outcome of the check, in the order the columns are filled (first that applies).
+CATEGORIES = ("walkable", "off_frame", "drivable", "obstacle", "vegetation", "unlabelled")
+
+
+def point_categories(bundle: SceneBundle, view_info: dict, pts: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Classify world points ``[N, 2]`` against a bundle.
+
+    Returns ``(category [N] int index into CATEGORIES, uv [N, 2] reference-image pixels)``:
+    walkable = on walkable or sidewalk; the misses are, first that applies, off frame (outside
+    the video frame), on drivable, on obstacle (non_drivable), on vegetation only, unlabelled.
+    """
+    w, h = view_info["image_size_wh"]
+    c = {name: bundle.classes.index(name) for name in CLASSES}
+    labels = labels_at(bundle.mask, bundle.window, pts)
+    uv = project_world_to_image(pts, np.asarray(view_info["world_to_image"]))
+    with np.errstate(invalid="ignore"):
+        r = np.floor(uv + 0.5)
+        inframe = (np.isfinite(uv).all(-1) & (r[:, 0] >= 0) & (r[:, 0] < w)
+                   & (r[:, 1] >= 0) & (r[:, 1] < h))
+    cat = np.full(len(pts), CATEGORIES.index("unlabelled"), dtype=np.int64)
+    for name, sel in [("vegetation", labels[:, c["vegetation"]]),
+                      ("obstacle", labels[:, c["non_drivable"]]),
+                      ("drivable", labels[:, c["drivable"]]),
+                      ("off_frame", ~inframe),
+                      ("walkable", labels[:, c["walkable"]] | labels[:, c["sidewalk"]])]:
+        cat[sel] = CATEGORIES.index(name)  # later assignments take precedence
+    return cat, uv
+
+
 def check_rows(store: Path, root: Path, views: list[str]) -> list[dict[str, object]]:
-    """Per recording: point counts and shares by what the mask says under each point."""
+    """Per recording: point count and the share of points in each of :data:`CATEGORIES`."""
     scenes = load_scenes(root)
-    rows = []
+    rows: list[dict[str, object]] = []
     for view in views:
         bundle = load_scene_bundle(bundle_dir(view, store))
-        v = scenes["views"][view]
-        w, h = v["image_size_wh"]
-        cidx = {c: bundle.classes.index(c) for c in CLASSES}
         for rec in view_recordings(view, root):
-            pts = recording_points(rec, root)
-            px = np.floor(bundle.window.world_to_pixel(pts)).astype(np.int64)
-            size = bundle.window.spec.size
-            inwin = ((px >= 0) & (px < size)).all(-1)
-            labels = np.zeros((len(pts), len(CLASSES)), dtype=bool)
-            labels[inwin] = bundle.mask[:, px[inwin, 1], px[inwin, 0]].T != 0
-            uv = project_world_to_image(pts, np.asarray(v["world_to_image"]))
-            with np.errstate(invalid="ignore"):
-                r = np.floor(uv + 0.5)
-                inframe = (np.isfinite(uv).all(-1) & (r[:, 0] >= 0) & (r[:, 0] < w)
-                           & (r[:, 1] >= 0) & (r[:, 1] < h))
-            ok = labels[:, cidx["walkable"]] | labels[:, cidx["sidewalk"]]
-            miss = ~ok
-            rows.append({
-                "recording": rec, "view": view, "points": int(len(pts)),
-                "walkable": float(ok.mean()),
-                "off_frame": float((miss & ~inframe).mean()),
-                "drivable": float((miss & inframe & labels[:, cidx["drivable"]]).mean()),
-                "obstacle": float((miss & inframe & labels[:, cidx["non_drivable"]]
-                                   & ~labels[:, cidx["drivable"]]).mean()),
-                "vegetation": float((miss & inframe & labels[:, cidx["vegetation"]]
-                                     & ~labels[:, cidx["drivable"]]
-                                     & ~labels[:, cidx["non_drivable"]]).mean()),
-                "unlabelled": float((miss & inframe & ~labels.any(-1)).mean()),
-            })
+            cat, _ = point_categories(bundle, scenes["views"][view], recording_points(rec, root))
+            row: dict[str, object] = {"recording": rec, "view": view, "points": int(len(cat))}
+            row.update({k: float((cat == i).mean()) for i, k in enumerate(CATEGORIES)})
+            rows.append(row)
     return rows
 
 
+_SHARE_KEYS = CATEGORIES
+
+
+def _total_row(label: str, rows: list[dict[str, object]]) -> dict[str, object]:
+    tot = sum(int(r["points"]) for r in rows)  # type: ignore[call-overload]
+    out: dict[str, object] = {"recording": label, "view": "", "points": tot}
+    for k in _SHARE_KEYS:
+        out[k] = (sum(float(r[k]) * int(r["points"]) for r in rows)  # type: ignore
+                  / max(tot, 1))
+    return out
+
+
 def format_table(rows: list[dict[str, object]]) -> str:
+    """Markdown table: one line per recording, then one per view and the total."""
     head = ("| recording | view | points | on walkable or sidewalk | misses: off frame "
             "| on drivable | on obstacle | on vegetation only | unlabelled |")
     lines = [head, "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
-    for r in rows:
-        lines.append(
-            f"| {r['recording']} | {r['view']} | {r['points']} | {r['walkable']:.1%} "
-            f"| {r['off_frame']:.1%} | {r['drivable']:.1%} | {r['obstacle']:.1%} "
-            f"| {r['vegetation']:.1%} | {r['unlabelled']:.1%} |")
-    tot = sum(int(r["points"]) for r in rows)  # type: ignore[arg-type]
-    if tot:
-        def wmean(k: str) -> float:
-            return sum(float(r[k]) * int(r["points"]) for r in rows) / tot  # type: ignore
+    views = list(dict.fromkeys(str(r["view"]) for r in rows))
+    totals = [_total_row(f"*view {v}*", [r for r in rows if r["view"] == v]) for v in views]
+    for r in rows + totals + [_total_row("**all**", rows)]:
+        lines.append(f"| {r['recording']} | {r['view']} | {r['points']} | "
+                     + " | ".join(f"{float(r[k]):.1%}" for k in _SHARE_KEYS) + " |")  # type: ignore
+    return "\n".join(lines)
 
-        lines.append(
-            f"| **all** | | {tot} | {wmean('walkable'):.1%} | {wmean('off_frame'):.1%} "
-            f"| {wmean('drivable'):.1%} | {wmean('obstacle'):.1%} | {wmean('vegetation'):.1%} "
-            f"| {wmean('unlabelled'):.1%} |")
+
+def format_shares(store: Path, views: list[str]) -> str:
+    """Markdown table: share of the window's pixels carrying each class, per view."""
+    lines = ["| view | " + " | ".join(CLASSES) + " | any class |",
+             "|---|" + "---:|" * (len(CLASSES) + 1)]
+    for view in views:
+        b = load_scene_bundle(bundle_dir(view, store))
+        shares = " | ".join(f"{v:.1%}" for v in b.class_shares().values())
+        lines.append(f"| {view} | {shares} | {b.mask.any(0).mean():.1%} |")
     return "\n".join(lines)
 
 
 def cmd_check(args: argparse.Namespace) -> int:
+    """Print the walkable-share table (and the class shares); optionally put it in the docs."""
     root = data_dir(args.data)
     table = format_table(check_rows(Path(args.store), root, args.views))
+    table += "\n\nClass shares of the 256 x 256 window (0.1 m pixels):\n\n"
+    table += format_shares(Path(args.store), args.views)
     print(table)
     if args.write_docs:
         doc = Path(args.docs) / "scenes.md"
@@ -256,7 +287,56 @@ def cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_misses(args: argparse.Namespace) -> int:
+    """Where the check's misses are, and point densities inside each annotated polygon."""
+    root = data_dir(args.data)
+    view = args.view
+    v = load_scenes(root)["views"][view]
+    bundle = load_scene_bundle(bundle_dir(view, Path(args.store)))
+    ann = load_annotation(REPO_ROOT / bundle.annotation) if bundle.annotation else None
+    all_uv = []
+    for rec in view_recordings(view, root):
+        rows = load_recording(root / "trajectories" / f"{rec}.txt")
+        cat, uv = point_categories(bundle, v, rows[:, 2:4])
+        parts = []
+        for i, name in enumerate(CATEGORIES[1:], start=1):
+            sel = cat == i
+            if sel.any():
+                parts.append(f"{name} {int(sel.sum())} pts / {len(np.unique(rows[sel, 1]))} agents")
+        print(f"{rec}: {len(cat)} points, misses: {', '.join(parts) or 'none'}")
+        miss = cat != 0
+        cells: dict[tuple[int, int], list[int]] = {}
+        for (u, vv), c in zip(np.floor(uv[miss] / args.cell).astype(int), cat[miss], strict=True):
+            cells.setdefault((int(u) * args.cell, int(vv) * args.cell), []).append(int(c))
+        for (u, vv), cs in sorted(cells.items(), key=lambda kv: -len(kv[1])):
+            if len(cs) >= args.min_points:
+                top = CATEGORIES[int(np.bincount(cs).argmax())]
+                print(f"    image cell u {u}..{u + args.cell} v {vv}..{vv + args.cell}: "
+                      f"{len(cs)} misses, mostly {top}")
+        all_uv.append(uv[miss])
+        if ann is not None and args.density:
+            w, h = v["image_size_wh"]
+            for k, poly in enumerate(ann["polygons"]):
+                layer = np.zeros((h + 100, w + 100), np.uint8)  # 50 px margin on each side
+                pts = np.round((np.asarray(poly["points"]) + 50) * 16).astype(np.int32)
+                cv2.fillPoly(layer, [pts.reshape(-1, 1, 2)], 1, shift=4)
+                r = np.floor(uv + 0.5).astype(np.int64) + 50
+                ok = ((r >= 0) & (r < [w + 100, h + 100])).all(-1)
+                n_in = int(layer[r[ok, 1], r[ok, 0]].sum())
+                area = max(int(layer.sum()), 1)
+                print(f"    polygon {k:2d} {poly['class']:<12s} {1000 * n_in / area:8.2f} "
+                      f"points per 1000 px  ({poly['note'][:60]})")
+    if args.out:
+        img = cv2.imread(str(root / v["reference_image"]), cv2.IMREAD_COLOR)
+        for u, vv in np.concatenate(all_uv):
+            cv2.circle(img, (int(round(u)), int(round(vv))), 2, (0, 0, 255), -1)
+        cv2.imwrite(args.out, img)
+        log.info("wrote %s", args.out)
+    return 0
+
+
 def cmd_overlay(args: argparse.Namespace) -> int:
+    """Annotating aid: polygons, pixel grid, trajectories (and obstacle map) over the frame."""
     root = data_dir(args.data)
     view = args.view
     v = load_scenes(root)["views"][view]
@@ -272,10 +352,9 @@ def cmd_overlay(args: argparse.Namespace) -> int:
     hmat = np.asarray(v["world_to_image"])
     for i, rec in enumerate(view_recordings(view, root)):
         uv = project_world_to_image(recording_points(rec, root)[:: args.every], hmat)
-        for u, vv in uv[np.isfinite(uv).all(-1)]:
-            if 0 <= u < w and 0 <= vv < h:
-                img[int(vv + 0.5) if vv + 0.5 < h else h - 1,
-                    int(u + 0.5) if u + 0.5 < w else w - 1] = TRACK_COLORS_BGR[i % 3]
+        uv = np.floor(uv[np.isfinite(uv).all(-1)] + 0.5).astype(np.int64)  # nearest pixel
+        uv = uv[((uv >= 0) & (uv < [w, h])).all(-1)]
+        img[uv[:, 1], uv[:, 0]] = TRACK_COLORS_BGR[i % 3]
     s = args.scale
     big = cv2.resize(img, (w * s, h * s), interpolation=cv2.INTER_NEAREST)
     if ann is not None:
@@ -314,6 +393,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--views", nargs="+", default=list(VIEWS), choices=VIEWS)
     c.add_argument("--write-docs", action="store_true", help="update docs/scenes.md")
     c.set_defaults(func=cmd_check)
+    m = sub.add_parser("misses", help="where the check's misses are (image cells, agents)")
+    m.add_argument("view", choices=VIEWS)
+    m.add_argument("--cell", type=int, default=50, help="image cell size in px")
+    m.add_argument("--min-points", type=int, default=5, help="list cells with this many misses")
+    m.add_argument("--density", action="store_true",
+                   help="also print the point density inside every annotation polygon")
+    m.add_argument("--out", default=None, help="write the misses over the reference image")
+    m.set_defaults(func=cmd_misses)
     o = sub.add_parser("overlay", help="annotation + grid + trajectories over the reference image")
     o.add_argument("view", choices=VIEWS)
     o.add_argument("--out", required=True)

@@ -15,6 +15,7 @@ step along +x, so the decoder chains every isolated agent and its prediction is 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -96,3 +97,16 @@ def agent(aid: str, last: tuple[float, float], vel: tuple[float, float] = (0.3, 
     k = np.arange(n - 1, -1, -1)[:, None]
     pos = np.asarray(last)[None, :] - k * np.asarray(vel)[None, :]
     return {"id": aid, "positions": pos.round(4).tolist()}
+
+
+def metric_value(text: str, name: str, **labels: str) -> float:
+    """Value of the sample ``name{labels...}`` in a Prometheus text exposition (0 if absent)."""
+    for line in text.splitlines():
+        if not line.startswith(name + "{") and not line.startswith(name + " "):
+            continue
+        m = re.match(r"^(\w+)(?:\{(.*)\})? (\S+)$", line)
+        assert m, line
+        got = dict(re.findall(r'(\w+)="([^"]*)"', m.group(2) or ""))
+        if m.group(1) == name and all(got.get(k) == v for k, v in labels.items()):
+            return float(m.group(3))
+    return 0.0

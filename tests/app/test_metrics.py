@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import re
-
 import pytest
-from app_testlib import agent
+from app_testlib import agent, metric_value
 
 from app.metrics import agents_band
 
@@ -15,18 +13,6 @@ from app.metrics import agents_band
                                     (513, "513+"), (10_000, "513+")])
 def test_agent_bands(n: int, band: str) -> None:
     assert agents_band(n) == band
-
-
-def _value(text: str, name: str, **labels: str) -> float:
-    for line in text.splitlines():
-        if not line.startswith(name + "{") and not line.startswith(name + " "):
-            continue
-        m = re.match(r"^(\w+)(?:\{(.*)\})? (\S+)$", line)
-        assert m, line
-        got = dict(re.findall(r'(\w+)="([^"]*)"', m.group(2) or ""))
-        if m.group(1) == name and all(got.get(k) == v for k, v in labels.items()):
-            return float(m.group(3))
-    return 0.0
 
 
 def test_exposition_has_the_histograms_and_labels_after_requests(client) -> None:
@@ -42,13 +28,13 @@ def test_exposition_has_the_histograms_and_labels_after_requests(client) -> None
                  "ssp_scene_agents", "ssp_batch_scenes", "ssp_batch_windows"):
         assert f"# TYPE {name} histogram" in text
     for name in ("ssp_predictions_total", "ssp_requests_total", "ssp_fallbacks_total"):
-        assert f"# TYPE {name[:-6]} counter" in text
+        assert f"# TYPE {name} counter" in text
     # Buckets from 1 ms to 10 s.
     assert 'ssp_request_duration_seconds_bucket{agents="9-32",le="0.001"}' in text
     assert 'ssp_request_duration_seconds_bucket{agents="9-32",le="10.0"}' in text
 
     def delta(name: str, **labels: str) -> float:
-        return _value(text, name, **labels) - _value(before, name, **labels)
+        return metric_value(text, name, **labels) - metric_value(before, name, **labels)
 
     assert delta("ssp_request_duration_seconds_count", agents="9-32") == 1
     for stage in ("queue", "rasterise", "forward", "decode"):
@@ -58,8 +44,8 @@ def test_exposition_has_the_histograms_and_labels_after_requests(client) -> None
     assert delta("ssp_requests_total", endpoint="/predict", code="200") == 1
     assert delta("ssp_requests_total", endpoint="/predict", code="422") == 1
     assert delta("ssp_requests_total", endpoint="/v1/models/{name}", code="404") == 1
-    assert _value(text, "ssp_model_info", model="ssp-all", default="true") == 1
-    assert _value(text, "ssp_ready") == 1
+    assert metric_value(text, "ssp_model_info", model="ssp-all", default="true") == 1
+    assert metric_value(text, "ssp_ready") == 1
 
 
 def test_fallbacks_are_counted_by_reason(client) -> None:
@@ -69,7 +55,7 @@ def test_fallbacks_are_counted_by_reason(client) -> None:
     assert client.post("/predict", json=body).status_code == 200
     text = client.get("/metrics").text
     for reason in ("chain_lost", "single_point"):
-        assert (_value(text, "ssp_fallbacks_total", reason=reason)
-                - _value(before, "ssp_fallbacks_total", reason=reason)) == 1
-    assert (_value(text, "ssp_predictions_total", source="fallback")
-            - _value(before, "ssp_predictions_total", source="fallback")) == 2
+        assert (metric_value(text, "ssp_fallbacks_total", reason=reason)
+                - metric_value(before, "ssp_fallbacks_total", reason=reason)) == 1
+    assert (metric_value(text, "ssp_predictions_total", source="fallback")
+            - metric_value(before, "ssp_predictions_total", source="fallback")) == 2
