@@ -17,7 +17,9 @@ Layout (B = batch, T = 8 observed steps, 12 future steps):
   ``[X_i, L_{t-1}]``; ``L_obs`` at the first step is the localization field of the last
   observation. The gate convolution over the (static) interaction features is computed once,
   outside the time loop. A conv + pixel-shuffle head maps each hidden state to 64x64:
-  ``L_t`` (3 ch) and ``A_t`` (5 ch). Confidences go through a sigmoid, offsets are linear (cells).
+  ``L_t`` (3 ch) and ``A_t`` (5 ch). Confidences go through a sigmoid; vectors (cells) are
+  predicted as updates of ``L_{t-1}``'s vectors (a skip connection: ``A_t``'s t-1 vectors and
+  ``L_{t-1}``'s point at the same positions, ``L_t``'s are those plus one step of motion).
 
 All convolutions use He-normal initialisation.
 """
@@ -287,8 +289,13 @@ class SSPNet(nn.Module):
             gx = static + self.dec_lstm.input_gates(F.pixel_unshuffle(prev, 2))
             h, cell = self.dec_lstm.step(gx, h, cell)
             out = self.head(self.dec_norm(h))  # [B, 8, 64, 64]
-            loc = torch.cat([out[:, 0:2], torch.sigmoid(out[:, 2:3])], dim=1)
-            assoc = torch.cat([out[:, 3:7], torch.sigmoid(out[:, 7:8])], dim=1)
+            # Vectors are predicted as updates of the previous localization offsets: L_{t-1}
+            # and A_t's "t-1" vectors point at the same positions, and L_t's vectors are those
+            # plus one step of motion, so the head only has to learn the motion.
+            skip = prev[:, 0:2]
+            loc = torch.cat([out[:, 0:2] + skip, torch.sigmoid(out[:, 2:3])], dim=1)
+            assoc = torch.cat([out[:, 3:5] + skip, out[:, 5:7] + skip,
+                               torch.sigmoid(out[:, 7:8])], dim=1)
             locs.append(loc)
             assocs.append(assoc)
             prev = loc

@@ -3,20 +3,22 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import Response
 
 from app import metrics
-from app.batching import Batcher
+from app.batching import Batcher, JobResult
 from app.dependencies import RegistryDep, ScenesDep, SettingsDep
 from app.middleware import AGENTS_KEY, T0_KEY
-from app.pipeline import PlanError, build_response, plan_request
+from app.pipeline import PlanError, RequestPlan, build_response, plan_request
 from app.schemas import ErrorBody, PredictRequest, PredictResponse, limit_errors
+from app.store import ServedModel
 
 router = APIRouter(tags=["predict"])
 
@@ -31,7 +33,7 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 @router.post("/predict", response_model=PredictResponse, responses=_ERRORS,
              summary="Predict the next pred_steps positions of every agent")
 async def predict(body: PredictRequest, request: Request, registry: RegistryDep,
-                  scenes: ScenesDep, settings: SettingsDep) -> JSONResponse:
+                  scenes: ScenesDep, settings: SettingsDep) -> Response:
     """Every agent sent comes back, in the same order (see docs/service.md)."""
     t0 = request.scope.get(T0_KEY) or time.perf_counter()
     errs = limit_errors(body, settings.max_scenes, settings.max_agents_per_scene)
@@ -55,10 +57,16 @@ async def predict(body: PredictRequest, request: Request, registry: RegistryDep,
         Batcher.cancel(fut)
         raise HTTPException(504, f"prediction took longer than {settings.request_timeout_s} s"
                             ) from None
-    out = await run_in_threadpool(build_response, plan, result, model, t0)
+    # Merge and serialise off the event loop (a 1024-agent answer is ~0.4 MB of JSON).
+    payload = await run_in_threadpool(_respond, plan, result, model, t0)
     band = metrics.agents_band(plan.agent_count)
     for stage in metrics.STAGES:
         metrics.STAGE_DURATION.labels(stage=stage, agents=band).observe(
             result.timing_ms.get(stage, 0.0) / 1e3)
     request.scope[AGENTS_KEY] = plan.agent_count
-    return JSONResponse(out)
+    return Response(payload, media_type="application/json")
+
+
+def _respond(plan: RequestPlan, result: JobResult, model: ServedModel, t0: float) -> bytes:
+    out = build_response(plan, result, model, t0)
+    return json.dumps(out, separators=(",", ":"), allow_nan=False).encode()

@@ -1,0 +1,38 @@
+# ssp-serve: the HTTP service on CPU.
+#   docker build -t ssp-serve .
+#   docker run --rm -p 8000:8000 ssp-serve
+# Settings are SSP_* environment variables (docs/service.md); the image serves model_store/ as
+# copied at build time (mount another store and set SSP_MODEL_STORE to serve other models).
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+WORKDIR /srv/ssp
+
+# Dependencies first (cached layer). torch comes from the CPU wheel index, pinned by
+# constraints.txt; a bare PyPI `torch` would pull the multi-GB CUDA build.
+COPY pyproject.toml constraints.txt README.md ./
+COPY ssp ./ssp
+COPY app ./app
+RUN pip install --index-url https://download.pytorch.org/whl/cpu -c constraints.txt torch \
+ && pip install -c constraints.txt . \
+ && python -c "import torch; assert not torch.version.cuda, 'CUDA torch installed'"
+
+COPY model_store ./model_store
+
+RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin ssp
+USER ssp
+
+ENV SSP_MODEL_STORE=/srv/ssp/model_store \
+    HOST=0.0.0.0 \
+    PORT=8000
+EXPOSE 8000
+
+HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
+    CMD python -c "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('PORT', '8000'), timeout=4)"
+
+# exec: uvicorn is PID 1 and gets SIGTERM for a graceful shutdown.
+CMD ["sh", "-c", "exec uvicorn app.main:app --host \"$HOST\" --port \"$PORT\" --no-access-log"]

@@ -1,0 +1,63 @@
+"""Core benchmark: rasterise, field encoding and field decoding against agent count.
+
+    python bench/bench_core.py [--agents 1,4,21,64,256,1024] [--repeats 20]
+
+Agents are spread uniformly over one 25.6 m window, walking straight at pedestrian speeds; the
+decode runs on the oracle fields of their true future (the model's fields cost the same to
+decode). Prints medians in ms and a markdown table. Run it on an otherwise idle machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+from ssp.decoder import DecoderConfig, decode
+from ssp.fields import encode_targets
+from ssp.raster import rasterize
+
+
+def _median_ms(fn, repeats: int) -> float:
+    fn()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(ts)
+
+
+def tracks(n: int, seed: int = 0) -> np.ndarray:
+    """``[N, 20, 2]`` pixel tracks: uniform starts, 0.5-1.5 m/s, straight lines."""
+    rng = np.random.default_rng(seed)
+    start = rng.uniform(20, 236, (n, 2))
+    speed = rng.uniform(0.5, 1.5, n) * 0.4 / 0.1  # px per 0.4 s step
+    ang = rng.uniform(0, 2 * np.pi, n)
+    vel = np.stack([np.cos(ang), np.sin(ang)], -1) * speed[:, None]
+    return start[:, None] + vel[:, None] * np.arange(-7, 13)[None, :, None]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--agents", default="1,4,21,64,256,1024")
+    ap.add_argument("--repeats", type=int, default=20)
+    args = ap.parse_args()
+    print("| agents | rasterise 8 maps ms | per map ms | encode targets ms | decode ms | "
+          "decode ED ms |")
+    print("|---|---|---|---|---|---|")
+    for n in [int(a) for a in args.agents.split(",")]:
+        px = tracks(n)
+        r = _median_ms(lambda: rasterize(px[:, :8]), args.repeats)
+        e = _median_ms(lambda: encode_targets(px[:, 7] / 4, px[:, 8:] / 4), args.repeats)
+        loc, assoc = encode_targets(px[:, 7] / 4, px[:, 8:] / 4)
+        d = _median_ms(lambda: decode(loc, assoc, px[:, 7], px[:, 6]), args.repeats)
+        ed = _median_ms(lambda: decode(loc, assoc, px[:, 7], px[:, 6],
+                                       cfg=DecoderConfig(mode="ed")), args.repeats)
+        print(f"| {n} | {r:.3f} | {r / 8:.3f} | {e:.2f} | {d:.2f} | {ed:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
