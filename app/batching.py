@@ -71,16 +71,18 @@ class Batcher:
         queue_size: jobs that may wait; more raise :class:`QueueFull`.
         coalesce: False runs one job per batch (dynamic batching off).
         name: model name (thread name, metric label).
+        torch_threads: ``torch.set_num_threads`` in the worker thread (0 = leave as is).
     """
 
     def __init__(self, predictor: FieldPredictor, max_windows: int = 16,
                  max_wait_s: float = 0.002, queue_size: int = 64, coalesce: bool = True,
-                 name: str = "model") -> None:
+                 name: str = "model", torch_threads: int = 0) -> None:
         self.predictor = predictor
         self.max_windows = max(1, int(max_windows))
         self.max_wait_s = max(0.0, float(max_wait_s))
         self.coalesce = coalesce
         self.name = name
+        self.torch_threads = int(torch_threads)
         self.queue_size = max(1, int(queue_size))
         self._jobs: deque[_Job] = deque()  # guarded by _cv
         self._cv = threading.Condition()
@@ -210,6 +212,8 @@ class Batcher:
         return batch
 
     def _loop(self) -> None:
+        if self.torch_threads > 0:  # intra-op threads are configured per calling thread
+            torch.set_num_threads(self.torch_threads)
         while True:
             batch = self._collect()
             if not batch:

@@ -7,10 +7,11 @@ extra task is spawned per request.
 from __future__ import annotations
 
 import json
+import re
 import time
 from typing import Any
 
-from starlette.routing import Match
+from starlette.routing import compile_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app import metrics
@@ -92,21 +93,24 @@ class MetricsMiddleware:
 
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
-        self._routes: list[Any] | None = None
+        self._templates: list[tuple[re.Pattern[str], str]] | None = None
 
     def _endpoint(self, scope: Scope) -> str:
-        route = scope.get("route")
-        if route is None:  # answered before routing (413) or no route matched
+        path = getattr(scope.get("route"), "path", None)
+        if path:
+            return str(path)
+        # Answered before routing (413, 400): match the path against the API's templates.
+        if self._templates is None:
             app = scope.get("app")
-            for r in getattr(app, "routes", []):
-                try:
-                    if r.matches(scope)[0] == Match.FULL:
-                        route = r
-                        break
-                except Exception:  # a route that cannot match this scope
-                    continue
-        path = getattr(route, "path", None)
-        return str(path) if path else "unmatched"
+            try:
+                paths = list(app.openapi()["paths"]) if app is not None else []
+            except Exception:  # no OpenAPI schema: label by "unmatched" only
+                paths = []
+            self._templates = [(compile_path(p)[0], p) for p in paths]
+        for regex, template in self._templates:
+            if regex.match(scope.get("path", "")):
+                return template
+        return "unmatched"
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":

@@ -37,15 +37,17 @@ class Settings(BaseSettings):
     max_windows_per_request: int = Field(64, ge=1, description="Raster windows one request "
                                                                "may need (area it covers).")
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1, description="Request body limit (413).")
-    window_margin_m: float = Field(3.0, ge=0, description="Distance kept between an agent's "
-                                                          "last position and its window edge.")
+    window_margin_m: float = Field(3.0, ge=0, lt=12.8,
+                                   description="Distance kept between an agent's last position "
+                                               "and its window edge (m).")
 
     # -- dynamic batching -------------------------------------------------------------------
     batching: bool = Field(True, description="Coalesce concurrent requests into one forward "
                                              "batch (false: one request per forward).")
     max_batch_windows: int = Field(16, ge=1, description="Windows per forward pass.")
-    batch_wait_ms: float = Field(2.0, ge=0, description="How long the worker waits for more "
-                                                        "requests once one is queued.")
+    batch_wait_ms: float = Field(1.0, ge=0, description="How long the worker waits for more "
+                                                        "requests once it has one (0: batch "
+                                                        "only what is already queued).")
     queue_size: int = Field(64, ge=1, description="Requests waiting per model before 503.")
     retry_after_s: int = Field(1, ge=0, description="Retry-After header on 503.")
     request_timeout_s: float = Field(60.0, gt=0, description="Time a request may wait for its "
@@ -53,8 +55,10 @@ class Settings(BaseSettings):
     torch_threads: int = Field(0, ge=0, description="torch.set_num_threads (0 = torch default).")
 
     # -- server -----------------------------------------------------------------------------
-    host: str = Field("127.0.0.1", validation_alias=AliasChoices("SSP_HOST", "HOST", "host"))
-    port: int = Field(8000, validation_alias=AliasChoices("SSP_PORT", "PORT", "port"))
+    host: str = Field("127.0.0.1", validation_alias=AliasChoices("SSP_HOST", "HOST", "host"),
+                      description="Bind address (python -m app).")
+    port: int = Field(8000, validation_alias=AliasChoices("SSP_PORT", "PORT", "port"),
+                      description="Bind port (python -m app).")
     workers: int = Field(1, ge=1, description="uvicorn worker processes (python -m app).")
     log_level: str = Field("info", description="Logging level.")
 

@@ -140,7 +140,7 @@ class ModelRegistry:
             pred.warmup(s.warmup_passes)
         batcher = Batcher(pred, max_windows=s.max_batch_windows,
                           max_wait_s=s.batch_wait_ms / 1e3, queue_size=s.queue_size,
-                          coalesce=s.batching, name=name)
+                          coalesce=s.batching, name=name, torch_threads=s.torch_threads)
         batcher.start()
         served = ServedModel(name, path, pred, batcher,
                              bool(pred.manifest.get("uses_semantics", False)),

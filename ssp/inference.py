@@ -5,7 +5,9 @@ contract (what :mod:`ssp.network` exports):
 
     forward(occupancy [B, 8, 256, 256] float32 in {0, 1},
             semantics [B, 5, 256, 256] float32 in {0, 1} (zeros = no scene map),
-            l_obs     [B, 3, 64, 64]  float32: the localization field of the last observation)
+            l_obs     [B, 6, 64, 64]  float32: localization fields of the last observation and of
+                                      one step before it (constant-velocity back-step when that
+                                      step is missing; the last position when only one exists))
         -> (loc [B, 12, 3, 64, 64], assoc [B, 12, 5, 64, 64]) float32
 
 :class:`FieldPredictor` runs rasterise -> forward -> decode for a batch of windows and reports the
@@ -102,6 +104,17 @@ def last_two(tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return last, prev
 
 
+def observed_fields(tracks_px: np.ndarray, stride: int, grid: int) -> np.ndarray:
+    """``[6, g, g]``: localization fields of the last two observation steps (``L_obs``,
+    ``L_obs-1``) from ``[N, T, 2]`` pixel tracks. The step before the last is
+    :func:`last_two`'s back-step; agents with a single observation repeat their last position.
+    """
+    last, prev = last_two(tracks_px)
+    prev = np.where(np.isfinite(prev).all(-1, keepdims=True), prev, last)
+    both = np.stack([last, prev], axis=1) / stride  # [N, 2, 2]
+    return encode_localization(both, grid).reshape(6, grid, grid)
+
+
 class FieldPredictor:
     """A loaded SSP model: TorchScript module, manifest, raster spec and decoder thresholds."""
 
@@ -132,16 +145,15 @@ class FieldPredictor:
     def rasterise(self, items: list[WindowInput]
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Inputs of the network: ``occupancy [B,8,S,S]``, ``semantics [B,5,S,S]``,
-        ``l_obs [B,3,g,g]`` (float32 tensors)."""
+        ``l_obs [B,6,g,g]`` (float32 tensors)."""
         b, s, g = len(items), self.spec.size, self.spec.field_size
         occ = np.zeros((b, self.obs_steps, s, s), dtype=np.float32)
         sem = np.zeros((b, N_SEMANTIC_CLASSES, s, s), dtype=np.float32)
-        lobs = np.zeros((b, 3, g, g), dtype=np.float32)
+        lobs = np.zeros((b, 6, g, g), dtype=np.float32)
         for i, it in enumerate(items):
             px = it.window.world_to_pixel(it.tracks_m)
             occ[i] = rasterize(px, self.spec)
-            last, _ = last_two(px)
-            lobs[i] = encode_localization(last[:, None] / self.spec.field_stride, g)[0]
+            lobs[i] = observed_fields(px, self.spec.field_stride, g)
             if it.semantics is not None:
                 sem[i] = it.semantics
         return torch.from_numpy(occ), torch.from_numpy(sem), torch.from_numpy(lobs)

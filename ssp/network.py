@@ -14,8 +14,10 @@ Layout (B = batch, T = 8 observed steps, 12 future steps):
   the 5-class semantic map gives a ``32 x 32`` attention map ``J`` and ``E = X_e * J``, so
   ``I = S(X_e) + E(X_e, psi) + X_e``.
 * **Future-motion decoder.** A Conv-LSTM at 32x32 fed at every future step with
-  ``[X_i, L_{t-1}]``; ``L_obs`` at the first step is the localization field of the last
-  observation. The gate convolution over the (static) interaction features is computed once,
+  ``[X_i, L_{t-1}, L_{t-2}]``; at the first step these are the localization fields of the last
+  two observations. (The paper feeds ``L_{t-1}`` only; the second field makes one step of motion
+  a linear function of the input, ``L_{t-1} - L_{t-2}`` at the agent's cells, which a network
+  trained for an hour on a CPU otherwise does not find: measured, see README.) The gate convolution over the (static) interaction features is computed once,
   outside the time loop. A conv + pixel-shuffle head maps each hidden state to 64x64:
   ``L_t`` (3 ch) and ``A_t`` (5 ch). Confidences go through a sigmoid; vectors (cells) are
   predicted as updates of ``L_{t-1}``'s vectors (a skip connection: ``A_t``'s t-1 vectors and
@@ -183,7 +185,8 @@ class SSPNet(nn.Module):
     Args (forward):
         occupancy: ``[B, T_obs, 256, 256]`` binary maps.
         semantics: ``[B, 5, 256, 256]`` multi-label scene mask (zeros when unmapped).
-        l_obs: ``[B, 3, 64, 64]`` localization field of the last observation.
+        l_obs: ``[B, 6, 64, 64]``: localization fields of the last observation and of the one
+            step before it (``L_obs``, ``L_obs-1``).
 
     Returns:
         ``loc [B, T_pred, 3, 64, 64]`` (dx, dy in cells; p in [0, 1]) and
@@ -222,7 +225,8 @@ class SSPNet(nn.Module):
         self.semantic = SemanticNet(cfg.semantic_classes) if cfg.variant == "i4" else None
         d = cfg.dec_channels
         self.dec_static = nn.Conv2d(feat_ch, 4 * d, 3, padding=1)
-        self.dec_lstm = ConvLSTMCell(12, d)  # L_{t-1} [3, 64, 64] pixel-unshuffled to 12 @ 32
+        # [L_{t-1}, L_{t-2}] (2 x [3, 64, 64]) pixel-unshuffled to 24 channels at 32x32
+        self.dec_lstm = ConvLSTMCell(24, d)
         self.dec_norm = nn.GroupNorm(4, d)
         # Head: 3x3 conv at 32x32, then a 1x1 conv to 8 channels x (2x2) and pixel shuffle -> 64x64.
         self.head = nn.Sequential(
@@ -282,11 +286,13 @@ class SSPNet(nn.Module):
         h = torch.zeros(b, d, static.shape[2], static.shape[3], dtype=static.dtype,
                         device=static.device)
         cell = torch.zeros_like(h)
-        prev = l_obs
+        prev = l_obs[:, 0:3]
+        prev2 = l_obs[:, 3:6]
         locs: list[Tensor] = []
         assocs: list[Tensor] = []
         for _ in range(self.pred_steps):
-            gx = static + self.dec_lstm.input_gates(F.pixel_unshuffle(prev, 2))
+            fed = F.pixel_unshuffle(torch.cat([prev, prev2], dim=1), 2)
+            gx = static + self.dec_lstm.input_gates(fed)
             h, cell = self.dec_lstm.step(gx, h, cell)
             out = self.head(self.dec_norm(h))  # [B, 8, 64, 64]
             # Vectors are predicted as updates of the previous localization offsets: L_{t-1}
@@ -298,6 +304,7 @@ class SSPNet(nn.Module):
                                torch.sigmoid(out[:, 7:8])], dim=1)
             locs.append(loc)
             assocs.append(assoc)
+            prev2 = prev
             prev = loc
         return torch.stack(locs, dim=1), torch.stack(assocs, dim=1)
 

@@ -43,8 +43,9 @@ from tqdm import tqdm
 
 from ssp.data import SceneWindow, windows_for_split
 from ssp.ethucy import SPLITS, data_dir, view_window
-from ssp.fields import encode_localization, encode_targets
+from ssp.fields import encode_targets
 from ssp.geometry import DEFAULT_SPEC, dihedral_array, dihedral_pixels
+from ssp.inference import observed_fields
 from ssp.network import VARIANTS, NetConfig, SSPNet
 from ssp.raster import rasterize
 
@@ -103,7 +104,7 @@ def view_masks(uses_semantics: bool) -> dict[str, np.ndarray]:
 class Sample:
     occupancy: np.ndarray  # [8, 256, 256] uint8
     semantics: np.ndarray  # [5, 256, 256] uint8
-    l_obs: np.ndarray  # [3, 64, 64] float32
+    l_obs: np.ndarray  # [6, 64, 64] float32
     loc: np.ndarray  # [12, 3, 64, 64] float32
     assoc: np.ndarray  # [12, 5, 64, 64] float32
 
@@ -120,7 +121,7 @@ def make_sample(w: SceneWindow, masks: dict[str, np.ndarray], k: int = 0, flip: 
     last = px[:, obs_steps - 1]
     chained = np.isfinite(last).all(-1)
     cells = px[chained] / spec.field_stride
-    l_obs = encode_localization(cells[:, obs_steps - 1:obs_steps], spec.field_size)[0]
+    l_obs = observed_fields(px[chained][:, :obs_steps], spec.field_stride, spec.field_size)
     loc, assoc = encode_targets(cells[:, obs_steps - 1], cells[:, obs_steps:], spec.field_size)
     sem = masks.get(w.view)
     if sem is None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from app_testlib import CELL_M, DRIFT_CELLS, PLAZA_WINDOW, agent
+from app_testlib import CELL_M, DRIFT_CELLS, PLAZA_WINDOW, agent, metric_value
 
 STEP_M = DRIFT_CELLS * CELL_M  # the default synthetic model moves every agent 0.1 m per step
 TOL_M = 0.02  # the decoder's sub-pixel peak fit is good to a few mm; a step of drift is 0.1 m
@@ -145,6 +145,8 @@ def test_bodies_over_the_limit_answer_413(make_client) -> None:
 
     r = c.post("/predict", content=chunks(), headers={"content-type": "application/json"})
     assert r.status_code == 413
+    assert metric_value(c.get("/metrics").text, "ssp_requests_total", endpoint="/predict",
+                        code="413") >= 2
     ok = c.post("/predict", json={"scenes": [{"agents": [agent("a", (1.0, 1.0))]}]})
     assert ok.status_code == 200
 
@@ -165,6 +167,18 @@ def test_full_queue_answers_503_with_retry_after(make_client) -> None:
     assert len(held.result(timeout=30).outputs) == 1
     ok = c.post("/predict", json={"scenes": [{"agents": [agent("a", (1.0, 1.0))]}]})
     assert ok.status_code == 200
+
+
+def test_a_prediction_over_the_timeout_answers_504_and_is_dropped(make_client) -> None:
+    c = make_client(request_timeout_s=0.2)
+    batcher = c.app.state.registry.get(None).batcher
+    body = {"scenes": [{"agents": [agent("a", (1.0, 1.0))]}]}
+    with batcher.paused():
+        r = c.post("/predict", json=body)
+        assert r.status_code == 504 and "0.2 s" in r.json()["detail"]
+        assert batcher.depth == 1  # still queued, but abandoned: the worker will skip it
+    assert c.post("/predict", json=body).status_code == 200
+    assert batcher.depth == 0
 
 
 def test_not_ready_without_the_default_model(make_client) -> None:
