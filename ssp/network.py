@@ -20,8 +20,10 @@ Layout (B = batch, T = 8 observed steps, 12 future steps):
   trained for an hour on a CPU otherwise does not find: measured, see README.) The gate convolution over the (static) interaction features is computed once,
   outside the time loop. A conv + pixel-shuffle head maps each hidden state to 64x64:
   ``L_t`` (3 ch) and ``A_t`` (5 ch). Confidences go through a sigmoid; vectors (cells) are
-  predicted as updates of ``L_{t-1}``'s vectors (a skip connection: ``A_t``'s t-1 vectors and
-  ``L_{t-1}``'s point at the same positions, ``L_t``'s are those plus one step of motion).
+  predicted as residuals over a constant-velocity prior in field space: ``A_t``'s t-1 vectors
+  over ``L_{t-1}``'s vectors (they point at the same positions), ``L_t``'s and ``A_t``'s t
+  vectors over ``off_{t-1} + p_{t-1} p_{t-2} (off_{t-1} - off_{t-2})``, which points at the
+  constant-velocity position wherever both previous fields hold the agent.
 
 All convolutions use He-normal initialisation.
 """
@@ -298,9 +300,14 @@ class SSPNet(nn.Module):
             # Vectors are predicted as updates of the previous localization offsets: L_{t-1}
             # and A_t's "t-1" vectors point at the same positions, and L_t's vectors are those
             # plus one step of motion, so the head only has to learn the motion.
+            # Constant-velocity prior in field space: where both previous fields hold the
+            # agent (weight p_{t-1} p_{t-2}), off_{t-1} + (off_{t-1} - off_{t-2}) points at the
+            # constant-velocity position; the head predicts the residual.
             skip = prev[:, 0:2]
-            loc = torch.cat([out[:, 0:2] + skip, torch.sigmoid(out[:, 2:3])], dim=1)
-            assoc = torch.cat([out[:, 3:5] + skip, out[:, 5:7] + skip,
+            w = prev[:, 2:3] * prev2[:, 2:3]
+            cv = skip + w * (prev[:, 0:2] - prev2[:, 0:2])
+            loc = torch.cat([out[:, 0:2] + cv, torch.sigmoid(out[:, 2:3])], dim=1)
+            assoc = torch.cat([out[:, 3:5] + skip, out[:, 5:7] + cv,
                                torch.sigmoid(out[:, 7:8])], dim=1)
             locs.append(loc)
             assocs.append(assoc)
