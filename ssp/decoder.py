@@ -5,29 +5,47 @@ Per future step t (paper III.B):
 1. **Votes.** Every cell with ``p > vote_threshold`` votes for ``centre + (dx, dy)``.
 2. **H map** (Eq. 1). ``H = sum p N(mu, sigma^2 I)`` on the 256x256 pixel grid, computed as a
    bilinear scatter of the votes followed by a Gaussian blur (the same sum, in O(pixels)).
-3. **Peaks.** ``H > peak_threshold`` and equal to the max of its ``(2r+1)^2`` neighbourhood
-   (2-D non-maximum suppression), refined to sub-pixel by fitting a Gaussian through the 3x3
-   neighbourhood (a parabola to ``log H`` per axis: exact for one Gaussian, < 0.04 px for a
-   blurred bilinear splat, and it only looks 1 px away, so close neighbours do not bias it).
+   Scatter weight falling outside the image is dropped; H itself is evaluated on the image plus
+   a one-pixel border (the blur's tail), which the sub-pixel fit of edge peaks uses.
+3. **Peaks.** Image pixels with ``H > peak_threshold`` that equal the max of their
+   ``(2r+1)^2`` neighbourhood (2-D non-maximum suppression), refined to sub-pixel by fitting a
+   Gaussian through the 3x3 neighbourhood (a parabola to ``log H`` per axis: exact for one
+   Gaussian, < 0.04 px for a blurred bilinear splat, and it only looks 1 px away, so close
+   neighbours do not bias it). A refined peak lies within 0.5 px of its pixel's centre, so
+   always in ``[0, size]``.
 4. **Association.** For each agent, known at ``P_{t-1}``, look at the association cells around
-   it (Manhattan radius d0), keep those with ``p > assoc_threshold`` and take the one whose
-   ``t-1`` vector lands closest to ``P_{t-1}``; its ``t`` vector gives the estimate ``E``. The
-   agent takes the nearest peak to ``E`` within ``gate_px``; when two agents claim the same peak
-   the closer one wins and the other keeps ``E`` (flagged "unmatched"). An agent with no valid
-   association cell is "lost" from that step on (and continued at constant velocity, so callers
-   always get numbers; the service answers lost agents with its own fallback).
+   it (Manhattan radius d0 around its cell, in :func:`ssp.fields.diamond_offsets` order), keep
+   the valid ones (``p > assoc_threshold`` and finite vectors) and take the one whose ``t-1``
+   vector lands closest to ``P_{t-1}`` (first in that order on ties); its ``t`` vector gives
+   the estimate ``E``. The agent takes the nearest peak to ``E`` (ties: the lowest index in
+   :attr:`Peaks.pos` order) if it is within ``gate_px``; when two agents claim the same peak
+   the closer one wins (ties: the lower agent index) and the other keeps ``E`` (flagged
+   "unmatched"). An agent with no valid association cell is "lost" from that step on (and
+   continued at constant velocity, so callers always get numbers; the service answers lost
+   agents with its own fallback).
 
 Mode ``"ed"`` is the paper's ED baseline: no H; candidates are the 3x3 local maxima of the
-localization confidence, each placed at its own (highest-confidence) vote.
+localization confidence, each placed at its own (highest-confidence) vote; candidates placed
+outside the window ``[0, size]^2`` are dropped.
 
-Speed: H maps, NMS and refinement of all future steps are done in a few whole-array OpenCV /
-numpy calls on the steps stacked vertically (with zero gaps wider than any filter); nearest-peak
-queries use a bucket grid (one bucket per field cell holds at most 4 peaks, since NMS keeps peaks
-at least ``nms_radius + 1`` px apart), so the decode is vectorised over agents, votes and steps.
+Speed (``bench/bench_decoder.py``): the H maps of all steps are computed in a few whole-array
+OpenCV / numpy calls on one compact canvas that holds only the image rows within a margin of a
+vote (per step, stacked with zero gaps wider than the blur) and the columns within a margin of
+any vote; the margins are wide enough that H, NMS and the sub-pixel fit are exactly those of
+the full image. Association cells are read from per-step tables of the association field
+precomputed once per decode (positions at t-1 and t, ``inf`` where invalid) on a padded grid,
+so an agent's 13 candidate cells are 13 plain lookups. Nearest-peak queries use a bucket grid
+(buckets at least ``gate_px`` wide, so the 3x3 buckets around ``E`` hold every peak within the
+gate; depth = the fullest bucket of this decode). Peaks are numbered so that a query's
+candidates are visited in increasing index, which makes ``argmin``'s first hit the documented
+tie rule. Only the chaining over steps is a Python loop (t depends on t-1), vectorised over
+agents.
 """
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
@@ -40,13 +58,17 @@ from ssp.geometry import DEFAULT_SPEC, RasterSpec
 STATUS_OK = 0
 STATUS_LOST = 1
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_LOST: "lost"}
-_BUCKET_DEPTH = 4
-_GAP = 8  # zero rows between stacked steps: > blur, NMS and refinement reach
+_TINY = float(np.finfo(np.float32).tiny)  # a zero-H pixel is never a peak
+_DEDUP_PER_PX = 1024  # peaks closer than this grid (same 1/1024 px square) are merged
 
 
 @dataclass(frozen=True)
 class DecoderConfig:
-    """Decoder thresholds (recorded in every model manifest). Distances in pixels (0.1 m)."""
+    """Decoder thresholds (recorded in every model manifest). Distances in pixels (0.1 m).
+
+    ``peak_threshold`` must be > 0 (values <= 0 act as the smallest positive float32: a pixel
+    with H = 0 is never a peak).
+    """
 
     mode: Literal["field", "ed"] = "field"
     sigma_px: float = 1.0
@@ -61,6 +83,7 @@ class DecoderConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> DecoderConfig:
+        """Build from a manifest dict; unknown keys are ignored, missing keys take defaults."""
         names = set(cls.__dataclass_fields__)
         return cls(**{k: v for k, v in d.items() if k in names})
 
@@ -88,26 +111,17 @@ class DecodeResult:
     n_peaks: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
-def _splat(votes_px: np.ndarray, weights: np.ndarray, plane: np.ndarray, height: int,
-           width: int) -> np.ndarray:
-    """Bilinear scatter of votes into a flat ``[height * width]`` map.
+# --- H map and peaks --------------------------------------------------------------------------
 
-    ``votes_px [K, 2]`` are (u, v) within their own step; ``plane [K]`` is the row offset of
-    the vote's step in the stacked map.
-    """
-    x = votes_px[:, 0] - 0.5  # pixel i has its centre at i + 0.5
-    y = votes_px[:, 1] - 0.5
-    x0 = np.floor(x).astype(np.int64)
-    y0 = np.floor(y).astype(np.int64)
-    fx, fy = x - x0, y - y0
-    xs = np.concatenate([x0, x0 + 1, x0, x0 + 1])
-    ys = np.concatenate([y0, y0, y0 + 1, y0 + 1])
-    ws = np.concatenate([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
-    ws = ws * np.tile(weights, 4)
-    rows = ys + np.tile(plane, 4)
-    size = width
-    ok = (xs >= 0) & (xs < size) & (ys >= 0) & (ys < size)
-    return np.bincount(rows[ok] * width + xs[ok], weights=ws[ok], minlength=height * width)
+def blur_radius(sigma: float) -> int:
+    """Radius (px) of the Gaussian kernel used for H: ``ceil(4 sigma)`` (9 taps for sigma 1)."""
+    return max(1, math.ceil(4.0 * float(sigma) - 1e-9))
+
+
+def _blur(h: np.ndarray, sigma: float) -> np.ndarray:
+    k = 2 * blur_radius(sigma) + 1
+    return cv2.GaussianBlur(h, (k, k), sigmaX=sigma, sigmaY=sigma,
+                            borderType=cv2.BORDER_CONSTANT)
 
 
 def accumulate_h(votes_px: np.ndarray, weights: np.ndarray, size: int, sigma: float
@@ -115,175 +129,370 @@ def accumulate_h(votes_px: np.ndarray, weights: np.ndarray, size: int, sigma: fl
     """Eq. 1 for one step: ``[size, size]`` float32 ``H = sum_k w_k N(votes_k, sigma^2 I)``.
 
     Args:
-        votes_px: ``[K, 2]`` continuous pixel coords ``(u, v)``.
+        votes_px: ``[K, 2]`` continuous pixel coords ``(u, v)``; scatter weight falling outside
+            the image is dropped.
         weights: ``[K]`` vote weights (confidences).
     """
-    h = _splat(np.asarray(votes_px, np.float64).reshape(-1, 2), np.asarray(weights, np.float64),
-               np.zeros(len(votes_px), np.int64), size, size)
-    return cv2.GaussianBlur(h.reshape(size, size).astype(np.float32), (0, 0), sigmaX=sigma,
-                            sigmaY=sigma, borderType=cv2.BORDER_CONSTANT)
+    v = np.asarray(votes_px, np.float64).reshape(-1, 2)
+    w = np.asarray(weights, np.float64).reshape(-1)
+    x, y = v[:, 0] - 0.5, v[:, 1] - 0.5  # pixel i has its centre at i + 0.5
+    fx0, fy0 = np.floor(x), np.floor(y)
+    ok = (fx0 >= -1) & (fx0 <= size - 1) & (fy0 >= -1) & (fy0 <= size - 1)
+    x, y, fx0, fy0, w = x[ok], y[ok], fx0[ok], fy0[ok], w[ok]
+    fx, fy = x - fx0, y - fy0
+    x0, y0 = fx0.astype(np.intp), fy0.astype(np.intp)
+    h = np.zeros((size + 2, size + 2), np.float64)  # one dump pixel on each side
+    for ddx, ddy, wc in ((0, 0, (1 - fx) * (1 - fy) * w), (1, 0, fx * (1 - fy) * w),
+                         (0, 1, (1 - fx) * fy * w), (1, 1, fx * fy * w)):
+        np.add.at(h, (y0 + ddy + 1, x0 + ddx + 1), wc)
+    h = h[1:-1, 1:-1].astype(np.float32)
+    return _blur(h, sigma)
 
 
 def find_peaks(h: np.ndarray, threshold: float, nms_radius: int) -> np.ndarray:
     """Threshold + 2-D NMS. Returns ``[P, 2]`` int (col, row) of the peaks, raster order."""
     k = 2 * nms_radius + 1
     hmax = cv2.dilate(h, np.ones((k, k), np.uint8))
-    rows, cols = np.nonzero((h >= hmax) & (h > threshold))
+    rows, cols = np.nonzero((h >= hmax) & (h > np.float32(max(threshold, _TINY))))
     return np.stack([cols, rows], axis=-1)
 
 
-@dataclass
-class _Peaks:
-    """Peaks of all steps: positions ``[P, 2]`` px, step ``[P]``, and a bucket grid
-    ``[T, g, g, depth]`` of peak indices (-1 = empty), one bucket per field cell."""
+def refine_offsets(c0: np.ndarray, left: np.ndarray, right: np.ndarray, up: np.ndarray,
+                   down: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel offsets (in [-0.5, 0.5] px) of peaks from H at the peak and its 4 neighbours.
 
-    pos: np.ndarray
-    step: np.ndarray
-    buckets: np.ndarray
-    stride: int
-
-    def nearest(self, t: int, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest peak of step t to each point ``[Q, 2]`` among the 3x3 buckets around it
-        (complete within ``stride`` px). Returns (index ``[Q]``, -1 if none; distance)."""
-        q = len(pts)
-        if q == 0 or len(self.pos) == 0:
-            return np.full(q, -1, np.int64), np.full(q, np.inf)
-        g = self.buckets.shape[1]
-        b = np.floor(pts / self.stride).astype(np.int64)
-        bx = b[:, 0:1] + _OFF3[:, 0]  # [Q, 9]
-        by = b[:, 1:2] + _OFF3[:, 1]
-        inb = (bx >= 0) & (bx < g) & (by >= 0) & (by < g)
-        flat = (np.clip(by, 0, g - 1) * g + np.clip(bx, 0, g - 1))
-        cand = self.buckets[t].reshape(g * g, _BUCKET_DEPTH)[flat]  # [Q, 9, depth]
-        cand = np.where(inb[..., None], cand, -1).reshape(q, -1)
-        safe = np.maximum(cand, 0)
-        dx = self.pos[safe, 0] - pts[:, None, 0]
-        dy = self.pos[safe, 1] - pts[:, None, 1]
-        d2 = np.where(cand >= 0, dx * dx + dy * dy, np.inf)
-        j = np.argmin(d2, axis=1)
-        ar = np.arange(q)
-        best = d2[ar, j]
-        idx = np.where(np.isfinite(best), cand[ar, j], -1)
-        return idx, np.sqrt(best)
-
-
-_OFF3 = np.array([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], dtype=np.int64)
-
-
-def _bucketize(pos: np.ndarray, step: np.ndarray, t_steps: int, g: int, stride: int
-               ) -> np.ndarray:
-    buckets = np.full((t_steps, g, g, _BUCKET_DEPTH), -1, dtype=np.int64)
-    if len(pos) == 0:
-        return buckets
-    b = np.clip(np.floor(pos / stride).astype(np.int64), 0, g - 1)
-    key = (step * g + b[:, 1]) * g + b[:, 0]
-    order = np.argsort(key, kind="stable")
-    ks = key[order]
-    first = np.searchsorted(ks, ks, side="left")
-    rank = np.arange(len(ks)) - first
-    keep = rank < _BUCKET_DEPTH  # NMS guarantees <= 4 per bucket except on exact plateaus
-    flat = buckets.reshape(-1)
-    flat[ks[keep] * _BUCKET_DEPTH + rank[keep]] = order[keep]
-    return buckets
-
-
-def _all_votes(loc: np.ndarray, stride: int, threshold: float
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``loc [T, 3, g, g]`` -> votes of all steps: (pos ``[K, 2]`` px, weight, step, cell)."""
-    t_steps, _, g, _ = loc.shape
-    flat = loc.reshape(t_steps, 3, g * g)
-    st, cell = np.nonzero(flat[:, 2] > threshold)
-    cx = cell % g + 0.5 + flat[st, 0, cell]
-    cy = cell // g + 0.5 + flat[st, 1, cell]
-    pos = np.stack([cx, cy], -1).astype(np.float64) * stride
-    return pos, flat[st, 2, cell].astype(np.float64), st, cell
-
-
-def _peaks_field(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig) -> _Peaks:
-    t_steps = loc.shape[0]
-    size, stride = spec.size, spec.field_stride
-    pitch = size + _GAP
-    height = t_steps * pitch
-    votes, w, st, _ = _all_votes(loc, stride, cfg.vote_threshold)
-    h = _splat(votes, w, st * pitch, height, size).reshape(height, size).astype(np.float32)
-    h = cv2.GaussianBlur(h, (0, 0), sigmaX=cfg.sigma_px, sigmaY=cfg.sigma_px,
-                         borderType=cv2.BORDER_CONSTANT)
-    k = 2 * cfg.nms_radius_px + 1
-    hmax = cv2.dilate(h, np.ones((k, k), np.uint8))
-    flat_idx = np.flatnonzero((h >= hmax) & (h > cfg.peak_threshold))
-    rows, cols = flat_idx // size, flat_idx % size
-    step = rows // pitch
-    # sub-pixel refinement: fit a Gaussian (a parabola to log H) through the 3x3 neighbourhood
-    hf = h.reshape(-1)
-    nb = np.stack([flat_idx, flat_idx - 1, flat_idx + 1, flat_idx - size, flat_idx + size])
-    # neighbours across the image's left/right edge or outside the stack count as empty
-    inside = np.stack([cols >= 0, cols > 0, cols < size - 1, flat_idx >= size,
-                       flat_idx < hf.size - size])
-    vals = np.where(inside, hf[np.clip(nb, 0, hf.size - 1)], 0.0)
-    c0, lx, rx, uy, dy = np.log(np.maximum(vals, 1e-12))
+    A parabola through ``log H`` per axis (exact for a Gaussian). All inputs ``[P]`` float32.
+    """
+    c0, lx, rx, uy, dy = np.log(np.maximum(np.stack([c0, left, right, up, down]),
+                                           np.float32(1e-12)))
     den_x, den_y = lx - 2 * c0 + rx, uy - 2 * c0 + dy
     with np.errstate(divide="ignore", invalid="ignore"):
         ox = np.where(den_x < 0, 0.5 * (lx - rx) / den_x, 0.0)
         oy = np.where(den_y < 0, 0.5 * (uy - dy) / den_y, 0.0)
-    ox, oy = np.clip(ox, -0.5, 0.5), np.clip(oy, -0.5, 0.5)
-    pos = np.stack([cols + 0.5 + ox, rows - step * pitch + 0.5 + oy], -1).astype(np.float64)
-    g = spec.field_size
-    return _Peaks(pos, step, _bucketize(pos, step, t_steps, g, stride), stride)
+    return np.clip(ox, -0.5, 0.5), np.clip(oy, -0.5, 0.5)
 
 
-def _peaks_ed(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig) -> _Peaks:
+def _votes(loc: np.ndarray, stride: int, threshold: float
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``loc [T, 3, g, g]`` float32 -> votes of all steps: (u ``[K]`` float64 px, v,
+    weight ``[K]`` float32, step ``[K]``)."""
+    g = loc.shape[-1]
+    n_cell = g * g
+    nz = np.flatnonzero(loc[:, 2] > np.float32(threshold))
+    st = nz // n_cell
+    cell = nz - st * n_cell
+    flat = loc.reshape(-1)
+    src = nz + st * (2 * n_cell)
+    vx = (cell % g + 0.5 + flat.take(src)) * stride
+    vy = (cell // g + 0.5 + flat.take(src + n_cell)) * stride
+    return vx, vy, flat.take(src + 2 * n_cell), st
+
+
+def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Peaks of H of every step: (pos ``[P, 2]`` float64 px, step ``[P]``), raster order.
+
+    H is built on a compact canvas: per step the image rows (and the one-pixel border rows)
+    within ``margin`` of a row that receives scatter weight, runs separated by ``gap`` zero rows;
+    columns within ``margin`` of any vote column. ``margin > blur + NMS reach`` and
+    ``gap > 2 * blur`` make every H value, NMS window and refinement neighbour that a peak
+    uses identical to the full-image computation. The bilinear weights are float32 and are
+    accumulated in float32, corner by corner (top-left, top-right, bottom-left,
+    bottom-right), each in vote order (step, then cell raster order).
+    """
+    t_steps = loc.shape[0]
+    size, stride = spec.size, spec.field_stride
+    rb = blur_radius(cfg.sigma_px)
+    margin = rb + max(int(cfg.nms_radius_px), 1) + 1
+    gap = 2 * rb + 2
+    empty = np.zeros((0, 2)), np.zeros(0, np.intp)
+    vx, vy, w, st = _votes(loc, stride, cfg.vote_threshold)
+    x, y = vx - 0.5, vy - 0.5  # pixel i has its centre at i + 0.5
+    fx0, fy0 = np.floor(x), np.floor(y)
+    ok = (np.minimum(fx0, fy0) >= -1) & (np.maximum(fx0, fy0) <= size - 1)  # NaN -> False
+    if not ok.all():
+        x, y, fx0, fy0, w, st = x[ok], y[ok], fx0[ok], fy0[ok], w[ok], st[ok]
+    if len(x) == 0:
+        return empty
+    fx = (x - fx0).astype(np.float32)
+    fy = (y - fy0).astype(np.float32)
+    x0, y0 = fx0.astype(np.intp), fy0.astype(np.intp)
+    gx = 1 - fx
+    wy0, wy1 = (1 - fy) * w, fy * w
+    wts = [gx * wy0, fx * wy0, gx * wy1, fx * wy1]  # TL, TR, BL, BR
+    x_lo, x_hi = int(x0.min()), int(x0.max())
+    if x_lo < 0 or x_hi >= size - 1 or y0.min() < 0 or y0.max() >= size - 1:
+        e = np.flatnonzero((np.minimum(x0, y0) < 0) | (np.maximum(x0, y0) >= size - 1))
+        ex0, ey0 = x0[e], y0[e]
+        inl, inr, int_, inb = ex0 >= 0, ex0 < size - 1, ey0 >= 0, ey0 < size - 1
+        for i, m in enumerate((inl & int_, inr & int_, inl & inb, inr & inb)):
+            wts[i][e[~m]] = 0  # weight outside the image is dropped
+    # rows kept per step (index e = v + 1 covers the border rows v = -1 and v = size)
+    n_e = size + 2
+    occ = np.zeros(t_steps * n_e, np.uint8)
+    ridx = st * n_e + y0 + 1
+    occ[ridx] = 1
+    occ[ridx + 1] = 1
+    kept = cv2.dilate(occ.reshape(t_steps, n_e), np.ones((1, 2 * margin + 1), np.uint8))
+    kflat = np.flatnonzero(kept)
+    brk = np.ones(len(kflat), bool)
+    kt = kflat // n_e
+    brk[1:] = (kflat[1:] != kflat[:-1] + 1) | (kt[1:] != kt[:-1])  # a new run
+    crow = np.arange(len(kflat)) + gap * np.cumsum(brk)
+    height = int(crow[-1]) + 1 + gap
+    rowmap = np.zeros(t_steps * n_e, np.intp)
+    rowmap[kflat] = crow
+    row_v = np.full(height, -1 - size, np.intp)  # gap rows: far outside the image
+    row_v[crow] = kflat - kt * n_e - 1
+    row_t = np.zeros(height, np.intp)
+    row_t[crow] = kt
+    c_lo = max(-1, x_lo - margin)
+    c_hi = min(size, x_hi + 1 + margin)
+    width = (c_hi - c_lo + 8) // 8 * 8  # >= c_hi - c_lo + 1; a multiple of 8 (see below)
+    base = rowmap.take(ridx) * width + (x0 - c_lo)
+    h = np.zeros(height * width, np.float32)
+    for off, wc in zip((0, 1, width, width + 1), wts, strict=True):
+        np.add.at(h, base + off if off else base, wc)
+    h = _blur(h.reshape(height, width), cfg.sigma_px)
+    k = 2 * int(cfg.nms_radius_px) + 1
+    hmax = cv2.dilate(h, np.ones((k, k), np.uint8))
+    # h >= max(window) and h > threshold  <=>  h >= max(window max, next float32 > threshold)
+    thr = np.nextafter(np.float32(max(cfg.peak_threshold, _TINY)), np.float32(np.inf))
+    cv2.max(hmax, float(thr), dst=hmax)
+    mask = cv2.compare(h, hmax, cv2.CMP_GE).reshape(-1)
+    words = np.flatnonzero(mask.view(np.uint64))  # 8 pixels per word: few words are non-zero
+    wr, wc8 = np.nonzero(mask.reshape(-1, 8)[words])
+    fi = words[wr] * 8 + wc8
+    r = fi // width
+    u = fi - r * width + c_lo
+    v = row_v.take(r)
+    inside = (v >= 0) & (v < size) & (u >= 0) & (u < size)
+    if not inside.all():
+        fi, r, u, v = fi[inside], r[inside], u[inside], v[inside]
+    hf = h.reshape(-1)
+    ox, oy = refine_offsets(hf.take(fi), hf.take(fi - 1), hf.take(fi + 1),
+                            hf.take(fi - width), hf.take(fi + width))
+    pos = np.empty((len(fi), 2))
+    pos[:, 0] = u + 0.5 + ox
+    pos[:, 1] = v + 0.5 + oy
+    return pos, row_t.take(r)
+
+
+def _ed_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """ED baseline candidates: 3x3 local maxima of p, placed at their own vote (in-window only)."""
     t_steps, _, g, _ = loc.shape
-    stride = spec.field_stride
+    stride, size = spec.field_stride, spec.size
     pitch = g + 2
     p = np.zeros((t_steps, pitch, g), np.float32)
     p[:, :g] = loc[:, 2]
     p = p.reshape(-1, g)
     pmax = cv2.dilate(p, np.ones((3, 3), np.uint8))
-    flat_idx = np.flatnonzero((p >= pmax) & (p > cfg.peak_threshold))
+    flat_idx = np.flatnonzero((p >= pmax) & (p > np.float32(max(cfg.peak_threshold, _TINY))))
     rows, cols = flat_idx // g, flat_idx % g
     step, rr = rows // pitch, rows % pitch
     pos = np.stack([cols + 0.5 + loc[step, 0, rr, cols], rr + 0.5 + loc[step, 1, rr, cols]],
                    -1).astype(np.float64) * stride
-    return _Peaks(pos, step, _bucketize(pos, step, t_steps, g, stride), stride)
+    keep = (pos >= 0).all(-1) & (pos <= size).all(-1)  # NaN -> dropped
+    return pos[keep], step[keep]
 
 
-def _associate(assoc_t: np.ndarray, prev_px: np.ndarray, stride: int, cfg: DecoderConfig,
-               meta: FieldMeta) -> tuple[np.ndarray, np.ndarray]:
-    """Estimate each agent's position at t from the association field.
+class Peaks:
+    """Peaks of all steps with a bucket grid for nearest-peak queries.
 
-    Args:
-        assoc_t: ``[5, g, g]`` association field.
-        prev_px: ``[N, 2]`` positions at t-1 (px), NaN for inactive agents.
+    Peaks of one step in the same ``1 / 1024`` px square are one peak (NMS plateaus give exact
+    or near-exact duplicates): the first in input order is kept. Buckets are ``bucket_px`` (>= the gate) wide, so the 3x3 buckets around a query hold
+    every peak within ``bucket_px`` of it; the grid spans the buckets that hold peaks plus two
+    empty ones on each side, and its depth is the fullest bucket's count.
 
-    Returns:
-        (estimate ``[N, 2]`` px, NaN where no valid cell; confidence ``[N]``).
+    Attributes:
+        pos: ``[P, 2]`` float64 peak positions (px), ordered by step, then by rank within
+            their bucket, then by bucket (raster order): a query's candidates (depth-major,
+            then the 3x3 buckets in raster order) are then visited in increasing index, so
+            the first minimum is the lowest index.
+        step: ``[P]`` int step of each peak.
     """
-    g = assoc_t.shape[-1]
-    n = len(prev_px)
-    offs = diamond_offsets(meta.radius)
-    finite = np.isfinite(prev_px).all(-1)
-    base = np.floor(np.where(finite[:, None], prev_px, 0.0) / stride).astype(np.int64)
-    cells = base[:, None, :] + offs[None]  # [N, K, 2]
-    inb = (cells >= 0).all(-1) & (cells < g).all(-1) & finite[:, None]
-    cc = np.clip(cells, 0, g - 1)
-    flat = cc[..., 1] * g + cc[..., 0]
-    vals = assoc_t.reshape(5, g * g)[:, flat]  # [5, N, K]
-    p = vals[4]
-    valid = inb & (p > cfg.assoc_threshold)
-    ex = (cc[..., 0] + 0.5 + vals[0]) * stride - prev_px[:, None, 0]
-    ey = (cc[..., 1] + 0.5 + vals[1]) * stride - prev_px[:, None, 1]
-    score = np.where(valid, ex * ex + ey * ey, np.inf)
-    best = np.argmin(score, axis=1)
-    ar = np.arange(n)
-    cb = cc[ar, best]
-    est = np.stack([(cb[:, 0] + 0.5 + vals[2, ar, best]) * stride,
-                    (cb[:, 1] + 0.5 + vals[3, ar, best]) * stride], -1).astype(np.float64)
-    conf = p[ar, best].astype(np.float64)
-    none = ~np.isfinite(score[ar, best])
-    est[none] = np.nan
-    conf[none] = 0.0
-    return est, np.clip(conf, 0.0, 1.0)
 
+    def __init__(self, pos: np.ndarray, step: np.ndarray, t_steps: int, bucket_px: int
+                 ) -> None:
+        pos = np.asarray(pos, np.float64).reshape(-1, 2)
+        step = np.asarray(step, np.intp).reshape(-1)
+        n = len(pos)
+        self.t_steps, self.bucket_px = t_steps, bucket_px
+        b = np.floor(pos / bucket_px).astype(np.intp)
+        lo = b.min(0) if n else np.zeros(2, np.intp)
+        hi = b.max(0) if n else np.zeros(2, np.intp)
+        self._lo = lo.astype(np.float64)
+        self._span = (hi - lo).astype(np.float64)
+        gw, gh = int(hi[0] - lo[0]) + 5, int(hi[1] - lo[1]) + 5  # two empty buckets a side
+        self._gw, self._gh = gw, gh
+        plane = t_steps * gw * gh
+        key = (step * gh + (b[:, 1] - lo[1] + 2)) * gw + (b[:, 0] - lo[0] + 2)
+        o1 = np.argsort(_small_uint(key, plane), kind="stable")
+        ks = key[o1]
+        start = np.ones(n, bool)
+        start[1:] = ks[1:] != ks[:-1]
+        if n and not start.all():  # merge (near-)duplicates: NMS plateaus
+            shared = ~start
+            shared[:-1] |= ~start[1:]
+            s = o1[shared]  # peaks sharing a bucket, in (bucket, index) order
+            qpos = np.floor(pos[s] * _DEDUP_PER_PX).astype(np.int64)
+            qkey = (step[s] * (size_q := int(qpos.max()) + 1) + qpos[:, 1]) * size_q + qpos[:, 0]
+            o = np.argsort(qkey, kind="stable")  # stable: the first of a group is the lowest
+            qs = qkey[o]
+            dup = np.zeros(len(o), bool)
+            dup[1:] = qs[1:] == qs[:-1]
+            if dup.any():
+                keep = np.ones(n, bool)
+                keep[s[o[dup]]] = False
+                o1 = o1[keep[o1]]
+                ks = key[o1]
+                n = len(o1)
+                start = np.ones(n, bool)
+                start[1:] = ks[1:] != ks[:-1]
+        ar = np.arange(n)
+        rank = ar - np.maximum.accumulate(np.where(start, ar, 0))
+        depth = int(rank.max()) + 1 if n else 1
+        o2 = np.argsort(_small_uint(step[o1] * depth + rank, t_steps * depth), kind="stable")
+        order = o1[o2]
+        self.pos = pos[order]
+        self.step = step[order]
+        self.x = np.ascontiguousarray(self.pos[:, 0])
+        self.y = np.ascontiguousarray(self.pos[:, 1])
+        slot = rank[o2] * plane + ks[o2]
+        self._bx = np.full(depth * plane, np.inf)
+        self._by = np.full(depth * plane, np.inf)
+        self._bi = np.full(depth * plane, -1, np.intp)
+        self._bx[slot] = self.x
+        self._by[slot] = self.y
+        self._bi[slot] = ar
+        lin = np.array([dy * gw + dx for dy in (-1, 0, 1) for dx in (-1, 0, 1)], np.intp)
+        self._offs = (np.arange(depth)[:, None] * plane + lin[None, :]).reshape(-1)
+        self.depth = depth
+
+    def count(self) -> np.ndarray:
+        """``[T]`` number of peaks per step."""
+        return np.bincount(self.step, minlength=self.t_steps)
+
+    def nearest(self, t: int, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest peak of step t to each query point ``(x [Q], y [Q])`` px.
+
+        Exact for every query with a peak within ``bucket_px`` (ties: the lowest index).
+        Returns (peak index ``[Q]``, -1 if none; distance ``[Q]``, inf if none, NaN for a
+        NaN query).
+        """
+        q = len(x)
+        if q == 0 or len(self.pos) == 0:
+            return np.full(q, -1, np.intp), np.full(q, np.inf)
+        bs = self.bucket_px
+        # bucket relative to the grid, clamped one bucket beyond the peaks (NaN -> -1)
+        bx = np.fmin(np.fmax(np.floor(x / bs) - self._lo[0], -1.0), self._span[0] + 1)
+        by = np.fmin(np.fmax(np.floor(y / bs) - self._lo[1], -1.0), self._span[1] + 1)
+        base = (by.astype(np.intp) + (2 + t * self._gh)) * self._gw + bx.astype(np.intp) + 2
+        cand = base[:, None] + self._offs  # [Q, depth * 9], increasing peak index
+        dx = self._bx.take(cand) - x[:, None]
+        dy = self._by.take(cand) - y[:, None]
+        d2 = dx * dx + dy * dy
+        j = d2.argmin(axis=1)
+        flat = np.arange(q) * cand.shape[1] + j
+        return self._bi.take(cand.take(flat)), np.sqrt(d2.take(flat))
+
+
+def _small_uint(a: np.ndarray, bound: int) -> np.ndarray:
+    """``a`` as uint16 when ``bound <= 65536`` (numpy radix-sorts those), else unchanged."""
+    return a.astype(np.uint16) if bound <= 65536 else a
+
+
+def find_all_peaks(loc: np.ndarray, spec: RasterSpec = DEFAULT_SPEC,
+                   cfg: DecoderConfig = DecoderConfig()) -> Peaks:
+    """Peaks (field mode: of H; ED mode: of p) of every step of ``loc [T, 3, g, g]``."""
+    loc = np.ascontiguousarray(loc, dtype=np.float32)
+    pos, step = _ed_peaks(loc, spec, cfg) if cfg.mode == "ed" else _field_peaks(loc, spec, cfg)
+    bucket = max(int(spec.field_stride), math.ceil(float(cfg.gate_px)), 1)
+    return Peaks(pos, step, loc.shape[0], bucket)
+
+
+# --- association ------------------------------------------------------------------------------
+
+class _AssocTables:
+    """Association fields of all steps as lookup tables.
+
+    ``ax, ay`` ``[T, ga * ga]`` float64: where each valid cell's t-1 vector lands (px), on the
+    cell grid padded with ``pad`` cells per side; ``inf`` where a cell is invalid (``p <=
+    threshold`` or a non-finite vector) or padding. The t vector and confidence are read from
+    the field itself for the chosen cell only.
+    """
+
+    def __init__(self, assoc: np.ndarray, stride: int, threshold: float, radius: int) -> None:
+        t_steps, n_ch, g, _ = assoc.shape
+        gg = g * g
+        self.g, self.gg, self.n_ch, self.stride, self.radius = g, gg, n_ch, stride, radius
+        pad = 2 * radius + 1  # base cells are clamped to [-radius-1, g+radius]
+        ga = g + 2 * pad
+        self.ga = ga
+        self.flat = assoc.reshape(-1)
+        nz = np.flatnonzero(assoc[:, 4] > np.float32(threshold))
+        st = nz // gg
+        cell = nz - st * gg
+        src = nz + st * ((n_ch - 1) * gg)  # channel 0 of (step, cell)
+        a0 = self.flat.take(src)
+        a1 = self.flat.take(src + gg)
+        fin = np.isfinite(a0 + a1 + self.flat.take(src + 2 * gg) + self.flat.take(src + 3 * gg))
+        if not fin.all():
+            st, cell, src, a0, a1 = st[fin], cell[fin], src[fin], a0[fin], a1[fin]
+        col, row = cell % g, cell // g
+        dst = st * (ga * ga) + (row + pad) * ga + col + pad
+        self.ax = np.full(t_steps * ga * ga, np.inf)
+        self.ay = np.full(t_steps * ga * ga, np.inf)
+        self.ax[dst] = (col + 0.5 + a0) * stride
+        self.ay[dst] = (row + 0.5 + a1) * stride
+        self.ax = self.ax.reshape(t_steps, -1)
+        self.ay = self.ay.reshape(t_steps, -1)
+        self.diamond, self.unpad = _diamond_tables(g, radius)
+
+    def estimate(self, t: int, x: np.ndarray, y: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Agents at ``(x, y) [Q]`` px at t-1 -> (est x ``[Q]``, est y, confidence, valid).
+
+        Where not valid (no valid cell in the diamond) the other outputs are meaningless.
+        """
+        q = len(x)
+        g, s, r = self.g, self.stride, self.radius
+        lo, hi = float(-r - 1), float(g + r)  # beyond these no diamond cell is on the grid
+        bx = np.fmin(np.fmax(np.floor(x / s), lo), hi).astype(np.intp)
+        by = np.fmin(np.fmax(np.floor(y / s), lo), hi).astype(np.intp)
+        cand = (by * self.ga + bx)[:, None] + self.diamond  # [Q, K]
+        sx = self.ax[t].take(cand) - x[:, None]
+        sy = self.ay[t].take(cand) - y[:, None]
+        score = sx * sx + sy * sy
+        j = score.argmin(axis=1)
+        flat = np.arange(q) * cand.shape[1] + j
+        ok = np.isfinite(score.take(flat))
+        cell = self.unpad.take(cand.take(flat))
+        src = cell + t * (self.n_ch * self.gg) + 2 * self.gg  # channel 2 (dx) of (t, cell)
+        ex = (cell % g + 0.5 + self.flat.take(src)) * s
+        ey = (cell // g + 0.5 + self.flat.take(src + self.gg)) * s
+        p = np.clip(self.flat.take(src + 2 * self.gg).astype(np.float64), 0.0, 1.0)
+        return ex, ey, p, ok
+
+
+@functools.lru_cache(maxsize=8)
+def _diamond_tables(g: int, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Linear offsets of the diamond cells around a base cell on the padded grid (base given
+    as ``by * ga + bx`` in unpadded coordinates), and the padded -> plain cell index map."""
+    pad = 2 * radius + 1
+    ga = g + 2 * pad
+    offs = diamond_offsets(radius)
+    diamond = (offs[:, 1] + pad) * ga + offs[:, 0] + pad
+    idx = np.arange(ga * ga)
+    r, c = idx // ga - pad, idx % ga - pad
+    unpad = np.where((r >= 0) & (r < g) & (c >= 0) & (c < g), r * g + c, 0)
+    diamond.flags.writeable = False
+    unpad.flags.writeable = False
+    return diamond, unpad
+
+
+# --- decode -----------------------------------------------------------------------------------
 
 def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
            prev_obs_px: np.ndarray | None = None, spec: RasterSpec = DEFAULT_SPEC,
@@ -301,51 +510,74 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
     Returns:
         :class:`DecodeResult` with positions for every agent and step.
     """
-    loc = np.asarray(loc, dtype=np.float32)
-    assoc = np.asarray(assoc, dtype=np.float32)
-    t_steps = loc.shape[0]
-    n = len(last_obs_px)
-    stride = spec.field_stride
-    pos = np.zeros((n, t_steps, 2), dtype=np.float64)
-    conf = np.zeros((n, t_steps), dtype=np.float64)
-    unmatched = np.zeros((n, t_steps), dtype=bool)
+    assoc = np.ascontiguousarray(assoc, dtype=np.float32)
+    peaks = find_all_peaks(loc, spec, cfg)
+    t_steps = assoc.shape[0]
+    last = np.asarray(last_obs_px, dtype=np.float64).reshape(-1, 2)
+    n = len(last)
+    pos_x = np.empty((t_steps, n))
+    pos_y = np.empty((t_steps, n))
+    conf = np.zeros((t_steps, n))
+    unmatched = np.zeros((t_steps, n), dtype=bool)
     lost_step = np.full(n, -1, dtype=np.int64)
-    prev = np.asarray(last_obs_px, dtype=np.float64).copy()
+    px, py = last[:, 0].copy(), last[:, 1].copy()
     if prev_obs_px is None:
-        vel = np.zeros_like(prev)
+        vx, vy = np.zeros(n), np.zeros(n)
     else:
-        vel = prev - np.asarray(prev_obs_px, dtype=np.float64)
+        vel = last - np.asarray(prev_obs_px, dtype=np.float64).reshape(-1, 2)
         vel[~np.isfinite(vel).all(-1)] = 0.0
-    active = np.isfinite(prev).all(-1)
+        vx, vy = vel[:, 0].copy(), vel[:, 1].copy()
+    active = np.isfinite(last).all(-1)
     lost_step[~active] = 0
-    peaks = _peaks_ed(loc, spec, cfg) if cfg.mode == "ed" else _peaks_field(loc, spec, cfg)
-    n_peaks = np.bincount(peaks.step, minlength=t_steps)
+    ai = np.flatnonzero(active)
+    tables = _AssocTables(assoc, spec.field_stride, cfg.assoc_threshold, assoc_meta.radius) \
+        if len(ai) else None
+    gate = float(cfg.gate_px)
     for t in range(t_steps):
-        est, c = _associate(assoc[t], np.where(active[:, None], prev, np.nan), stride, cfg,
-                            assoc_meta)
-        newly_lost = active & ~np.isfinite(est).all(-1)
-        lost_step[newly_lost] = t
-        active &= ~newly_lost
-        cur = prev + vel  # constant-velocity continuation for lost agents
-        ai = np.nonzero(active)[0]
+        cx, cy = pos_x[t], pos_y[t]
+        np.add(px, vx, out=cx)  # constant-velocity continuation for lost agents
+        np.add(py, vy, out=cy)
         if len(ai):
-            k, d = peaks.nearest(t, est[ai])
-            cand = (k >= 0) & (d <= cfg.gate_px)
-            # One peak per agent: the closest claimant wins.
-            ci = np.nonzero(cand)[0]
-            order = np.lexsort((d[ci], k[ci]))
-            ks = k[ci][order]
-            first = np.ones(len(order), bool)
-            first[1:] = ks[1:] != ks[:-1]
-            matched = np.zeros(len(ai), bool)
-            matched[ci[order[first]]] = True
-            a_pos = est[ai].copy()
-            a_pos[matched] = peaks.pos[k[matched]]
-            cur[ai] = a_pos
-            conf[ai, t] = np.where(matched, c[ai], 0.5 * c[ai])
-            unmatched[ai, t] = ~matched
-            vel[ai] = a_pos - prev[ai]
-        pos[:, t] = cur
-        prev = cur
+            qx, qy = px.take(ai), py.take(ai)
+            ex, ey, c, ok = tables.estimate(t, qx, qy)
+            if not ok.all():
+                lost_step[ai[~ok]] = t
+                ai, qx, qy, ex, ey, c = ai[ok], qx[ok], qy[ok], ex[ok], ey[ok], c[ok]
+        if len(ai):
+            k, d = peaks.nearest(t, ex, ey)
+            m = d <= gate
+            _resolve_claims(k, d, m)
+            if m.any():
+                ex = np.where(m, peaks.x.take(k), ex)  # k = -1 only where m is False
+                ey = np.where(m, peaks.y.take(k), ey)
+            vx[ai] = ex - qx
+            vy[ai] = ey - qy
+            cx[ai] = ex
+            cy[ai] = ey
+            c[~m] *= 0.5
+            conf[t, ai] = c
+            unmatched[t, ai] = ~m
+        px, py = cx, cy
+    pos = np.stack([pos_x.T, pos_y.T], axis=-1)
     status = np.where(lost_step >= 0, STATUS_LOST, STATUS_OK)
-    return DecodeResult(pos, conf, status, lost_step, unmatched, n_peaks)
+    return DecodeResult(pos, conf.T.copy(), status, lost_step, unmatched.T.copy(),
+                        peaks.count())
+
+
+def _resolve_claims(k: np.ndarray, d: np.ndarray, m: np.ndarray) -> None:
+    """One peak per agent: among the agents with ``m`` claiming the same peak ``k``, the
+    closest (then the lowest index) keeps it; ``m`` is cleared in place for the others."""
+    if np.count_nonzero(m) < 2:
+        return
+    mi = np.flatnonzero(m)
+    km = k[mi]
+    counts = np.bincount(km)
+    if counts.max() < 2:
+        return
+    mi = mi[counts.take(km) > 1]  # only the contested peaks
+    km = k[mi]
+    order = np.lexsort((d[mi], km))  # stable: equal (k, d) stay in agent order
+    ks = km[order]
+    first = np.ones(len(order), bool)
+    first[1:] = ks[1:] != ks[:-1]
+    m[mi[order[~first]]] = False

@@ -135,6 +135,32 @@ def encode_localization(pos_cells: np.ndarray, grid: int = 64, meta: FieldMeta =
     return out.reshape(t_steps, 3, grid, grid)
 
 
+def encode_observation(last_cells: np.ndarray, vel_cells: np.ndarray, grid: int = 64,
+                       meta: FieldMeta = LOCALIZATION) -> np.ndarray:
+    """The network's ``l_obs`` input: the localization field of the last observation plus the
+    owning agent's velocity in the same cells.
+
+    Args:
+        last_cells: ``[N, 2]`` last observed positions (cell coords, NaN = absent).
+        vel_cells: ``[N, 2]`` displacement per step (cells per step; 0 if unknown).
+
+    Returns:
+        ``[5, grid, grid]`` float32: ``(dx, dy, p, vx, vy)``.
+    """
+    pos = np.asarray(last_cells, dtype=np.float64)[None]  # [1, N, 2]
+    out = np.zeros((5, grid * grid), dtype=np.float32)
+    if pos.shape[1] == 0:
+        return out.reshape(5, grid, grid)
+    vel = np.nan_to_num(np.asarray(vel_cells, dtype=np.float64))
+    _, flat, a = _claim_cells(pos, meta.radius, grid)
+    out[0, flat] = pos[0, a, 0] - (flat % grid + 0.5)
+    out[1, flat] = pos[0, a, 1] - (flat // grid + 0.5)
+    out[2, flat] = 1.0
+    out[3, flat] = vel[a, 0]
+    out[4, flat] = vel[a, 1]
+    return out.reshape(5, grid, grid)
+
+
 def encode_association(prev_cells: np.ndarray, cur_cells: np.ndarray, grid: int = 64,
                        meta: FieldMeta = ASSOCIATION) -> np.ndarray:
     """Association targets, anchored at the previous position.

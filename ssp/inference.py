@@ -5,9 +5,9 @@ contract (what :mod:`ssp.network` exports):
 
     forward(occupancy [B, 8, 256, 256] float32 in {0, 1},
             semantics [B, 5, 256, 256] float32 in {0, 1} (zeros = no scene map),
-            l_obs     [B, 6, 64, 64]  float32: localization fields of the last observation and of
-                                      one step before it (constant-velocity back-step when that
-                                      step is missing; the last position when only one exists))
+            l_obs     [B, 5, 64, 64]  float32: the localization field of the last observation
+                                      (dx, dy, p) and the owning agent's last displacement per
+                                      step (vx, vy, cells) in the same cells)
         -> (loc [B, 12, 3, 64, 64], assoc [B, 12, 5, 64, 64]) float32
 
 :class:`FieldPredictor` runs rasterise -> forward -> decode for a batch of windows and reports the
@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from ssp.decoder import STATUS_LOST, DecoderConfig, decode
-from ssp.fields import encode_localization
+from ssp.fields import encode_observation
 from ssp.geometry import RasterSpec, Window
 from ssp.raster import rasterize
 
@@ -105,14 +105,12 @@ def last_two(tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def observed_fields(tracks_px: np.ndarray, stride: int, grid: int) -> np.ndarray:
-    """``[6, g, g]``: localization fields of the last two observation steps (``L_obs``,
-    ``L_obs-1``) from ``[N, T, 2]`` pixel tracks. The step before the last is
-    :func:`last_two`'s back-step; agents with a single observation repeat their last position.
-    """
+    """``[5, g, g]`` ``l_obs`` input from ``[N, T, 2]`` pixel tracks: the localization field of
+    the last observation and each agent's last displacement per step in its cells
+    (:func:`ssp.fields.encode_observation`; 0 for agents with a single observation)."""
     last, prev = last_two(tracks_px)
-    prev = np.where(np.isfinite(prev).all(-1, keepdims=True), prev, last)
-    both = np.stack([last, prev], axis=1) / stride  # [N, 2, 2]
-    return encode_localization(both, grid).reshape(6, grid, grid)
+    vel = np.where(np.isfinite(prev).all(-1, keepdims=True), last - prev, 0.0)
+    return encode_observation(last / stride, vel / stride, grid)
 
 
 class FieldPredictor:
@@ -145,11 +143,11 @@ class FieldPredictor:
     def rasterise(self, items: list[WindowInput]
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Inputs of the network: ``occupancy [B,8,S,S]``, ``semantics [B,5,S,S]``,
-        ``l_obs [B,6,g,g]`` (float32 tensors)."""
+        ``l_obs [B,5,g,g]`` (float32 tensors)."""
         b, s, g = len(items), self.spec.size, self.spec.field_size
         occ = np.zeros((b, self.obs_steps, s, s), dtype=np.float32)
         sem = np.zeros((b, N_SEMANTIC_CLASSES, s, s), dtype=np.float32)
-        lobs = np.zeros((b, 6, g, g), dtype=np.float32)
+        lobs = np.zeros((b, 5, g, g), dtype=np.float32)
         for i, it in enumerate(items):
             px = it.window.world_to_pixel(it.tracks_m)
             occ[i] = rasterize(px, self.spec)

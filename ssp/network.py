@@ -14,16 +14,16 @@ Layout (B = batch, T = 8 observed steps, 12 future steps):
   the 5-class semantic map gives a ``32 x 32`` attention map ``J`` and ``E = X_e * J``, so
   ``I = S(X_e) + E(X_e, psi) + X_e``.
 * **Future-motion decoder.** A Conv-LSTM at 32x32 fed at every future step with
-  ``[X_i, L_{t-1}, L_{t-2}]``; at the first step these are the localization fields of the last
-  two observations. (The paper feeds ``L_{t-1}`` only; the second field makes one step of motion
+  ``[X_i, L_{t-1}, L_{t-2}]``; at the first step ``L_obs`` (the field of the last observation)
+  and ``L_obs - v`` (the same cells pointing one step of motion back). (The paper feeds ``L_{t-1}`` only; the second field makes one step of motion
   a linear function of the input, ``L_{t-1} - L_{t-2}`` at the agent's cells, which a network
   trained for an hour on a CPU otherwise does not find: measured, see README.) The gate convolution over the (static) interaction features is computed once,
   outside the time loop. A conv + pixel-shuffle head maps each hidden state to 64x64:
-  ``L_t`` (3 ch) and ``A_t`` (5 ch). Confidences go through a sigmoid; vectors (cells) are
-  predicted as residuals over a constant-velocity prior in field space: ``A_t``'s t-1 vectors
-  over ``L_{t-1}``'s vectors (they point at the same positions), ``L_t``'s and ``A_t``'s t
-  vectors over ``off_{t-1} + p_{t-1} p_{t-2} (off_{t-1} - off_{t-2})``, which points at the
-  constant-velocity position wherever both previous fields hold the agent.
+  ``L_t`` (3 ch) and ``A_t`` (5 ch). Everything is predicted as a residual over a
+  constant-velocity prior *in field space* (:func:`cv_prior`): ``L_t`` over ``L_{t-1}`` warped by
+  the per-cell velocity ``off_{t-1} - off_{t-2}``, ``A_t``'s t-1 vectors and confidence over
+  ``L_{t-1}``'s (both are anchored at the agent's t-1 position), its t vectors over
+  ``L_{t-1}``'s plus the velocity; confidences as logit offsets, vectors additively.
 
 All convolutions use He-normal initialisation.
 """
@@ -132,6 +132,51 @@ class NonLocalBlock(nn.Module):
         return s
 
 
+# Prior confidences enter as logits 4 (2p - 1): p = 1 -> 0.98, p = 0 -> 0.02.
+
+
+def spread_flow(vel: Tensor, p: Tensor) -> Tensor:
+    """Confidence-weighted normalised 3x3 average of a per-cell velocity ``[B, 2, g, g]``: fills
+    the cells next to an agent's diamond (where it will be next) and stays 0 far from agents."""
+    num = F.avg_pool2d(vel * p, 3, stride=1, padding=1)
+    den = F.avg_pool2d(p, 3, stride=1, padding=1)
+    return num / (den + 1e-3)
+
+
+def cv_prior(prev: Tensor, flow: Tensor) -> tuple[Tensor, Tensor]:
+    """Constant-velocity prediction of the next localization field.
+
+    ``L_{t-1}`` warped backwards by the flow ``v``: destination cell ``c`` takes the cell ``n``
+    nearest to ``s = c - v(c)`` (nearest, not bilinear, sampling: interpolating across the border
+    between two agents' cells would blend vectors that point at different agents), and its
+    vector is corrected by the sub-cell remainder, ``off(n) + (n - s)``, which points exactly at
+    ``P_{t-1} + v``. Confidence moves with it. The flow is carried along the same way and then
+    spread to the neighbouring cells (normalised 3x3 average, weighted by confidence), so the
+    leading edge of a moving diamond has a flow at the next step.
+
+    Args:
+        prev: ``[B, 3, g, g]`` field ``L_{t-1}`` (dx, dy in cells, p).
+        flow: ``[B, 2, g, g]`` displacement per step at ``t-1`` (cells).
+
+    Returns:
+        ``(prior [B, 3, g, g], flow at t [B, 2, g, g])``.
+    """
+    b, _, h, wd = prev.shape
+    ys = (torch.arange(h, dtype=prev.dtype, device=prev.device) + 0.5).view(1, h, 1)
+    xs = (torch.arange(wd, dtype=prev.dtype, device=prev.device) + 0.5).view(1, 1, wd)
+    sx = xs - flow[:, 0]
+    sy = ys - flow[:, 1]
+    rx = torch.floor(sx) + 0.5 - sx  # nearest source centre minus the source point
+    ry = torch.floor(sy) + 0.5 - sy
+    grid = torch.stack([sx / wd * 2.0 - 1.0, sy / h * 2.0 - 1.0], dim=-1)  # [B, g, g, 2]
+    warped = F.grid_sample(torch.cat([prev, flow], dim=1), grid, mode="nearest",
+                           padding_mode="zeros", align_corners=False)
+    wp = warped[:, 2:3]
+    off = warped[:, 0:2] + torch.stack([rx, ry], dim=1) * (wp > 0).to(prev.dtype)
+    prior = torch.cat([off, wp], dim=1)
+    return prior, spread_flow(warped[:, 3:5], wp)
+
+
 def concat_attention(a: Tensor, b: Tensor, g: Tensor) -> Tensor:
     """Non-local response with the concatenation pairwise function, exactly, in O(N log N).
 
@@ -187,8 +232,8 @@ class SSPNet(nn.Module):
     Args (forward):
         occupancy: ``[B, T_obs, 256, 256]`` binary maps.
         semantics: ``[B, 5, 256, 256]`` multi-label scene mask (zeros when unmapped).
-        l_obs: ``[B, 6, 64, 64]``: localization fields of the last observation and of the one
-            step before it (``L_obs``, ``L_obs-1``).
+        l_obs: ``[B, 5, 64, 64]``: the localization field of the last observation and, in the
+            same cells, the owning agent's last displacement per step (cells).
 
     Returns:
         ``loc [B, T_pred, 3, 64, 64]`` (dx, dy in cells; p in [0, 1]) and
@@ -239,12 +284,10 @@ class SSPNet(nn.Module):
         )
         _he_init(self)
         # Start confidences low (empty cells dominate) so early training is stable.
+        # The head starts at (almost) zero: the untrained network is the constant-velocity
+        # prior in field space, and training learns the residuals.
         nn.init.normal_(self.head[2].weight, std=1e-3)
         nn.init.constant_(self.head[2].bias, 0.0)
-        with torch.no_grad():
-            # pixel shuffle: output channel k comes from input channels 4k..4k+3
-            self.head[2].bias[2 * 4:3 * 4] = -3.0
-            self.head[2].bias[7 * 4:8 * 4] = -3.0
 
     def encode(self, occupancy: Tensor) -> Tensor:
         """``[B, T, 256, 256]`` -> ``X_e [B, C, T, 32, 32]``."""
@@ -289,7 +332,9 @@ class SSPNet(nn.Module):
                         device=static.device)
         cell = torch.zeros_like(h)
         prev = l_obs[:, 0:3]
-        prev2 = l_obs[:, 3:6]
+        # L_{obs-1} in the cells of L_obs: the same agents, one step of their motion back
+        prev2 = torch.cat([l_obs[:, 0:2] - l_obs[:, 3:5], l_obs[:, 2:3]], dim=1)
+        flow = spread_flow(l_obs[:, 3:5], l_obs[:, 2:3])
         locs: list[Tensor] = []
         assocs: list[Tensor] = []
         for _ in range(self.pred_steps):
@@ -297,22 +342,19 @@ class SSPNet(nn.Module):
             gx = static + self.dec_lstm.input_gates(fed)
             h, cell = self.dec_lstm.step(gx, h, cell)
             out = self.head(self.dec_norm(h))  # [B, 8, 64, 64]
-            # Vectors are predicted as updates of the previous localization offsets: L_{t-1}
-            # and A_t's "t-1" vectors point at the same positions, and L_t's vectors are those
-            # plus one step of motion, so the head only has to learn the motion.
-            # Constant-velocity prior in field space: where both previous fields hold the
-            # agent (weight p_{t-1} p_{t-2}), off_{t-1} + (off_{t-1} - off_{t-2}) points at the
-            # constant-velocity position; the head predicts the residual.
-            skip = prev[:, 0:2]
-            w = prev[:, 2:3] * prev2[:, 2:3]
-            cv = skip + w * (prev[:, 0:2] - prev2[:, 0:2])
-            loc = torch.cat([out[:, 0:2] + cv, torch.sigmoid(out[:, 2:3])], dim=1)
-            assoc = torch.cat([out[:, 3:5] + skip, out[:, 5:7] + cv,
-                               torch.sigmoid(out[:, 7:8])], dim=1)
+            # Residuals over a constant-velocity prior in field space (see cv_prior).
+            prior, next_flow = cv_prior(prev, flow)
+            loc = torch.cat([out[:, 0:2] + prior[:, 0:2],
+                             torch.sigmoid(out[:, 2:3] + 4.0 * (2.0 * prior[:, 2:3] - 1.0))],
+                            dim=1)
+            assoc = torch.cat([out[:, 3:5] + prev[:, 0:2], out[:, 5:7] + prev[:, 0:2] + flow,
+                               torch.sigmoid(out[:, 7:8]
+                                             + 4.0 * (2.0 * prev[:, 2:3] - 1.0))], dim=1)
             locs.append(loc)
             assocs.append(assoc)
             prev2 = prev
             prev = loc
+            flow = next_flow
         return torch.stack(locs, dim=1), torch.stack(assocs, dim=1)
 
 

@@ -476,15 +476,25 @@ def train(args: argparse.Namespace) -> Path:
     epoch_windows, val_windows, max_minutes, batch_size, lr, lr_step, lr_gamma, seed, threads,
     resume, no_progress) and :func:`add_slstm_arguments`'; ``--channels``/``--bf16`` are
     ignored."""
-    from ssp.ethucy import data_dir
-    from ssp.train import git_commit, load_windows, split_files
-
     out = Path(args.out or f"runs/{VARIANT}-{args.split}")
     out.mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(out / "train.log")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
-    logging.getLogger().addHandler(handler)
-    logging.getLogger().setLevel(logging.INFO)
+    root_log = logging.getLogger()
+    root_log.addHandler(handler)
+    if root_log.level > logging.INFO or root_log.level == logging.NOTSET:
+        root_log.setLevel(logging.INFO)
+    try:
+        return _train(args, out)
+    finally:
+        root_log.removeHandler(handler)
+        handler.close()
+
+
+def _train(args: argparse.Namespace, out: Path) -> Path:
+    from ssp.ethucy import data_dir
+    from ssp.train import git_commit, load_windows, split_files
+
     if getattr(args, "bf16", False):
         log.warning("--bf16 is ignored for Social-LSTM (fp32 training)")
     torch.set_num_threads(args.threads)

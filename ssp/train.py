@@ -104,7 +104,7 @@ def view_masks(uses_semantics: bool) -> dict[str, np.ndarray]:
 class Sample:
     occupancy: np.ndarray  # [8, 256, 256] uint8
     semantics: np.ndarray  # [5, 256, 256] uint8
-    l_obs: np.ndarray  # [6, 64, 64] float32
+    l_obs: np.ndarray  # [5, 64, 64] float32
     loc: np.ndarray  # [12, 3, 64, 64] float32
     assoc: np.ndarray  # [12, 5, 64, 64] float32
 

@@ -19,7 +19,7 @@ def _inputs(b: int = 2) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(0)
     occ = (torch.rand(b, 8, 256, 256, generator=g) > 0.99).float()
     sem = (torch.rand(b, 5, 256, 256, generator=g) > 0.5).float()
-    lobs = torch.zeros(b, 6, 64, 64)
+    lobs = torch.zeros(b, 5, 64, 64)
     lobs[:, 2, 30:33, 30:33] = 1.0
     return occ, sem, lobs
 

@@ -1,0 +1,130 @@
+"""Decoder benchmark: decode time against agent count, field mode and ED mode.
+
+    python bench/bench_decoder.py [--agents 1,4,21,64,256,1024] [--repeats 30]
+                                  [--noise 0.1] [--compare REV] [--cv-threads N] [--clock cpu]
+
+Agents as in ``bench_core.py`` (uniform starts in one 25.6 m window, straight walks at
+0.5-1.5 m/s); their true futures are encoded into fields (:func:`ssp.fields.encode_targets`)
+and, with ``--noise S``, the offsets get Gaussian noise of S cells and the confidences are
+scaled by U(0.6, 1), so that votes spread as a trained model's do. Prints the median decode
+time in ms as a markdown table.
+
+``--compare REV`` also times ``ssp/decoder.py`` as of git revision REV (e.g. ``HEAD``), loaded
+as a separate module, interleaved with the current one call by call (so both see the same
+machine load), and adds a speed-up column. ``--cv-threads`` sets ``cv2.setNumThreads`` (the
+default leaves OpenCV's own choice). ``--clock cpu`` measures the calling thread's CPU time
+(``time.thread_time``) instead of wall time: with ``--cv-threads 1`` (all work then runs in
+that thread) it estimates single-core time on an idle machine while other jobs load the CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from types import ModuleType
+
+import cv2
+import numpy as np
+
+from ssp import decoder as current
+from ssp.fields import encode_targets
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tracks(n: int, seed: int = 0) -> np.ndarray:
+    """``[N, 20, 2]`` pixel tracks: uniform starts, 0.5-1.5 m/s, straight lines."""
+    rng = np.random.default_rng(seed)
+    start = rng.uniform(20, 236, (n, 2))
+    speed = rng.uniform(0.5, 1.5, n) * 0.4 / 0.1  # px per 0.4 s step
+    ang = rng.uniform(0, 2 * np.pi, n)
+    vel = np.stack([np.cos(ang), np.sin(ang)], -1) * speed[:, None]
+    return start[:, None] + vel[:, None] * np.arange(-7, 13)[None, :, None]
+
+
+def fields(px: np.ndarray, noise: float, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Oracle fields of the tracks' future, optionally perturbed like a model's output."""
+    loc, assoc = encode_targets(px[:, 7] / 4, px[:, 8:] / 4)
+    if noise > 0:
+        rng = np.random.default_rng(seed)
+        for f, n_vec in ((loc, 1), (assoc, 2)):
+            on = f[:, -1] > 0
+            f[:, : 2 * n_vec] += (rng.normal(0, noise, f[:, : 2 * n_vec].shape)
+                                  * on[:, None]).astype(np.float32)
+            f[:, -1] *= rng.uniform(0.6, 1.0, f[:, -1].shape).astype(np.float32)
+    return loc, assoc
+
+
+def load_revision(rev: str) -> ModuleType:
+    """``ssp/decoder.py`` as of git revision ``rev``, imported as module ``decoder_<rev>``."""
+    src = subprocess.run(["git", "show", f"{rev}:ssp/decoder.py"], cwd=ROOT, check=True,
+                         capture_output=True, text=True).stdout
+    path = Path(tempfile.mkdtemp()) / "decoder_rev.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location(f"decoder_{rev}", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def time_calls(fns: list, repeats: int, clock=time.perf_counter) -> list[float]:
+    """Median ms of each function, calls interleaved (one warm-up call each)."""
+    for fn in fns:
+        fn()
+    ts: list[list[float]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            t0 = clock()
+            fn()
+            ts[i].append((clock() - t0) * 1e3)
+    return [statistics.median(t) for t in ts]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--agents", default="1,4,21,64,256,1024")
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--noise", type=float, default=0.0, help="offset noise (cells)")
+    ap.add_argument("--compare", default=None, metavar="REV",
+                    help="also time ssp/decoder.py of this git revision")
+    ap.add_argument("--cv-threads", type=int, default=None)
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall")
+    args = ap.parse_args()
+    clock = time.perf_counter if args.clock == "wall" else time.thread_time
+    if args.cv_threads is not None:
+        cv2.setNumThreads(args.cv_threads)
+    mods = [current] + ([load_revision(args.compare)] if args.compare else [])
+    print(f"decode ms, median of {args.repeats}, {args.clock} clock, cv2 threads "
+          f"{cv2.getNumThreads()}, noise {args.noise} cells\n")
+    if args.compare:
+        print(f"| agents | field ms | field ms @{args.compare} | speed-up | ED ms | "
+              f"ED ms @{args.compare} | speed-up |")
+        print("|---|---|---|---|---|---|---|")
+    else:
+        print("| agents | field ms | ED ms |")
+        print("|---|---|---|")
+    for n in [int(a) for a in args.agents.split(",")]:
+        px = tracks(n)
+        loc, assoc = fields(px, args.noise)
+        row = [str(n)]
+        for mode in ("field", "ed"):
+            fns = [lambda m=m, mode=mode: m.decode(loc, assoc, px[:, 7], px[:, 6],
+                                                    cfg=m.DecoderConfig(mode=mode))
+                   for m in mods]
+            ms = time_calls(fns, args.repeats, clock)
+            row += [f"{t:.2f}" for t in ms]
+            if len(ms) == 2:
+                row.append(f"{ms[1] / ms[0]:.1f}x")
+        print("| " + " | ".join(row) + " |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
