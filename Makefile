@@ -6,7 +6,7 @@ HOST ?= 127.0.0.1
 PORT ?= 8000
 export SSP_DATA ?= $(abspath ../shared/datasets/ethucy)
 
-.PHONY: install test lint serve bench loadtest clean
+.PHONY: install test lint serve bench bench-stages loadtest loadtest-quick clean
 
 install: $(VENV)/.installed
 
@@ -27,6 +27,18 @@ serve: install
 
 bench: install
 	$(BIN)/python bench/bench_core.py
+
+bench-stages: install
+	$(BIN)/python bench/bench_stages.py --slstm
+
+# Load test (loadtest/README.md): starts the service on a free loopback port, runs locust for
+# ssp-all and slstm-all, writes loadtest/results/<UTC date_time>/ and docs/performance.md's
+# block; <= 15 min. LOADTEST_ARGS for more options (e.g. --models ssp-all).
+loadtest: install
+	$(BIN)/python loadtest/sweep.py --update-docs docs/performance.md $(LOADTEST_ARGS)
+
+loadtest-quick: install
+	$(BIN)/python loadtest/sweep.py --quick $(LOADTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache .ruff_cache

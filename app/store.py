@@ -24,7 +24,7 @@ import torch
 from app import metrics
 from app.batching import Batcher
 from app.settings import Settings
-from ssp.inference import FieldPredictor
+from ssp.inference import FieldPredictor, load_predictor
 
 try:  # scene bundles are optional: without ssp.semantics the service lists no scenes
     from ssp import semantics as _semantics
@@ -135,7 +135,7 @@ class ModelRegistry:
         s = self.settings
         t0 = time.perf_counter()
         path = self.root / name
-        pred = FieldPredictor.load(path)
+        pred = load_predictor(path)
         if s.warmup_passes:
             pred.warmup(s.warmup_passes)
         batcher = Batcher(pred, max_windows=s.max_batch_windows,

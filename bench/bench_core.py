@@ -50,12 +50,14 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for n in [int(a) for a in args.agents.split(",")]:
         px = tracks(n)
-        r = _median_ms(lambda: rasterize(px[:, :8]), args.repeats)
-        e = _median_ms(lambda: encode_targets(px[:, 7] / 4, px[:, 8:] / 4), args.repeats)
         loc, assoc = encode_targets(px[:, 7] / 4, px[:, 8:] / 4)
-        d = _median_ms(lambda: decode(loc, assoc, px[:, 7], px[:, 6]), args.repeats)
-        ed = _median_ms(lambda: decode(loc, assoc, px[:, 7], px[:, 6],
-                                       cfg=DecoderConfig(mode="ed")), args.repeats)
+        ed_cfg = DecoderConfig(mode="ed")
+        r = _median_ms(lambda px=px: rasterize(px[:, :8]), args.repeats)
+        e = _median_ms(lambda px=px: encode_targets(px[:, 7] / 4, px[:, 8:] / 4), args.repeats)
+        d = _median_ms(lambda px=px, lo=loc, a=assoc: decode(lo, a, px[:, 7], px[:, 6]),
+                       args.repeats)
+        ed = _median_ms(lambda px=px, lo=loc, a=assoc, c=ed_cfg: decode(lo, a, px[:, 7], px[:, 6],
+                                                                        cfg=c), args.repeats)
         print(f"| {n} | {r:.3f} | {r / 8:.3f} | {e:.2f} | {d:.2f} | {ed:.2f} |", flush=True)
 
 

@@ -62,7 +62,8 @@ POINTS = (1, 4, 21, 64, 256, 1024)
 NAME_RE = re.compile(r"^/predict \[agents=(\d+)\]( warmup)?$")
 BEGIN, END = "<!-- loadtest:begin -->", "<!-- loadtest:end -->"
 LOOPBACK = "127.0.0.1"
-STARTUP_S = 25.0  # budget estimate per service start (torch import, model load, warm-up)
+STARTUP_S = 15.0  # time estimate per service start (torch import, model load, warm-up)
+RUN_OVERHEAD_S = 5.0  # time estimate per locust start (imports, building the bodies)
 
 
 # --- results: pure functions (tested in tests/test_loadtest.py) ------------------------------
@@ -384,9 +385,11 @@ def machine_info() -> dict[str, Any]:
 
 
 def estimate_s(n_models: int, n_points: int, point_s: float, sat_s: float, sat: bool) -> float:
+    """Expected wall time of a sweep (seconds), checked against ``--max-minutes``."""
     starts = 2 if sat else 1
+    runs = n_models * (3 if sat else 1)
     return (n_models * n_points * point_s + (2 * n_models * sat_s if sat else 0.0)
-            + starts * STARTUP_S + 10.0 * n_models * (3 if sat else 1))
+            + starts * STARTUP_S + runs * RUN_OVERHEAD_S)
 
 
 def _parse_points(text: str) -> list[int]:

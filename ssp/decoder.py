@@ -357,14 +357,12 @@ class Peaks:
         order = o1[o2]
         self.pos = pos[order]
         self.step = step[order]
-        self.x = np.ascontiguousarray(self.pos[:, 0])
-        self.y = np.ascontiguousarray(self.pos[:, 1])
         slot = rank[o2] * plane + ks[o2]
         self._bx = np.full(depth * plane, np.inf)
         self._by = np.full(depth * plane, np.inf)
         self._bi = np.full(depth * plane, -1, np.intp)
-        self._bx[slot] = self.x
-        self._by[slot] = self.y
+        self._bx[slot] = self.pos[:, 0]
+        self._by[slot] = self.pos[:, 1]
         self._bi[slot] = ar
         lin = np.array([dy * gw + dx for dy in (-1, 0, 1) for dx in (-1, 0, 1)], np.intp)
         self._offs = (np.arange(depth)[:, None] * plane + lin[None, :]).reshape(-1)
@@ -374,28 +372,46 @@ class Peaks:
         """``[T]`` number of peaks per step."""
         return np.bincount(self.step, minlength=self.t_steps)
 
-    def nearest(self, t: int, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest peak of step t to each query point ``(x [Q], y [Q])`` px.
+    def nearest(self, t: int, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest peak of step t to each finite query point ``pts [Q, 2]`` px.
 
         Exact for every query with a peak within ``bucket_px`` (ties: the lowest index).
-        Returns (peak index ``[Q]``, -1 if none; distance ``[Q]``, inf if none, NaN for a
-        NaN query).
+        Returns (peak index ``[Q]``, -1 if none; distance ``[Q]``, inf if none).
         """
-        q = len(x)
+        q = len(pts)
         if q == 0 or len(self.pos) == 0:
             return np.full(q, -1, np.intp), np.full(q, np.inf)
-        bs = self.bucket_px
-        # bucket relative to the grid, clamped one bucket beyond the peaks (NaN -> -1)
-        bx = np.fmin(np.fmax(np.floor(x / bs) - self._lo[0], -1.0), self._span[0] + 1)
-        by = np.fmin(np.fmax(np.floor(y / bs) - self._lo[1], -1.0), self._span[1] + 1)
-        base = (by.astype(np.intp) + (2 + t * self._gh)) * self._gw + bx.astype(np.intp) + 2
+        # bucket relative to the grid, clamped to one bucket beyond the peaks
+        b = np.floor(pts / self.bucket_px)
+        b -= self._lo
+        np.clip(b, -1.0, self._span + 1, out=b)
+        bi = b.astype(np.intp)
+        base = bi[:, 1] * self._gw
+        base += bi[:, 0] + ((2 + t * self._gh) * self._gw + 2)
         cand = base[:, None] + self._offs  # [Q, depth * 9], increasing peak index
-        dx = self._bx.take(cand) - x[:, None]
-        dy = self._by.take(cand) - y[:, None]
-        d2 = dx * dx + dy * dy
-        j = d2.argmin(axis=1)
-        flat = np.arange(q) * cand.shape[1] + j
-        return self._bi.take(cand.take(flat)), np.sqrt(d2.take(flat))
+        dx = self._bx.take(cand)
+        dx -= pts[:, 0:1]
+        dy = self._by.take(cand)
+        dy -= pts[:, 1:2]
+        dx *= dx
+        dy *= dy
+        dx += dy
+        flat = dx.argmin(axis=1)
+        flat += _arange(q, cand.shape[1])
+        return self._bi.take(cand.take(flat)), np.sqrt(dx.take(flat))
+
+
+_AR_CACHE: dict[int, np.ndarray] = {}
+
+
+def _arange(q: int, k: int) -> np.ndarray:
+    """``np.arange(q) * k`` (row starts of a C-contiguous ``[q, k]`` array), cached."""
+    ar = _AR_CACHE.get(k)
+    if ar is None or len(ar) < q:
+        ar = np.arange(max(q, 1024)) * k
+        ar.flags.writeable = False
+        _AR_CACHE[k] = ar
+    return ar[:q]
 
 
 def _small_uint(a: np.ndarray, bound: int) -> np.ndarray:
@@ -449,31 +465,48 @@ class _AssocTables:
         self.ax = self.ax.reshape(t_steps, -1)
         self.ay = self.ay.reshape(t_steps, -1)
         self.diamond, self.unpad = _diamond_tables(g, radius)
+        self.centre = _cell_centres(g)
+        self._ch23 = np.array([0, gg], np.intp)  # channels dx, dy relative to dx
 
-    def estimate(self, t: int, x: np.ndarray, y: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Agents at ``(x, y) [Q]`` px at t-1 -> (est x ``[Q]``, est y, confidence, valid).
-
-        Where not valid (no valid cell in the diamond) the other outputs are meaningless.
-        """
-        q = len(x)
-        g, s, r = self.g, self.stride, self.radius
-        lo, hi = float(-r - 1), float(g + r)  # beyond these no diamond cell is on the grid
-        bx = np.fmin(np.fmax(np.floor(x / s), lo), hi).astype(np.intp)
-        by = np.fmin(np.fmax(np.floor(y / s), lo), hi).astype(np.intp)
-        cand = (by * self.ga + bx)[:, None] + self.diamond  # [Q, K]
-        sx = self.ax[t].take(cand) - x[:, None]
-        sy = self.ay[t].take(cand) - y[:, None]
-        score = sx * sx + sy * sy
-        j = score.argmin(axis=1)
-        flat = np.arange(q) * cand.shape[1] + j
-        ok = np.isfinite(score.take(flat))
+    def estimate(self, t: int, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Agents at ``pts [Q, 2]`` (finite, px) at t-1 -> (estimate ``[Q, 2]`` px at t,
+        confidence ``[Q]``, valid ``[Q]``). Where not valid (no valid cell in the diamond) the
+        other outputs are meaningless."""
+        q = len(pts)
+        g, gg, s, r = self.g, self.gg, self.stride, self.radius
+        b = np.floor(pts / s)
+        np.clip(b, -r - 1.0, g + r, out=b)  # beyond these no diamond cell is on the grid
+        bi = b.astype(np.intp)
+        base = bi[:, 1] * self.ga
+        base += bi[:, 0]
+        cand = base[:, None] + self.diamond  # [Q, K]
+        sx = self.ax[t].take(cand)
+        sx -= pts[:, 0:1]
+        sy = self.ay[t].take(cand)
+        sy -= pts[:, 1:2]
+        sx *= sx
+        sy *= sy
+        sx += sy
+        flat = sx.argmin(axis=1)
+        flat += _arange(q, cand.shape[1])
+        ok = np.isfinite(sx.take(flat))
         cell = self.unpad.take(cand.take(flat))
-        src = cell + t * (self.n_ch * self.gg) + 2 * self.gg  # channel 2 (dx) of (t, cell)
-        ex = (cell % g + 0.5 + self.flat.take(src)) * s
-        ey = (cell // g + 0.5 + self.flat.take(src + self.gg)) * s
-        p = np.clip(self.flat.take(src + 2 * self.gg).astype(np.float64), 0.0, 1.0)
-        return ex, ey, p, ok
+        src = cell + (t * self.n_ch * gg + 2 * gg)  # channel 2 (dx) of (t, cell)
+        est = self.centre.take(cell, axis=0)
+        est += self.flat.take(src[:, None] + self._ch23)
+        est *= s
+        p = self.flat.take(src + 2 * gg).astype(np.float64)
+        np.clip(p, 0.0, 1.0, out=p)
+        return est, p, ok
+
+
+@functools.lru_cache(maxsize=8)
+def _cell_centres(g: int) -> np.ndarray:
+    """``[g * g, 2]`` float64 (col + 0.5, row + 0.5) of every cell (cell units)."""
+    idx = np.arange(g * g)
+    out = np.stack([idx % g + 0.5, idx // g + 0.5], -1)
+    out.flags.writeable = False
+    return out
 
 
 @functools.lru_cache(maxsize=8)
@@ -515,18 +548,16 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
     t_steps = assoc.shape[0]
     last = np.asarray(last_obs_px, dtype=np.float64).reshape(-1, 2)
     n = len(last)
-    pos_x = np.empty((t_steps, n))
-    pos_y = np.empty((t_steps, n))
+    pos = np.empty((t_steps, n, 2))
     conf = np.zeros((t_steps, n))
     unmatched = np.zeros((t_steps, n), dtype=bool)
     lost_step = np.full(n, -1, dtype=np.int64)
-    px, py = last[:, 0].copy(), last[:, 1].copy()
+    prev = last.copy()
     if prev_obs_px is None:
-        vx, vy = np.zeros(n), np.zeros(n)
+        vel = np.zeros((n, 2))
     else:
         vel = last - np.asarray(prev_obs_px, dtype=np.float64).reshape(-1, 2)
         vel[~np.isfinite(vel).all(-1)] = 0.0
-        vx, vy = vel[:, 0].copy(), vel[:, 1].copy()
     active = np.isfinite(last).all(-1)
     lost_step[~active] = 0
     ai = np.flatnonzero(active)
@@ -534,31 +565,27 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
         if len(ai) else None
     gate = float(cfg.gate_px)
     for t in range(t_steps):
-        cx, cy = pos_x[t], pos_y[t]
-        np.add(px, vx, out=cx)  # constant-velocity continuation for lost agents
-        np.add(py, vy, out=cy)
+        cur = pos[t]
+        np.add(prev, vel, out=cur)  # constant-velocity continuation for lost agents
         if len(ai):
-            qx, qy = px.take(ai), py.take(ai)
-            ex, ey, c, ok = tables.estimate(t, qx, qy)
+            q = prev.take(ai, axis=0)
+            est, c, ok = tables.estimate(t, q)
             if not ok.all():
                 lost_step[ai[~ok]] = t
-                ai, qx, qy, ex, ey, c = ai[ok], qx[ok], qy[ok], ex[ok], ey[ok], c[ok]
+                ai, q, est, c = ai[ok], q[ok], est[ok], c[ok]
         if len(ai):
-            k, d = peaks.nearest(t, ex, ey)
+            k, d = peaks.nearest(t, est)
             m = d <= gate
             _resolve_claims(k, d, m)
             if m.any():
-                ex = np.where(m, peaks.x.take(k), ex)  # k = -1 only where m is False
-                ey = np.where(m, peaks.y.take(k), ey)
-            vx[ai] = ex - qx
-            vy[ai] = ey - qy
-            cx[ai] = ex
-            cy[ai] = ey
+                est[m] = peaks.pos.take(k[m], axis=0)
+            vel[ai] = est - q
+            cur[ai] = est
             c[~m] *= 0.5
             conf[t, ai] = c
             unmatched[t, ai] = ~m
-        px, py = cx, cy
-    pos = np.stack([pos_x.T, pos_y.T], axis=-1)
+        prev = cur
+    pos = pos.transpose(1, 0, 2).copy()
     status = np.where(lost_step >= 0, STATUS_LOST, STATUS_OK)
     return DecodeResult(pos, conf.T.copy(), status, lost_step, unmatched.T.copy(),
                         peaks.count())

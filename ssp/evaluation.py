@@ -180,11 +180,11 @@ class ModelMethod:
 
     def __init__(self, path: str | Path, root: str | Path | None = None, batch_size: int = 16,
                  decoder_overrides: dict[str, Any] | None = None) -> None:
-        from ssp.inference import FieldPredictor  # torch is imported only for this method
+        from ssp.inference import load_predictor  # torch is imported only for this method
 
         self.root = data_dir(root)
         self.batch_size = int(batch_size)
-        self.predictor = FieldPredictor.load(path)
+        self.predictor = load_predictor(path)
         if decoder_overrides:
             self.predictor.decoder = replace(self.predictor.decoder, **decoder_overrides)
         if (self.predictor.obs_steps, self.predictor.pred_steps) != (OBS_STEPS, PRED_STEPS):

@@ -117,14 +117,17 @@ def add_parser(sub: Any) -> None:
     p.add_argument("checkpoint")
     p.add_argument("out_dir")
     p.add_argument("--name", default=None, help="model name (default ssp-all or "
-                   "ssp-<variant>-<split>)")
+                   "ssp-<variant>-<split>; slstm-<split> for a Social-LSTM checkpoint)")
     p.add_argument("--version", default=None)
     p.add_argument("--no-metrics", action="store_true", help="skip the test-set evaluation")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    m = export(args.checkpoint, args.out_dir, args.name, args.version,
-               evaluate_metrics=not args.no_metrics)
+    from ssp import social_lstm
+
+    fn = social_lstm.export if social_lstm.is_slstm_checkpoint(args.checkpoint) else export
+    m = fn(args.checkpoint, args.out_dir, args.name, args.version,
+           evaluate_metrics=not args.no_metrics)
     print(json.dumps({"name": m["name"], "metrics": m.get("metrics")}, indent=1))
     return 0

@@ -3,12 +3,13 @@
 Two field types (paper III.B), both on the 64x64 cell grid (stride 4 px = 0.4 m):
 
 * Localization ``L_t`` (3 ch: ``dx, dy, p``): every cell whose centre is within Manhattan
-  distance ``d0 + 0.5`` cells of an agent's exact position holds the vector from the cell centre to the agent's exact position at step t.
-* Association ``A_t`` (5 ch: ``dx_prev, dy_prev, dx, dy, p``): every cell within ``d0`` cells of
-  the agent's position at step ``t-1`` holds the vectors from the cell centre to the agent's
-  position at ``t-1`` and at ``t``. It is anchored at ``t-1`` because that is the position the
-  decoder already knows when it links step t. At the first future step ``t-1`` is the last
-  observation.
+  distance ``d0 + 0.5`` cells of an agent's exact position at step t holds the vector from the
+  cell centre to that position.
+* Association ``A_t`` (5 ch: ``dx_prev, dy_prev, dx, dy, p``): every cell within
+  ``d0 + 0.5`` cells of the agent's position at step ``t-1`` holds the vectors from the cell
+  centre to the agent's position at ``t-1`` and at ``t``. It is anchored at ``t-1`` because
+  that is the position the decoder already knows when it links step t. At the first future
+  step ``t-1`` is the last observation.
 
 Choices (documented in the README):
 

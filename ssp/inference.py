@@ -198,3 +198,26 @@ class FieldPredictor:
         item = WindowInput(w, np.full((1, self.obs_steps, 2), self.spec.extent_m / 2))
         for _ in range(n):
             self.predict([item])
+
+
+def load_predictor(path: str | Path) -> Any:
+    """Load a model directory (or its model.pt) with the predictor its manifest asks for.
+
+    ``manifest["kind"]``: absent or ``"ssp"`` -> :class:`FieldPredictor`; ``"social-lstm"`` ->
+    :class:`ssp.social_lstm.TrackPredictor` (same ``load/predict/warmup`` interface and
+    attributes).
+
+    Raises:
+        ValueError: unknown kind.
+    """
+    p = Path(path)
+    model_dir = p if p.is_dir() else p.parent
+    kind = json.loads((model_dir / "manifest.json").read_text()).get("kind") or "ssp"
+    if kind == "ssp":
+        return FieldPredictor.load(path)
+    if kind == "social-lstm":
+        from ssp.social_lstm import TrackPredictor  # imports this module: load lazily
+
+        return TrackPredictor.load(path)
+    raise ValueError(f"{model_dir}: unknown model kind {kind!r} (expected 'ssp' or "
+                     "'social-lstm')")

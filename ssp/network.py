@@ -2,28 +2,30 @@
 
 Layout (B = batch, T = 8 observed steps, 12 future steps):
 
-* **Past-motion encoder.** Each occupancy map ``[B, 1, 256, 256]`` goes through three strided
-  convolutions (256 -> 128 -> 64 -> 32) shared over time, then a Conv-LSTM at 32x32 with ``C``
-  channels, followed by GroupNorm. Its hidden states form ``X_e [B, C, T, 32, 32]``.
+* **Past-motion encoder.** Each occupancy map ``[B, 1, 256, 256]`` is turned into 16 channels at
+  64x64 by space-to-depth (lossless for binary maps), then a 3x3 conv and a strided conv to
+  ``C x 32 x 32`` (shared over time), then a Conv-LSTM at 32x32 with ``C`` channels followed by
+  GroupNorm. Its hidden states form ``X_e [B, C, T, 32, 32]``.
 * **Interaction module** (``variant``):
   ``ed`` - none, the last hidden state only; ``i1`` - the T hidden states concatenated;
   ``i2`` - a small 3-D conv net over ``X_e``; ``i3`` - a non-local block over space-time with the
-  concatenation-form pairwise function ``f = ReLU(w^T [theta_i, phi_j])`` and a residual, attending
-  over all ``32 x 32 x T`` positions (computed exactly in O(N log N), see
-  :func:`concat_attention`); ``i4`` - ``i3`` plus the environmental branch: a 4-conv net on
-  the 5-class semantic map gives a ``32 x 32`` attention map ``J`` and ``E = X_e * J``, so
+  concatenation-form pairwise function ``f = ReLU(w^T [theta_i, phi_j])`` and a residual,
+  attending over all ``32 x 32 x T`` positions (computed exactly in O(N log N), see
+  :func:`concat_attention`); ``i4`` - ``i3`` plus the environmental branch: a 4-conv net on the
+  5-class semantic map gives a ``32 x 32`` attention map ``J`` and ``E = X_e * J``, so
   ``I = S(X_e) + E(X_e, psi) + X_e``.
 * **Future-motion decoder.** A Conv-LSTM at 32x32 fed at every future step with
-  ``[X_i, L_{t-1}, L_{t-2}]``; at the first step ``L_obs`` (the field of the last observation)
-  and ``L_obs - v`` (the same cells pointing one step of motion back). (The paper feeds ``L_{t-1}`` only; the second field makes one step of motion
-  a linear function of the input, ``L_{t-1} - L_{t-2}`` at the agent's cells, which a network
-  trained for an hour on a CPU otherwise does not find: measured, see README.) The gate convolution over the (static) interaction features is computed once,
-  outside the time loop. A conv + pixel-shuffle head maps each hidden state to 64x64:
-  ``L_t`` (3 ch) and ``A_t`` (5 ch). Everything is predicted as a residual over a
-  constant-velocity prior *in field space* (:func:`cv_prior`): ``L_t`` over ``L_{t-1}`` warped by
-  the per-cell velocity ``off_{t-1} - off_{t-2}``, ``A_t``'s t-1 vectors and confidence over
-  ``L_{t-1}``'s (both are anchored at the agent's t-1 position), its t vectors over
-  ``L_{t-1}``'s plus the velocity; confidences as logit offsets, vectors additively.
+  ``[X_i, L_{t-1}, L_{t-2}]`` (pixel-unshuffled to 32x32); at the first step these are ``L_obs``
+  and ``L_obs`` pointing one step of motion back. The gate convolution over the static
+  interaction features is computed once, outside the time loop. A conv + pixel-shuffle head maps
+  each hidden state to ``L_t`` (3 ch) and ``A_t`` (5 ch) at 64x64.
+* **Constant-velocity prior in field space** (not in the paper; see the README for why and what
+  it measured): the head predicts residuals. ``L_t`` is a residual over ``L_{t-1}`` warped by a
+  per-cell flow (:func:`cv_prior`; the flow starts as each agent's last displacement, given in
+  ``l_obs``, and is carried along with the agents); ``A_t``'s t-1 vectors and confidence over
+  ``L_{t-1}``'s (both anchored at the agent's t-1 position) and its t vectors over ``L_{t-1}``'s
+  plus the flow. Confidences enter as logit offsets, vectors additively; with the head at zero
+  (its initialisation) the network is a constant-velocity predictor.
 
 All convolutions use He-normal initialisation.
 """

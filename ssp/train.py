@@ -317,6 +317,11 @@ def train(args: argparse.Namespace) -> Path:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.variant == "slstm":
+        from ssp.social_lstm import train as train_slstm
+
+        train_slstm(args)
+        return 0
     train(args)
     return 0
 
@@ -324,7 +329,8 @@ def _run(args: argparse.Namespace) -> int:
 def add_parser(sub: Any) -> None:
     p = sub.add_parser("train", help="train an SSP network on a leave-one-out split or 'all'")
     p.add_argument("--split", required=True, choices=TRAIN_SPLITS)
-    p.add_argument("--variant", default="i3", choices=VARIANTS)
+    p.add_argument("--variant", default="i3", choices=(*VARIANTS, "slstm"),
+                   help="SSP network variant, or slstm (the Social-LSTM peer, ssp.social_lstm)")
     p.add_argument("--out", default=None, help="run directory (default runs/<variant>-<split>)")
     p.add_argument("--data", default=None, help="ETH/UCY directory (default: SSP_DATA)")
     p.add_argument("--epochs", type=int, default=30)
@@ -343,4 +349,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--bf16", action="store_true", help="bf16 autocast for the forward pass")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")
+    from ssp.social_lstm import add_slstm_arguments
+
+    add_slstm_arguments(p)
     p.set_defaults(func=_run)

@@ -238,3 +238,46 @@ def test_train_resume_and_export(tmp_path: Path, data_root: Path) -> None:
     with torch.inference_mode():
         torch.testing.assert_close(pred.module(tr, torch.tensor([5])),
                                    eager.eval()(tr, torch.tensor([5])))
+
+
+# --- after the lead's patch: ssp.inference.load_predictor and the service ----------------------
+
+def test_load_predictor_dispatches_on_kind(tmp_path: Path) -> None:
+    from ssp.geometry import RasterSpec
+    from ssp.inference import FieldPredictor, load_predictor
+
+    assert isinstance(load_predictor(_save(_perturbed(), tmp_path / "s")), TrackPredictor)
+    d = tmp_path / "f"
+    d.mkdir()
+    torch.jit.script(torch.nn.Identity()).save(str(d / "model.pt"))
+    for kind in (None, "ssp"):
+        manifest = {"name": "f", "raster": RasterSpec().to_dict()}
+        if kind:
+            manifest["kind"] = kind
+        (d / "manifest.json").write_text(json.dumps(manifest))
+        assert isinstance(load_predictor(d), FieldPredictor)
+    (d / "manifest.json").write_text(json.dumps({"name": "f", "kind": "mystery"}))
+    with pytest.raises(ValueError, match="mystery"):
+        load_predictor(d)
+
+
+def test_service_serves_social_lstm(tmp_path: Path) -> None:
+    """An untrained Social-LSTM is constant velocity: the service must return exactly that."""
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from app.settings import Settings
+
+    _save(SocialLSTM(SLSTMConfig(hidden=8, embed=4)).eval(), tmp_path / "slstm-all",
+          name="slstm-all")
+    settings = Settings(model_store=tmp_path, default_model="slstm-all",
+                        background_load=False, warmup_passes=1)
+    agents = [{"id": "a", "positions": [[0.4 * k, 1.0] for k in range(8)]},
+              {"id": "b", "positions": [[3.0, 0.3 * k] for k in range(8)]}]
+    with TestClient(create_app(settings)) as c:
+        r = c.post("/predict", json={"model": "slstm-all", "scenes": [{"agents": agents}]})
+    assert r.status_code == 200, r.text
+    out = r.json()["scenes"][0]["agents"]
+    assert [a["source"] for a in out] == ["model", "model"]
+    np.testing.assert_allclose(out[0]["positions"][-1], [0.4 * 19, 1.0], atol=1e-3)
+    np.testing.assert_allclose(out[1]["positions"][0], [3.0, 0.3 * 8], atol=1e-3)
