@@ -20,6 +20,7 @@ that thread) it estimates single-core time on an idle machine while other jobs l
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import statistics
 import subprocess
@@ -116,9 +117,8 @@ def main() -> None:
         loc, assoc = fields(px, args.noise)
         row = [str(n)]
         for mode in ("field", "ed"):
-            fns = [lambda m=m, mode=mode: m.decode(loc, assoc, px[:, 7], px[:, 6],
-                                                    cfg=m.DecoderConfig(mode=mode))
-                   for m in mods]
+            fns = [functools.partial(m.decode, loc, assoc, px[:, 7], px[:, 6],
+                                     cfg=m.DecoderConfig(mode=mode)) for m in mods]
             ms = time_calls(fns, args.repeats, clock)
             row += [f"{t:.2f}" for t in ms]
             if len(ms) == 2:

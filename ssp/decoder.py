@@ -118,10 +118,16 @@ def blur_radius(sigma: float) -> int:
     return max(1, math.ceil(4.0 * float(sigma) - 1e-9))
 
 
+@functools.lru_cache(maxsize=16)
+def _gaussian_kernel(sigma: float) -> np.ndarray:
+    return cv2.getGaussianKernel(2 * blur_radius(sigma) + 1, sigma, ktype=cv2.CV_32F)
+
+
 def _blur(h: np.ndarray, sigma: float) -> np.ndarray:
-    k = 2 * blur_radius(sigma) + 1
-    return cv2.GaussianBlur(h, (k, k), sigmaX=sigma, sigmaY=sigma,
-                            borderType=cv2.BORDER_CONSTANT)
+    """Gaussian blur with zeros outside (``cv2.GaussianBlur`` with a ``2 * blur_radius + 1``
+    kernel, as a separable filter: the same values, faster)."""
+    k = _gaussian_kernel(float(sigma))
+    return cv2.sepFilter2D(h, -1, k, k, borderType=cv2.BORDER_CONSTANT)
 
 
 def accumulate_h(votes_px: np.ndarray, weights: np.ndarray, size: int, sigma: float
@@ -188,24 +194,42 @@ def _votes(loc: np.ndarray, stride: int, threshold: float
     return vx, vy, flat.take(src + 2 * n_cell), st
 
 
+_BANDS = 4  # column bands of the sparse canvas layout
+
+
+def _kept_rows(ridx: np.ndarray, n_strips: int, n_e: int, margin: int) -> np.ndarray:
+    """Flat ``strip * n_e + e`` indices (sorted) of the rows within ``margin`` of a footprint
+    row; ``ridx`` holds each vote's top footprint row (the row below is a footprint row too)."""
+    occ = np.zeros(n_strips * n_e, np.uint8)
+    occ[ridx] = 1
+    occ[ridx + 1] = 1
+    kept = cv2.dilate(occ.reshape(n_strips, n_e), np.ones((1, 2 * margin + 1), np.uint8))
+    return np.flatnonzero(kept)
+
+
 def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig
                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Peaks of H of every step: (pos ``[P, 2]`` float64 px, step ``[P]``), raster order.
+    """Peaks of H of every step: (pos ``[P, 2]`` float64 px, step ``[P]``).
 
-    H is built on a compact canvas: per step the image rows (and the one-pixel border rows)
-    within ``margin`` of a row that receives scatter weight, runs separated by ``gap`` zero rows;
-    columns within ``margin`` of any vote column. ``margin > blur + NMS reach`` and
-    ``gap > 2 * blur`` make every H value, NMS window and refinement neighbour that a peak
-    uses identical to the full-image computation. The bilinear weights are float32 and are
-    accumulated in float32, corner by corner (top-left, top-right, bottom-left,
-    bottom-right), each in vote order (step, then cell raster order).
+    H is built on a compact canvas of *strips*: a strip is one step (or, when that is smaller,
+    one of :data:`_BANDS` column bands of one step) and holds only the rows within ``mr`` of a
+    row that receives scatter weight (rows and columns are counted on the image plus a
+    one-pixel border). Its columns are its band plus ``mc`` on each side (one step: the
+    columns within ``mc`` of any vote); only peaks in its band are kept. The runs of kept rows
+    are stacked; ``gap`` zero rows separate two runs only where one of them ends on the
+    image's border row (elsewhere a run ends ``mr`` rows away from its own weight, where H
+    is 0). ``mr > blur``, ``mc > blur + NMS reach`` and ``gap > blur + NMS reach`` make every
+    H value, NMS window and refinement neighbour that a peak uses identical to the full-image
+    computation. The bilinear weights are float32 and are accumulated in float32, corner by
+    corner (top-left, top-right, bottom-left, bottom-right), each in vote order (step, then
+    cell raster order).
     """
     t_steps = loc.shape[0]
     size, stride = spec.size, spec.field_stride
     rb = blur_radius(cfg.sigma_px)
-    margin = rb + max(int(cfg.nms_radius_px), 1) + 1
-    gap = 2 * rb + 2
-    empty = np.zeros((0, 2)), np.zeros(0, np.intp)
+    nms = max(int(cfg.nms_radius_px), 1)
+    mr = rb + max(1, (nms + 1) // 2)  # keeps NMS windows off a neighbouring run's weight
+    mc = gap = rb + nms + 1
     vx, vy, w, st = _votes(loc, stride, cfg.vote_threshold)
     x, y = vx - 0.5, vy - 0.5  # pixel i has its centre at i + 0.5
     fx0, fy0 = np.floor(x), np.floor(y)
@@ -213,7 +237,7 @@ def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig
     if not ok.all():
         x, y, fx0, fy0, w, st = x[ok], y[ok], fx0[ok], fy0[ok], w[ok], st[ok]
     if len(x) == 0:
-        return empty
+        return np.zeros((0, 2)), np.zeros(0, np.intp)
     fx = (x - fx0).astype(np.float32)
     fy = (y - fy0).astype(np.float32)
     x0, y0 = fx0.astype(np.intp), fy0.astype(np.intp)
@@ -227,29 +251,51 @@ def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig
         inl, inr, int_, inb = ex0 >= 0, ex0 < size - 1, ey0 >= 0, ey0 < size - 1
         for i, m in enumerate((inl & int_, inr & int_, inl & inb, inr & inb)):
             wts[i][e[~m]] = 0  # weight outside the image is dropped
-    # rows kept per step (index e = v + 1 covers the border rows v = -1 and v = size)
+    # extended coordinates e = u + 1 (rows: v + 1) in [0, size + 1] include the border
     n_e = size + 2
-    occ = np.zeros(t_steps * n_e, np.uint8)
+    e0 = x0 + 1  # footprint columns e0, e0 + 1
     ridx = st * n_e + y0 + 1
-    occ[ridx] = 1
-    occ[ridx + 1] = 1
-    kept = cv2.dilate(occ.reshape(t_steps, n_e), np.ones((1, 2 * margin + 1), np.uint8))
-    kflat = np.flatnonzero(kept)
-    brk = np.ones(len(kflat), bool)
-    kt = kflat // n_e
-    brk[1:] = (kflat[1:] != kflat[:-1] + 1) | (kt[1:] != kt[:-1])  # a new run
-    crow = np.arange(len(kflat)) + gap * np.cumsum(brk)
-    height = int(crow[-1]) + 1 + gap
-    rowmap = np.zeros(t_steps * n_e, np.intp)
+    c_lo = max(0, x_lo + 1 - mc)
+    width = (min(n_e - 1, x_hi + 2 + mc) - c_lo + 8) // 8 * 8  # a multiple of 8
+    kflat = _kept_rows(ridx, t_steps, n_e, mr)
+    n_bands, strip, col = 1, st, e0 - c_lo
+    core = np.array([[1, size]])  # per band: first and last extended column of its peaks
+    offs_c = np.array([c_lo])  # per band: extended column of canvas column 0
+    bw = -(-n_e // _BANDS)
+    bwidth = (bw + 2 * mc + 2 + 7) // 8 * 8
+    if width > 2 * bwidth:  # bands may pay: compare canvas areas (main band only)
+        bm = e0 // bw
+        if len(_kept_rows((st * _BANDS + bm) * n_e + y0 + 1, t_steps * _BANDS, n_e, mr)) \
+                * bwidth < 0.7 * len(kflat) * width:
+            # a vote also goes to the neighbouring band when within mc of its columns
+            li = np.flatnonzero((e0 - bm * bw < mc + 1) & (bm > 0))
+            ri = np.flatnonzero((e0 >= (bm + 1) * bw - mc - 2) & (bm < _BANDS - 1))
+            vi = np.concatenate([np.arange(len(e0)), li, ri])
+            band = np.concatenate([bm, bm[li] - 1, bm[ri] + 1])
+            n_bands, width = _BANDS, bwidth
+            offs_c = np.arange(_BANDS) * bw - mc - 1
+            core = np.stack([np.maximum(np.arange(_BANDS) * bw, 1),
+                             np.minimum(np.arange(1, _BANDS + 1) * bw - 1, size)], -1)
+            strip = st[vi] * _BANDS + band
+            col = e0[vi] - offs_c[band]
+            y0 = y0[vi]
+            wts = [wc.take(vi) for wc in wts]
+            ridx = strip * n_e + y0 + 1
+            kflat = _kept_rows(ridx, t_steps * _BANDS, n_e, mr)
+    ks = kflat // n_e
+    ke = kflat - ks * n_e
+    sep = np.zeros(len(kflat), bool)  # a gap before this row
+    sep[1:] = (((kflat[1:] != kflat[:-1] + 1) | (ks[1:] != ks[:-1]))
+               & ((ke[1:] == 0) | (ke[:-1] == n_e - 1)))
+    crow = np.arange(len(kflat)) + gap * np.cumsum(sep)
+    height = int(crow[-1]) + 1
+    rowmap = np.zeros(ks[-1] * n_e + n_e, np.intp)
     rowmap[kflat] = crow
     row_v = np.full(height, -1 - size, np.intp)  # gap rows: far outside the image
-    row_v[crow] = kflat - kt * n_e - 1
-    row_t = np.zeros(height, np.intp)
-    row_t[crow] = kt
-    c_lo = max(-1, x_lo - margin)
-    c_hi = min(size, x_hi + 1 + margin)
-    width = (c_hi - c_lo + 8) // 8 * 8  # >= c_hi - c_lo + 1; a multiple of 8 (see below)
-    base = rowmap.take(ridx) * width + (x0 - c_lo)
+    row_v[crow] = ke - 1
+    row_s = np.zeros(height, np.intp)
+    row_s[crow] = ks
+    base = rowmap.take(ridx) * width + col
     h = np.zeros(height * width, np.float32)
     for off, wc in zip((0, 1, width, width + 1), wts, strict=True):
         np.add.at(h, base + off if off else base, wc)
@@ -264,18 +310,20 @@ def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig
     wr, wc8 = np.nonzero(mask.reshape(-1, 8)[words])
     fi = words[wr] * 8 + wc8
     r = fi // width
-    u = fi - r * width + c_lo
+    s = row_s.take(r)
+    b = s % n_bands if n_bands > 1 else np.zeros_like(s)
+    e = fi - r * width + offs_c.take(b)
     v = row_v.take(r)
-    inside = (v >= 0) & (v < size) & (u >= 0) & (u < size)
+    inside = (v >= 0) & (v < size) & (e >= core[:, 0].take(b)) & (e <= core[:, 1].take(b))
     if not inside.all():
-        fi, r, u, v = fi[inside], r[inside], u[inside], v[inside]
+        fi, s, e, v = fi[inside], s[inside], e[inside], v[inside]
     hf = h.reshape(-1)
     ox, oy = refine_offsets(hf.take(fi), hf.take(fi - 1), hf.take(fi + 1),
                             hf.take(fi - width), hf.take(fi + width))
     pos = np.empty((len(fi), 2))
-    pos[:, 0] = u + 0.5 + ox
+    pos[:, 0] = e - 0.5 + ox  # u + 0.5 with u = e - 1
     pos[:, 1] = v + 0.5 + oy
-    return pos, row_t.take(r)
+    return pos, s // n_bands
 
 
 def _ed_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig
@@ -301,9 +349,10 @@ class Peaks:
     """Peaks of all steps with a bucket grid for nearest-peak queries.
 
     Peaks of one step in the same ``1 / 1024`` px square are one peak (NMS plateaus give exact
-    or near-exact duplicates): the first in input order is kept. Buckets are ``bucket_px`` (>= the gate) wide, so the 3x3 buckets around a query hold
-    every peak within ``bucket_px`` of it; the grid spans the buckets that hold peaks plus two
-    empty ones on each side, and its depth is the fullest bucket's count.
+    or near-exact duplicates): the first in input order is kept. Buckets are ``bucket_px``
+    (>= the gate) wide, so the 3x3 buckets around a query hold every peak within
+    ``bucket_px`` of it; the grid spans the buckets that hold peaks plus two empty ones on each
+    side, and its depth is the fullest bucket's count.
 
     Attributes:
         pos: ``[P, 2]`` float64 peak positions (px), ordered by step, then by rank within
@@ -447,21 +496,31 @@ class _AssocTables:
         ga = g + 2 * pad
         self.ga = ga
         self.flat = assoc.reshape(-1)
-        nz = np.flatnonzero(assoc[:, 4] > np.float32(threshold))
-        st = nz // gg
-        cell = nz - st * gg
-        src = nz + st * ((n_ch - 1) * gg)  # channel 0 of (step, cell)
-        a0 = self.flat.take(src)
-        a1 = self.flat.take(src + gg)
-        fin = np.isfinite(a0 + a1 + self.flat.take(src + 2 * gg) + self.flat.take(src + 3 * gg))
-        if not fin.all():
-            st, cell, src, a0, a1 = st[fin], cell[fin], src[fin], a0[fin], a1[fin]
-        col, row = cell % g, cell // g
-        dst = st * (ga * ga) + (row + pad) * ga + col + pad
-        self.ax = np.full(t_steps * ga * ga, np.inf)
-        self.ay = np.full(t_steps * ga * ga, np.inf)
-        self.ax[dst] = (col + 0.5 + a0) * stride
-        self.ay[dst] = (row + 0.5 + a1) * stride
+        on = assoc[:, 4] > np.float32(threshold)
+        self.ax = np.full((t_steps, ga, ga), np.inf)
+        self.ay = np.full((t_steps, ga, ga), np.inf)
+        n_on = int(np.count_nonzero(on))
+        if n_on > on.size // 4:  # dense: whole-grid arithmetic
+            valid = on & np.isfinite(assoc[:, :4]).all(axis=1)
+            centre = np.arange(g) + 0.5
+            inner = (slice(None), slice(pad, pad + g), slice(pad, pad + g))
+            np.copyto(self.ax[inner], (centre[None, None, :] + assoc[:, 0]) * stride,
+                      where=valid)
+            np.copyto(self.ay[inner], (centre[None, :, None] + assoc[:, 1]) * stride,
+                      where=valid)
+        elif n_on:  # sparse: only the cells above the threshold
+            nz = np.flatnonzero(on)
+            st = nz // gg
+            cell = nz - st * gg
+            src = nz + st * ((n_ch - 1) * gg)  # channel 0 of (step, cell)
+            vals = self.flat.take(src[:, None] + np.arange(4) * gg)  # [V, 4]
+            fin = np.isfinite(vals).all(axis=1)
+            if not fin.all():
+                st, cell, vals = st[fin], cell[fin], vals[fin]
+            col, row = cell % g, cell // g
+            dst = st * (ga * ga) + (row + pad) * ga + col + pad
+            self.ax.reshape(-1)[dst] = (col + 0.5 + vals[:, 0]) * stride
+            self.ay.reshape(-1)[dst] = (row + 0.5 + vals[:, 1]) * stride
         self.ax = self.ax.reshape(t_steps, -1)
         self.ay = self.ay.reshape(t_steps, -1)
         self.diamond, self.unpad = _diamond_tables(g, radius)

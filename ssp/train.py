@@ -12,10 +12,12 @@ window centre), applied to the tracks before rasterising and to the semantic mas
 maps, fields and semantics stay consistent (tested in tests/test_augmentation.py).
 
 Loss (MSE on the fields, paper IV.B), per field type:
-``mean_{p*=1} (p - 1)^2 + mean_{p*=0} p^2 + mean_{p*=1} |offset - offset*|^2``.
-Confidence errors are averaged separately over positive and empty cells: the ~13 positive cells per
-agent are otherwise swamped by ~4000 empty ones and p collapses to 0. Offsets are only defined where
-``p* = 1`` and are masked elsewhere.
+``(sum_cells (p - p*)^2 + sum_{p*=1} |offset - offset*|^2) / n_positive``.
+Every cell's confidence error weighs the same (the paper's MSE); dividing by the number of positive
+cells only sets the scale. Offsets are only defined where ``p* = 1`` and are masked elsewhere.
+(Averaging confidence errors separately over positive and empty cells, tried first, makes false
+positives nearly free: after 600 steps a trained model had ~8 peaks per agent at the last step and
+decoded worse than its own initialisation; measured, see README.)
 
 Model selection: validation ADE (metres, protocol windows of the split's val files, decoded with the
 real decoder, constant-velocity fallback for lost agents), evaluated after every epoch.
@@ -144,10 +146,9 @@ def field_loss(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, 
     """``pred, target [B, T, C, g, g]`` with p last -> (confidence loss, offset loss)."""
     p, pt = pred[:, :, -1], target[:, :, -1]
     pos = pt > 0.5
-    neg = ~pos
     n_pos = pos.sum().clamp(min=1)
-    n_neg = neg.sum().clamp(min=1)
-    lp = ((p - 1.0) ** 2 * pos).sum() / n_pos + (p ** 2 * neg).sum() / n_neg
+    # plain per-cell MSE (every cell weighs the same), scaled by 1 / positives
+    lp = ((p - pt) ** 2).sum() / n_pos
     off = ((pred[:, :, :-1] - target[:, :, :-1]) ** 2).sum(2)
     lo = (off * pos).sum() / n_pos
     return lp, lo
@@ -172,15 +173,15 @@ def git_commit() -> str:
 
 
 def evaluate_checkpoint_model(model: SSPNet, windows: list[SceneWindow],
-                              masks: dict[str, np.ndarray], batch: int = 20
-                              ) -> dict[str, float]:
+                              masks: dict[str, np.ndarray], batch: int = 20,
+                              cfg: Any = None) -> dict[str, float]:
     """Validation ADE/FDE (metres) of an eager model on protocol windows, decoded for real."""
     from ssp.baselines import constant_velocity
     from ssp.decoder import DecoderConfig, decode
     from ssp.inference import last_two
 
     spec = DEFAULT_SPEC
-    cfg = DecoderConfig()
+    cfg = cfg or DecoderConfig()
     ade_sum = fde_sum = 0.0
     n = lost = 0
     model.eval()

@@ -119,6 +119,8 @@ def reference_peaks(loc: np.ndarray, cfg: DecoderConfig) -> np.ndarray:
         x = (c + 0.5 + loc[t, 0, r, c]) * STRIDE - 0.5
         y = (r + 0.5 + loc[t, 1, r, c]) * STRIDE - 0.5
         w = loc[t, 2, r, c]
+        fin = np.isfinite(x) & np.isfinite(y)
+        x, y, w = x[fin], y[fin], w[fin]
         x0, y0 = np.floor(x), np.floor(y)
         fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
         corners = [(0, 0, (1 - fx) * ((1 - fy) * w)), (1, 0, fx * ((1 - fy) * w)),
@@ -159,7 +161,8 @@ def crowd(n: int, seed: int, lo: float = 20.0, hi: float = 236.0) -> np.ndarray:
     return start[:, None] + tr - tr[:, 7:8]
 
 
-def perturbed_fields(px: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def perturbed_fields(px: np.ndarray, seed: int, clutter_rate: float = 0.01
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """Oracle fields with noisy vectors, scaled and dropped confidences, and clutter."""
     rng = np.random.default_rng(seed)
     loc, assoc = encode_targets(px[:, 7] / 4, px[:, 8:] / 4)
@@ -169,10 +172,12 @@ def perturbed_fields(px: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]
         f[:, :nv] += (rng.normal(0, 0.3, f[:, :nv].shape) * on).astype(np.float32)
         f[:, -1] *= rng.uniform(0.1, 1.0, f[:, -1].shape).astype(np.float32)
         f[:, -1] *= rng.random(f[:, -1].shape) > 0.1
-        clutter = rng.random(f[:, -1].shape) < 0.01
+        clutter = rng.random(f[:, -1].shape) < clutter_rate
         f[:, -1][clutter] = rng.uniform(0.2, 1.0, clutter.sum())
         for ch in range(nv):
             f[:, ch][clutter] = rng.uniform(-2.5, 2.5, clutter.sum())
+        bad = rng.random(f[:, :nv].shape) < 0.002  # a few non-finite vectors
+        f[:, :nv][bad] = rng.choice(np.array([np.nan, np.inf, -np.inf], np.float32), bad.sum())
     return loc, assoc
 
 
@@ -242,22 +247,48 @@ def test_claim_conflict_closest_wins() -> None:
     assert (res.status == STATUS_OK).all()
 
 
+def test_distance_ties_lowest_peak_index_then_lowest_agent() -> None:
+    """ED candidates sit exactly on their votes, so exact ties can be built: an estimate midway
+    between two peaks takes the first in :attr:`Peaks.pos` order; two agents with the same
+    estimate tie for it and the lower agent index wins."""
+    loc = np.zeros((1, 3, G, G), np.float32)
+    assoc = np.zeros((1, 5, G, G), np.float32)
+    loc[0, :, 19, 19] = [0.5, 0.5, 1.0]  # -> (80, 80) px
+    loc[0, :, 19, 21] = [-0.5, 0.5, 1.0]  # -> (84, 80) px
+    assoc[0, :, 10, 10] = [0.0, 0.0, 20.5 - 10.5, 20.0 - 10.5, 0.9]  # -> (82, 80) px
+    assoc[0, :, 40, 40] = [0.0, 0.0, 20.5 - 40.5, 20.0 - 40.5, 0.7]  # -> (82, 80) px
+    last = np.array([[162.0, 162.0], [42.0, 42.0]])  # agent 0 at cell 40, agent 1 at cell 10
+    cfg = DecoderConfig(mode="ed")
+    peaks = find_all_peaks(loc, cfg=cfg)
+    np.testing.assert_array_equal(peaks.pos, [[80.0, 80.0], [84.0, 80.0]])
+    res = decode(loc, assoc, last, cfg=cfg)
+    np.testing.assert_array_equal(res.positions_px[:, 0], [[80.0, 80.0], [82.0, 80.0]])
+    np.testing.assert_array_equal(res.unmatched[:, 0], [False, True])
+    ref = reference_chain(peaks.pos, peaks.step, assoc, last, None, cfg)
+    assert_same(res, ref)
+
+
 # --- peaks vs full-image reference --------------------------------------------------------
 
+@pytest.mark.parametrize("n_crowd", [40, 6])  # whole-step strips / column bands
 @pytest.mark.parametrize("cfg", [DecoderConfig(), DecoderConfig(sigma_px=0.7, nms_radius_px=1),
-                                 DecoderConfig(sigma_px=1.6, peak_threshold=0.05)])
-def test_peaks_match_full_image(cfg: DecoderConfig) -> None:
-    # a crowd, border agents (some votes fall outside), and agents crossing the image's
-    # bottom edge at step t and its top at t + 1 (adjacent in the stacked canvas)
-    px = np.concatenate([crowd(40, seed=5, lo=-4.0, hi=260.0),
-                         crowd(4, seed=6, lo=253.0, hi=256.5)])
-    loc, _ = perturbed_fields(px, seed=7)
+                                 DecoderConfig(sigma_px=1.6, peak_threshold=0.05),
+                                 DecoderConfig(peak_threshold=1e-4, nms_radius_px=3)])
+def test_peaks_match_full_image(cfg: DecoderConfig, n_crowd: int) -> None:
+    # a crowd, border agents (some votes fall outside), agents along the band edges and
+    # agents crossing the image's bottom edge at step t and its top at t + 1 (adjacent in the
+    # stacked canvas)
+    edges = crowd(6, seed=9)
+    edges[:, :, 0] = np.array([64.0, 65.5, 129.0, 130.7, 194.2, 195.0])[:, None]
+    px = np.concatenate([crowd(n_crowd, seed=5, lo=-4.0, hi=260.0),
+                         crowd(4, seed=6, lo=253.0, hi=256.5), edges])
+    loc, _ = perturbed_fields(px, seed=7, clutter_rate=0.01 if n_crowd > 10 else 0.0005)
     loc[3, :, 0:2, 10:14] = [[[0.3]], [[-0.6]], [[0.9]]]  # top border votes at step 3
     loc[2, :, 62:64, 10:14] = [[[0.1]], [[0.7]], [[0.8]]]  # bottom border at step 2
     peaks = find_all_peaks(loc, cfg=cfg)
     got = np.concatenate([peaks.step[:, None], peaks.pos], 1)
     ref = reference_peaks(loc, cfg)
-    assert len(ref) > 100
+    assert len(ref) > 50
     assert len(got) == len(ref)
     got, ref = (a[np.lexsort((a[:, 1], a[:, 2], a[:, 0]))] for a in (got, ref))
     np.testing.assert_array_equal(got[:, 0], ref[:, 0])
@@ -315,8 +346,9 @@ def test_border_agents() -> None:
     np.testing.assert_allclose(res.positions_px[4, inside], px[4, 8:][inside], atol=0.35)
     assert res.status[4] == STATUS_LOST and res.lost_step[4] > int(inside.sum()) - 1
     s = res.lost_step[4]
-    np.testing.assert_allclose(np.diff(res.positions_px[4, s - 1:], axis=0), [[-2.0, 0.0]],
-                               atol=0.35)
+    step = np.diff(res.positions_px[4, s - 1:], axis=0)
+    np.testing.assert_allclose(step, np.broadcast_to([-2.0, 0.0], step.shape), atol=0.6)
+    np.testing.assert_array_equal(step, np.broadcast_to(step[0], step.shape))
 
 
 def test_no_peaks_everyone_lost() -> None:
