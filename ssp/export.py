@@ -40,16 +40,55 @@ def load_checkpoint(path: str | Path) -> tuple[SSPNet, dict[str, Any]]:
     return model, ckpt
 
 
+TUNING_GRID = [
+    {"assoc_threshold": a, "peak_threshold": p} for a in (0.05, 0.2) for p in (0.15, 0.5)
+]
+
+
+def tune_decoder(model: SSPNet, split: str, n_windows: int = 100, seed: int = 0
+                 ) -> tuple[DecoderConfig, list[dict[str, Any]]]:
+    """Pick decoder thresholds on the split's *val* files (never its test files).
+
+    Evaluates :data:`TUNING_GRID` on ``n_windows`` protocol windows of the val files and keeps
+    the lowest ADE. Returns the config and the table of results (recorded in the manifest).
+    """
+    import numpy as np
+
+    from ssp.train import evaluate_checkpoint_model, load_windows, view_masks
+
+    windows = load_windows(split, "val", None, protocol=True)
+    if len(windows) > n_windows:
+        rng = np.random.default_rng(seed)
+        windows = [windows[i] for i in sorted(rng.choice(len(windows), n_windows, False))]
+    masks = view_masks(model.cfg.variant == "i4")
+    rows = []
+    for overrides in TUNING_GRID:
+        cfg = DecoderConfig(**overrides)
+        res = evaluate_checkpoint_model(model, windows, masks, cfg=cfg)
+        rows.append({**overrides, **res})
+        log.info("decoder %s: val ADE %.4f FDE %.4f lost %.3f", overrides, res["ade"],
+                 res["fde"], res["lost"])
+    best = min(rows, key=lambda r: r["ade"])
+    return DecoderConfig(**{k: best[k] for k in TUNING_GRID[0]}), rows
+
+
 def default_name(meta: dict[str, Any]) -> str:
     return "ssp-all" if meta["split"] == "all" else f"ssp-{meta['variant']}-{meta['split']}"
 
 
 def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
            version: str | None = None, evaluate_metrics: bool = True,
-           decoder: DecoderConfig | None = None) -> dict[str, Any]:
-    """Script the network, write ``model.pt`` and ``manifest.json``; returns the manifest."""
+           decoder: DecoderConfig | None = None, tune: bool = False) -> dict[str, Any]:
+    """Script the network, write ``model.pt`` and ``manifest.json``; returns the manifest.
+
+    With ``tune``, the decoder thresholds are chosen on the split's val files first
+    (:func:`tune_decoder`) and the table is recorded under ``decoder_tuning``.
+    """
     model, ckpt = load_checkpoint(checkpoint)
     meta = ckpt["meta"]
+    tuning = None
+    if tune and decoder is None:
+        decoder, tuning = tune_decoder(model, meta["split"])
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scripted = torch.jit.script(model)
@@ -69,6 +108,7 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
         "raster": DEFAULT_SPEC.to_dict(),
         "fields": {"localization": LOCALIZATION.to_dict(), "association": ASSOCIATION.to_dict()},
         "decoder": (decoder or DecoderConfig()).to_dict(),
+        "decoder_tuning": tuning,
         "net": cfg.to_dict(),
         "params": sum(p.numel() for p in model.parameters()),
         "split": meta["split"],
@@ -120,14 +160,19 @@ def add_parser(sub: Any) -> None:
                    "ssp-<variant>-<split>; slstm-<split> for a Social-LSTM checkpoint)")
     p.add_argument("--version", default=None)
     p.add_argument("--no-metrics", action="store_true", help="skip the test-set evaluation")
+    p.add_argument("--tune-decoder", action="store_true",
+                   help="choose decoder thresholds on the split's val files first")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     from ssp import social_lstm
 
-    fn = social_lstm.export if social_lstm.is_slstm_checkpoint(args.checkpoint) else export
-    m = fn(args.checkpoint, args.out_dir, args.name, args.version,
-           evaluate_metrics=not args.no_metrics)
+    if social_lstm.is_slstm_checkpoint(args.checkpoint):
+        m = social_lstm.export(args.checkpoint, args.out_dir, args.name, args.version,
+                               evaluate_metrics=not args.no_metrics)
+    else:
+        m = export(args.checkpoint, args.out_dir, args.name, args.version,
+                   evaluate_metrics=not args.no_metrics, tune=args.tune_decoder)
     print(json.dumps({"name": m["name"], "metrics": m.get("metrics")}, indent=1))
     return 0

@@ -1,0 +1,54 @@
+"""Accuracy table: each leave-one-out model on its own test split, beside cv and linear.
+
+    python scripts/accuracy_table.py [--variant i3]   # markdown to stdout, JSON to docs/
+
+Runs the same code as ``ssp eval --method {cv,linear,model} --model model_store/ssp-<v>-<split>
+--splits <split> --json`` for every split.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+from ssp.ethucy import SPLITS
+from ssp.evaluation import average, evaluate, make_method
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variant", default="i3")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO)
+    rows: dict[str, dict[str, dict]] = {"cv": {}, "linear": {}, args.variant: {}}
+    for split in SPLITS:
+        for name in ("cv", "linear"):
+            rows[name][split] = evaluate(make_method(name), [split])[split]
+        model = ROOT / "model_store" / f"ssp-{args.variant}-{split}"
+        rows[args.variant][split] = evaluate(make_method("model", model), [split])[split]
+    for r in rows.values():
+        r["average"] = average(r)
+    (ROOT / "docs" / "accuracy.json").write_text(json.dumps(rows, indent=1))
+    cols = [*SPLITS, "average"]
+    print("ADE / FDE in metres (normalised: / 25.6), each model on its own leave-one-out test "
+          "split; `fallback` = share of agents answered by constant velocity because the "
+          "decoder lost them.\n")
+    print("| method | " + " | ".join(cols) + " |")
+    print("|---|" + "---|" * len(cols))
+    for name, r in rows.items():
+        label = f"SSP {name.upper()}" if name == args.variant else name
+        cells = [f"{r[c]['ade']:.3f} / {r[c]['fde']:.3f}" for c in cols]
+        print(f"| {label} | " + " | ".join(cells) + " |")
+    print("| (normalised) SSP | " + " | ".join(
+        f"{rows[args.variant][c]['ade_norm']:.4f} / {rows[args.variant][c]['fde_norm']:.4f}"
+        for c in cols) + " |")
+    print("| SSP fallback share | " + " | ".join(
+        f"{rows[args.variant][c].get('fallback', 0.0):.2f}" for c in cols) + " |")
+
+
+if __name__ == "__main__":
+    main()
