@@ -2,6 +2,7 @@
 
     python bench/bench_decoder.py [--agents 1,4,21,64,256,1024] [--repeats 30]
                                   [--noise 0.1] [--compare REV] [--cv-threads N] [--clock cpu]
+                                  [--stat min] [--model DIR [--split zara1] [--windows 40]]
 
 Agents as in ``bench_core.py`` (uniform starts in one 25.6 m window, straight walks at
 0.5-1.5 m/s); their true futures are encoded into fields (:func:`ssp.fields.encode_targets`)
@@ -14,7 +15,12 @@ as a separate module, interleaved with the current one call by call (so both see
 machine load), and adds a speed-up column. ``--cv-threads`` sets ``cv2.setNumThreads`` (the
 default leaves OpenCV's own choice). ``--clock cpu`` measures the calling thread's CPU time
 (``time.thread_time``) instead of wall time: with ``--cv-threads 1`` (all work then runs in
-that thread) it estimates single-core time on an idle machine while other jobs load the CPU.
+that thread) it estimates single-core time on an idle machine while other jobs load the CPU;
+``--stat min`` reports the fastest call instead of the median (the least disturbed one).
+
+``--model DIR`` instead times the decode of a trained model's own fields: the model runs once on
+every 15th protocol test window of ``--split`` (up to ``--windows``; needs the ETH/UCY data),
+and the table gives the mean decode ms per window (of the per-window medians) and the agents.
 """
 
 from __future__ import annotations
@@ -76,8 +82,9 @@ def load_revision(rev: str) -> ModuleType:
     return mod
 
 
-def time_calls(fns: list, repeats: int, clock=time.perf_counter) -> list[float]:
-    """Median ms of each function, calls interleaved (one warm-up call each)."""
+def time_calls(fns: list, repeats: int, clock=time.perf_counter, stat=statistics.median
+               ) -> list[float]:
+    """``stat`` (median) of the ms of each function, calls interleaved (one warm-up each)."""
     for fn in fns:
         fn()
     ts: list[list[float]] = [[] for _ in fns]
@@ -86,7 +93,41 @@ def time_calls(fns: list, repeats: int, clock=time.perf_counter) -> list[float]:
             t0 = clock()
             fn()
             ts[i].append((clock() - t0) * 1e3)
-    return [statistics.median(t) for t in ts]
+    return [stat(t) for t in ts]
+
+
+def model_fields(model: str, split: str, n_windows: int
+                 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """``(loc, assoc, last_px, prev_px)`` of a model's forward pass on protocol windows."""
+    from ssp.data import OBS_STEPS, windows_for_split
+    from ssp.ethucy import view_window
+    from ssp.inference import FieldPredictor, WindowInput, last_two
+
+    pred = FieldPredictor.load(model)
+    out = []
+    for w in windows_for_split(split, "test", protocol=True)[::15][:n_windows]:
+        has = np.isfinite(w.tracks[:, OBS_STEPS - 1]).all(-1)
+        item = WindowInput(view_window(w.view, spec=pred.spec), w.obs[has])
+        loc, assoc = pred.forward(*pred.rasterise([item]))
+        last, prev = last_two(item.window.world_to_pixel(item.tracks_m))
+        out.append((loc[0], assoc[0], last, prev))
+    return out
+
+
+def main_model(args: argparse.Namespace, mods: list[ModuleType], clock, stat) -> None:
+    data = model_fields(args.model, args.split, args.windows)
+    per_window = [time_calls([functools.partial(m.decode, *d) for m in mods], args.repeats,
+                             clock, stat) for d in data]
+    ms = np.mean(per_window, axis=0)
+    agents = [len(d[2]) for d in data]
+    print(f"{args.model} on {len(data)} {args.split} windows, {min(agents)}-{max(agents)} "
+          f"agents (mean {np.mean(agents):.1f}); {args.stat} of {args.repeats}, {args.clock} "
+          f"clock, cv2 threads {cv2.getNumThreads()}\n")
+    cols = ["decode ms / window"] + ([f"@{args.compare}", "speed-up"] if args.compare else [])
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "---|" * len(cols))
+    row = [f"{t:.2f}" for t in ms] + ([f"{ms[1] / ms[0]:.1f}x"] if len(ms) == 2 else [])
+    print("| " + " | ".join(row) + " |")
 
 
 def main() -> None:
@@ -98,12 +139,20 @@ def main() -> None:
                     help="also time ssp/decoder.py of this git revision")
     ap.add_argument("--cv-threads", type=int, default=None)
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall")
+    ap.add_argument("--stat", choices=("median", "min"), default="median")
+    ap.add_argument("--model", default=None, help="time the decode of this model's fields")
+    ap.add_argument("--split", default="zara1")
+    ap.add_argument("--windows", type=int, default=40)
     args = ap.parse_args()
     clock = time.perf_counter if args.clock == "wall" else time.thread_time
+    stat = statistics.median if args.stat == "median" else min
     if args.cv_threads is not None:
         cv2.setNumThreads(args.cv_threads)
     mods = [current] + ([load_revision(args.compare)] if args.compare else [])
-    print(f"decode ms, median of {args.repeats}, {args.clock} clock, cv2 threads "
+    if args.model:
+        main_model(args, mods, clock, stat)
+        return
+    print(f"decode ms, {args.stat} of {args.repeats}, {args.clock} clock, cv2 threads "
           f"{cv2.getNumThreads()}, noise {args.noise} cells\n")
     if args.compare:
         print(f"| agents | field ms | field ms @{args.compare} | speed-up | ED ms | "
@@ -119,7 +168,7 @@ def main() -> None:
         for mode in ("field", "ed"):
             fns = [functools.partial(m.decode, loc, assoc, px[:, 7], px[:, 6],
                                      cfg=m.DecoderConfig(mode=mode)) for m in mods]
-            ms = time_calls(fns, args.repeats, clock)
+            ms = time_calls(fns, args.repeats, clock, stat)
             row += [f"{t:.2f}" for t in ms]
             if len(ms) == 2:
                 row.append(f"{ms[1] / ms[0]:.1f}x")

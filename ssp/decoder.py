@@ -12,7 +12,7 @@ Per future step t (paper III.B):
    Gaussian through the 3x3 neighbourhood (a parabola to ``log H`` per axis: exact for one
    Gaussian, < 0.04 px for a blurred bilinear splat, and it only looks 1 px away, so close
    neighbours do not bias it). A refined peak lies within 0.5 px of its pixel's centre, so
-   always in ``[0, size]``.
+   always in ``[0, size]``. Peaks of one step closer than 1/1024 px (NMS plateaus) are one.
 4. **Association.** For each agent, known at ``P_{t-1}``, look at the association cells around
    it (Manhattan radius d0 around its cell, in :func:`ssp.fields.diamond_offsets` order), keep
    the valid ones (``p > assoc_threshold`` and finite vectors) and take the one whose ``t-1``
@@ -28,24 +28,28 @@ Mode ``"ed"`` is the paper's ED baseline: no H; candidates are the 3x3 local max
 localization confidence, each placed at its own (highest-confidence) vote; candidates placed
 outside the window ``[0, size]^2`` are dropped.
 
-Speed (``bench/bench_decoder.py``): the H maps of all steps are computed in a few whole-array
-OpenCV / numpy calls on one compact canvas that holds only the image rows within a margin of a
-vote (per step, stacked with zero gaps wider than the blur) and the columns within a margin of
-any vote; the margins are wide enough that H, NMS and the sub-pixel fit are exactly those of
-the full image. Association cells are read from per-step tables of the association field
-precomputed once per decode (positions at t-1 and t, ``inf`` where invalid) on a padded grid,
-so an agent's 13 candidate cells are 13 plain lookups. Nearest-peak queries use a bucket grid
-(buckets at least ``gate_px`` wide, so the 3x3 buckets around ``E`` hold every peak within the
-gate; depth = the fullest bucket of this decode). Peaks are numbered so that a query's
-candidates are visited in increasing index, which makes ``argmin``'s first hit the documented
-tie rule. Only the chaining over steps is a Python loop (t depends on t-1), vectorised over
-agents.
+Speed (``bench/bench_decoder.py``; ``tests/test_decoder.py`` checks every shortcut below
+against a plain per-step / per-agent reference):
+
+* The H maps of all steps are computed by a few whole-array OpenCV / numpy calls on one
+  compact canvas that holds, per step (or per column band of a step, when that is smaller),
+  only the rows and columns within a margin of a vote, with margins wide enough that H, NMS
+  and the sub-pixel fit are exactly those of the full image (see :func:`_field_peaks`).
+* Large work arrays are per-thread buffers reused across calls (fresh ones cost page faults).
+* Association cells come from per-step tables of where each valid cell's t-1 vector lands
+  (``inf`` where invalid) on a padded grid, so an agent's 13 candidate cells are 13 lookups.
+* Nearest-peak queries use a bucket grid (buckets at least ``gate_px`` wide, so the 3x3
+  buckets around ``E`` hold every peak within the gate; depth = the fullest bucket of this
+  decode), and peaks are numbered so that a query's candidates are visited in increasing
+  index: ``argmin``'s first hit is the documented tie rule.
+* Only the chaining over steps is a Python loop (t depends on t-1), vectorised over agents.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+import threading
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
@@ -111,6 +115,62 @@ class DecodeResult:
     n_peaks: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
+# --- work buffers -----------------------------------------------------------------------------
+
+class _Buffers:
+    """Fresh arrays on request (for results that leave the decoder)."""
+
+    def get(self, name: str, n: int, dtype: Any) -> np.ndarray:
+        """A flat ``[n]`` array, contents undefined."""
+        return np.empty(n, dtype)
+
+    def filled(self, name: str, n: int, dtype: Any, value: float) -> np.ndarray:
+        """A flat ``[n]`` array of ``value``; only the indices then passed to :meth:`dirty`
+        may be written (without a :meth:`dirty` call, any)."""
+        return np.full(n, value, dtype)
+
+    def dirty(self, name: str, idx: list[np.ndarray]) -> None:
+        """Declare (before writing) the only flat indices that the caller writes."""
+
+
+class _Workspace(threading.local, _Buffers):
+    """Per-thread flat work arrays reused across decodes (fresh large arrays cost page faults
+    that take as long as the work done in them). A :meth:`filled` buffer is kept filled
+    between calls by resetting only the indices declared :meth:`dirty`."""
+
+    def __init__(self) -> None:
+        self.bufs: dict[str, np.ndarray] = {}
+        self.state: dict[str, tuple[float, list[np.ndarray] | None]] = {}
+
+    def _buffer(self, name: str, n: int, dtype: Any) -> tuple[np.ndarray, bool]:
+        buf = self.bufs.get(name)
+        if buf is None or buf.size < n or buf.dtype != dtype:
+            buf = np.empty(max(n, 1 << 16), dtype)
+            self.bufs[name] = buf
+            return buf, True
+        return buf, False
+
+    def get(self, name: str, n: int, dtype: Any) -> np.ndarray:
+        return self._buffer(name, n, dtype)[0][:n]
+
+    def filled(self, name: str, n: int, dtype: Any, value: float) -> np.ndarray:
+        buf, new = self._buffer(name, n, dtype)
+        old_value, dirty = self.state.get(name, (None, None))
+        if new or dirty is None or old_value != value:
+            buf.fill(value)  # the whole buffer, so that any later prefix is filled too
+        else:
+            for idx in dirty:
+                buf[idx] = value
+        self.state[name] = (value, None)  # anything may be written until declared
+        return buf[:n]
+
+    def dirty(self, name: str, idx: list[np.ndarray]) -> None:
+        self.state[name] = (self.state[name][0], idx)
+
+
+_WORKSPACE = _Workspace()
+
+
 # --- H map and peaks --------------------------------------------------------------------------
 
 def blur_radius(sigma: float) -> int:
@@ -123,11 +183,11 @@ def _gaussian_kernel(sigma: float) -> np.ndarray:
     return cv2.getGaussianKernel(2 * blur_radius(sigma) + 1, sigma, ktype=cv2.CV_32F)
 
 
-def _blur(h: np.ndarray, sigma: float) -> np.ndarray:
+def _blur(h: np.ndarray, sigma: float, dst: np.ndarray | None = None) -> np.ndarray:
     """Gaussian blur with zeros outside (``cv2.GaussianBlur`` with a ``2 * blur_radius + 1``
     kernel, as a separable filter: the same values, faster)."""
     k = _gaussian_kernel(float(sigma))
-    return cv2.sepFilter2D(h, -1, k, k, borderType=cv2.BORDER_CONSTANT)
+    return cv2.sepFilter2D(h, -1, k, k, dst=dst, borderType=cv2.BORDER_CONSTANT)
 
 
 def accumulate_h(votes_px: np.ndarray, weights: np.ndarray, size: int, sigma: float
@@ -194,7 +254,7 @@ def _votes(loc: np.ndarray, stride: int, threshold: float
     return vx, vy, flat.take(src + 2 * n_cell), st
 
 
-_BANDS = 4  # column bands of the sparse canvas layout
+_BANDS = (4,)  # numbers of column bands tried for the canvas layout
 
 
 def _kept_rows(ridx: np.ndarray, n_strips: int, n_e: int, margin: int) -> np.ndarray:
@@ -207,22 +267,41 @@ def _kept_rows(ridx: np.ndarray, n_strips: int, n_e: int, margin: int) -> np.nda
     return np.flatnonzero(kept)
 
 
-def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig
+def _nonzero_u8(mask: np.ndarray) -> np.ndarray:
+    """Flat indices of the non-zero bytes of a C-contiguous uint8 array (size a multiple of 8),
+    sorted; fast when few are non-zero (8 bytes are tested at once)."""
+    flat = mask.reshape(-1)
+    words = np.flatnonzero(flat.view(np.uint64))
+    wr, wc = np.nonzero(flat.reshape(-1, 8)[words])
+    return words[wr] * 8 + wc
+
+
+@functools.lru_cache(maxsize=16)
+def _nms_offsets(radius: int, width: int) -> tuple[int, ...]:
+    """Flat offsets of the ``(2r+1)^2 - 1`` NMS neighbours on a canvas ``width`` wide, nearest
+    first (most pixels above the threshold fail against an adjacent one)."""
+    offs = [(dy, dx) for dy in range(-radius, radius + 1) for dx in range(-radius, radius + 1)
+            if (dy, dx) != (0, 0)]
+    offs.sort(key=lambda o: (max(abs(o[0]), abs(o[1])), abs(o[0]) + abs(o[1])))
+    return tuple(dy * width + dx for dy, dx in offs)
+
+
+def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig, ws: _Buffers
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Peaks of H of every step: (pos ``[P, 2]`` float64 px, step ``[P]``).
 
-    H is built on a compact canvas of *strips*: a strip is one step (or, when that is smaller,
-    one of :data:`_BANDS` column bands of one step) and holds only the rows within ``mr`` of a
-    row that receives scatter weight (rows and columns are counted on the image plus a
-    one-pixel border). Its columns are its band plus ``mc`` on each side (one step: the
-    columns within ``mc`` of any vote); only peaks in its band are kept. The runs of kept rows
-    are stacked; ``gap`` zero rows separate two runs only where one of them ends on the
-    image's border row (elsewhere a run ends ``mr`` rows away from its own weight, where H
-    is 0). ``mr > blur``, ``mc > blur + NMS reach`` and ``gap > blur + NMS reach`` make every
-    H value, NMS window and refinement neighbour that a peak uses identical to the full-image
-    computation. The bilinear weights are float32 and are accumulated in float32, corner by
-    corner (top-left, top-right, bottom-left, bottom-right), each in vote order (step, then
-    cell raster order).
+    H is built on a compact canvas of *strips*: a strip is one step (or one of ``B`` column
+    bands of one step, ``B`` in :data:`_BANDS`, when that canvas is 30 % smaller) and holds
+    only the rows within ``mr`` of a row that receives scatter weight (rows and columns are
+    counted on the image plus a one-pixel border). Its columns are its band plus ``mc`` on
+    each side (one step: the columns within ``mc`` of any vote); only peaks in its band are
+    kept. The runs of kept rows are stacked; ``gap`` zero rows separate two runs only where
+    one of them ends on the image's border row (elsewhere a run ends ``mr`` rows away from its
+    own weight, where H is 0). ``mr > blur``, ``mc > blur + NMS reach`` and ``gap > blur +
+    NMS reach`` make every H value, NMS window and refinement neighbour that a peak uses
+    identical to the full-image computation. The bilinear weights are float32 and are
+    accumulated in float32, corner by corner (top-left, top-right, bottom-left, bottom-right),
+    each in vote order (step, then cell raster order).
     """
     t_steps = loc.shape[0]
     size, stride = spec.size, spec.field_stride
@@ -255,40 +334,48 @@ def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig
     n_e = size + 2
     e0 = x0 + 1  # footprint columns e0, e0 + 1
     ridx = st * n_e + y0 + 1
-    c_lo = max(0, x_lo + 1 - mc)
-    width = (min(n_e - 1, x_hi + 2 + mc) - c_lo + 8) // 8 * 8  # a multiple of 8
+    # (at least the NMS reach beyond the border column, so that windows never wrap a row)
+    c_lo = max(1 - nms, x_lo + 1 - mc)
+    width = (min(size + nms, x_hi + 2 + mc) - c_lo + 8) // 8 * 8  # a multiple of 8
     kflat = _kept_rows(ridx, t_steps, n_e, mr)
-    n_bands, strip, col = 1, st, e0 - c_lo
+    n_bands, col = 1, e0 - c_lo
     core = np.array([[1, size]])  # per band: first and last extended column of its peaks
     offs_c = np.array([c_lo])  # per band: extended column of canvas column 0
-    bw = -(-n_e // _BANDS)
-    bwidth = (bw + 2 * mc + 2 + 7) // 8 * 8
-    if width > 2 * bwidth:  # bands may pay: compare canvas areas (main band only)
-        bm = e0 // bw
-        if len(_kept_rows((st * _BANDS + bm) * n_e + y0 + 1, t_steps * _BANDS, n_e, mr)) \
-                * bwidth < 0.7 * len(kflat) * width:
+    area, choice = len(kflat) * width, None
+    for nb in _BANDS:  # the layout with the smallest canvas
+        bw = -(-n_e // nb)
+        bwidth = (bw + 2 * mc + 2 + 7) // 8 * 8
+        if bw < 2 * mc + 3 or 2 * bwidth > width:  # a vote must fit in <= 2 strips
+            continue
+        # a lower bound from a quarter of the votes first, then all of them
+        for sub in ((slice(None, None, 4),) if len(e0) > 4096 else ()) + (slice(None),):
+            se0, bm = e0[sub], e0[sub] // bw
             # a vote also goes to the neighbouring band when within mc of its columns
-            li = np.flatnonzero((e0 - bm * bw < mc + 1) & (bm > 0))
-            ri = np.flatnonzero((e0 >= (bm + 1) * bw - mc - 2) & (bm < _BANDS - 1))
-            vi = np.concatenate([np.arange(len(e0)), li, ri])
+            li = np.flatnonzero((se0 - bm * bw < mc + 1) & (bm > 0))
+            ri = np.flatnonzero((se0 >= (bm + 1) * bw - mc - 2) & (bm < nb - 1))
+            vi = np.concatenate([np.arange(len(se0)), li, ri])
             band = np.concatenate([bm, bm[li] - 1, bm[ri] + 1])
-            n_bands, width = _BANDS, bwidth
-            offs_c = np.arange(_BANDS) * bw - mc - 1
-            core = np.stack([np.maximum(np.arange(_BANDS) * bw, 1),
-                             np.minimum(np.arange(1, _BANDS + 1) * bw - 1, size)], -1)
-            strip = st[vi] * _BANDS + band
-            col = e0[vi] - offs_c[band]
-            y0 = y0[vi]
-            wts = [wc.take(vi) for wc in wts]
-            ridx = strip * n_e + y0 + 1
-            kflat = _kept_rows(ridx, t_steps * _BANDS, n_e, mr)
+            b_ridx = (st[sub][vi] * nb + band) * n_e + y0[sub][vi] + 1
+            b_kflat = _kept_rows(b_ridx, t_steps * nb, n_e, mr)
+            if len(b_kflat) * bwidth >= 0.7 * area:
+                break
+        else:
+            area, choice = len(b_kflat) * bwidth, (nb, bw, bwidth, vi, band, b_ridx, b_kflat)
+    if choice is not None:
+        n_bands, bw, width, vi, band, ridx, kflat = choice
+        bands = np.arange(n_bands)
+        offs_c = bands * bw - mc - 1
+        core = np.stack([np.maximum(bands * bw, 1), np.minimum((bands + 1) * bw - 1, size)], -1)
+        col = e0[vi] - offs_c[band]
+        y0 = y0[vi]
+        wts = [wc.take(vi) for wc in wts]
     ks = kflat // n_e
     ke = kflat - ks * n_e
     sep = np.zeros(len(kflat), bool)  # a gap before this row
     sep[1:] = (((kflat[1:] != kflat[:-1] + 1) | (ks[1:] != ks[:-1]))
                & ((ke[1:] == 0) | (ke[:-1] == n_e - 1)))
-    crow = np.arange(len(kflat)) + gap * np.cumsum(sep)
-    height = int(crow[-1]) + 1
+    crow = np.arange(len(kflat)) + gap * np.cumsum(sep) + nms  # NMS reach above and below
+    height = int(crow[-1]) + 1 + nms
     rowmap = np.zeros(ks[-1] * n_e + n_e, np.intp)
     rowmap[kflat] = crow
     row_v = np.full(height, -1 - size, np.intp)  # gap rows: far outside the image
@@ -296,19 +383,31 @@ def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig
     row_s = np.zeros(height, np.intp)
     row_s[crow] = ks
     base = rowmap.take(ridx) * width + col
-    h = np.zeros(height * width, np.float32)
-    for off, wc in zip((0, 1, width, width + 1), wts, strict=True):
-        np.add.at(h, base + off if off else base, wc)
-    h = _blur(h.reshape(height, width), cfg.sigma_px)
-    k = 2 * int(cfg.nms_radius_px) + 1
-    hmax = cv2.dilate(h, np.ones((k, k), np.uint8))
-    # h >= max(window) and h > threshold  <=>  h >= max(window max, next float32 > threshold)
-    thr = np.nextafter(np.float32(max(cfg.peak_threshold, _TINY)), np.float32(np.inf))
-    cv2.max(hmax, float(thr), dst=hmax)
-    mask = cv2.compare(h, hmax, cv2.CMP_GE).reshape(-1)
-    words = np.flatnonzero(mask.view(np.uint64))  # 8 pixels per word: few words are non-zero
-    wr, wc8 = np.nonzero(mask.reshape(-1, 8)[words])
-    fi = words[wr] * 8 + wc8
+    n_px = height * width
+    splat = ws.filled("splat", n_px, np.float32, 0.0)
+    idx = [base, base + 1, base + width, base + width + 1]
+    if 64 * len(base) < n_px:  # resetting the written pixels next time beats a fill
+        ws.dirty("splat", idx)
+    for i, wc in zip(idx, wts, strict=True):
+        np.add.at(splat, i, wc)
+    h = _blur(splat.reshape(height, width), cfg.sigma_px,
+              ws.get("h", n_px, np.float32).reshape(height, width))
+    hf = h.reshape(-1)
+    thr = np.float32(max(cfg.peak_threshold, _TINY))
+    mask = ws.get("mask", n_px, np.uint8).reshape(height, width)
+    cv2.compare(h, float(thr), cv2.CMP_GT, dst=mask)
+    r_nms = int(cfg.nms_radius_px)
+    sparse = 50 * cv2.countNonZero(mask) < n_px
+    if sparse:
+        fi = _nonzero_u8(mask)
+    else:  # NMS of the whole canvas: h >= max(window) and h > threshold
+        k = 2 * r_nms + 1
+        hmax = cv2.dilate(h, np.ones((k, k), np.uint8),
+                          dst=ws.get("hmax", n_px, np.float32).reshape(height, width))
+        cv2.max(hmax, float(np.nextafter(thr, np.float32(np.inf))), dst=hmax)
+        cv2.compare(h, hmax, cv2.CMP_GE, dst=mask)
+        fi = _nonzero_u8(mask)
+    # keep the pixels of the image inside their strip's band
     r = fi // width
     s = row_s.take(r)
     b = s % n_bands if n_bands > 1 else np.zeros_like(s)
@@ -317,7 +416,12 @@ def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig
     inside = (v >= 0) & (v < size) & (e >= core[:, 0].take(b)) & (e <= core[:, 1].take(b))
     if not inside.all():
         fi, s, e, v = fi[inside], s[inside], e[inside], v[inside]
-    hf = h.reshape(-1)
+    if sparse:  # NMS at the few (< 2 %) pixels above the threshold (windows on the canvas)
+        hc = hf.take(fi)
+        for off in _nms_offsets(r_nms, width):
+            keep = hc >= hf.take(fi + off)
+            if not keep.all():
+                fi, s, e, v, hc = fi[keep], s[keep], e[keep], v[keep], hc[keep]
     ox, oy = refine_offsets(hf.take(fi), hf.take(fi - 1), hf.take(fi + 1),
                             hf.take(fi - width), hf.take(fi + width))
     pos = np.empty((len(fi), 2))
@@ -362,8 +466,9 @@ class Peaks:
         step: ``[P]`` int step of each peak.
     """
 
-    def __init__(self, pos: np.ndarray, step: np.ndarray, t_steps: int, bucket_px: int
-                 ) -> None:
+    def __init__(self, pos: np.ndarray, step: np.ndarray, t_steps: int, bucket_px: int,
+                 ws: _Buffers | None = None) -> None:
+        ws = ws if ws is not None else _Buffers()
         pos = np.asarray(pos, np.float64).reshape(-1, 2)
         step = np.asarray(step, np.intp).reshape(-1)
         n = len(pos)
@@ -407,9 +512,11 @@ class Peaks:
         self.pos = pos[order]
         self.step = step[order]
         slot = rank[o2] * plane + ks[o2]
-        self._bx = np.full(depth * plane, np.inf)
-        self._by = np.full(depth * plane, np.inf)
-        self._bi = np.full(depth * plane, -1, np.intp)
+        self._bx = ws.filled("bx", depth * plane, np.float64, np.inf)
+        self._by = ws.filled("by", depth * plane, np.float64, np.inf)
+        self._bi = ws.filled("bi", depth * plane, np.intp, -1)
+        for name in ("bx", "by", "bi"):
+            ws.dirty(name, [slot])
         self._bx[slot] = self.pos[:, 0]
         self._by[slot] = self.pos[:, 1]
         self._bi[slot] = ar
@@ -471,10 +578,18 @@ def _small_uint(a: np.ndarray, bound: int) -> np.ndarray:
 def find_all_peaks(loc: np.ndarray, spec: RasterSpec = DEFAULT_SPEC,
                    cfg: DecoderConfig = DecoderConfig()) -> Peaks:
     """Peaks (field mode: of H; ED mode: of p) of every step of ``loc [T, 3, g, g]``."""
+    return _find_all_peaks(loc, spec, cfg, _Buffers())
+
+
+def _find_all_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig, ws: _Buffers
+                    ) -> Peaks:
     loc = np.ascontiguousarray(loc, dtype=np.float32)
-    pos, step = _ed_peaks(loc, spec, cfg) if cfg.mode == "ed" else _field_peaks(loc, spec, cfg)
+    if cfg.mode == "ed":
+        pos, step = _ed_peaks(loc, spec, cfg)
+    else:
+        pos, step = _field_peaks(loc, spec, cfg, ws)
     bucket = max(int(spec.field_stride), math.ceil(float(cfg.gate_px)), 1)
-    return Peaks(pos, step, loc.shape[0], bucket)
+    return Peaks(pos, step, loc.shape[0], bucket, ws)
 
 
 # --- association ------------------------------------------------------------------------------
@@ -488,7 +603,8 @@ class _AssocTables:
     the field itself for the chosen cell only.
     """
 
-    def __init__(self, assoc: np.ndarray, stride: int, threshold: float, radius: int) -> None:
+    def __init__(self, assoc: np.ndarray, stride: int, threshold: float, radius: int,
+                 ws: _Buffers) -> None:
         t_steps, n_ch, g, _ = assoc.shape
         gg = g * g
         self.g, self.gg, self.n_ch, self.stride, self.radius = g, gg, n_ch, stride, radius
@@ -497,8 +613,8 @@ class _AssocTables:
         self.ga = ga
         self.flat = assoc.reshape(-1)
         on = assoc[:, 4] > np.float32(threshold)
-        self.ax = np.full((t_steps, ga, ga), np.inf)
-        self.ay = np.full((t_steps, ga, ga), np.inf)
+        self.ax = ws.filled("ax", t_steps * ga * ga, np.float64, np.inf).reshape(t_steps, ga, ga)
+        self.ay = ws.filled("ay", t_steps * ga * ga, np.float64, np.inf).reshape(t_steps, ga, ga)
         n_on = int(np.count_nonzero(on))
         if n_on > on.size // 4:  # dense: whole-grid arithmetic
             valid = on & np.isfinite(assoc[:, :4]).all(axis=1)
@@ -519,6 +635,8 @@ class _AssocTables:
                 st, cell, vals = st[fin], cell[fin], vals[fin]
             col, row = cell % g, cell // g
             dst = st * (ga * ga) + (row + pad) * ga + col + pad
+            ws.dirty("ax", [dst])
+            ws.dirty("ay", [dst])
             self.ax.reshape(-1)[dst] = (col + 0.5 + vals[:, 0]) * stride
             self.ay.reshape(-1)[dst] = (row + 0.5 + vals[:, 1]) * stride
         self.ax = self.ax.reshape(t_steps, -1)
@@ -601,9 +719,13 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
 
     Returns:
         :class:`DecodeResult` with positions for every agent and step.
+
+    Thread-safe; each calling thread keeps its own work buffers (about 15 MB once a window
+    full of agents has been decoded).
     """
     assoc = np.ascontiguousarray(assoc, dtype=np.float32)
-    peaks = find_all_peaks(loc, spec, cfg)
+    ws = _WORKSPACE
+    peaks = _find_all_peaks(loc, spec, cfg, ws)
     t_steps = assoc.shape[0]
     last = np.asarray(last_obs_px, dtype=np.float64).reshape(-1, 2)
     n = len(last)
@@ -620,8 +742,8 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
     active = np.isfinite(last).all(-1)
     lost_step[~active] = 0
     ai = np.flatnonzero(active)
-    tables = _AssocTables(assoc, spec.field_stride, cfg.assoc_threshold, assoc_meta.radius) \
-        if len(ai) else None
+    tables = _AssocTables(assoc, spec.field_stride, cfg.assoc_threshold, assoc_meta.radius,
+                          ws) if len(ai) else None
     gate = float(cfg.gate_px)
     for t in range(t_steps):
         cur = pos[t]

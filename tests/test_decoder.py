@@ -296,6 +296,48 @@ def test_peaks_match_full_image(cfg: DecoderConfig, n_crowd: int) -> None:
     assert ((got[:, 1:] >= 0) & (got[:, 1:] <= SIZE)).all()
 
 
+def test_peaks_match_full_image_everywhere_votes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every cell votes: H is above the threshold on most of the canvas, so NMS runs on the
+    whole canvas instead of at the pixels above the threshold; same peaks."""
+    import ssp.decoder as dec
+
+    rng = np.random.default_rng(11)
+    loc = np.empty((12, 3, G, G), np.float32)
+    loc[:, :2] = rng.uniform(-1.5, 1.5, (12, 2, G, G))
+    loc[:, 2] = rng.uniform(0.2, 1.0, (12, G, G))
+    whole = []
+    real_dilate = dec.cv2.dilate
+
+    def dilate(src, *args, **kwargs):
+        whole.append(src.dtype == np.float32)
+        return real_dilate(src, *args, **kwargs)
+
+    monkeypatch.setattr(dec.cv2, "dilate", dilate)
+    cfg = DecoderConfig(peak_threshold=0.05)
+    peaks = find_all_peaks(loc, cfg=cfg)
+    assert any(whole)
+    got = np.concatenate([peaks.step[:, None], peaks.pos], 1)
+    ref = reference_peaks(loc, cfg)
+    assert len(got) == len(ref) > 1000
+    got, ref = (a[np.lexsort((a[:, 1], a[:, 2], a[:, 0]))] for a in (got, ref))
+    np.testing.assert_array_equal(got[:, 0], ref[:, 0])
+    np.testing.assert_allclose(got[:, 1:], ref[:, 1:], atol=1e-4)
+
+
+def test_plateau_is_one_peak() -> None:
+    """An agent exactly on a pixel boundary splats equal weight on two pixels: one peak, at the
+    boundary; in ED mode a plateau of equal confidences voting for one point is one peak."""
+    loc = np.zeros((1, 3, G, G), np.float32)
+    for c in (24, 25, 26):  # three votes for (100.0, 60.5) px = (25.0, 15.125) cells
+        loc[0, :, 15, c] = [25.0 - (c + 0.5), 15.125 - 15.5, 1.0]
+    peaks = find_all_peaks(loc)
+    assert len(peaks.pos) == 1
+    np.testing.assert_allclose(peaks.pos, [[100.0, 60.5]], atol=1e-6)
+    # ED: the three cells are an exact plateau of p and place their candidates at one point
+    peaks = find_all_peaks(loc, cfg=DecoderConfig(mode="ed"))
+    np.testing.assert_array_equal(peaks.pos, [[100.0, 60.5]])
+
+
 def test_h_map_mass_and_peak() -> None:
     votes = np.array([[100.3, 40.8]] * 5)
     h = accumulate_h(votes, np.ones(5), 256, 1.0)
@@ -405,6 +447,27 @@ def test_non_finite_field_values_are_invalid_cells() -> None:
     assoc[:, 2][assoc[:, 4] > 0] = np.nan
     res = decode(loc, assoc, px[:, 7], px[:, 6])
     assert (res.lost_step == 0).all() and np.isfinite(res.positions_px).all()
+
+
+def test_reused_buffers_and_threads() -> None:
+    """Work buffers are reused per thread: interleaved and concurrent decodes of different
+    windows give the same results as one at a time."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    inputs = []
+    for n, seed in ((300, 1), (3, 2), (60, 3), (1, 4)):
+        px = crowd(n, seed=seed)
+        loc, assoc = perturbed_fields(px, seed) if n > 50 else encode_targets(
+            px[:, 7] / 4, px[:, 8:] / 4)
+        inputs.append((loc, assoc, px[:, 7], px[:, 6]))
+    first = [decode(*a) for a in inputs]
+    again = [decode(*a) for a in inputs[::-1]][::-1]
+    with ThreadPoolExecutor(4) as ex:
+        threaded = list(ex.map(lambda a: decode(*a), inputs * 3))
+    for a, b in zip(first * 4, again + threaded, strict=True):
+        np.testing.assert_array_equal(a.positions_px, b.positions_px)
+        np.testing.assert_array_equal(a.confidence, b.confidence)
+        np.testing.assert_array_equal(a.n_peaks, b.n_peaks)
 
 
 def test_config_dict_round_trip() -> None:
