@@ -1,9 +1,10 @@
 """Accuracy table: each leave-one-out model on its own test split, beside cv and linear.
 
-    python scripts/accuracy_table.py [--variant i3]   # markdown to stdout, JSON to docs/
+    python scripts/accuracy_table.py [--variant i3] [--rerun]   # markdown out, JSON in docs/
 
-Runs the same code as ``ssp eval --method {cv,linear,model} --model model_store/ssp-<v>-<split>
---splits <split> --json`` for every split.
+The model rows are the ``metrics.test`` that ``ssp export`` measured into each manifest with
+the code of ``ssp eval --method model --model model_store/ssp-<v>-<split> --splits <split>``;
+``--rerun`` evaluates them again instead.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--variant", default="i3")
+    ap.add_argument("--rerun", action="store_true", help="re-evaluate the models")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO)
     rows: dict[str, dict[str, dict]] = {"cv": {}, "linear": {}, args.variant: {}}
@@ -29,7 +31,11 @@ def main() -> None:
         for name in ("cv", "linear"):
             rows[name][split] = evaluate(make_method(name), [split])[split]
         model = ROOT / "model_store" / f"ssp-{args.variant}-{split}"
-        rows[args.variant][split] = evaluate(make_method("model", model), [split])[split]
+        manifest = json.loads((model / "manifest.json").read_text())
+        if args.rerun or "test" not in manifest.get("metrics", {}):
+            rows[args.variant][split] = evaluate(make_method("model", model), [split])[split]
+        else:
+            rows[args.variant][split] = manifest["metrics"]["test"]
     for r in rows.values():
         r["average"] = average(r)
     (ROOT / "docs" / "accuracy.json").write_text(json.dumps(rows, indent=1))

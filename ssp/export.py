@@ -41,7 +41,7 @@ def load_checkpoint(path: str | Path) -> tuple[SSPNet, dict[str, Any]]:
 
 
 TUNING_GRID = [
-    {"assoc_threshold": a, "peak_threshold": p} for a in (0.05, 0.2) for p in (0.15, 0.5)
+    {"assoc_threshold": a, "peak_threshold": p} for a, p in ((0.2, 0.15), (0.05, 0.15), (0.2, 0.5))
 ]
 
 

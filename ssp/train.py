@@ -341,7 +341,7 @@ def add_parser(sub: Any) -> None:
                    help="validation windows used for model selection (0 = all)")
     p.add_argument("--max-minutes", type=float, default=0.0, help="stop after this time budget")
     p.add_argument("--batch-size", type=int, default=20)
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--lr-step", type=int, default=10, help="epochs between lr decays")
     p.add_argument("--lr-gamma", type=float, default=0.5)
     p.add_argument("--channels", type=int, default=16)
