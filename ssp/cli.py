@@ -70,6 +70,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``ssp`` command; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser(argv).parse_args(argv)
+    args.argv = list(argv)  # the command line, recorded by `ssp train` in checkpoints
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

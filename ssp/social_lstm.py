@@ -493,7 +493,7 @@ def train(args: argparse.Namespace) -> Path:
 
 def _train(args: argparse.Namespace, out: Path) -> Path:
     from ssp.ethucy import data_dir
-    from ssp.train import git_commit, load_windows, split_files
+    from ssp.train import git_commit, load_windows, save_epoch, split_files
 
     if getattr(args, "bf16", False):
         log.warning("--bf16 is ignored for Social-LSTM (fp32 training)")
@@ -532,7 +532,7 @@ def _train(args: argparse.Namespace, out: Path) -> Path:
     meta = {
         "split": args.split, "variant": VARIANT, "kind": KIND, "net": cfg.to_dict(),
         "seed": args.seed,
-        "command": "ssp " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        "command": "ssp " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
         "train_files": split_files(args.split, "train", root),
         "val_files": split_files(args.split, "val", root),
         "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
@@ -571,18 +571,8 @@ def _train(args: argparse.Namespace, out: Path) -> Path:
                "train": {"mse_m2": loss_sum / max(n_batches, 1)}, "val": val}
         history.append(rec)
         log.info("epoch %d done: %s", epoch + 1, json.dumps(rec))
-        ckpt = {"model": model.state_dict(), "meta": meta, "epoch": epoch + 1, "val": val}
-        torch.save(ckpt, out / f"epoch{epoch + 1:03d}.pt")
-        if val["ade"] < best:
-            best = val["ade"]
-            torch.save(ckpt, out / "best.pt")
-            log.info("new best val ADE %.4f m", best)
-        torch.save({"model": model.state_dict(), "opt": opt.state_dict(),
-                    "sched": sched.state_dict(), "epoch": epoch + 1, "step": step, "best": best,
-                    "history": history, "elapsed_s": time.time() - t_start,
-                    "py_rng": random.getstate(), "np_rng": np.random.get_state(),
-                    "torch_rng": torch.get_rng_state()}, state_path)
-        (out / "history.json").write_text(json.dumps(history, indent=1))
+        best = save_epoch(out, state_path, model, opt, sched, meta, epoch + 1, step, val, best,
+                          history, t_start)
         rng = np.random.default_rng(args.seed + epoch + 1)
     log.info("done: best val ADE %.4f m", best)
     return out / "best.pt"

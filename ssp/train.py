@@ -212,6 +212,28 @@ def evaluate_checkpoint_model(model: SSPNet, windows: list[SceneWindow],
     return {"ade": ade_sum / n, "fde": fde_sum / n, "lost": lost / n, "agents": n}
 
 
+def save_epoch(out: Path, state_path: Path, model: torch.nn.Module,
+               opt: torch.optim.Optimizer, sched: Any, meta: dict[str, Any], epoch: int,
+               step: int, val: dict[str, float], best: float, history: list[dict[str, Any]],
+               t_start: float) -> float:
+    """End-of-epoch bookkeeping shared by every trainer: ``epochNNN.pt``, ``best.pt`` when the
+    validation ADE improved, ``last.pt`` with optimiser / scheduler / RNG state for
+    ``--resume``, and ``history.json``. Returns the best validation ADE so far."""
+    ckpt = {"model": model.state_dict(), "meta": meta, "epoch": epoch, "val": val}
+    torch.save(ckpt, out / f"epoch{epoch:03d}.pt")
+    if val["ade"] < best:
+        best = val["ade"]
+        torch.save(ckpt, out / "best.pt")
+        log.info("new best val ADE %.4f m", best)
+    torch.save({"model": model.state_dict(), "opt": opt.state_dict(),
+                "sched": sched.state_dict(), "epoch": epoch, "step": step, "best": best,
+                "history": history, "elapsed_s": time.time() - t_start,
+                "py_rng": random.getstate(), "np_rng": np.random.get_state(),
+                "torch_rng": torch.get_rng_state()}, state_path)
+    (out / "history.json").write_text(json.dumps(history, indent=1))
+    return best
+
+
 def train(args: argparse.Namespace) -> Path:
     """Run (or resume) a training run; returns the path of the best checkpoint."""
     out = Path(args.out or f"runs/{args.variant}-{args.split}")
@@ -254,7 +276,7 @@ def train(args: argparse.Namespace) -> Path:
                  step, best)
     meta = {
         "split": args.split, "variant": args.variant, "net": cfg.to_dict(), "seed": args.seed,
-        "command": "ssp " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        "command": "ssp " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
         "train_files": split_files(args.split, "train", root),
         "val_files": split_files(args.split, "val", root),
         "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
@@ -300,18 +322,8 @@ def train(args: argparse.Namespace) -> Path:
                "lr": opt.param_groups[0]["lr"], "train": train_parts, "val": val}
         history.append(rec)
         log.info("epoch %d done: %s", epoch + 1, json.dumps(rec))
-        ckpt = {"model": model.state_dict(), "meta": meta, "epoch": epoch + 1, "val": val}
-        torch.save(ckpt, out / f"epoch{epoch + 1:03d}.pt")
-        if val["ade"] < best:
-            best = val["ade"]
-            torch.save(ckpt, out / "best.pt")
-            log.info("new best val ADE %.4f m", best)
-        torch.save({"model": model.state_dict(), "opt": opt.state_dict(),
-                    "sched": sched.state_dict(), "epoch": epoch + 1, "step": step, "best": best,
-                    "history": history, "elapsed_s": time.time() - t_start,
-                    "py_rng": random.getstate(), "np_rng": np.random.get_state(),
-                    "torch_rng": torch.get_rng_state()}, state_path)
-        (out / "history.json").write_text(json.dumps(history, indent=1))
+        best = save_epoch(out, state_path, model, opt, sched, meta, epoch + 1, step, val, best,
+                          history, t_start)
         rng = np.random.default_rng(args.seed + epoch + 1)
     log.info("done: best val ADE %.4f m", best)
     return out / "best.pt"
