@@ -16,6 +16,7 @@ time of each stage separately (network time and decode time, as openpifpaf does)
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import time
@@ -51,6 +52,14 @@ class WindowInput:
     window: Window
     tracks_m: np.ndarray
     semantics: np.ndarray | None = None
+
+    @functools.cached_property
+    def pixels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(tracks_px [N, T, 2], last_px [N, 2], prev_px [N, 2])`` computed once and shared
+        by :meth:`FieldPredictor.rasterise` and :meth:`FieldPredictor.decode`."""
+        px = self.window.world_to_pixel(self.tracks_m)
+        last, prev = last_two(px)
+        return px, last, prev
 
 
 @dataclass
@@ -104,13 +113,13 @@ def last_two(tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return last, prev
 
 
-def observed_fields(tracks_px: np.ndarray, stride: int, grid: int) -> np.ndarray:
-    """``[5, g, g]`` ``l_obs`` input from ``[N, T, 2]`` pixel tracks: the localization field of
-    the last observation and each agent's last displacement per step in its cells
-    (:func:`ssp.fields.encode_observation`; 0 for agents with a single observation)."""
-    last, prev = last_two(tracks_px)
-    vel = np.where(np.isfinite(prev).all(-1, keepdims=True), last - prev, 0.0)
-    return encode_observation(last / stride, vel / stride, grid)
+def observed_fields(last_px: np.ndarray, prev_px: np.ndarray, stride: int, grid: int
+                    ) -> np.ndarray:
+    """``[5, g, g]`` ``l_obs`` input from :func:`last_two`'s ``last_px``, ``prev_px`` ``[N, 2]``:
+    the localization field of the last observation and each agent's last displacement per step
+    in its cells (:func:`ssp.fields.encode_observation`; 0 for agents with one observation)."""
+    vel = np.where(np.isfinite(prev_px).all(-1, keepdims=True), last_px - prev_px, 0.0)
+    return encode_observation(last_px / stride, vel / stride, grid)
 
 
 class FieldPredictor:
@@ -149,9 +158,9 @@ class FieldPredictor:
         sem = np.zeros((b, N_SEMANTIC_CLASSES, s, s), dtype=np.float32)
         lobs = np.zeros((b, 5, g, g), dtype=np.float32)
         for i, it in enumerate(items):
-            px = it.window.world_to_pixel(it.tracks_m)
+            px, last, prev = it.pixels
             occ[i] = rasterize(px, self.spec)
-            lobs[i] = observed_fields(px, self.spec.field_stride, g)
+            lobs[i] = observed_fields(last, prev, self.spec.field_stride, g)
             if it.semantics is not None:
                 sem[i] = it.semantics
         return torch.from_numpy(occ), torch.from_numpy(sem), torch.from_numpy(lobs)
@@ -167,8 +176,7 @@ class FieldPredictor:
                ) -> list[WindowOutput]:
         outs: list[WindowOutput] = []
         for i, it in enumerate(items):
-            px = it.window.world_to_pixel(it.tracks_m)
-            last, prev = last_two(px)
+            _, last, prev = it.pixels
             res = decode(loc[i], assoc[i], last, prev, self.spec, self.decoder)
             outs.append(WindowOutput(
                 positions_m=it.window.pixel_to_world(res.positions_px),

@@ -47,7 +47,7 @@ from ssp.data import SceneWindow, windows_for_split
 from ssp.ethucy import SPLITS, data_dir, view_window
 from ssp.fields import encode_targets
 from ssp.geometry import DEFAULT_SPEC, dihedral_array, dihedral_pixels
-from ssp.inference import observed_fields
+from ssp.inference import last_two, observed_fields
 from ssp.network import VARIANTS, NetConfig, SSPNet
 from ssp.raster import rasterize
 
@@ -123,7 +123,8 @@ def make_sample(w: SceneWindow, masks: dict[str, np.ndarray], k: int = 0, flip: 
     last = px[:, obs_steps - 1]
     chained = np.isfinite(last).all(-1)
     cells = px[chained] / spec.field_stride
-    l_obs = observed_fields(px[chained][:, :obs_steps], spec.field_stride, spec.field_size)
+    l_obs = observed_fields(*last_two(px[chained][:, :obs_steps]), spec.field_stride,
+                            spec.field_size)
     loc, assoc = encode_targets(cells[:, obs_steps - 1], cells[:, obs_steps:], spec.field_size)
     sem = masks.get(w.view)
     if sem is None:
@@ -178,7 +179,6 @@ def evaluate_checkpoint_model(model: SSPNet, windows: list[SceneWindow],
     """Validation ADE/FDE (metres) of an eager model on protocol windows, decoded for real."""
     from ssp.baselines import constant_velocity
     from ssp.decoder import DecoderConfig, decode
-    from ssp.inference import last_two
 
     spec = DEFAULT_SPEC
     cfg = cfg or DecoderConfig()
