@@ -52,14 +52,9 @@ def tune_decoder(model: SSPNet, split: str, n_windows: int = 100, seed: int = 0
     Evaluates :data:`TUNING_GRID` on ``n_windows`` protocol windows of the val files and keeps
     the lowest ADE. Returns the config and the table of results (recorded in the manifest).
     """
-    import numpy as np
+    from ssp.train import evaluate_checkpoint_model, load_windows, subsample, view_masks
 
-    from ssp.train import evaluate_checkpoint_model, load_windows, view_masks
-
-    windows = load_windows(split, "val", None, protocol=True)
-    if len(windows) > n_windows:
-        rng = np.random.default_rng(seed)
-        windows = [windows[i] for i in sorted(rng.choice(len(windows), n_windows, False))]
+    windows = subsample(load_windows(split, "val", None, protocol=True), n_windows, seed)
     masks = view_masks(model.cfg.variant == "i4")
     rows = []
     for overrides in TUNING_GRID:

@@ -493,7 +493,7 @@ def train(args: argparse.Namespace) -> Path:
 
 def _train(args: argparse.Namespace, out: Path) -> Path:
     from ssp.ethucy import data_dir
-    from ssp.train import git_commit, load_windows, save_epoch, split_files
+    from ssp.train import git_commit, load_windows, resume_state, save_epoch, split_files, subsample
 
     if getattr(args, "bf16", False):
         log.warning("--bf16 is ignored for Social-LSTM (fp32 training)")
@@ -508,27 +508,13 @@ def _train(args: argparse.Namespace, out: Path) -> Path:
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=args.lr_step, gamma=args.lr_gamma)
     train_s = _samples(load_windows(args.split, "train", root, protocol=False))
     val_w = load_windows(args.split, "val", root, protocol=True)
-    if args.val_windows and len(val_w) > args.val_windows:
-        rng_v = np.random.default_rng(0)
-        val_w = [val_w[i] for i in sorted(rng_v.choice(len(val_w), args.val_windows, False))]
+    val_w = subsample(val_w, args.val_windows)
     val_s = _samples(val_w)
     log.info("split %s: %d train windows, %d val windows; variant %s; %d params", args.split,
              len(train_s), len(val_s), VARIANT, sum(p.numel() for p in model.parameters()))
     state_path = out / "last.pt"
-    epoch0, step, best, history = 0, 0, math.inf, []
-    elapsed0 = 0.0
-    if args.resume and state_path.exists():
-        st = torch.load(state_path, map_location="cpu", weights_only=False)
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["opt"])
-        sched.load_state_dict(st["sched"])
-        epoch0, step, best, history = st["epoch"], st["step"], st["best"], st["history"]
-        elapsed0 = st.get("elapsed_s", 0.0)
-        random.setstate(st["py_rng"])
-        np.random.set_state(st["np_rng"])
-        torch.set_rng_state(st["torch_rng"])
-        log.info("resumed from %s at epoch %d step %d (best val ADE %.4f)", state_path, epoch0,
-                 step, best)
+    epoch0, step, best, history, elapsed0 = resume_state(
+        state_path if args.resume else None, model, opt, sched)
     meta = {
         "split": args.split, "variant": VARIANT, "kind": KIND, "net": cfg.to_dict(),
         "seed": args.seed,

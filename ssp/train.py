@@ -212,6 +212,33 @@ def evaluate_checkpoint_model(model: SSPNet, windows: list[SceneWindow],
     return {"ade": ade_sum / n, "fde": fde_sum / n, "lost": lost / n, "agents": n}
 
 
+def subsample(windows: list[Any], n: int, seed: int = 0) -> list[Any]:
+    """A fixed random subset of ``n`` windows in their original order (all if ``n`` is 0)."""
+    if not n or len(windows) <= n:
+        return windows
+    rng = np.random.default_rng(seed)
+    return [windows[i] for i in sorted(rng.choice(len(windows), n, replace=False))]
+
+
+def resume_state(state_path: Path | None, model: torch.nn.Module, opt: torch.optim.Optimizer,
+                 sched: Any) -> tuple[int, int, float, list[dict[str, Any]], float]:
+    """Restore ``last.pt`` (model, optimiser, scheduler, RNG states) written by
+    :func:`save_epoch`; returns ``(epoch, step, best, history, elapsed_s)``, or a fresh start
+    when ``state_path`` is None or missing."""
+    if state_path is None or not state_path.exists():
+        return 0, 0, math.inf, [], 0.0
+    st = torch.load(state_path, map_location="cpu", weights_only=False)
+    model.load_state_dict(st["model"])
+    opt.load_state_dict(st["opt"])
+    sched.load_state_dict(st["sched"])
+    random.setstate(st["py_rng"])
+    np.random.set_state(st["np_rng"])
+    torch.set_rng_state(st["torch_rng"])
+    log.info("resumed from %s at epoch %d step %d (best val ADE %.4f)", state_path, st["epoch"],
+             st["step"], st["best"])
+    return st["epoch"], st["step"], st["best"], st["history"], st.get("elapsed_s", 0.0)
+
+
 def save_epoch(out: Path, state_path: Path, model: torch.nn.Module,
                opt: torch.optim.Optimizer, sched: Any, meta: dict[str, Any], epoch: int,
                step: int, val: dict[str, float], best: float, history: list[dict[str, Any]],
@@ -254,26 +281,12 @@ def train(args: argparse.Namespace) -> Path:
     masks = view_masks(args.variant == "i4")
     train_w = load_windows(args.split, "train", root, protocol=False)
     val_w = load_windows(args.split, "val", root, protocol=True)
-    if args.val_windows and len(val_w) > args.val_windows:
-        rng_v = np.random.default_rng(0)
-        val_w = [val_w[i] for i in sorted(rng_v.choice(len(val_w), args.val_windows, False))]
+    val_w = subsample(val_w, args.val_windows)
     log.info("split %s: %d train windows, %d val windows; variant %s; %d params", args.split,
              len(train_w), len(val_w), args.variant, sum(p.numel() for p in model.parameters()))
     state_path = out / "last.pt"
-    epoch0, step, best, history = 0, 0, math.inf, []
-    elapsed0 = 0.0
-    if args.resume and state_path.exists():
-        st = torch.load(state_path, map_location="cpu", weights_only=False)
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["opt"])
-        sched.load_state_dict(st["sched"])
-        epoch0, step, best, history = st["epoch"], st["step"], st["best"], st["history"]
-        elapsed0 = st.get("elapsed_s", 0.0)
-        random.setstate(st["py_rng"])
-        np.random.set_state(st["np_rng"])
-        torch.set_rng_state(st["torch_rng"])
-        log.info("resumed from %s at epoch %d step %d (best val ADE %.4f)", state_path, epoch0,
-                 step, best)
+    epoch0, step, best, history, elapsed0 = resume_state(
+        state_path if args.resume else None, model, opt, sched)
     meta = {
         "split": args.split, "variant": args.variant, "net": cfg.to_dict(), "seed": args.seed,
         "command": "ssp " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
