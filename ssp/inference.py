@@ -122,7 +122,37 @@ def observed_fields(last_px: np.ndarray, prev_px: np.ndarray, stride: int, grid:
     return encode_observation(last_px / stride, vel / stride, grid)
 
 
-class FieldPredictor:
+class StagedPredictor:
+    """What the service and ``ssp eval`` call: ``rasterise`` (inputs of the network),
+    ``forward`` (one pass over the batch) and ``decode`` (back to metres), timed separately by
+    :meth:`predict`. :class:`FieldPredictor` and ``ssp.social_lstm.TrackPredictor`` fill in the
+    three stages."""
+
+    def rasterise(self, items: list[WindowInput]) -> Any:
+        raise NotImplementedError
+
+    def forward(self, *inputs: Any) -> Any:
+        raise NotImplementedError
+
+    def decode(self, items: list[WindowInput], *outputs: Any) -> list[WindowOutput]:
+        raise NotImplementedError
+
+    def predict(self, items: list[WindowInput]) -> BatchOutput:
+        """rasterise -> forward -> decode for a batch of windows (one forward pass)."""
+        if not items:
+            return BatchOutput([], {"rasterise": 0.0, "forward": 0.0, "decode": 0.0})
+        t0 = time.perf_counter()
+        inputs = self.rasterise(items)
+        t1 = time.perf_counter()
+        outputs = self.forward(*inputs)
+        t2 = time.perf_counter()
+        outs = self.decode(items, *outputs)
+        t3 = time.perf_counter()
+        return BatchOutput(outs, {"rasterise": (t1 - t0) * 1e3, "forward": (t2 - t1) * 1e3,
+                                  "decode": (t3 - t2) * 1e3})
+
+
+class FieldPredictor(StagedPredictor):
     """A loaded SSP model: TorchScript module, manifest, raster spec and decoder thresholds."""
 
     def __init__(self, module: torch.jit.ScriptModule, manifest: dict[str, Any]) -> None:
@@ -186,19 +216,6 @@ class FieldPredictor:
             ))
         return outs
 
-    def predict(self, items: list[WindowInput]) -> BatchOutput:
-        """rasterise -> forward -> decode for a batch of windows (one forward pass)."""
-        if not items:
-            return BatchOutput([], {"rasterise": 0.0, "forward": 0.0, "decode": 0.0})
-        t0 = time.perf_counter()
-        occ, sem, lobs = self.rasterise(items)
-        t1 = time.perf_counter()
-        loc, assoc = self.forward(occ, sem, lobs)
-        t2 = time.perf_counter()
-        outs = self.decode(items, loc, assoc)
-        t3 = time.perf_counter()
-        return BatchOutput(outs, {"rasterise": (t1 - t0) * 1e3, "forward": (t2 - t1) * 1e3,
-                                  "decode": (t3 - t2) * 1e3})
 
     def warmup(self, n: int = 2) -> None:
         """Run a few forward passes on an empty window (TorchScript profiles on first calls)."""

@@ -67,7 +67,7 @@ from torch import nn
 from tqdm import tqdm
 
 from ssp.geometry import DEFAULT_SPEC, RasterSpec, Window
-from ssp.inference import BatchOutput, WindowInput, WindowOutput
+from ssp.inference import StagedPredictor, WindowInput, WindowOutput
 
 log = logging.getLogger(__name__)
 
@@ -257,7 +257,7 @@ def fill_gaps(tracks: np.ndarray) -> np.ndarray:
 
 # --- the predictor the service and `ssp eval` use ---------------------------------------------
 
-class TrackPredictor:
+class TrackPredictor(StagedPredictor):
     """A loaded Social-LSTM model with :class:`ssp.inference.FieldPredictor`'s interface.
 
     The service's batch worker calls ``rasterise`` (per job segment; results concatenated along
@@ -337,19 +337,6 @@ class TrackPredictor:
                                      lost_step=np.full(n, -1, dtype=np.int64)))
         return outs
 
-    def predict(self, items: list[WindowInput]) -> BatchOutput:
-        """rasterise -> forward -> decode for a batch of windows (one forward pass)."""
-        if not items:
-            return BatchOutput([], {"rasterise": 0.0, "forward": 0.0, "decode": 0.0})
-        t0 = time.perf_counter()
-        tracks, counts, observed = self.rasterise(items)
-        t1 = time.perf_counter()
-        pos, conf = self.forward(tracks, counts, observed)
-        t2 = time.perf_counter()
-        outs = self.decode(items, pos, conf)
-        t3 = time.perf_counter()
-        return BatchOutput(outs, {"rasterise": (t1 - t0) * 1e3, "forward": (t2 - t1) * 1e3,
-                                  "decode": (t3 - t2) * 1e3})
 
     def warmup(self, n: int = 2) -> None:
         """A few passes on two walkers (TorchScript profiles on first calls)."""
