@@ -67,6 +67,17 @@ def tune_decoder(model: SSPNet, split: str, n_windows: int = 100, seed: int = 0
     return DecoderConfig(**{k: best[k] for k in TUNING_GRID[0]}), rows
 
 
+def training_record(meta: dict[str, Any], ckpt: dict[str, Any], **extra: Any
+                    ) -> dict[str, Any]:
+    """The manifest's ``training`` block (how to reproduce the model) from a checkpoint."""
+    return {
+        "command": meta["command"], "seed": meta["seed"], "lr": meta.get("lr"),
+        "batch_size": meta.get("batch_size"), "epoch": ckpt.get("epoch"),
+        "train_files": meta["train_files"], "val_files": meta["val_files"],
+        "git_commit": meta["git_commit"], "val": ckpt.get("val"), **extra,
+    }
+
+
 def default_name(meta: dict[str, Any]) -> str:
     return "ssp-all" if meta["split"] == "all" else f"ssp-{meta['variant']}-{meta['split']}"
 
@@ -107,12 +118,7 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
         "net": cfg.to_dict(),
         "params": sum(p.numel() for p in model.parameters()),
         "split": meta["split"],
-        "training": {
-            "command": meta["command"], "seed": meta["seed"], "lr": meta.get("lr"),
-            "batch_size": meta.get("batch_size"), "epoch": ckpt.get("epoch"),
-            "train_files": meta["train_files"], "val_files": meta["val_files"],
-            "git_commit": meta["git_commit"], "val": ckpt.get("val"),
-        },
+        "training": training_record(meta, ckpt),
         "model_sha256": hashlib.sha256(pt.read_bytes()).hexdigest(),
         "io": {
             "inputs": {"occupancy": [None, cfg.obs_steps, DEFAULT_SPEC.size, DEFAULT_SPEC.size],

@@ -575,6 +575,8 @@ def default_name(split: str) -> str:
 def build_manifest(model: SocialLSTM, meta: dict[str, Any], ckpt: dict[str, Any],
                    name: str, version: str, model_sha256: str) -> dict[str, Any]:
     """The manifest of an exported Social-LSTM (same layout as :func:`ssp.export.export`'s)."""
+    from ssp.export import training_record
+
     cfg = model.cfg
     return {
         "manifest_version": MANIFEST_VERSION,
@@ -595,13 +597,8 @@ def build_manifest(model: SocialLSTM, meta: dict[str, Any], ckpt: dict[str, Any]
         "net": cfg.to_dict(),
         "params": sum(p.numel() for p in model.parameters()),
         "split": meta["split"],
-        "training": {
-            "command": meta["command"], "seed": meta["seed"], "lr": meta.get("lr"),
-            "batch_size": meta.get("batch_size"), "epoch": ckpt.get("epoch"),
-            "train_files": meta["train_files"], "val_files": meta["val_files"],
-            "git_commit": meta["git_commit"], "val": ckpt.get("val"),
-            "loss": "mean squared L2 position error over the 12 predicted steps",
-        },
+        "training": training_record(
+            meta, ckpt, loss="mean squared L2 position error over the 12 predicted steps"),
         "model_sha256": model_sha256,
         "io": {"inputs": {"tracks": [None, cfg.obs_steps, 2], "counts": [None]},
                "outputs": {"positions": [None, cfg.pred_steps, 2]}},
