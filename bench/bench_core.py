@@ -10,34 +10,13 @@ decode). Prints medians in ms and a markdown table. Run it on an otherwise idle 
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
-import numpy as np
+from common import median_ms as _median_ms
+from common import walker_tracks as tracks
 
 from ssp.decoder import DecoderConfig, decode
 from ssp.fields import encode_targets
 from ssp.raster import rasterize
-
-
-def _median_ms(fn, repeats: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts)
-
-
-def tracks(n: int, seed: int = 0) -> np.ndarray:
-    """``[N, 20, 2]`` pixel tracks: uniform starts, 0.5-1.5 m/s, straight lines."""
-    rng = np.random.default_rng(seed)
-    start = rng.uniform(20, 236, (n, 2))
-    speed = rng.uniform(0.5, 1.5, n) * 0.4 / 0.1  # px per 0.4 s step
-    ang = rng.uniform(0, 2 * np.pi, n)
-    vel = np.stack([np.cos(ang), np.sin(ang)], -1) * speed[:, None]
-    return start[:, None] + vel[:, None] * np.arange(-7, 13)[None, :, None]
 
 
 def main() -> None:

@@ -38,21 +38,12 @@ from types import ModuleType
 
 import cv2
 import numpy as np
+from common import walker_tracks as tracks
 
 from ssp import decoder as current
 from ssp.fields import encode_targets
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def tracks(n: int, seed: int = 0) -> np.ndarray:
-    """``[N, 20, 2]`` pixel tracks: uniform starts, 0.5-1.5 m/s, straight lines."""
-    rng = np.random.default_rng(seed)
-    start = rng.uniform(20, 236, (n, 2))
-    speed = rng.uniform(0.5, 1.5, n) * 0.4 / 0.1  # px per 0.4 s step
-    ang = rng.uniform(0, 2 * np.pi, n)
-    vel = np.stack([np.cos(ang), np.sin(ang)], -1) * speed[:, None]
-    return start[:, None] + vel[:, None] * np.arange(-7, 13)[None, :, None]
 
 
 def fields(px: np.ndarray, noise: float, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:

@@ -12,13 +12,17 @@ import argparse
 import json
 import logging
 import platform
-import statistics
-import time
 
 import torch
+from common import median_ms
 
 from ssp.network import VARIANTS, NetConfig, SSPNet, count_macs
 from ssp.train import loss_fn
+
+
+def _median_ms(fn, repeats: int, warmup: int = 3) -> float:
+    return median_ms(fn, repeats, warmup)
+
 
 log = logging.getLogger("bench_network")
 
@@ -29,17 +33,6 @@ def _inputs(b: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     sem = (torch.rand(b, 5, 256, 256, generator=g) > 0.5).float()
     lobs = torch.zeros(b, 5, 64, 64)
     return occ, sem, lobs
-
-
-def _median_ms(fn, repeats: int, warmup: int = 3) -> float:
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts)
 
 
 def bench_variant(variant: str, repeats: int) -> dict[str, float | str | int]:

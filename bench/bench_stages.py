@@ -33,11 +33,10 @@ import argparse
 import contextlib
 import json
 import logging
-import statistics
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +45,7 @@ import torch
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "loadtest"))
 
+from common import median_ms  # noqa: E402
 from payloads import encode, request_body  # noqa: E402
 
 from app.batching import JobResult  # noqa: E402
@@ -55,6 +55,11 @@ from app.settings import Settings  # noqa: E402
 from app.store import ServedModel  # noqa: E402
 from ssp.inference import FieldPredictor  # noqa: E402
 from ssp.social_lstm import SLSTMConfig, SocialLSTM, TrackPredictor, build_manifest  # noqa: E402
+
+
+def _median_ms(fn, repeats: int, warmup: int = 2) -> float:
+    return median_ms(fn, repeats, warmup)
+
 
 log = logging.getLogger("bench_stages")
 
@@ -96,17 +101,6 @@ def fresh_slstm(out: Path) -> Path:
     m = build_manifest(net, meta, {}, "fresh-slstm", "untrained", "n/a")
     (d / "manifest.json").write_text(json.dumps(m, indent=1))
     return d
-
-
-def _median_ms(fn: Callable[[], Any], repeats: int, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts)
 
 
 @contextlib.contextmanager
