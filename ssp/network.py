@@ -137,46 +137,72 @@ class NonLocalBlock(nn.Module):
 # Prior confidences enter as logits 4 (2p - 1): p = 1 -> 0.98, p = 0 -> 0.02.
 
 
-def spread_flow(vel: Tensor, p: Tensor) -> Tensor:
-    """Confidence-weighted normalised 3x3 average of a per-cell velocity ``[B, 2, g, g]``: fills
-    the cells next to an agent's diamond (where it will be next) and stays 0 far from agents."""
-    num = F.avg_pool2d(vel * p, 3, stride=1, padding=1)
-    den = F.avg_pool2d(p, 3, stride=1, padding=1)
-    return num / (den + 1e-3)
-
-
 def cv_prior(prev: Tensor, flow: Tensor) -> tuple[Tensor, Tensor]:
-    """Constant-velocity prediction of the next localization field.
+    """Constant-velocity prediction of the next localization field, in two exact steps.
 
-    ``L_{t-1}`` warped backwards by the flow ``v``: destination cell ``c`` takes the cell ``n``
-    nearest to ``s = c - v(c)`` (nearest, not bilinear, sampling: interpolating across the border
-    between two agents' cells would blend vectors that point at different agents), and its
-    vector is corrected by the sub-cell remainder, ``off(n) + (n - s)``, which points exactly at
-    ``P_{t-1} + v``. Confidence moves with it. The flow is carried along the same way and then
-    spread to the neighbouring cells (normalised 3x3 average, weighted by confidence), so the
-    leading edge of a moving diamond has a flow at the next step.
+    1. **Move.** Every cell ``n`` moves by the change of its agent's base cell, ``s = floor(P +
+       v) - floor(P)`` with ``P = centre(n) + off(n)``, carrying its confidence and flow; its
+       vector becomes ``off(n) + v - s``, pointing exactly at ``Q = P + v``. All cells of one
+       agent carry the same ``P`` and flow, so the diamond moves as a whole around its base cell
+       (where several cells land on one, the highest confidence wins, then the shortest vector).
+    2. **Re-shape.** The moved diamond keeps the shape it had around ``P``; the field's rule
+       (:mod:`ssp.fields`: a cell belongs to the nearest agent within Manhattan distance
+       ``d0 + 0.5``) is then restored exactly: each cell takes, among the agents pointed at by
+       itself and its 8 neighbours, the one with the highest ``p - 0.01 |Q - centre|^2``
+       within that distance (vectors stay under 4 cells, so the distance term never outweighs
+       a confidence gap of 0.16). Cells with no such agent are empty.
+
+    With the head at zero this reproduces :func:`ssp.fields.encode_localization` of the
+    constant-velocity future (a backward warp with interpolated or spread flows lost 12-19 % of
+    the agents and scored ADE 0.52-0.59 m against CV's 0.456; see the README).
 
     Args:
         prev: ``[B, 3, g, g]`` field ``L_{t-1}`` (dx, dy in cells, p).
-        flow: ``[B, 2, g, g]`` displacement per step at ``t-1`` (cells).
+        flow: ``[B, 2, g, g]`` displacement per step at ``t-1`` (cells), in ``L_{t-1}``'s cells.
 
     Returns:
-        ``(prior [B, 3, g, g], flow at t [B, 2, g, g])``.
+        ``(prior [B, 3, g, g], flow at t [B, 2, g, g])`` (the flow in the prior's cells).
     """
     b, _, h, wd = prev.shape
-    ys = (torch.arange(h, dtype=prev.dtype, device=prev.device) + 0.5).view(1, h, 1)
-    xs = (torch.arange(wd, dtype=prev.dtype, device=prev.device) + 0.5).view(1, 1, wd)
-    sx = xs - flow[:, 0]
-    sy = ys - flow[:, 1]
-    rx = torch.floor(sx) + 0.5 - sx  # nearest source centre minus the source point
-    ry = torch.floor(sy) + 0.5 - sy
-    grid = torch.stack([sx / wd * 2.0 - 1.0, sy / h * 2.0 - 1.0], dim=-1)  # [B, g, g, 2]
-    warped = F.grid_sample(torch.cat([prev, flow], dim=1), grid, mode="nearest",
-                           padding_mode="zeros", align_corners=False)
-    wp = warped[:, 2:3]
-    off = warped[:, 0:2] + torch.stack([rx, ry], dim=1) * (wp > 0).to(prev.dtype)
-    prior = torch.cat([off, wp], dim=1)
-    return prior, spread_flow(warped[:, 3:5], wp)
+    hw = h * wd
+    ys = torch.arange(h, dtype=prev.dtype, device=prev.device).view(1, h, 1) + 0.5
+    xs = torch.arange(wd, dtype=prev.dtype, device=prev.device).view(1, 1, wd) + 0.5
+    pos = torch.stack([xs + prev[:, 0], ys + prev[:, 1]], dim=1)
+    shift = torch.floor(pos + flow) - torch.floor(pos)
+    dx = xs - 0.5 + shift[:, 0]
+    dy = ys - 0.5 + shift[:, 1]
+    inside = (dx >= 0) & (dx < wd) & (dy >= 0) & (dy < h)
+    dest = torch.where(inside, dy * wd + dx, torch.full_like(dx, float(hw))).long().flatten(1)
+    off = prev[:, 0:2] + flow - shift
+    score = (prev[:, 2] - 0.01 * (off * off).sum(1)).flatten(1)  # [B, hw]
+    best = torch.full((b, hw + 1), -1e9, dtype=prev.dtype, device=prev.device)
+    best = best.scatter_reduce(1, dest, score, reduce="amax", include_self=True)
+    src = torch.arange(hw, device=prev.device).unsqueeze(0).expand(b, hw)
+    cand = torch.where(score >= best.gather(1, dest), src, torch.full_like(src, -1))
+    win = torch.full((b, hw + 1), -1, dtype=torch.long, device=prev.device)
+    win = win.scatter_reduce(1, dest, cand, reduce="amax", include_self=True)[:, :hw]
+    vals = torch.cat([off, prev[:, 2:3], flow], dim=1).flatten(2)  # [B, 5, hw]
+    moved = vals.gather(2, win.clamp(min=0).unsqueeze(1).expand(-1, 5, -1)).reshape(b, 5, h, wd)
+    has = (win >= 0).reshape(b, 1, h, wd).to(prev.dtype)
+    # step 2: absolute target Q per moved cell, then a 3x3 nearest-agent re-assignment,
+    # all 9 neighbours at once (a loop over them cost 1 ms per step at batch 1)
+    q = torch.stack([xs + moved[:, 0], ys + moved[:, 1]], dim=1)
+    x = torch.cat([q, moved[:, 2:3], has, moved[:, 3:5]], dim=1)  # [B, 6, g, g]
+    xp = F.pad(x, (1, 1, 1, 1))
+    taps: list[Tensor] = []
+    for oy in range(3):
+        for ox in range(3):
+            taps.append(xp[:, :, oy:oy + h, ox:ox + wd])
+    u = torch.stack(taps, dim=2)  # [B, 6, 9, g, g]
+    centre = torch.cat([xs.expand(1, h, wd), ys.expand(1, h, wd)], dim=0)  # [2, g, g]
+    d = u[:, 0:2] - centre.unsqueeze(1)  # [B, 2, 9, g, g]
+    ok = (u[:, 3] > 0) & (d.abs().sum(1) <= 2.5)
+    sc = torch.where(ok, u[:, 2] - 0.01 * (d * d).sum(1), torch.full_like(u[:, 2], -1e9))
+    best_s, idx = sc.max(dim=1, keepdim=True)  # [B, 1, g, g]
+    pick = torch.cat([d, u[:, 2:3], u[:, 4:6]], dim=1)  # [B, 5, 9, g, g]
+    out = pick.gather(2, idx.unsqueeze(1).expand(-1, 5, -1, -1, -1)).squeeze(2)
+    out = out * (best_s > -1e8).to(prev.dtype)
+    return out[:, 0:3], out[:, 3:5]
 
 
 def concat_attention(a: Tensor, b: Tensor, g: Tensor) -> Tensor:
@@ -336,7 +362,7 @@ class SSPNet(nn.Module):
         prev = l_obs[:, 0:3]
         # L_{obs-1} in the cells of L_obs: the same agents, one step of their motion back
         prev2 = torch.cat([l_obs[:, 0:2] - l_obs[:, 3:5], l_obs[:, 2:3]], dim=1)
-        flow = spread_flow(l_obs[:, 3:5], l_obs[:, 2:3])
+        flow = l_obs[:, 3:5]
         locs: list[Tensor] = []
         assocs: list[Tensor] = []
         for _ in range(self.pred_steps):

@@ -295,6 +295,16 @@ def train(args: argparse.Namespace) -> Path:
         "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
     }
     t_start = time.time() - elapsed0
+    if not history:
+        # Epoch 0: the untrained network is the constant-velocity prior in field space; it
+        # takes part in model selection, so training only replaces it when val improves.
+        val = evaluate_checkpoint_model(model, val_w, masks)
+        rec0 = {"epoch": 0, "step": 0, "elapsed_min": (time.time() - t_start) / 60,
+                "lr": opt.param_groups[0]["lr"], "train": {}, "val": val}
+        history.append(rec0)
+        log.info("epoch 0 (untrained) done: %s", json.dumps(rec0))
+        best = save_epoch(out, state_path, model, opt, sched, meta, 0, 0, val, best, history,
+                          t_start)
     rng = np.random.default_rng(args.seed + epoch0)
     autocast = args.bf16
     for epoch in range(epoch0, args.epochs):

@@ -1,8 +1,12 @@
 """Network: shapes for every variant, the exact O(N log N) non-local attention, I4 semantics."""
 
+import numpy as np
 import pytest
 import torch
 
+from ssp.decoder import decode
+from ssp.fields import encode_localization, encode_observation
+from ssp.inference import observed_fields
 from ssp.network import (
     VARIANTS,
     NetConfig,
@@ -10,6 +14,7 @@ from ssp.network import (
     concat_attention,
     concat_attention_dense,
     count_macs,
+    cv_prior,
 )
 
 TINY = {"enc_channels": 8, "dec_channels": 8, "nl_channels": 4, "head_channels": 8}
@@ -81,3 +86,71 @@ def test_count_macs_positive_and_variant_ordering() -> None:
     ed = count_macs(SSPNet(NetConfig(variant="ed", **TINY)), (occ, sem, lobs))
     i4 = count_macs(SSPNet(NetConfig(variant="i4", **TINY)), (occ, sem, lobs))
     assert 0 < ed < i4
+
+
+def _agents_in(field: torch.Tensor) -> list[tuple[float, float]]:
+    """Distinct positions (cells) the confident cells of ``[3, g, g]`` point at."""
+    g = field.shape[-1]
+    rows, cols = torch.nonzero(field[2] > 0.5, as_tuple=True)
+    pos = {(round(float(c) + 0.5 + float(field[0, r, c]), 4),
+            round(float(r) + 0.5 + float(field[1, r, c]), 4))
+           for r, c in zip(rows, cols, strict=True)}
+    assert all(0 <= x < g and 0 <= y < g for x, y in pos)
+    return sorted(pos)
+
+
+@pytest.mark.parametrize("vel", [(1.3, -0.6), (0.2, 0.1), (-2.4, 0.0), (0.0, 0.0)])
+def test_cv_prior_moves_whole_diamonds_at_constant_velocity(vel: tuple[float, float]) -> None:
+    """Slow agents too (sub-cell steps once drifted their vectors off the diamond)."""
+    last = np.array([[30.3, 20.7], [12.9, 40.1]])
+    v = np.array([vel, (-vel[1], vel[0])])
+    lobs = torch.from_numpy(encode_observation(last, v, 64))[None]
+    prev, flow = lobs[:, 0:3], lobs[:, 3:5]
+    for t in range(1, 13):
+        prev, flow = cv_prior(prev, flow)
+        expected = last + t * v
+        got = _agents_in(prev[0])
+        assert len(got) == 2
+        assert np.allclose(sorted(map(tuple, expected.round(4))), got, atol=1e-3)
+        # no cell left behind (the exact cell sets are checked against the encoder below)
+        centres = torch.nonzero(prev[0, 2] > 0.5).float() + 0.5  # (row, col)
+        near = torch.zeros(len(centres), dtype=torch.bool)
+        for ex, ey in expected:
+            d = (centres[:, 1] - ex).abs() + (centres[:, 0] - ey).abs()
+            assert float(d.min()) <= 1.0  # its own cell
+            near |= d <= 2.5 + 1e-3  # float32 positions on the 2.5 boundary
+        assert bool(near.all())
+
+
+def test_untrained_network_decodes_to_constant_velocity() -> None:
+    """With the head at its initialisation the network is the CV prior, decoded for real."""
+    torch.manual_seed(0)
+    net = SSPNet(NetConfig(variant="i3", **TINY)).eval()
+    last_px = np.array([[100.0, 120.0], [160.0, 90.0], [60.0, 200.0]])
+    vel_px = np.array([[5.0, 1.5], [-3.0, 4.0], [0.8, -0.4]])
+    lobs = torch.from_numpy(observed_fields(last_px, last_px - vel_px, 4, 64))[None]
+    occ = torch.zeros(1, 8, 256, 256)
+    with torch.no_grad():
+        loc, assoc = net(occ, torch.zeros(1, 5, 256, 256), lobs)
+    res = decode(loc[0].numpy(), assoc[0].numpy(), last_px, last_px - vel_px)
+    cv = last_px[:, None] + vel_px[:, None] * np.arange(1, 13)[None, :, None]
+    assert (res.status == 0).all()
+    assert np.abs(res.positions_px - cv).max() < 0.5  # px (5 cm), over all 12 steps
+
+
+def test_cv_prior_matches_the_field_encoder() -> None:
+    """Twelve prior steps from l_obs give exactly the field the target encoder draws for the
+    constant-velocity future (cells, confidences and vectors), for agents close together."""
+    rng = np.random.default_rng(3)
+    last = rng.uniform(20, 44, (12, 2))
+    v = rng.normal(0, 0.8, (12, 2))
+    lobs = torch.from_numpy(encode_observation(last, v, 64))[None].double()
+    prev, flow = lobs[:, 0:3], lobs[:, 3:5]
+    fut = last[:, None] + v[:, None] * np.arange(1, 13)[None, :, None]
+    target = encode_localization(fut, 64)
+    for t in range(12):
+        prev, flow = cv_prior(prev, flow)
+        assert torch.equal(prev[0, 2] > 0.5, torch.from_numpy(target[t, 2] > 0.5))
+        on = prev[0, 2] > 0.5
+        assert torch.allclose(prev[0, 0:2][:, on], torch.from_numpy(target[t, 0:2]).double()[:, on],
+                              atol=1e-6)

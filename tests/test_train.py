@@ -16,13 +16,16 @@ def test_train_then_resume(tmp_path: Path) -> None:
             "--epoch-windows", "4", "--batch-size", "2", "--val-windows", "3",
             "--threads", "1", "--no-progress", "--out", str(out)]
     assert main([*args, "--epochs", "1"]) == 0
-    for name in ("best.pt", "last.pt", "epoch001.pt", "history.json", "train.log"):
+    for name in ("best.pt", "last.pt", "epoch000.pt", "epoch001.pt", "history.json",
+                 "train.log"):
         assert (out / name).is_file()
-    assert len(json.loads((out / "history.json").read_text())) == 1
+    history = json.loads((out / "history.json").read_text())
+    assert [h["epoch"] for h in history] == [0, 1]  # epoch 0: the untrained prior, validated
+    assert history[0]["step"] == 0 and "ade" in history[0]["val"]
     assert main([*args, "--epochs", "2", "--resume"]) == 0
     history = json.loads((out / "history.json").read_text())
-    assert [h["epoch"] for h in history] == [1, 2]
-    assert history[1]["step"] == 4  # 2 steps per epoch, counted on from the first run
+    assert [h["epoch"] for h in history] == [0, 1, 2]
+    assert history[2]["step"] == 4  # 2 steps per epoch, counted on from the first run
     model, ckpt = load_checkpoint(out / "best.pt")
     assert ckpt["meta"]["split"] == "zara1" and model.cfg.variant == "ed"
     assert ckpt["meta"]["command"].startswith("ssp train --split zara1 --variant ed")
