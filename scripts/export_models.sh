@@ -1,18 +1,43 @@
 #!/usr/bin/env bash
-# Export the trained checkpoints of scripts/train_models.sh into model_store/ (decoder thresholds
-# tuned on each split's val files, test metrics in each manifest), then write the accuracy table.
+# Export the checkpoints of scripts/train_models.sh into model_store/ (decoder thresholds tuned
+# on each split's val files, test metrics in each manifest, training logs beside the model),
+# choose the production model ssp-all between I3 and I4 on the val files, then write the
+# accuracy table. Usage: scripts/export_models.sh [what]   what: loo | all | slstm | table
 set -euo pipefail
 cd "$(dirname "$0")/.."
-V=${1:-i3}
+WHAT=${1:-loo}
 SSP="env PYTHONPATH=. .venv/bin/python -m ssp.cli"
-$SSP export "runs/$V-all/best.pt" model_store/ssp-all --tune-decoder
-for s in eth hotel univ zara1 zara2; do
-  $SSP export "runs/$V-$s/best.pt" "model_store/ssp-$V-$s" --tune-decoder
-done
-for s in eth hotel univ zara1 zara2; do mkdir -p "model_store/ssp-$V-$s/logs"; done
-mkdir -p model_store/ssp-all/logs
-cp "runs/$V-all/train.log" "runs/$V-all/history.json" model_store/ssp-all/logs/
-for s in eth hotel univ zara1 zara2; do
-  cp "runs/$V-$s/train.log" "runs/$V-$s/history.json" "model_store/ssp-$V-$s/logs/"
-done
-env PYTHONPATH=. .venv/bin/python scripts/accuracy_table.py --variant "$V" > docs/accuracy.md
+ship() {  # run-dir model-dir [export args]
+  local run=$1 dst=$2; shift 2
+  $SSP export "$run/best.pt" "$dst" "$@"
+  mkdir -p "$dst/logs"
+  cp "$run/train.log" "$run/history.json" "$dst/logs/"
+}
+if [[ $WHAT == loo ]]; then
+  for v in ed i3 i4; do
+    for s in eth hotel univ zara1 zara2; do
+      [[ -f runs/$v-$s/best.pt ]] && ship "runs/$v-$s" "model_store/ssp-$v-$s" --tune-decoder
+    done
+  done
+fi
+if [[ $WHAT == all ]]; then
+  # both candidates are exported to a scratch directory; the lower val ADE becomes ssp-all
+  for v in i3 i4; do ship "runs/$v-all" "runs/export-$v-all" --name ssp-all --tune-decoder; done
+  best=$(env PYTHONPATH=. .venv/bin/python - <<'PY'
+import json
+ade = {v: json.load(open(f"runs/export-{v}-all/manifest.json"))["metrics"]["val_files"]["ade"]
+       for v in ("i3", "i4")}
+print(min(ade, key=ade.get))
+PY
+)
+  rm -rf model_store/ssp-all && cp -r "runs/export-$best-all" model_store/ssp-all
+  echo "ssp-all <- $best"
+fi
+if [[ $WHAT == slstm ]]; then
+  for s in hotel univ zara1 zara2; do
+    [[ -f runs/slstm-$s/best.pt ]] && ship "runs/slstm-$s" "model_store/slstm-$s"
+  done
+fi
+if [[ $WHAT == table ]]; then
+  env PYTHONPATH=. .venv/bin/python scripts/accuracy_table.py > docs/accuracy.md
+fi

@@ -24,8 +24,12 @@ if [[ $STAGE == ssp || $STAGE == all ]]; then
       train i4 "$s" "$([[ $s == all ]] && echo "$ALL" || echo "$LOO")"; done ) &
   wait
 fi
+slstm() {  # split minutes (the Social-LSTM peer; slstm-all and slstm-eth: 8 min each)
+  env PYTHONPATH=. .venv/bin/python -m ssp.cli train --split "$1" --variant slstm --epochs 40 \
+    --max-minutes "$2" --threads 1 --no-progress --out "runs/slstm-$1" > "runs/slstm-$1.out" 2>&1
+}
 if [[ $STAGE == ablation || $STAGE == all ]]; then
-  ( for s in eth hotel univ; do train ed "$s" 6; done ) &
-  ( for s in zara1 zara2; do train ed "$s" 6; done ) &
+  ( for s in eth hotel univ zara1 zara2; do train ed "$s" "${ED_MINUTES:-6}"; done ) &
+  ( for s in hotel univ zara1 zara2; do slstm "$s" "${SLSTM_MINUTES:-6}"; done ) &
   wait
 fi

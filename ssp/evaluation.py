@@ -342,6 +342,8 @@ def average(per_split: dict[str, dict[str, Any]]) -> dict[str, Any]:
         return avg
     for k in rows[0]:
         vals = [r[k] for r in rows if k in r]
+        if not all(isinstance(v, (int, float)) for v in vals):
+            continue  # labels (model name, chosen variant)
         if k in ("windows", "agents"):
             avg[k] = int(sum(vals))
         else:

@@ -41,25 +41,30 @@ def load_checkpoint(path: str | Path) -> tuple[SSPNet, dict[str, Any]]:
 
 
 TUNING_GRID = [
-    {"assoc_threshold": a, "peak_threshold": p} for a, p in ((0.2, 0.15), (0.05, 0.15), (0.2, 0.5))
+    # gate_px: how far a chained estimate (from the association field) may snap to an H-map
+    # peak; 0 chains on the association vectors alone.
+    {"gate_px": g, "assoc_threshold": a, "peak_threshold": p}
+    for g, a, p in ((4.0, 0.2, 0.15), (1.5, 0.2, 0.15), (0.0, 0.2, 0.15), (4.0, 0.05, 0.15),
+                    (4.0, 0.2, 0.5))
 ]
 
 
-def tune_decoder(model: SSPNet, split: str, n_windows: int = 100, seed: int = 0
+def tune_decoder(model: SSPNet, split: str, n_windows: int = 300, seed: int = 0
                  ) -> tuple[DecoderConfig, list[dict[str, Any]]]:
     """Pick decoder thresholds on the split's *val* files (never its test files).
 
-    Evaluates :data:`TUNING_GRID` on ``n_windows`` protocol windows of the val files and keeps
-    the lowest ADE. Returns the config and the table of results (recorded in the manifest).
+    Evaluates :data:`TUNING_GRID` on ``n_windows`` protocol windows of the val files (the same
+    windows as model selection) and keeps the lowest ADE. Returns the config and the table of
+    results (recorded in the manifest).
     """
-    from ssp.train import evaluate_checkpoint_model, load_windows, subsample, view_masks
+    from ssp.train import evaluate_decoders, load_windows, subsample, view_masks
 
     windows = subsample(load_windows(split, "val", None, protocol=True), n_windows, seed)
     masks = view_masks(model.cfg.variant == "i4")
+    results = evaluate_decoders(model, windows, masks,
+                                [DecoderConfig(**o) for o in TUNING_GRID])
     rows = []
-    for overrides in TUNING_GRID:
-        cfg = DecoderConfig(**overrides)
-        res = evaluate_checkpoint_model(model, windows, masks, cfg=cfg)
+    for overrides, res in zip(TUNING_GRID, results, strict=True):
         rows.append({**overrides, **res})
         log.info("decoder %s: val ADE %.4f FDE %.4f lost %.3f", overrides, res["ade"],
                  res["fde"], res["lost"])

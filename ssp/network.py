@@ -20,12 +20,16 @@ Layout (B = batch, T = 8 observed steps, 12 future steps):
   interaction features is computed once, outside the time loop. A conv + pixel-shuffle head maps
   each hidden state to ``L_t`` (3 ch) and ``A_t`` (5 ch) at 64x64.
 * **Constant-velocity prior in field space** (not in the paper; see the README for why and what
-  it measured): the head predicts residuals. ``L_t`` is a residual over ``L_{t-1}`` warped by a
-  per-cell flow (:func:`cv_prior`; the flow starts as each agent's last displacement, given in
-  ``l_obs``, and is carried along with the agents); ``A_t``'s t-1 vectors and confidence over
-  ``L_{t-1}``'s (both anchored at the agent's t-1 position) and its t vectors over ``L_{t-1}``'s
-  plus the flow. Confidences enter as logit offsets, vectors additively; with the head at zero
-  (its initialisation) the network is a constant-velocity predictor.
+  it measured). ``l_obs`` carries each agent's last displacement in its cells (the *flow*);
+  :func:`cv_prior` moves ``L_{t-1}``'s diamonds by it, exactly as the field encoder would draw
+  the constant-velocity future. With ``residual="motion"`` (default) the head predicts, per
+  step, each agent's velocity as a change of its observed one (read at the agent's base cell,
+  :func:`at_base_cell`, so its diamond moves as a whole; changes do not accumulate over
+  steps) and logit offsets of the two confidences; the vectors of ``L_t`` and ``A_t`` then
+  follow from the moved diamonds exactly (t-1 vectors: ``L_{t-1}``'s, t vectors: those plus
+  the step's velocity). With ``residual="field"`` it predicts residuals of all 8 field
+  channels. Either way the head's last layer starts at (almost) zero, so the untrained network
+  is a constant-velocity predictor that decodes like the encoder's own fields.
 
 All convolutions use He-normal initialisation.
 """
@@ -40,6 +44,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 VARIANTS = ("ed", "i1", "i2", "i3", "i4")
+RESIDUALS = ("motion", "field")
+# The motion head's unit: cells per step per unit of output. Velocity changes of pedestrians
+# over one 0.4 s step are ~0.05-0.2 cells; an O(1) output then means a plausible change, and
+# Adam's first steps (each weight moves by ~lr) cannot throw the agents around.
+MOTION_SCALE = 0.1
 
 
 @dataclass(frozen=True)
@@ -55,10 +64,16 @@ class NetConfig:
     nl_pool: int = 1
     semantic_classes: int = 5
     head_channels: int = 16
+    # what the head predicts over the constant-velocity prior (see the module docstring):
+    # "motion" - each agent's change of velocity and the two confidences' logit offsets;
+    # "field" - residuals of all 8 field channels
+    residual: str = "motion"
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.residual not in RESIDUALS:
+            raise ValueError(f"residual must be one of {RESIDUALS}, got {self.residual!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -137,7 +152,8 @@ class NonLocalBlock(nn.Module):
 # Prior confidences enter as logits 4 (2p - 1): p = 1 -> 0.98, p = 0 -> 0.02.
 
 
-def cv_prior(prev: Tensor, flow: Tensor) -> tuple[Tensor, Tensor]:
+def cv_prior(prev: Tensor, flow: Tensor, delta: Tensor | None = None
+             ) -> tuple[Tensor, Tensor]:
     """Constant-velocity prediction of the next localization field, in two exact steps.
 
     1. **Move.** Every cell ``n`` moves by the change of its agent's base cell, ``s = floor(P +
@@ -159,6 +175,8 @@ def cv_prior(prev: Tensor, flow: Tensor) -> tuple[Tensor, Tensor]:
     Args:
         prev: ``[B, 3, g, g]`` field ``L_{t-1}`` (dx, dy in cells, p).
         flow: ``[B, 2, g, g]`` displacement per step at ``t-1`` (cells), in ``L_{t-1}``'s cells.
+        delta: optional ``[B, 2, g, g]`` change of that displacement for this step only (the
+            cells move by ``flow + delta``; ``flow`` itself is what they carry on).
 
     Returns:
         ``(prior [B, 3, g, g], flow at t [B, 2, g, g])`` (the flow in the prior's cells).
@@ -168,12 +186,13 @@ def cv_prior(prev: Tensor, flow: Tensor) -> tuple[Tensor, Tensor]:
     ys = torch.arange(h, dtype=prev.dtype, device=prev.device).view(1, h, 1) + 0.5
     xs = torch.arange(wd, dtype=prev.dtype, device=prev.device).view(1, 1, wd) + 0.5
     pos = torch.stack([xs + prev[:, 0], ys + prev[:, 1]], dim=1)
-    shift = torch.floor(pos + flow) - torch.floor(pos)
+    move = flow if delta is None else flow + delta
+    shift = torch.floor(pos + move) - torch.floor(pos)
     dx = xs - 0.5 + shift[:, 0]
     dy = ys - 0.5 + shift[:, 1]
     inside = (dx >= 0) & (dx < wd) & (dy >= 0) & (dy < h)
     dest = torch.where(inside, dy * wd + dx, torch.full_like(dx, float(hw))).long().flatten(1)
-    off = prev[:, 0:2] + flow - shift
+    off = prev[:, 0:2] + move - shift
     score = (prev[:, 2] - 0.01 * (off * off).sum(1)).flatten(1)  # [B, hw]
     best = torch.full((b, hw + 1), -1e9, dtype=prev.dtype, device=prev.device)
     best = best.scatter_reduce(1, dest, score, reduce="amax", include_self=True)
@@ -203,6 +222,19 @@ def cv_prior(prev: Tensor, flow: Tensor) -> tuple[Tensor, Tensor]:
     out = pick.gather(2, idx.unsqueeze(1).expand(-1, 5, -1, -1, -1)).squeeze(2)
     out = out * (best_s > -1e8).to(prev.dtype)
     return out[:, 0:3], out[:, 3:5]
+
+
+def at_base_cell(x: Tensor, field: Tensor) -> Tensor:
+    """Per cell, the value of ``x [B, C, g, g]`` at the base cell ``floor(P)`` of the position
+    ``P = centre + (dx, dy)`` that ``field [B, >=2, g, g]`` points at (clamped to the grid):
+    one value per agent, shared by all its cells."""
+    b, c, h, w = x.shape
+    ys = torch.arange(h, dtype=field.dtype, device=field.device).view(1, h, 1) + 0.5
+    xs = torch.arange(w, dtype=field.dtype, device=field.device).view(1, 1, w) + 0.5
+    px = torch.floor(xs + field[:, 0]).clamp(0, w - 1)
+    py = torch.floor(ys + field[:, 1]).clamp(0, h - 1)
+    idx = (py * w + px).long().flatten(1)  # [B, hw]
+    return x.flatten(2).gather(2, idx.unsqueeze(1).expand(-1, c, -1)).reshape(b, c, h, w)
 
 
 def concat_attention(a: Tensor, b: Tensor, g: Tensor) -> Tensor:
@@ -277,6 +309,8 @@ class SSPNet(nn.Module):
         self.pred_steps: int = cfg.pred_steps
         self.enc_channels: int = cfg.enc_channels
         self.dec_channels: int = cfg.dec_channels
+        self.motion: bool = cfg.residual == "motion"
+        self.motion_scale: float = MOTION_SCALE
         c = cfg.enc_channels
         # Space-to-depth (4x4 pixels -> 16 channels at 64x64) is lossless for binary maps
         # and far cheaper on a CPU than a strided 1-channel convolution at 256x256.
@@ -300,14 +334,16 @@ class SSPNet(nn.Module):
         self.semantic = SemanticNet(cfg.semantic_classes) if cfg.variant == "i4" else None
         d = cfg.dec_channels
         self.dec_static = nn.Conv2d(feat_ch, 4 * d, 3, padding=1)
-        # [L_{t-1}, L_{t-2}] (2 x [3, 64, 64]) pixel-unshuffled to 24 channels at 32x32
-        self.dec_lstm = ConvLSTMCell(24, d)
+        # [L_{t-1}, L_{t-2}, flow] ([3 + 3 + 2, 64, 64]) pixel-unshuffled to 32 channels at
+        # 32x32: the flow (each agent's velocity in its cells) is given explicitly, as a
+        # difference of two diamonds' vectors it is hard to read for 3x3 convolutions
+        self.dec_lstm = ConvLSTMCell(32, d)
         self.dec_norm = nn.GroupNorm(4, d)
         # Head: 3x3 conv at 32x32, then a 1x1 conv to 8 channels x (2x2) and pixel shuffle -> 64x64.
         self.head = nn.Sequential(
             nn.Conv2d(d, cfg.head_channels, 3, padding=1),
             nn.ReLU(inplace=True),
-            nn.Conv2d(cfg.head_channels, 8 * 4, 1),
+            nn.Conv2d(cfg.head_channels, (4 if cfg.residual == "motion" else 8) * 4, 1),
             nn.PixelShuffle(2),
         )
         _he_init(self)
@@ -316,6 +352,9 @@ class SSPNet(nn.Module):
         # prior in field space, and training learns the residuals.
         nn.init.normal_(self.head[2].weight, std=1e-3)
         nn.init.constant_(self.head[2].bias, 0.0)
+        if cfg.residual == "motion":  # start the velocity changes at exactly 0
+            with torch.no_grad():
+                self.head[2].weight[8:].zero_()
 
     def encode(self, occupancy: Tensor) -> Tensor:
         """``[B, T, 256, 256]`` -> ``X_e [B, C, T, 32, 32]``."""
@@ -366,18 +405,28 @@ class SSPNet(nn.Module):
         locs: list[Tensor] = []
         assocs: list[Tensor] = []
         for _ in range(self.pred_steps):
-            fed = F.pixel_unshuffle(torch.cat([prev, prev2], dim=1), 2)
+            fed = F.pixel_unshuffle(torch.cat([prev, prev2, flow], dim=1), 2)
             gx = static + self.dec_lstm.input_gates(fed)
             h, cell = self.dec_lstm.step(gx, h, cell)
-            out = self.head(self.dec_norm(h))  # [B, 8, 64, 64]
-            # Residuals over a constant-velocity prior in field space (see cv_prior).
-            prior, next_flow = cv_prior(prev, flow)
-            loc = torch.cat([out[:, 0:2] + prior[:, 0:2],
-                             torch.sigmoid(out[:, 2:3] + 4.0 * (2.0 * prior[:, 2:3] - 1.0))],
-                            dim=1)
-            assoc = torch.cat([out[:, 3:5] + prev[:, 0:2], out[:, 5:7] + prev[:, 0:2] + flow,
-                               torch.sigmoid(out[:, 7:8]
-                                             + 4.0 * (2.0 * prev[:, 2:3] - 1.0))], dim=1)
+            out = self.head(self.dec_norm(h))  # [B, 4 or 8, 64, 64]
+            if self.motion:
+                # each agent's velocity for this step as a change of its observed one (read at
+                # its own base cell, so all its cells move together); the vectors then follow
+                # from the moved diamonds exactly
+                delta = self.motion_scale * at_base_cell(out[:, 2:4], prev)
+                prior, next_flow = cv_prior(prev, flow, delta)
+                loc = torch.cat([prior[:, 0:2], torch.sigmoid(
+                    out[:, 0:1] + 4.0 * (2.0 * prior[:, 2:3] - 1.0))], dim=1)
+                assoc = torch.cat([prev[:, 0:2], prev[:, 0:2] + flow + delta, torch.sigmoid(
+                    out[:, 1:2] + 4.0 * (2.0 * prev[:, 2:3] - 1.0))], dim=1)
+            else:
+                # residuals of every channel over the prior
+                prior, next_flow = cv_prior(prev, flow)
+                loc = torch.cat([out[:, 0:2] + prior[:, 0:2], torch.sigmoid(
+                    out[:, 2:3] + 4.0 * (2.0 * prior[:, 2:3] - 1.0))], dim=1)
+                assoc = torch.cat([out[:, 3:5] + prev[:, 0:2], out[:, 5:7] + prev[:, 0:2] + flow,
+                                   torch.sigmoid(out[:, 7:8]
+                                                 + 4.0 * (2.0 * prev[:, 2:3] - 1.0))], dim=1)
             locs.append(loc)
             assocs.append(assoc)
             prev2 = prev

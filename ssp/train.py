@@ -109,6 +109,8 @@ class Sample:
     l_obs: np.ndarray  # [5, 64, 64] float32
     loc: np.ndarray  # [12, 3, 64, 64] float32
     assoc: np.ndarray  # [12, 5, 64, 64] float32
+    start: np.ndarray | None = None  # [N, 2] last observed positions (cells) of the targets
+    future: np.ndarray | None = None  # [N, 12, 2] their future positions (cells, NaN = absent)
 
 
 def make_sample(w: SceneWindow, masks: dict[str, np.ndarray], k: int = 0, flip: bool = False,
@@ -131,7 +133,8 @@ def make_sample(w: SceneWindow, masks: dict[str, np.ndarray], k: int = 0, flip: 
         sem = np.zeros((5, spec.size, spec.size), np.uint8)
     elif k or flip:
         sem = dihedral_array(sem, k, flip)
-    return Sample(occ, sem, l_obs, loc, assoc)
+    return Sample(occ, sem, l_obs, loc, assoc, cells[:, obs_steps - 1].astype(np.float32),
+                  cells[:, obs_steps:].astype(np.float32))
 
 
 def collate(samples: list[Sample]) -> tuple[torch.Tensor, ...]:
@@ -141,6 +144,51 @@ def collate(samples: list[Sample]) -> tuple[torch.Tensor, ...]:
     loc = torch.from_numpy(np.stack([s.loc for s in samples]))
     assoc = torch.from_numpy(np.stack([s.assoc for s in samples]))
     return occ, sem, lobs, loc, assoc
+
+
+def collate_tracks(samples: list[Sample]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The target agents of a batch, flattened: (sample index ``[A]``, last observed position
+    ``[A, 2]``, future ``[A, T, 2]``; cells, NaN = absent)."""
+    bidx = np.concatenate([np.full(len(s.start), i) for i, s in enumerate(samples)])
+    start = np.concatenate([s.start for s in samples])
+    fut = np.concatenate([s.future for s in samples])
+    return torch.from_numpy(bidx).long(), torch.from_numpy(start), torch.from_numpy(fut)
+
+
+def chain_positions(assoc: torch.Tensor, bidx: torch.Tensor, start: torch.Tensor
+                    ) -> torch.Tensor:
+    """Follow each agent through the association fields, differentiably: at step t its t vector
+    is read at its base cell ``floor(P_{t-1})`` (a cell of its own diamond in ``L_{t-1}``), and
+    ``P_t`` = that cell's centre + the vector (the decoder's read-out with ``gate_px = 0``).
+
+    Args:
+        assoc: ``[B, T, 5, g, g]``; bidx: ``[A]`` sample of each agent; start: ``[A, 2]`` cells.
+
+    Returns:
+        ``[A, T, 2]`` positions (cells); gradients flow into the vectors read.
+    """
+    b, t_steps, _, g, _ = assoc.shape
+    flat = assoc[:, :, 2:4].reshape(b, t_steps, 2, g * g)
+    q = start
+    out: list[torch.Tensor] = []
+    for t in range(t_steps):
+        base = torch.floor(q.detach()).clamp(0, g - 1)
+        idx = (base[:, 1] * g + base[:, 0]).long()
+        q = base + 0.5 + flat[bidx, t, :, idx]
+        out.append(q)
+    return torch.stack(out, dim=1)
+
+
+def trajectory_loss(assoc: torch.Tensor, bidx: torch.Tensor, start: torch.Tensor,
+                    future: torch.Tensor) -> torch.Tensor:
+    """Mean Euclidean distance (cells) between :func:`chain_positions` and the ground truth
+    over every present (agent, step): the ADE of the decoder's read-out."""
+    if len(bidx) == 0:
+        return assoc.sum() * 0.0
+    pred = chain_positions(assoc, bidx, start)
+    ok = torch.isfinite(future).all(-1)
+    d = torch.linalg.vector_norm(pred - torch.nan_to_num(future), dim=-1)
+    return (d * ok).sum() / ok.sum().clamp(min=1)
 
 
 def field_loss(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -155,13 +203,21 @@ def field_loss(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, 
     return lp, lo
 
 
-def loss_fn(loc: torch.Tensor, assoc: torch.Tensor, loc_t: torch.Tensor, assoc_t: torch.Tensor
-            ) -> tuple[torch.Tensor, dict[str, float]]:
+def loss_fn(loc: torch.Tensor, assoc: torch.Tensor, loc_t: torch.Tensor, assoc_t: torch.Tensor,
+            tracks: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+            traj_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+    """Field MSE (confidences over all cells, vectors over positive cells, both per positive
+    cell) plus, with ``traj_weight``, that weight times :func:`trajectory_loss`."""
     lp, lo = field_loss(loc, loc_t)
     ap, ao = field_loss(assoc, assoc_t)
     total = lp + lo + ap + ao
-    return total, {"loc_p": lp.item(), "loc_off": lo.item(), "assoc_p": ap.item(),
-                   "assoc_off": ao.item()}
+    parts = {"loc_p": lp.item(), "loc_off": lo.item(), "assoc_p": ap.item(),
+             "assoc_off": ao.item()}
+    if traj_weight and tracks is not None:
+        tr = trajectory_loss(assoc, *tracks)
+        total = total + traj_weight * tr
+        parts["traj"] = tr.item()
+    return total, parts
 
 
 def git_commit() -> str:
@@ -177,13 +233,20 @@ def evaluate_checkpoint_model(model: SSPNet, windows: list[SceneWindow],
                               masks: dict[str, np.ndarray], batch: int = 20,
                               cfg: Any = None) -> dict[str, float]:
     """Validation ADE/FDE (metres) of an eager model on protocol windows, decoded for real."""
+    return evaluate_decoders(model, windows, masks, [cfg], batch)[0]
+
+
+def evaluate_decoders(model: SSPNet, windows: list[SceneWindow], masks: dict[str, np.ndarray],
+                      cfgs: list[Any], batch: int = 20) -> list[dict[str, float]]:
+    """:func:`evaluate_checkpoint_model` for several decoder configs (None = defaults) from one
+    forward pass per batch: ADE/FDE in metres, ``lost`` share (those get constant velocity)."""
     from ssp.baselines import constant_velocity
     from ssp.decoder import DecoderConfig, decode
 
     spec = DEFAULT_SPEC
-    cfg = cfg or DecoderConfig()
-    ade_sum = fde_sum = 0.0
-    n = lost = 0
+    cfgs = [c or DecoderConfig() for c in cfgs]
+    sums = np.zeros((len(cfgs), 3))  # ade, fde, lost
+    n = 0
     model.eval()
     with torch.inference_mode():
         for i in range(0, len(windows), batch):
@@ -191,25 +254,25 @@ def evaluate_checkpoint_model(model: SSPNet, windows: list[SceneWindow],
             samples = [make_sample(w, masks) for w in chunk]
             occ, sem, lobs, _, _ = collate(samples)
             loc, assoc = model(occ, sem, lobs)
-            loc_np, assoc_np = loc.numpy(), assoc.numpy()
+            loc_np, assoc_np = loc.float().numpy(), assoc.float().numpy()
             for j, w in enumerate(chunk):
                 win = view_window(w.view)
                 ev = w.eval_mask
                 px = win.world_to_pixel(w.tracks[ev, :8])
                 last, prev = last_two(px)
-                res = decode(loc_np[j], assoc_np[j], last, prev, spec, cfg)
-                pred = win.pixel_to_world(res.positions_px)
                 cv = constant_velocity(w.tracks[ev, :8])
-                is_lost = res.status != 0
-                pred[is_lost] = cv[is_lost]
-                err = np.linalg.norm(pred - w.tracks[ev, 8:], axis=-1)
-                ade_sum += float(err.mean(1).sum())
-                fde_sum += float(err[:, -1].sum())
+                for k, cfg in enumerate(cfgs):
+                    res = decode(loc_np[j], assoc_np[j], last, prev, spec, cfg)
+                    pred = win.pixel_to_world(res.positions_px)
+                    is_lost = res.status != 0
+                    pred[is_lost] = cv[is_lost]
+                    err = np.linalg.norm(pred - w.tracks[ev, 8:], axis=-1)
+                    sums[k] += (err.mean(1).sum(), err[:, -1].sum(), is_lost.sum())
                 n += int(ev.sum())
-                lost += int(is_lost.sum())
     model.train()
     n = max(n, 1)
-    return {"ade": ade_sum / n, "fde": fde_sum / n, "lost": lost / n, "agents": n}
+    return [{"ade": float(a / n), "fde": float(f / n), "lost": float(lo / n), "agents": n}
+            for a, f, lo in sums]
 
 
 def subsample(windows: list[Any], n: int, seed: int = 0) -> list[Any]:
@@ -274,7 +337,8 @@ def train(args: argparse.Namespace) -> Path:
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     root = data_dir(args.data)
-    cfg = NetConfig(variant=args.variant, enc_channels=args.channels, dec_channels=args.channels)
+    cfg = NetConfig(variant=args.variant, enc_channels=args.channels, dec_channels=args.channels,
+                    residual=args.residual)
     model = SSPNet(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=args.lr_step, gamma=args.lr_gamma)
@@ -293,6 +357,7 @@ def train(args: argparse.Namespace) -> Path:
         "train_files": split_files(args.split, "train", root),
         "val_files": split_files(args.split, "val", root),
         "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
+        "traj_weight": args.traj_weight,
     }
     t_start = time.time() - elapsed0
     if not history:
@@ -326,7 +391,8 @@ def train(args: argparse.Namespace) -> Path:
             occ, sem, lobs, loc_t, assoc_t = collate(samples)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
                 loc, assoc = model(occ, sem, lobs)
-            loss, parts = loss_fn(loc.float(), assoc.float(), loc_t, assoc_t)
+            loss, parts = loss_fn(loc.float(), assoc.float(), loc_t, assoc_t,
+                                  collate_tracks(samples), args.traj_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -380,6 +446,12 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--lr-step", type=int, default=10, help="epochs between lr decays")
     p.add_argument("--lr-gamma", type=float, default=0.5)
     p.add_argument("--channels", type=int, default=16)
+    p.add_argument("--traj-weight", type=float, default=1.0,
+                   help="weight of the trajectory loss (ADE of the differentiable association "
+                        "read-out, cells) added to the field MSE; 0 = fields only")
+    p.add_argument("--residual", default="motion", choices=("motion", "field"),
+                   help="what the head predicts over the constant-velocity prior: each agent's "
+                        "velocity change + confidences (motion), or all field channels (field)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=int(os.environ.get("SSP_THREADS", "2")))
     p.add_argument("--bf16", action="store_true", help="bf16 autocast for the forward pass")
