@@ -2,7 +2,8 @@
 # Export the checkpoints of scripts/train_models.sh into model_store/ (decoder thresholds tuned
 # on each split's val files, test metrics in each manifest, training logs beside the model),
 # choose the production model ssp-all between I3 and I4 on the val files, then write the
-# accuracy table. Usage: scripts/export_models.sh [what]   what: loo | all | slstm | table
+# accuracy table. Usage: scripts/export_models.sh [what]
+#   what: loo (every runs/<v>-<split>) | one VARIANT SPLIT | all | slstm | table
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WHAT=${1:-loo}
@@ -19,6 +20,9 @@ if [[ $WHAT == loo ]]; then
       [[ -f runs/$v-$s/best.pt ]] && ship "runs/$v-$s" "model_store/ssp-$v-$s" --tune-decoder
     done
   done
+fi
+if [[ $WHAT == one ]]; then
+  ship "runs/$2-$3" "model_store/ssp-$2-$3" --tune-decoder
 fi
 if [[ $WHAT == all ]]; then
   # both candidates are exported to a scratch directory; the lower val ADE becomes ssp-all

@@ -1,35 +1,42 @@
 #!/usr/bin/env bash
 # The training runs behind model_store/: I3 and I4 on each leave-one-out split and on all
-# scenes (the production model), one thread each, two at a time on the 2-core machine, then
-# the ED ablation and the Social-LSTM peers. Budgets are wall-clock minutes per run (a run
-# stops at the first epoch boundary past its budget); every run's logs/history.json in
-# model_store/ is the exact record. Usage: scripts/train_models.sh [stage]
-#   stage: ssp (I3 + I4, default), ablation (ED + Social-LSTM), all
+# scenes (the production candidates), one thread each, two chains at a time on the 2-core
+# machine; each leave-one-out run is exported (decoder tuned on val, test metrics measured) as
+# soon as it ends. Budgets are wall-clock minutes per run (a run stops at the first epoch
+# boundary past its budget); every model's logs/history.json in model_store/ is the exact record.
+# Then: scripts/export_models.sh all (chooses ssp-all on val) and scripts/export_models.sh table.
+# Usage: scripts/train_models.sh [stage]   stage: ssp (default: I3, I4, Social-LSTM) | ablation (ED)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STAGE=${1:-ssp}
-LOO=${LOO_MINUTES:-11}
-ALL=${ALL_MINUTES:-22}
+LOO=${LOO_MINUTES:-7}
+ALL=${ALL_MINUTES:-14}
 mkdir -p runs
-train() {  # variant split minutes [extra args]
-  local v=$1 s=$2 m=$3; shift 3
-  env PYTHONPATH=. .venv/bin/python -m ssp.cli train --split "$s" --variant "$v" \
-    --epochs 100 --epoch-windows 1000 --max-minutes "$m" --lr 5e-4 --lr-step 4 --bf16 \
-    --threads 1 --no-progress --out "runs/$v-$s" "$@" > "runs/$v-$s.out" 2>&1
+train() {  # variant split minutes
+  env PYTHONPATH=. .venv/bin/python -m ssp.cli train --split "$2" --variant "$1" \
+    --epochs 100 --epoch-windows 1000 --max-minutes "$3" --lr 1e-4 --lr-step 4 \
+    --vector-weight 0 --traj-weight 2 --bf16 --threads 1 --no-progress --out "runs/$1-$2" \
+    > "runs/$1-$2.out" 2>&1
 }
-if [[ $STAGE == ssp || $STAGE == all ]]; then
-  ( for s in all eth hotel univ zara1 zara2; do
-      train i3 "$s" "$([[ $s == all ]] && echo "$ALL" || echo "$LOO")"; done ) &
-  ( for s in eth hotel univ zara1 zara2 all; do
-      train i4 "$s" "$([[ $s == all ]] && echo "$ALL" || echo "$LOO")"; done ) &
-  wait
-fi
+ship() {  # variant split: export a leave-one-out run into model_store/ssp-<variant>-<split>
+  OMP_NUM_THREADS=1 scripts/export_models.sh one "$1" "$2" > "runs/export-$1-$2.out" 2>&1
+}
+chain() {  # variant split...
+  local v=$1; shift
+  for s in "$@"; do
+    if [[ $s == all ]]; then train "$v" all "$ALL"; else train "$v" "$s" "$LOO"; ship "$v" "$s"; fi
+  done
+}
 slstm() {  # split minutes (the Social-LSTM peer; slstm-all and slstm-eth: 8 min each)
   env PYTHONPATH=. .venv/bin/python -m ssp.cli train --split "$1" --variant slstm --epochs 40 \
     --max-minutes "$2" --threads 1 --no-progress --out "runs/slstm-$1" > "runs/slstm-$1.out" 2>&1
 }
-if [[ $STAGE == ablation || $STAGE == all ]]; then
-  ( for s in eth hotel univ zara1 zara2; do train ed "$s" "${ED_MINUTES:-6}"; done ) &
+if [[ $STAGE == ssp ]]; then  # the Social-LSTM peers ran beside the two SSP chains
+  chain i3 all eth hotel univ zara1 zara2 &
+  chain i4 eth hotel univ zara1 zara2 all &
   ( for s in hotel univ zara1 zara2; do slstm "$s" "${SLSTM_MINUTES:-6}"; done ) &
   wait
+fi
+if [[ $STAGE == ablation ]]; then
+  for s in eth hotel univ zara1 zara2; do train ed "$s" "${ED_MINUTES:-6}"; ship ed "$s"; done
 fi
