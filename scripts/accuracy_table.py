@@ -55,7 +55,8 @@ def main() -> None:
                 res = evaluate(make_method("model", model), [split])[split]
             else:
                 res = manifest["metrics"]["test"]
-            rows.setdefault(key, {})[split] = {**res, "model": model.name}
+            rows.setdefault(key, {})[split] = {**res, "model": model.name,
+                                               "epoch": manifest["training"].get("epoch")}
             val.setdefault(key, {})[split] = val_ade(manifest)
     have = [k for k in CHOICE if k in rows and len(rows[k]) == len(SPLITS)]
     if have:
@@ -88,6 +89,11 @@ def main() -> None:
             continue
         print(f"| {labels[name]} fallback share | " + " | ".join(
             f"{r[c].get('fallback', 0.0):.2f}" for c in cols) + " |")
+    for name, r in complete.items():
+        if name in ("cv", "linear"):
+            continue
+        print(f"| {labels[name]} epoch kept (0 = untrained) | " + " | ".join(
+            str(r[c].get("epoch", "")) for c in SPLITS) + " | |")
     if "best" in complete:
         print("\nVariant chosen on val per split (val ADE of each candidate, metres): " + "; ".join(
             f"{s}: **{complete['best'][s]['variant'].upper()}** ("

@@ -1,21 +1,19 @@
 #!/usr/bin/env bash
 # The training runs behind model_store/: I3 and I4 on each leave-one-out split and on all
 # scenes (the production candidates), one thread each, two chains at a time on the 2-core
-# machine; each leave-one-out run is exported (decoder tuned on val, test metrics measured) as
-# soon as it ends. Budgets are wall-clock minutes per run (a run stops at the first epoch
+# machine (the exports follow: scripts/export_models.sh loo, all, slstm, table). Budgets are wall-clock minutes per run (a run stops at the first epoch
 # boundary past its budget); every model's logs/history.json in model_store/ is the exact record.
-# Then: scripts/export_models.sh all (chooses ssp-all on val) and scripts/export_models.sh table.
 # Usage: scripts/train_models.sh [stage]   stage: ssp (default: I3, I4, Social-LSTM) | ablation (ED)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STAGE=${1:-ssp}
-LOO=${LOO_MINUTES:-7}
-ALL=${ALL_MINUTES:-14}
+LOO=${LOO_MINUTES:-5}
+ALL=${ALL_MINUTES:-12}
 mkdir -p runs
 train() {  # variant split minutes
   env PYTHONPATH=. .venv/bin/python -m ssp.cli train --split "$2" --variant "$1" \
     --epochs 100 --epoch-windows 1000 --max-minutes "$3" --lr 1e-4 --lr-step 4 \
-    --vector-weight 0 --traj-weight 2 --bf16 --threads 1 --no-progress --out "runs/$1-$2" \
+    --vector-weight 0 --traj-weight 2 --bf16 --threads 1 --no-progress --resume --out "runs/$1-$2" \
     > "runs/$1-$2.out" 2>&1
 }
 ship() {  # variant split: export a leave-one-out run into model_store/ssp-<variant>-<split>
@@ -24,12 +22,13 @@ ship() {  # variant split: export a leave-one-out run into model_store/ssp-<vari
 chain() {  # variant split...
   local v=$1; shift
   for s in "$@"; do
-    if [[ $s == all ]]; then train "$v" all "$ALL"; else train "$v" "$s" "$LOO"; ship "$v" "$s"; fi
+    if [[ $s == all ]]; then train "$v" all "$ALL"; else train "$v" "$s" "$LOO"; fi
   done
 }
 slstm() {  # split minutes (the Social-LSTM peer; slstm-all and slstm-eth: 8 min each)
   env PYTHONPATH=. .venv/bin/python -m ssp.cli train --split "$1" --variant slstm --epochs 40 \
-    --max-minutes "$2" --threads 1 --no-progress --out "runs/slstm-$1" > "runs/slstm-$1.out" 2>&1
+    --max-minutes "$2" --threads 1 --no-progress --resume --out "runs/slstm-$1" \
+    > "runs/slstm-$1.out" 2>&1
 }
 if [[ $STAGE == ssp ]]; then  # the Social-LSTM peers ran beside the two SSP chains
   chain i3 all eth hotel univ zara1 zara2 &

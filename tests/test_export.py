@@ -19,9 +19,10 @@ def _checkpoint(tmp_path: Path, variant: str = "i3") -> Path:
     cfg = NetConfig(variant=variant, enc_channels=8, dec_channels=8, nl_channels=4,
                     head_channels=8)
     net = SSPNet(cfg)
-    with torch.no_grad():  # make confidences non-trivial so the decoder has peaks to chain
-        net.head[2].bias[2 * 4:3 * 4] = 0.5
-        net.head[2].bias[7 * 4:8 * 4] = 0.5
+    with torch.no_grad():  # non-trivial confidences and velocity changes (motion head:
+        # channels p_loc, p_assoc, dvx, dvy, 4 sub-pixels each) so parity covers every path
+        net.head[2].bias[0:8] = 0.5
+        net.head[2].weight[8:16].normal_(0.0, 0.05)
     meta = {"split": "eth", "variant": variant, "net": cfg.to_dict(), "seed": 0,
             "command": "ssp train --split eth", "train_files": ["a"], "val_files": ["b"],
             "git_commit": "test", "lr": 1e-3, "batch_size": 20}
