@@ -49,12 +49,12 @@ TUNING_GRID = [
 ]
 
 
-def tune_decoder(model: SSPNet, split: str, n_windows: int = 300, seed: int = 0
+def tune_decoder(model: SSPNet, split: str, n_windows: int = 150, seed: int = 0
                  ) -> tuple[DecoderConfig, list[dict[str, Any]]]:
     """Pick decoder thresholds on the split's *val* files (never its test files).
 
-    Evaluates :data:`TUNING_GRID` on ``n_windows`` protocol windows of the val files (the same
-    windows as model selection) and keeps the lowest ADE. Returns the config and the table of
+    Evaluates :data:`TUNING_GRID` on ``n_windows`` protocol windows of the val files (a fixed
+    random subset, seed ``seed``) and keeps the lowest ADE. Returns the config and the table of
     results (recorded in the manifest).
     """
     from ssp.train import evaluate_decoders, load_windows, subsample, view_masks
