@@ -18,9 +18,15 @@ cells only sets the scale. Offsets are only defined where ``p* = 1`` and are mas
 (Averaging confidence errors separately over positive and empty cells, tried first, makes false
 positives nearly free: after 600 steps a trained model had ~8 peaks per agent at the last step and
 decoded worse than its own initialisation; measured, see README.)
+The vector term is weighted by ``--vector-weight``, and ``--traj-weight`` adds
+:func:`trajectory_loss`: the distance (cells) between each target agent's ground truth and its
+position followed through its own association vectors (:func:`chain_positions`, the decoder's
+read-out with ``gate_px`` 0, differentiable). The runs in ``model_store/`` use vector weight 0
+and trajectory weight 2 (with the motion head the vectors are exact functions of the positions).
 
 Model selection: validation ADE (metres, protocol windows of the split's val files, decoded with the
-real decoder, constant-velocity fallback for lost agents), evaluated after every epoch.
+real decoder, constant-velocity fallback for lost agents), evaluated before training (epoch 0, the
+untrained network) and after every epoch.
 """
 
 from __future__ import annotations
