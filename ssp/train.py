@@ -347,6 +347,8 @@ def train(args: argparse.Namespace) -> Path:
     cfg = NetConfig(variant=args.variant, enc_channels=args.channels, dec_channels=args.channels,
                     residual=args.residual)
     model = SSPNet(cfg)
+    vector_weight = (args.vector_weight if args.vector_weight is not None
+                     else (0.0 if args.residual == "motion" else 1.0))
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=args.lr_step, gamma=args.lr_gamma)
     masks = view_masks(args.variant == "i4")
@@ -364,7 +366,8 @@ def train(args: argparse.Namespace) -> Path:
         "train_files": split_files(args.split, "train", root),
         "val_files": split_files(args.split, "val", root),
         "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
-        "traj_weight": args.traj_weight, "vector_weight": args.vector_weight,
+        "traj_weight": args.traj_weight, "vector_weight": vector_weight,
+        "residual": args.residual,
     }
     t_start = time.time() - elapsed0
     if not history:
@@ -399,8 +402,7 @@ def train(args: argparse.Namespace) -> Path:
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
                 loc, assoc = model(occ, sem, lobs)
             loss, parts = loss_fn(loc.float(), assoc.float(), loc_t, assoc_t,
-                                  collate_tracks(samples), args.traj_weight,
-                                  args.vector_weight)
+                                  collate_tracks(samples), args.traj_weight, vector_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -450,16 +452,16 @@ def add_parser(sub: Any) -> None:
                    help="validation windows used for model selection (0 = all)")
     p.add_argument("--max-minutes", type=float, default=0.0, help="stop after this time budget")
     p.add_argument("--batch-size", type=int, default=20)
-    p.add_argument("--lr", type=float, default=5e-4)
-    p.add_argument("--lr-step", type=int, default=10, help="epochs between lr decays")
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--lr-step", type=int, default=4, help="epochs between lr decays")
     p.add_argument("--lr-gamma", type=float, default=0.5)
     p.add_argument("--channels", type=int, default=16)
-    p.add_argument("--traj-weight", type=float, default=1.0,
+    p.add_argument("--traj-weight", type=float, default=2.0,
                    help="weight of the trajectory loss (ADE of the differentiable association "
                         "read-out, cells) added to the field MSE; 0 = fields only")
-    p.add_argument("--vector-weight", type=float, default=1.0,
-                   help="weight of the field vectors' MSE (0: vectors learn only through the "
-                        "trajectory loss)")
+    p.add_argument("--vector-weight", type=float, default=None,
+                   help="weight of the field vectors' MSE (default: 0 with the motion head, "
+                        "whose vectors follow from the positions, 1 with --residual field)")
     p.add_argument("--residual", default="motion", choices=("motion", "field"),
                    help="what the head predicts over the constant-velocity prior: each agent's "
                         "velocity change + confidences (motion), or all field channels (field)")
