@@ -37,5 +37,9 @@ if [[ $STAGE == ssp ]]; then  # the Social-LSTM peers ran beside the two SSP cha
   wait
 fi
 if [[ $STAGE == ablation ]]; then
-  for s in eth hotel univ zara1 zara2; do train ed "$s" "${ED_MINUTES:-4}"; ship ed "$s"; done
+  ( for s in eth hotel univ; do train ed "$s" "${ED_MINUTES:-4}"; done
+    for s in eth hotel univ; do ship ed "$s"; done ) &
+  ( for s in zara1 zara2; do train ed "$s" "${ED_MINUTES:-4}"; done
+    for s in zara1 zara2; do ship ed "$s"; done ) &
+  wait
 fi
