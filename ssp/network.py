@@ -152,8 +152,17 @@ class NonLocalBlock(nn.Module):
 # Prior confidences enter as logits 4 (2p - 1): p = 1 -> 0.98, p = 0 -> 0.02.
 
 
-def cv_prior(prev: Tensor, flow: Tensor, delta: Tensor | None = None
-             ) -> tuple[Tensor, Tensor]:
+def cell_centres(field: Tensor) -> tuple[Tensor, Tensor]:
+    """Cell-centre coordinates (cells) of ``field [B, C, h, w]``'s grid: ``xs [1, 1, w]``,
+    ``ys [1, h, 1]`` (computed once per forward and shared by every step)."""
+    h, w = field.shape[2], field.shape[3]
+    ys = torch.arange(h, dtype=field.dtype, device=field.device).view(1, h, 1) + 0.5
+    xs = torch.arange(w, dtype=field.dtype, device=field.device).view(1, 1, w) + 0.5
+    return xs, ys
+
+
+def cv_prior(prev: Tensor, flow: Tensor, delta: Tensor | None = None,
+             centres: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:
     """Constant-velocity prediction of the next localization field, in two exact steps.
 
     1. **Move.** Every cell ``n`` moves by the change of its agent's base cell, ``s = floor(P +
@@ -177,14 +186,14 @@ def cv_prior(prev: Tensor, flow: Tensor, delta: Tensor | None = None
         flow: ``[B, 2, g, g]`` displacement per step at ``t-1`` (cells), in ``L_{t-1}``'s cells.
         delta: optional ``[B, 2, g, g]`` change of that displacement for this step only (the
             cells move by ``flow + delta``; ``flow`` itself is what they carry on).
+        centres: :func:`cell_centres` of the grid (computed here when not given).
 
     Returns:
         ``(prior [B, 3, g, g], flow at t [B, 2, g, g])`` (the flow in the prior's cells).
     """
     b, _, h, wd = prev.shape
     hw = h * wd
-    ys = torch.arange(h, dtype=prev.dtype, device=prev.device).view(1, h, 1) + 0.5
-    xs = torch.arange(wd, dtype=prev.dtype, device=prev.device).view(1, 1, wd) + 0.5
+    xs, ys = cell_centres(prev) if centres is None else centres
     pos = torch.stack([xs + prev[:, 0], ys + prev[:, 1]], dim=1)
     move = flow if delta is None else flow + delta
     shift = torch.floor(pos + move) - torch.floor(pos)
@@ -224,13 +233,13 @@ def cv_prior(prev: Tensor, flow: Tensor, delta: Tensor | None = None
     return out[:, 0:3], out[:, 3:5]
 
 
-def at_base_cell(x: Tensor, field: Tensor) -> Tensor:
+def at_base_cell(x: Tensor, field: Tensor, centres: tuple[Tensor, Tensor] | None = None
+                 ) -> Tensor:
     """Per cell, the value of ``x [B, C, g, g]`` at the base cell ``floor(P)`` of the position
     ``P = centre + (dx, dy)`` that ``field [B, >=2, g, g]`` points at (clamped to the grid):
     one value per agent, shared by all its cells."""
     b, c, h, w = x.shape
-    ys = torch.arange(h, dtype=field.dtype, device=field.device).view(1, h, 1) + 0.5
-    xs = torch.arange(w, dtype=field.dtype, device=field.device).view(1, 1, w) + 0.5
+    xs, ys = cell_centres(field) if centres is None else centres
     px = torch.floor(xs + field[:, 0]).clamp(0, w - 1)
     py = torch.floor(ys + field[:, 1]).clamp(0, h - 1)
     idx = (py * w + px).long().flatten(1)  # [B, hw]
@@ -402,6 +411,7 @@ class SSPNet(nn.Module):
         # L_{obs-1} in the cells of L_obs: the same agents, one step of their motion back
         prev2 = torch.cat([l_obs[:, 0:2] - l_obs[:, 3:5], l_obs[:, 2:3]], dim=1)
         flow = l_obs[:, 3:5]
+        centres = cell_centres(prev)
         locs: list[Tensor] = []
         assocs: list[Tensor] = []
         for _ in range(self.pred_steps):
@@ -413,15 +423,15 @@ class SSPNet(nn.Module):
                 # each agent's velocity for this step as a change of its observed one (read at
                 # its own base cell, so all its cells move together); the vectors then follow
                 # from the moved diamonds exactly
-                delta = self.motion_scale * at_base_cell(out[:, 2:4], prev)
-                prior, next_flow = cv_prior(prev, flow, delta)
+                delta = self.motion_scale * at_base_cell(out[:, 2:4], prev, centres)
+                prior, next_flow = cv_prior(prev, flow, delta, centres)
                 loc = torch.cat([prior[:, 0:2], torch.sigmoid(
                     out[:, 0:1] + 4.0 * (2.0 * prior[:, 2:3] - 1.0))], dim=1)
                 assoc = torch.cat([prev[:, 0:2], prev[:, 0:2] + flow + delta, torch.sigmoid(
                     out[:, 1:2] + 4.0 * (2.0 * prev[:, 2:3] - 1.0))], dim=1)
             else:
                 # residuals of every channel over the prior
-                prior, next_flow = cv_prior(prev, flow)
+                prior, next_flow = cv_prior(prev, flow, None, centres)
                 loc = torch.cat([out[:, 0:2] + prior[:, 0:2], torch.sigmoid(
                     out[:, 2:3] + 4.0 * (2.0 * prior[:, 2:3] - 1.0))], dim=1)
                 assoc = torch.cat([out[:, 3:5] + prev[:, 0:2], out[:, 5:7] + prev[:, 0:2] + flow,
