@@ -120,8 +120,9 @@ class Sample:
 
 
 def make_sample(w: SceneWindow, masks: dict[str, np.ndarray], k: int = 0, flip: bool = False,
-                obs_steps: int = 8) -> Sample:
-    """Rasterise one window (optionally under a square symmetry ``k`` quarter turns, ``flip``)."""
+                obs_steps: int = 8, targets: bool = True) -> Sample:
+    """Rasterise one window (optionally under a square symmetry ``k`` quarter turns, ``flip``);
+    without ``targets`` only the network's inputs are filled (``loc``/``assoc`` are empty)."""
     spec = DEFAULT_SPEC
     win = view_window(w.view)
     px = win.world_to_pixel(w.tracks)  # [M, 20, 2]
@@ -133,7 +134,11 @@ def make_sample(w: SceneWindow, masks: dict[str, np.ndarray], k: int = 0, flip: 
     cells = px[chained] / spec.field_stride
     l_obs = observed_fields(*last_two(px[chained][:, :obs_steps]), spec.field_stride,
                             spec.field_size)
-    loc, assoc = encode_targets(cells[:, obs_steps - 1], cells[:, obs_steps:], spec.field_size)
+    if targets:
+        loc, assoc = encode_targets(cells[:, obs_steps - 1], cells[:, obs_steps:],
+                                    spec.field_size)
+    else:
+        loc = assoc = np.zeros((0,), np.float32)
     sem = masks.get(w.view)
     if sem is None:
         sem = np.zeros((5, spec.size, spec.size), np.uint8)
@@ -258,22 +263,25 @@ def evaluate_decoders(model: SSPNet, windows: list[SceneWindow], masks: dict[str
     with torch.inference_mode():
         for i in range(0, len(windows), batch):
             chunk = windows[i:i + batch]
-            samples = [make_sample(w, masks) for w in chunk]
+            samples = [make_sample(w, masks, targets=False) for w in chunk]
             occ, sem, lobs, _, _ = collate(samples)
             loc, assoc = model(occ, sem, lobs)
             loc_np, assoc_np = loc.float().numpy(), assoc.float().numpy()
             for j, w in enumerate(chunk):
                 win = view_window(w.view)
-                ev = w.eval_mask
-                px = win.world_to_pixel(w.tracks[ev, :8])
-                last, prev = last_two(px)
-                cv = constant_velocity(w.tracks[ev, :8])
+                # decode every agent observed at the last step, as the service and
+                # `ssp eval --method model` do (agents compete for peaks), score the eval ones
+                sel = np.isfinite(w.tracks[:, 7]).all(-1)
+                ev = w.eval_mask[sel]
+                last, prev = last_two(win.world_to_pixel(w.tracks[sel, :8]))
+                cv = constant_velocity(w.tracks[sel, :8])[ev]
+                gt = w.tracks[sel][ev, 8:]
                 for k, cfg in enumerate(cfgs):
                     res = decode(loc_np[j], assoc_np[j], last, prev, spec, cfg)
-                    pred = win.pixel_to_world(res.positions_px)
-                    is_lost = res.status != 0
+                    pred = win.pixel_to_world(res.positions_px)[ev]
+                    is_lost = res.status[ev] != 0
                     pred[is_lost] = cv[is_lost]
-                    err = np.linalg.norm(pred - w.tracks[ev, 8:], axis=-1)
+                    err = np.linalg.norm(pred - gt, axis=-1)
                     sums[k] += (err.mean(1).sum(), err[:, -1].sum(), is_lost.sum())
                 n += int(ev.sum())
     model.train()
@@ -370,16 +378,21 @@ def train(args: argparse.Namespace) -> Path:
         "residual": args.residual,
     }
     t_start = time.time() - elapsed0
+    def end_epoch(epoch: int, train_parts: dict[str, float]) -> float:
+        """Validate, record, log and checkpoint; returns the best validation ADE so far."""
+        val = evaluate_checkpoint_model(model, val_w, masks)
+        rec = {"epoch": epoch, "step": step, "elapsed_min": (time.time() - t_start) / 60,
+               "lr": opt.param_groups[0]["lr"], "train": train_parts, "val": val}
+        history.append(rec)
+        log.info("epoch %d%s done: %s", epoch, " (untrained)" if epoch == 0 else "",
+                 json.dumps(rec))
+        return save_epoch(out, state_path, model, opt, sched, meta, epoch, step, val, best,
+                          history, t_start)
+
     if not history:
         # Epoch 0: the untrained network is the constant-velocity prior in field space; it
         # takes part in model selection, so training only replaces it when val improves.
-        val = evaluate_checkpoint_model(model, val_w, masks)
-        rec0 = {"epoch": 0, "step": 0, "elapsed_min": (time.time() - t_start) / 60,
-                "lr": opt.param_groups[0]["lr"], "train": {}, "val": val}
-        history.append(rec0)
-        log.info("epoch 0 (untrained) done: %s", json.dumps(rec0))
-        best = save_epoch(out, state_path, model, opt, sched, meta, 0, 0, val, best, history,
-                          t_start)
+        best = end_epoch(0, {})
     rng = np.random.default_rng(args.seed + epoch0)
     autocast = args.bf16
     for epoch in range(epoch0, args.epochs):
@@ -415,14 +428,7 @@ def train(args: argparse.Namespace) -> Path:
                 log.info("epoch %d step %d loss %.4f %s", epoch + 1, step, loss.item(),
                          " ".join(f"{k_}={v:.4f}" for k_, v in parts.items()))
         sched.step()
-        train_parts = {k_: v / max(n_batches, 1) for k_, v in sums.items()}
-        val = evaluate_checkpoint_model(model, val_w, masks)
-        rec = {"epoch": epoch + 1, "step": step, "elapsed_min": (time.time() - t_start) / 60,
-               "lr": opt.param_groups[0]["lr"], "train": train_parts, "val": val}
-        history.append(rec)
-        log.info("epoch %d done: %s", epoch + 1, json.dumps(rec))
-        best = save_epoch(out, state_path, model, opt, sched, meta, epoch + 1, step, val, best,
-                          history, t_start)
+        best = end_epoch(epoch + 1, {k_: v / max(n_batches, 1) for k_, v in sums.items()})
         rng = np.random.default_rng(args.seed + epoch + 1)
     log.info("done: best val ADE %.4f m", best)
     return out / "best.pt"
