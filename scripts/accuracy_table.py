@@ -42,6 +42,7 @@ def main() -> None:
     rows: dict[str, dict[str, dict]] = {"cv": {}, "linear": {}}
     labels = {"cv": "constant velocity", "linear": "linear"}
     val: dict[str, dict[str, float]] = {}
+    info: dict[str, dict[str, dict[str, Any]]] = {}  # labels per model and split
     for split in SPLITS:
         for name in ("cv", "linear"):
             rows[name][split] = evaluate(make_method(name), [split])[split]
@@ -55,7 +56,8 @@ def main() -> None:
                 res = evaluate(make_method("model", model), [split])[split]
             else:
                 res = manifest["metrics"]["test"]
-            rows.setdefault(key, {})[split] = {**res, "model": model.name,
+            rows.setdefault(key, {})[split] = res
+            info.setdefault(key, {})[split] = {"model": model.name,
                                                "epoch": manifest["training"].get("epoch")}
             val.setdefault(key, {})[split] = val_ade(manifest)
     have = [k for k in CHOICE if k in rows and len(rows[k]) == len(SPLITS)]
@@ -64,11 +66,15 @@ def main() -> None:
         labels["best"] = "SSP (best on val)"
         for split in SPLITS:
             k = min(have, key=lambda v: val[v][split])
-            rows["best"][split] = {**rows[k][split], "variant": k, "val_ade": val[k][split]}
+            rows["best"][split] = rows[k][split]
+            info.setdefault("best", {})[split] = {**info[k][split], "variant": k,
+                                                  "val_ade": val[k][split]}
     complete = {k: r for k, r in rows.items() if len(r) == len(SPLITS)}
     for r in complete.values():
         r["average"] = average(r)
-    (ROOT / "docs" / "accuracy.json").write_text(json.dumps(complete, indent=1))
+    (ROOT / "docs" / "accuracy.json").write_text(json.dumps(
+        {k: {s: {**m, **info.get(k, {}).get(s, {})} for s, m in r.items()}
+         for k, r in complete.items()}, indent=1))
     cols = [*SPLITS, "average"]
     print("ADE / FDE in metres, each model on its own leave-one-out test split "
           "(`ssp eval --method model --model model_store/<name> --splits <split>`); "
@@ -89,14 +95,14 @@ def main() -> None:
             continue
         print(f"| {labels[name]} fallback share | " + " | ".join(
             f"{r[c].get('fallback', 0.0):.2f}" for c in cols) + " |")
-    for name, r in complete.items():
+    for name in complete:
         if name in ("cv", "linear"):
             continue
         print(f"| {labels[name]} epoch kept (0 = untrained) | " + " | ".join(
-            str(r[c].get("epoch", "")) for c in SPLITS) + " | |")
+            str(info[name][c]["epoch"]) for c in SPLITS) + " | |")
     if "best" in complete:
         print("\nVariant chosen on val per split (val ADE of each candidate, metres): " + "; ".join(
-            f"{s}: **{complete['best'][s]['variant'].upper()}** ("
+            f"{s}: **{info['best'][s]['variant'].upper()}** ("
             + ", ".join(f"{v.upper()} {val[v][s]:.3f}" for v in have) + ")" for s in SPLITS)
             + ".")
 

@@ -6,7 +6,8 @@
 
 Each field row is decoded with the default decoder (``gate_px`` 4: snap to H-map peaks) and
 with ``gate_px`` 0 (chain on the association vectors alone); agents the decoder loses get
-constant velocity (as in training-time validation).
+constant velocity (as in training-time validation; the encoded-CV rows keep the decoder's own
+constant-velocity continuation, the oracle's convention).
 """
 
 from __future__ import annotations
@@ -18,11 +19,8 @@ import numpy as np
 import torch
 
 from ssp.baselines import constant_velocity
-from ssp.decoder import DecoderConfig, decode
-from ssp.ethucy import view_window
-from ssp.fields import encode_targets
-from ssp.geometry import DEFAULT_SPEC
-from ssp.inference import last_two
+from ssp.decoder import DecoderConfig
+from ssp.evaluation import OracleMethod, evaluate_windows
 from ssp.network import NetConfig, SSPNet
 from ssp.train import evaluate_decoders, load_windows, subsample
 
@@ -30,31 +28,10 @@ CFGS = {"gate4": DecoderConfig(), "gate0": DecoderConfig(gate_px=0.0)}
 
 
 def encoded_cv(windows: list) -> dict[str, dict[str, float]]:
-    """Decode the target encoder's fields of every agent's constant-velocity future."""
-    out = {}
-    for name, cfg in CFGS.items():
-        errs, lost = [], 0
-        for w in windows:
-            win = view_window(w.view)
-            obs = win.world_to_pixel(w.tracks[:, :8])
-            last, prev = last_two(obs)
-            ok = np.isfinite(obs[:, 7]).all(-1)
-            vel = np.nan_to_num(last - prev)
-            fut = last[ok][:, None] + vel[ok][:, None] * np.arange(1, 13)[None, :, None]
-            s = DEFAULT_SPEC.field_stride
-            loc, assoc = encode_targets(last[ok] / s, fut / s, DEFAULT_SPEC.field_size)
-            ev = w.eval_mask
-            el, ep = last_two(win.world_to_pixel(w.tracks[ev, :8]))
-            res = decode(loc, assoc, el, ep, DEFAULT_SPEC, cfg)
-            pred = win.pixel_to_world(res.positions_px)
-            is_lost = res.status != 0
-            pred[is_lost] = constant_velocity(w.tracks[ev, :8])[is_lost]
-            lost += int(is_lost.sum())
-            errs.append(np.linalg.norm(pred - w.tracks[ev, 8:], axis=-1))
-        e = np.concatenate(errs)
-        out[name] = {"ade": float(e.mean()), "fde": float(e[:, -1].mean()),
-                     "lost": lost / len(e)}
-    return out
+    """Decode the target encoder's fields of every agent's constant-velocity future
+    (:class:`ssp.evaluation.OracleMethod` with ``future="cv"``)."""
+    return {name: evaluate_windows(OracleMethod(cfg=cfg, future="cv"), windows)
+            for name, cfg in CFGS.items()}
 
 
 def main() -> None:

@@ -50,6 +50,7 @@ METHODS = ("cv", "linear", "oracle", "model")
 CHAIN_TOL_M = 0.3
 CROWD_M = 0.3  # "crowded": a neighbour this close (metres) at some step 7..19
 ORACLE_AGENTS = ("all", "eval")
+ORACLE_FUTURES = ("truth", "cv")
 CHUNK_WINDOWS = 128  # windows per method call (progress logging granularity)
 PROGRESS_EVERY_S = 5.0
 
@@ -112,14 +113,21 @@ class OracleMethod:
     Chains start at step 7, step 6 gives the continuation velocity of lost agents. Rows not
     decoded are constant velocity (not scored).
 
+    ``future="cv"`` encodes each agent's constant-velocity extrapolation (of agents observed at
+    step 7) instead of the ground truth: how well the representation carries constant velocity.
+
     Flags: ``lost`` (decoder status) and ``crowded`` (another agent of the window is within
     :data:`CROWD_M` of the agent at some step 7..19 in the ground truth).
     """
 
     def __init__(self, root: str | Path | None = None, cfg: DecoderConfig | None = None,
-                 spec: RasterSpec = DEFAULT_SPEC, agents: str = "all") -> None:
+                 spec: RasterSpec = DEFAULT_SPEC, agents: str = "all", future: str = "truth"
+                 ) -> None:
         if agents not in ORACLE_AGENTS:
             raise ValueError(f"agents must be one of {ORACLE_AGENTS}, got {agents!r}")
+        if future not in ORACLE_FUTURES:
+            raise ValueError(f"future must be one of {ORACLE_FUTURES}, got {future!r}")
+        self.future = future
         self.root = data_dir(root)
         self.cfg = cfg if cfg is not None else DecoderConfig()
         self.spec = spec
@@ -132,8 +140,11 @@ class OracleMethod:
         for w, pred in zip(windows, preds, strict=True):
             win = view_window(w.view, self.root, self.spec)
             cells = win.world_to_cell(w.tracks)  # [M, 20, 2]
-            loc, assoc = encode_targets(cells[:, OBS_STEPS - 1], cells[:, OBS_STEPS:],
-                                        self.spec.field_size)
+            fut = cells[:, OBS_STEPS:]
+            if self.future == "cv":
+                fut = win.world_to_cell(constant_velocity(w.tracks[:, :OBS_STEPS], PRED_STEPS))
+                fut[~np.isfinite(cells[:, OBS_STEPS - 1]).all(-1)] = np.nan
+            loc, assoc = encode_targets(cells[:, OBS_STEPS - 1], fut, self.spec.field_size)
             if self.agents == "all":
                 sel = np.isfinite(w.tracks[:, OBS_STEPS - 1]).all(-1)
             else:
@@ -342,8 +353,6 @@ def average(per_split: dict[str, dict[str, Any]]) -> dict[str, Any]:
         return avg
     for k in rows[0]:
         vals = [r[k] for r in rows if k in r]
-        if not all(isinstance(v, (int, float)) for v in vals):
-            continue  # labels (model name, chosen variant)
         if k in ("windows", "agents"):
             avg[k] = int(sum(vals))
         else:

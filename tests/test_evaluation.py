@@ -84,6 +84,20 @@ def test_oracle_on_real_windows(data_root: Path) -> None:
     assert res["crowded"] == 0.0 and res["chained"] == 1.0 and res["ade"] < 0.02
 
 
+def test_oracle_of_the_cv_future_chained_on_vectors_is_cv(data_root: Path) -> None:
+    """``future="cv"`` encodes the constant-velocity extrapolation; chained on association
+    vectors alone (gate 0) it decodes back to constant velocity where agents are apart."""
+    from ssp.decoder import DecoderConfig
+
+    hotel = windows_for_split("hotel", "test", data_root)[:5]
+    oracle = OracleMethod(data_root, cfg=DecoderConfig(gate_px=0.0), future="cv")
+    for w, got, cv in zip(hotel, oracle(hotel), cv_method(hotel), strict=True):
+        ev = w.eval_mask
+        assert np.abs(got[ev] - cv[ev]).max() < 1e-3  # metres
+    with pytest.raises(ValueError, match="future"):
+        OracleMethod(data_root, future="linear")
+
+
 def _write_zero_model(path: Path) -> Path:
     """A TorchScript model that predicts empty fields (the decoder loses every agent)."""
     import torch
