@@ -3,7 +3,9 @@ batch 1, and one training step (forward + loss + backward + Adam) at batch 20, f
 
     python bench/bench_network.py [--variants ed,i1,i2,i3,i4] [--threads 2] [--repeats 20]
 
-Prints one JSON line per variant, then a markdown table. Run it on an otherwise idle machine.
+Prints one JSON line per variant, then a markdown table, then the time of one step of the
+constant-velocity prior (``ssp.network.cv_prior``, TorchScript, batch 1; the decoder runs it 12
+times per forward). Run it on an otherwise idle machine.
 """
 
 from __future__ import annotations
@@ -16,13 +18,9 @@ import platform
 import torch
 from common import median_ms
 
-from ssp.network import VARIANTS, NetConfig, SSPNet, count_macs
+from ssp.fields import encode_observation
+from ssp.network import VARIANTS, NetConfig, SSPNet, count_macs, cv_prior
 from ssp.train import loss_fn
-
-
-def _median_ms(fn, repeats: int, warmup: int = 3) -> float:
-    return median_ms(fn, repeats, warmup)
-
 
 log = logging.getLogger("bench_network")
 
@@ -45,14 +43,14 @@ def bench_variant(variant: str, repeats: int) -> dict[str, float | str | int]:
         "variant": variant, "params": sum(p.numel() for p in net.parameters()),
         "gmacs": macs / 1e9}
     with torch.inference_mode():
-        res["fwd_eager_ms"] = _median_ms(lambda: net(*x1), repeats)
-        res["fwd_script_ms"] = _median_ms(lambda: scripted(*x1), repeats)
+        res["fwd_eager_ms"] = median_ms(lambda: net(*x1), repeats, warmup=3)
+        res["fwd_script_ms"] = median_ms(lambda: scripted(*x1), repeats, warmup=3)
 
         def bf16() -> None:
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 scripted(*x1)
 
-        res["fwd_script_bf16_ms"] = _median_ms(bf16, repeats)
+        res["fwd_script_bf16_ms"] = median_ms(bf16, repeats, warmup=3)
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
     xb = _inputs(20)
@@ -70,8 +68,8 @@ def bench_variant(variant: str, repeats: int) -> dict[str, float | str | int]:
         opt.step()
 
     n_train = max(3, repeats // 4)
-    res["train_step_b20_ms"] = _median_ms(lambda: step(False), n_train, warmup=1)
-    res["train_step_b20_bf16_ms"] = _median_ms(lambda: step(True), n_train, warmup=1)
+    res["train_step_b20_ms"] = median_ms(lambda: step(False), n_train, warmup=1)
+    res["train_step_b20_bf16_ms"] = median_ms(lambda: step(True), n_train, warmup=1)
     return res
 
 
@@ -97,6 +95,11 @@ def main() -> None:
         print(f"| {r['variant']} | {r['params']:,} | {r['gmacs']:.3f} | {r['fwd_eager_ms']:.1f} | "
               f"{r['fwd_script_ms']:.1f} | {r['fwd_script_bf16_ms']:.1f} | "
               f"{r['train_step_b20_ms']:.0f} | {r['train_step_b20_bf16_ms']:.0f} |")
+    lobs = torch.from_numpy(encode_observation(torch.rand(21, 2).numpy() * 60 + 2,
+                                               torch.randn(21, 2).numpy(), 64))[None]
+    prior = torch.jit.script(cv_prior)
+    ms = median_ms(lambda: prior(lobs[:, 0:3], lobs[:, 3:5]), max(args.repeats, 50))
+    print(f"\ncv_prior (TorchScript, batch 1, 21 agents): {ms:.2f} ms per step")
 
 
 if __name__ == "__main__":

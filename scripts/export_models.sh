@@ -35,6 +35,15 @@ print(min(ade, key=ade.get))
 PY
 )
   rm -rf model_store/ssp-all && cp -r "runs/export-$best-all" model_store/ssp-all
+  env PYTHONPATH=. .venv/bin/python - > model_store/ssp-all/logs/selection.json <<'PY'
+import json
+sel = {v: json.load(open(f"runs/export-{v}-all/manifest.json"))["metrics"]["val_files"]
+       for v in ("i3", "i4")}
+print(json.dumps({"rule": "lower ADE on the val files of all scenes (scripts/export_models.sh all)",
+                  "candidates": {v: {k: m[k] for k in ("ade", "fde", "fallback", "windows")}
+                                 for v, m in sel.items()},
+                  "chosen": min(sel, key=lambda v: sel[v]["ade"])}, indent=1))
+PY
   echo "ssp-all <- $best"
 fi
 if [[ $WHAT == slstm ]]; then
