@@ -109,7 +109,15 @@ class ConvLSTMCell(nn.Module):
         return self.wx(x)
 
     def step(self, gx: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
-        gates = gx + self.wh(h)
+        return self.activate(gx + self.wh(h), c)
+
+    def joint_weight(self) -> Tensor:
+        """``[4 hidden, in_ch + hidden, 3, 3]``: ``W_x`` and ``W_h`` as one kernel over
+        ``cat([x, h])`` (one convolution per step instead of two; ``W_x``'s bias applies)."""
+        return torch.cat([self.wx.weight, self.wh.weight], dim=1)
+
+    def activate(self, gates: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+        """Gate pre-activations ``[B, 4 hidden, h, w]`` and cell ``c`` -> ``(h, c)``."""
         i, f, o, g = torch.chunk(gates, 4, dim=1)
         c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
         h = torch.sigmoid(o) * torch.tanh(c)
@@ -150,6 +158,15 @@ class NonLocalBlock(nn.Module):
 
 
 # Prior confidences enter as logits 4 (2p - 1): p = 1 -> 0.98, p = 0 -> 0.02.
+
+
+def space_to_depth(x: Tensor, k: int) -> Tensor:
+    """``[N, H, W]`` -> ``[N, k*k, H/k, W/k]``, channel ``i*k + j`` holding pixel ``(i, j)`` of
+    each ``k x k`` block: the values of ``F.pixel_unshuffle(x[:, None], k)``, laid out
+    channels-last (one copy), the layout in which the stem's convolutions ran fastest here."""
+    n, h, w = x.shape
+    return (x.reshape(n, h // k, k, w // k, k).permute(0, 1, 3, 2, 4)
+            .reshape(n, h // k, w // k, k * k).permute(0, 3, 1, 2))
 
 
 def cell_centres(field: Tensor) -> tuple[Tensor, Tensor]:
@@ -211,26 +228,28 @@ def cv_prior(prev: Tensor, flow: Tensor, delta: Tensor | None = None,
     win = win.scatter_reduce(1, dest, cand, reduce="amax", include_self=True)[:, :hw]
     vals = torch.cat([off, prev[:, 2:3], flow], dim=1).flatten(2)  # [B, 5, hw]
     moved = vals.gather(2, win.clamp(min=0).unsqueeze(1).expand(-1, 5, -1)).reshape(b, 5, h, wd)
-    has = (win >= 0).reshape(b, 1, h, wd).to(prev.dtype)
-    # step 2: absolute target Q per moved cell, then a 3x3 nearest-agent re-assignment,
-    # all 9 neighbours at once (a loop over them cost 1 ms per step at batch 1)
-    q = torch.stack([xs + moved[:, 0], ys + moved[:, 1]], dim=1)
-    x = torch.cat([q, moved[:, 2:3], has, moved[:, 3:5]], dim=1)  # [B, 6, g, g]
-    xp = F.pad(x, (1, 1, 1, 1))
-    taps: list[Tensor] = []
-    for oy in range(3):
-        for ox in range(3):
-            taps.append(xp[:, :, oy:oy + h, ox:ox + wd])
-    u = torch.stack(taps, dim=2)  # [B, 6, 9, g, g]
-    centre = torch.cat([xs.expand(1, h, wd), ys.expand(1, h, wd)], dim=0)  # [2, g, g]
-    d = u[:, 0:2] - centre.unsqueeze(1)  # [B, 2, 9, g, g]
-    ok = (u[:, 3] > 0) & (d.abs().sum(1) <= 2.5)
-    sc = torch.where(ok, u[:, 2] - 0.01 * (d * d).sum(1), torch.full_like(u[:, 2], -1e9))
-    best_s, idx = sc.max(dim=1, keepdim=True)  # [B, 1, g, g]
-    pick = torch.cat([d, u[:, 2:3], u[:, 4:6]], dim=1)  # [B, 5, 9, g, g]
-    out = pick.gather(2, idx.unsqueeze(1).expand(-1, 5, -1, -1, -1)).squeeze(2)
-    out = out * (best_s > -1e8).to(prev.dtype)
-    return out[:, 0:3], out[:, 3:5]
+    has = (win >= 0).reshape(b, 1, h, wd)
+    # step 2: absolute target Q per moved cell (confidence -1e9 where no agent, and in the
+    # padding), then the 3x3 nearest-agent re-assignment over all 9 neighbours at once, the
+    # neighbours as the last dimension of a strided view (no copy; reductions over it are
+    # cheap). Ties go to the first neighbour in row-major order.
+    p = torch.where(has, moved[:, 2:3], torch.full_like(moved[:, 2:3], -1e9))
+    x = torch.cat([xs + moved[:, 0:1], ys + moved[:, 1:2], p, moved[:, 3:5]], dim=1)
+    xp = F.pad(x, (1, 1, 1, 1), value=-1e9)  # [B, 5, g+2, g+2]
+    u = xp.unfold(2, 3, 1).unfold(3, 3, 1)  # [B, 5, g, g, 3, 3]
+    ddx = u[:, 0] - xs.unsqueeze(-1).unsqueeze(-1)
+    ddy = u[:, 1] - ys.unsqueeze(-1).unsqueeze(-1)
+    ok = (ddx.abs() + ddy.abs()) <= 2.5
+    sc = torch.where(ok, u[:, 2] - 0.01 * (ddx * ddx + ddy * ddy), torch.full_like(ddx, -1e9))
+    best_s, idx = sc.reshape(b, h, wd, 9).max(dim=3)  # [B, g, g]
+    gy = torch.arange(h, device=prev.device).view(1, h, 1)
+    gx = torch.arange(wd, device=prev.device).view(1, 1, wd)
+    src_px = ((gy + torch.div(idx, 3, rounding_mode="floor")) * (wd + 2) + gx
+              + torch.remainder(idx, 3)).reshape(b, 1, hw)
+    out = xp.flatten(2).gather(2, src_px.expand(-1, 5, -1)).reshape(b, 5, h, wd)
+    keep = (best_s > -1e8).unsqueeze(1).to(prev.dtype)
+    return (torch.cat([out[:, 0:1] - xs, out[:, 1:2] - ys, out[:, 2:3]], dim=1) * keep,
+            out[:, 3:5] * keep)
 
 
 def at_base_cell(x: Tensor, field: Tensor, centres: tuple[Tensor, Tensor] | None = None
@@ -368,8 +387,10 @@ class SSPNet(nn.Module):
     def encode(self, occupancy: Tensor) -> Tensor:
         """``[B, T, 256, 256]`` -> ``X_e [B, C, T, 32, 32]``."""
         b, t, s, _ = occupancy.shape
-        z = self.stem(F.pixel_unshuffle(occupancy.reshape(b * t, 1, s, s), 4))  # [B*T,C,32,32]
-        gx = self.enc_lstm.input_gates(z)
+        z = self.stem(space_to_depth(occupancy.reshape(b * t, s, s), 4))  # [B*T, C, 32, 32]
+        # back to NCHW for the per-step LSTM (its element-wise gates ran slower on
+        # channels-last slices)
+        gx = self.enc_lstm.input_gates(z).contiguous()
         gx = gx.reshape(b, t, gx.shape[1], gx.shape[2], gx.shape[3])
         c = self.enc_channels
         h = torch.zeros(b, c, gx.shape[3], gx.shape[4], dtype=gx.dtype, device=gx.device)
@@ -402,6 +423,7 @@ class SSPNet(nn.Module):
         xe = self.encode(occupancy)
         xi = self.interact(xe, semantics)
         static = self.dec_static(xi)
+        w_gates = self.dec_lstm.joint_weight()
         b = occupancy.shape[0]
         d = self.dec_channels
         h = torch.zeros(b, d, static.shape[2], static.shape[3], dtype=static.dtype,
@@ -416,8 +438,9 @@ class SSPNet(nn.Module):
         assocs: list[Tensor] = []
         for _ in range(self.pred_steps):
             fed = F.pixel_unshuffle(torch.cat([prev, prev2, flow], dim=1), 2)
-            gx = static + self.dec_lstm.input_gates(fed)
-            h, cell = self.dec_lstm.step(gx, h, cell)
+            gates = static + F.conv2d(torch.cat([fed, h], dim=1), w_gates,
+                                        self.dec_lstm.wx.bias, padding=1)
+            h, cell = self.dec_lstm.activate(gates, cell)
             out = self.head(self.dec_norm(h))  # [B, 4 or 8, 64, 64]
             if self.motion:
                 # each agent's velocity for this step as a change of its observed one (read at

@@ -9,12 +9,14 @@ from ssp.fields import encode_localization, encode_observation
 from ssp.inference import observed_fields
 from ssp.network import (
     VARIANTS,
+    ConvLSTMCell,
     NetConfig,
     SSPNet,
     concat_attention,
     concat_attention_dense,
     count_macs,
     cv_prior,
+    space_to_depth,
 )
 
 TINY = {"enc_channels": 8, "dec_channels": 8, "nl_channels": 4, "head_channels": 8}
@@ -154,3 +156,33 @@ def test_cv_prior_matches_the_field_encoder() -> None:
         on = prev[0, 2] > 0.5
         assert torch.allclose(prev[0, 0:2][:, on], torch.from_numpy(target[t, 0:2]).double()[:, on],
                               atol=1e-6)
+
+
+def test_space_to_depth_equals_pixel_unshuffle() -> None:
+    x = torch.rand(3, 16, 24)
+    out = space_to_depth(x, 4)
+    assert torch.equal(out, torch.nn.functional.pixel_unshuffle(x[:, None], 4))
+    assert out.is_contiguous(memory_format=torch.channels_last)
+
+
+def test_conv_lstm_joint_kernel_equals_two_convolutions() -> None:
+    torch.manual_seed(0)
+    cell = ConvLSTMCell(6, 4)
+    x, h, c = torch.randn(2, 6, 8, 8), torch.randn(2, 4, 8, 8), torch.randn(2, 4, 8, 8)
+    ref_h, ref_c = cell.step(cell.input_gates(x), h, c)
+    gates = torch.nn.functional.conv2d(torch.cat([x, h], 1), cell.joint_weight(), cell.wx.bias,
+                                       padding=1)
+    new_h, new_c = cell.activate(gates, c)
+    assert torch.allclose(new_h, ref_h, atol=1e-5) and torch.allclose(new_c, ref_c, atol=1e-5)
+
+
+def test_cv_prior_passes_gradients_to_confidences_and_velocity_changes() -> None:
+    rng = np.random.default_rng(3)
+    lobs = torch.from_numpy(encode_observation(rng.random((30, 2)) * 60 + 2,
+                                               rng.normal(size=(30, 2)), 64))[None].float()
+    prev = lobs[:, 0:3].clone().requires_grad_(True)
+    delta = torch.zeros(1, 2, 64, 64, requires_grad=True)
+    prior, flow = cv_prior(prev, lobs[:, 3:5], delta)
+    (prior[:, 2].sum() + prior[:, 0:2].pow(2).sum()).backward()
+    assert prev.grad is not None and delta.grad is not None
+    assert prev.grad[:, 2].abs().sum() > 0 and delta.grad.abs().sum() > 0
