@@ -22,9 +22,10 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any, TypeVar
 
 import torch
 
@@ -32,6 +33,30 @@ from app import metrics
 from ssp.inference import FieldPredictor, WindowInput, WindowOutput
 
 log = logging.getLogger(__name__)
+
+
+T = TypeVar("T")
+
+# -- the service's one torch thread -----------------------------------------------------------
+# torch's CPU kernels run on an OpenMP thread team per calling thread. While more than one
+# thread that has used torch is alive, the teams together hold more threads than this machine
+# has cores, libgomp then stops spin-waiting between parallel regions, and every one of the
+# forward's ~1000 small regions pays a futex wake-up: the SSP forward measured 65-73 ms instead
+# of 23-27 ms when a second, idle torch thread existed (the model loader's, or another model's
+# batch worker). So every torch call of the service - loading, warm-up and all models'
+# batches - runs on this one thread.
+_torch_local = threading.local()
+_TORCH_POOL = cf.ThreadPoolExecutor(
+    max_workers=1, thread_name_prefix="torch",
+    initializer=lambda: setattr(_torch_local, "is_torch_thread", True))
+
+
+def on_torch_thread(fn: Callable[..., T], *args: Any) -> T:
+    """``fn(*args)`` run on the service's torch thread (directly when already on it); blocks
+    until it returns and re-raises what it raised."""
+    if getattr(_torch_local, "is_torch_thread", False):
+        return fn(*args)
+    return _TORCH_POOL.submit(fn, *args).result()
 
 
 class QueueFull(RuntimeError):
@@ -213,7 +238,7 @@ class Batcher:
 
     def _loop(self) -> None:
         if self.torch_threads > 0:  # intra-op threads are configured per calling thread
-            torch.set_num_threads(self.torch_threads)
+            on_torch_thread(torch.set_num_threads, self.torch_threads)
         while True:
             batch = self._collect()
             if not batch:
@@ -221,7 +246,7 @@ class Batcher:
                     return
                 continue
             try:
-                self._run(batch)
+                on_torch_thread(self._run, batch)  # the stages, on the one torch thread
             except Exception as e:  # a bug or a broken model: fail the jobs, keep serving
                 log.exception("batch of %d windows failed", len(batch))
                 for job in {id(j): j for j, _ in batch}.values():

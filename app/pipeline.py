@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import orjson
 
 from app import metrics
 from app.batching import JobResult
@@ -139,13 +140,22 @@ def plan_request(req: PredictRequest, model: ServedModel, scenes: list[Scene | N
     return RequestPlan(plans, items, groups, sum(len(p.ids) for p in plans))
 
 
+def serialise_response(out: dict[str, Any]) -> bytes:
+    """:func:`build_response`'s body as compact JSON bytes (orjson; numpy rows as lists, the
+    same text ``json.dumps(..., separators=(",", ":"))`` writes for the rounded floats, about 7x
+    faster for 1024 agents, ``bench/bench_stages.py``)."""
+    return orjson.dumps(out, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
 def _r(x: float) -> float:
     return round(float(x), 3)
 
 
 def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
                    t_start: float) -> dict[str, Any]:
-    """Merge the windows' outputs into the response body (agents in request order)."""
+    """Merge the windows' outputs into the response body (agents in request order; each
+    agent's ``positions`` ``[T, 2]`` and ``confidence`` ``[T]`` are numpy rows, rounded to
+    4 decimals: see :func:`serialise_response`)."""
     pred = model.predictor
     t_steps = pred.pred_steps
     steps = np.arange(1, t_steps + 1, dtype=np.float64)[None, :, None]
@@ -198,8 +208,11 @@ def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
         kinds["chain_lost"] += int(chain_lost.sum())
         counts["fallback"] += int(fallback.sum())
         counts["model"] += int(n - fallback.sum())
-        pos_l = np.round(pos, 4).tolist()
-        conf_l = np.round(np.clip(conf, 0.0, 1.0), 4).tolist()
+        if not (np.isfinite(pos).all() and np.isfinite(conf).all()):  # the fallbacks above
+            raise RuntimeError("non-finite prediction left after the fallbacks")
+        # rows of numpy arrays: :func:`serialise_response` writes them without Python floats
+        pos_l = np.round(pos, 4)
+        conf_l = np.round(np.clip(conf, 0.0, 1.0), 4)
         agents = [{"id": sp.ids[i], "positions": pos_l[i], "confidence": conf_l[i],
                    "source": "fallback" if reasons[i] else "model", "reason": reasons[i]}
                   for i in range(n)]

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from app import metrics
-from app.batching import Batcher
+from app.batching import Batcher, on_torch_thread
 from app.settings import Settings
 from ssp.inference import FieldPredictor, load_predictor
 
@@ -115,7 +115,7 @@ class ModelRegistry:
         s = self.settings
         try:
             if s.torch_threads > 0:
-                torch.set_num_threads(s.torch_threads)
+                on_torch_thread(torch.set_num_threads, s.torch_threads)
             names = s.model_names_to_load(self.available())
             if s.default_model not in names:
                 raise FileNotFoundError(
@@ -135,9 +135,10 @@ class ModelRegistry:
         s = self.settings
         t0 = time.perf_counter()
         path = self.root / name
-        pred = load_predictor(path)
+        # loading and warm-up on the torch thread, as every batch (see app.batching)
+        pred = on_torch_thread(load_predictor, path)
         if s.warmup_passes:
-            pred.warmup(s.warmup_passes)
+            on_torch_thread(pred.warmup, s.warmup_passes)
         batcher = Batcher(pred, max_windows=s.max_batch_windows,
                           max_wait_s=s.batch_wait_ms / 1e3, queue_size=s.queue_size,
                           coalesce=s.batching, name=name, torch_threads=s.torch_threads)

@@ -11,7 +11,8 @@ Stages, as the service runs them (app.routers.predict, app.batching):
   (``app.pipeline.plan_request``);
 * ``rasterise``, ``forward``, ``decode``: the predictor's stages (for Social-LSTM: packing the
   tracks, the network, unpacking);
-* ``serialise``: merging the windows' outputs into the response and ``json.dumps``.
+* ``serialise``: merging the windows' outputs into the response and writing its JSON
+  (``app.pipeline.serialise_response``).
 
 Part 1: one request of N real ETH/UCY agents (loadtest/payloads.py, one scene inside a 19 m box,
 i.e. one window) for each N of ``--agents``. Part 2: forward batches of B windows of
@@ -49,7 +50,7 @@ from common import median_ms  # noqa: E402
 from payloads import encode, request_body  # noqa: E402
 
 from app.batching import JobResult  # noqa: E402
-from app.pipeline import build_response, plan_request  # noqa: E402
+from app.pipeline import build_response, plan_request, serialise_response  # noqa: E402
 from app.schemas import PredictRequest  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.store import ServedModel  # noqa: E402
@@ -128,8 +129,7 @@ def bench_request(served: ServedModel, n: int, repeats: int, bf16: bool) -> dict
             return pred.forward(*tensors)
 
     def serialise() -> bytes:
-        out = build_response(plan, result, served, time.perf_counter())
-        return json.dumps(out, separators=(",", ":"), allow_nan=False).encode()
+        return serialise_response(build_response(plan, result, served, time.perf_counter()))
 
     res: dict[str, Any] = {
         "model": served.name, "agents": n, "windows": len(plan.items), "body_kb":

@@ -20,9 +20,10 @@ Per future step t (paper III.B):
    the estimate ``E``. The agent takes the nearest peak to ``E`` (ties: the lowest index in
    :attr:`Peaks.pos` order) if it is within ``gate_px``; when two agents claim the same peak
    the closer one wins (ties: the lower agent index) and the other keeps ``E`` (flagged
-   "unmatched"). An agent with no valid association cell is "lost" from that step on (and
-   continued at constant velocity, so callers always get numbers; the service answers lost
-   agents with its own fallback).
+   "unmatched"). With ``gate_px <= 0`` every agent follows its estimate and H and its
+   peaks are not computed (``n_peaks`` is 0). An agent with no valid association cell is
+   "lost" from that step on (and continued at constant velocity, so callers always get
+   numbers; the service answers lost agents with its own fallback).
 
 Mode ``"ed"`` is the paper's ED baseline: no H; candidates are the 3x3 local maxima of the
 localization confidence, each placed at its own (highest-confidence) vote; candidates placed
@@ -104,7 +105,7 @@ class DecodeResult:
         status: ``[N]`` int, :data:`STATUS_OK` or :data:`STATUS_LOST`.
         lost_step: ``[N]`` int, first future step (0-based) at which the chain broke, -1 if none.
         unmatched: ``[N, T]`` bool, step used the association estimate instead of a peak.
-        n_peaks: ``[T]`` number of peaks found per step.
+        n_peaks: ``[T]`` number of peaks found per step (0 with ``gate_px <= 0``: none sought).
     """
 
     positions_px: np.ndarray
@@ -725,7 +726,9 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
     """
     assoc = np.ascontiguousarray(assoc, dtype=np.float32)
     ws = _WORKSPACE
-    peaks = _find_all_peaks(loc, spec, cfg, ws)
+    gate = float(cfg.gate_px)
+    # gate 0: no estimate may move to a peak, so H and its peaks are not computed at all
+    peaks = _find_all_peaks(loc, spec, cfg, ws) if gate > 0 else None
     t_steps = assoc.shape[0]
     last = np.asarray(last_obs_px, dtype=np.float64).reshape(-1, 2)
     n = len(last)
@@ -744,7 +747,6 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
     ai = np.flatnonzero(active)
     tables = _AssocTables(assoc, spec.field_stride, cfg.assoc_threshold, assoc_meta.radius,
                           ws) if len(ai) else None
-    gate = float(cfg.gate_px)
     for t in range(t_steps):
         cur = pos[t]
         np.add(prev, vel, out=cur)  # constant-velocity continuation for lost agents
@@ -755,11 +757,14 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
                 lost_step[ai[~ok]] = t
                 ai, q, est, c = ai[ok], q[ok], est[ok], c[ok]
         if len(ai):
-            k, d = peaks.nearest(t, est)
-            m = d <= gate
-            _resolve_claims(k, d, m)
-            if m.any():
-                est[m] = peaks.pos.take(k[m], axis=0)
+            if peaks is None:
+                m = np.zeros(len(ai), bool)
+            else:
+                k, d = peaks.nearest(t, est)
+                m = d <= gate
+                _resolve_claims(k, d, m)
+                if m.any():
+                    est[m] = peaks.pos.take(k[m], axis=0)
             vel[ai] = est - q
             cur[ai] = est
             c[~m] *= 0.5
@@ -768,8 +773,8 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
         prev = cur
     pos = pos.transpose(1, 0, 2).copy()
     status = np.where(lost_step >= 0, STATUS_LOST, STATUS_OK)
-    return DecodeResult(pos, conf.T.copy(), status, lost_step, unmatched.T.copy(),
-                        peaks.count())
+    n_peaks = peaks.count() if peaks is not None else np.zeros(t_steps, np.int64)
+    return DecodeResult(pos, conf.T.copy(), status, lost_step, unmatched.T.copy(), n_peaks)
 
 
 def _resolve_claims(k: np.ndarray, d: np.ndarray, m: np.ndarray) -> None:

@@ -45,8 +45,21 @@ TUNING_GRID = [
     # peak; 0 chains on the association vectors alone.
     {"gate_px": g, "assoc_threshold": a, "peak_threshold": p}
     for g, a, p in ((4.0, 0.2, 0.15), (1.5, 0.2, 0.15), (0.0, 0.2, 0.15), (4.0, 0.05, 0.15),
-                    (4.0, 0.2, 0.5))
+                    (0.0, 0.05, 0.15), (4.0, 0.2, 0.5))
 ]
+# Val ADE differences below this (metres) are taken as ties, and a tie goes to the cheaper
+# decoder: gate 0 builds no H map (at 1024 agents a 12-step decode costs a few ms instead of
+# ~25, bench/bench_decoder.py). Between 150 val windows' ADEs, 2 mm is well inside the noise.
+TIE_M = 0.002
+
+
+def choose_decoder(rows: list[dict[str, Any]], tie_m: float = TIE_M) -> dict[str, Any]:
+    """The tuning row to ship: among the rows within ``tie_m`` of the lowest ADE, the lowest
+    ADE among those with ``gate_px == 0`` if any, else the lowest ADE."""
+    best = min(r["ade"] for r in rows)
+    near = [r for r in rows if r["ade"] <= best + tie_m]
+    cheap = [r for r in near if r["gate_px"] <= 0]
+    return min(cheap or near, key=lambda r: r["ade"])
 
 
 def tune_decoder(model: SSPNet, split: str, n_windows: int = 150, seed: int = 0
@@ -54,7 +67,8 @@ def tune_decoder(model: SSPNet, split: str, n_windows: int = 150, seed: int = 0
     """Pick decoder thresholds on the split's *val* files (never its test files).
 
     Evaluates :data:`TUNING_GRID` on ``n_windows`` protocol windows of the val files (a fixed
-    random subset, seed ``seed``) and keeps the lowest ADE. Returns the config and the table of
+    random subset, seed ``seed``) and keeps :func:`choose_decoder`'s row (the lowest ADE, ties
+    within :data:`TIE_M` going to the cheaper gate-0 decoder). Returns the config and the table of
     results (recorded in the manifest).
     """
     from ssp.train import evaluate_decoders, load_windows, subsample, view_masks
@@ -68,7 +82,7 @@ def tune_decoder(model: SSPNet, split: str, n_windows: int = 150, seed: int = 0
         rows.append({**overrides, **res})
         log.info("decoder %s: val ADE %.4f FDE %.4f lost %.3f", overrides, res["ade"],
                  res["fde"], res["lost"])
-    best = min(rows, key=lambda r: r["ade"])
+    best = choose_decoder(rows)
     return DecoderConfig(**{k: best[k] for k in TUNING_GRID[0]}), rows
 
 

@@ -226,6 +226,27 @@ def test_random_fields_match_reference(mode: str, seed: int) -> None:
     assert (res.lost_step[:3] == 0).all()
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_gate_zero_skips_peaks_and_matches_the_reference(seed: int) -> None:
+    """gate 0 computes no H map; the chains are those of the reference with no peak reachable
+    (every step on the association estimate, unmatched)."""
+    px = crowd(150, seed=20 + seed, lo=-10.0, hi=266.0)
+    loc, assoc = perturbed_fields(px, seed)
+    last, prev = px[:, 7].copy(), px[:, 6].copy()
+    prev[3:6] = np.nan
+    cfg = DecoderConfig(gate_px=0.0)
+    res = decode(loc, assoc, last, prev, cfg=cfg)
+    ref = reference_chain(np.zeros((0, 2)), np.zeros(0, np.intp), assoc, last, prev, cfg)
+    assert_same(res, ref)
+    assert (res.n_peaks == 0).all() and res.unmatched[res.lost_step < 0].all()
+    # and the same as a gate too small for any peak, which does compute them
+    tiny = decode(loc, assoc, last, prev, cfg=DecoderConfig(gate_px=1e-9))
+    assert tiny.n_peaks.sum() > 0
+    np.testing.assert_array_equal(res.positions_px, tiny.positions_px)
+    np.testing.assert_array_equal(res.confidence, tiny.confidence)
+    np.testing.assert_array_equal(res.lost_step, tiny.lost_step)
+
+
 def test_claim_conflict_closest_wins() -> None:
     """Two agents whose estimates fall near one peak: the closer keeps it."""
     loc = np.zeros((1, 3, G, G), np.float32)

@@ -9,7 +9,7 @@ import torch
 from ssp.data import windows_for_split
 from ssp.decoder import decode
 from ssp.ethucy import view_window
-from ssp.export import export, load_checkpoint
+from ssp.export import choose_decoder, export, load_checkpoint
 from ssp.inference import FieldPredictor, WindowInput, last_two
 from ssp.network import NetConfig, SSPNet
 
@@ -65,3 +65,11 @@ def test_export_parity_and_manifest(tmp_path: Path) -> None:
     out_b = pred.predict([item])
     assert out_b.windows[0].positions_m.shape == (len(item.tracks_m), 12, 2)
     assert set(out_b.timing_ms) == {"rasterise", "forward", "decode"}
+
+
+def test_choose_decoder_prefers_gate_zero_only_within_the_tie() -> None:
+    rows = [{"gate_px": 4.0, "ade": 0.4700}, {"gate_px": 0.0, "ade": 0.4715},
+            {"gate_px": 0.0, "ade": 0.4712}, {"gate_px": 1.5, "ade": 0.4690}]
+    assert choose_decoder(rows, tie_m=0.0025) == {"gate_px": 0.0, "ade": 0.4712}
+    assert choose_decoder(rows, tie_m=0.001) == {"gate_px": 1.5, "ade": 0.4690}
+    assert choose_decoder(rows[:1]) == rows[0]

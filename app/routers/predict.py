@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import json
 import time
 from typing import Any
 
@@ -16,7 +15,7 @@ from app import metrics
 from app.batching import Batcher, JobResult
 from app.dependencies import RegistryDep, ScenesDep, SettingsDep
 from app.middleware import AGENTS_KEY, T0_KEY
-from app.pipeline import PlanError, RequestPlan, build_response, plan_request
+from app.pipeline import PlanError, RequestPlan, build_response, plan_request, serialise_response
 from app.schemas import ErrorBody, PredictRequest, PredictResponse, limit_errors
 from app.store import ServedModel
 
@@ -68,5 +67,4 @@ async def predict(body: PredictRequest, request: Request, registry: RegistryDep,
 
 
 def _respond(plan: RequestPlan, result: JobResult, model: ServedModel, t0: float) -> bytes:
-    out = build_response(plan, result, model, t0)
-    return json.dumps(out, separators=(",", ":"), allow_nan=False).encode()
+    return serialise_response(build_response(plan, result, model, t0))
