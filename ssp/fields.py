@@ -91,17 +91,19 @@ def _claim_cells(anchors: np.ndarray, radius: int, grid: int
     offs = diamond_offsets(radius + 1)  # [K, 2] candidates around floor(anchor)
     with np.errstate(invalid="ignore"):
         base = np.floor(anchors).astype(np.int64)  # [S, N, 2]
-    cells = base[:, :, None, :] + offs[None, None]  # [S, N, K, 2]
-    centres = cells + 0.5
-    diff = centres - anchors[:, :, None, :]
+    # x and y as separate [S, N, K] arrays (reductions over a length-2 axis are slow)
+    cx = base[:, :, 0:1] + offs[:, 0]
+    cy = base[:, :, 1:2] + offs[:, 1]
+    dx = (cx + 0.5) - anchors[:, :, 0:1]
+    dy = (cy + 0.5) - anchors[:, :, 1:2]
     with np.errstate(invalid="ignore"):
-        inb = ((cells >= 0).all(-1) & (cells < grid).all(-1)
-               & (np.abs(diff).sum(-1) <= radius + 0.5))
-    dist = np.sum(diff ** 2, axis=-1)  # [S, N, K]
+        inb = ((cx >= 0) & (cx < grid) & (cy >= 0) & (cy < grid)
+               & (np.abs(dx) + np.abs(dy) <= radius + 0.5))
     s_idx = np.broadcast_to(np.arange(s_steps)[:, None, None], inb.shape)[inb]
     a_idx = np.broadcast_to(np.arange(n)[None, :, None], inb.shape)[inb]
-    flat = cells[..., 1][inb] * grid + cells[..., 0][inb]
-    d = dist[inb]
+    flat = cy[inb] * grid + cx[inb]
+    dxi, dyi = dx[inb], dy[inb]
+    d = dxi * dxi + dyi * dyi
     key = s_idx * grid * grid + flat
     order = np.lexsort((d, key))  # by key, then by distance: first of each key is nearest
     key_sorted = key[order]
