@@ -8,7 +8,7 @@ Agents as in ``bench_core.py`` (uniform starts in one 25.6 m window, straight wa
 0.5-1.5 m/s); their true futures are encoded into fields (:func:`ssp.fields.encode_targets`)
 and, with ``--noise S``, the offsets get Gaussian noise of S cells and the confidences are
 scaled by U(0.6, 1), so that votes spread as a trained model's do. Prints the median decode
-time in ms as a markdown table.
+time in ms as a markdown table, for the settings in :data:`CONFIGS`.
 
 ``--compare REV`` also times ``ssp/decoder.py`` as of git revision REV (e.g. ``HEAD``), loaded
 as a separate module, interleaved with the current one call by call (so both see the same
@@ -44,6 +44,10 @@ from ssp import decoder as current
 from ssp.fields import encode_targets
 
 ROOT = Path(__file__).resolve().parents[1]
+# the decoder settings timed: field mode as by default (gate 4 px: snap to H-map peaks), field
+# mode with gate 0 (no H map; what every shipped model uses), the paper's ED baseline
+CONFIGS = {"field": {"mode": "field"}, "field gate 0": {"mode": "field", "gate_px": 0.0},
+           "ED": {"mode": "ed"}}
 
 
 def fields(px: np.ndarray, noise: float, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -145,20 +149,19 @@ def main() -> None:
         return
     print(f"decode ms, {args.stat} of {args.repeats}, {args.clock} clock, cv2 threads "
           f"{cv2.getNumThreads()}, noise {args.noise} cells\n")
-    if args.compare:
-        print(f"| agents | field ms | field ms @{args.compare} | speed-up | ED ms | "
-              f"ED ms @{args.compare} | speed-up |")
-        print("|---|---|---|---|---|---|---|")
-    else:
-        print("| agents | field ms | ED ms |")
-        print("|---|---|---|")
+    cols = ["agents"]
+    for name in CONFIGS:
+        cols += [f"{name} ms"] + ([f"{name} ms @{args.compare}", "speed-up"] if args.compare
+                                  else [])
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "---|" * len(cols))
     for n in [int(a) for a in args.agents.split(",")]:
         px = tracks(n)
         loc, assoc = fields(px, args.noise)
         row = [str(n)]
-        for mode in ("field", "ed"):
+        for kw in CONFIGS.values():
             fns = [functools.partial(m.decode, loc, assoc, px[:, 7], px[:, 6],
-                                     cfg=m.DecoderConfig(mode=mode)) for m in mods]
+                                     cfg=m.DecoderConfig(**kw)) for m in mods]
             ms = time_calls(fns, args.repeats, clock, stat)
             row += [f"{t:.2f}" for t in ms]
             if len(ms) == 2:
