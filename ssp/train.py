@@ -216,13 +216,14 @@ def field_loss(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, 
 
 def loss_fn(loc: torch.Tensor, assoc: torch.Tensor, loc_t: torch.Tensor, assoc_t: torch.Tensor,
             tracks: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
-            traj_weight: float = 0.0, vector_weight: float = 1.0
+            traj_weight: float = 0.0, vector_weight: float = 1.0, conf_weight: float = 1.0
             ) -> tuple[torch.Tensor, dict[str, float]]:
-    """Field MSE (confidences over all cells, vectors over positive cells weighted by
-    ``vector_weight``, both per positive cell) plus ``traj_weight`` x :func:`trajectory_loss`."""
+    """Field MSE (confidences over all cells weighted by ``conf_weight``, vectors over positive
+    cells weighted by ``vector_weight``, both per positive cell) plus ``traj_weight`` x
+    :func:`trajectory_loss`."""
     lp, lo = field_loss(loc, loc_t)
     ap, ao = field_loss(assoc, assoc_t)
-    total = lp + ap + vector_weight * (lo + ao)
+    total = conf_weight * (lp + ap) + vector_weight * (lo + ao)
     parts = {"loc_p": lp.item(), "loc_off": lo.item(), "assoc_p": ap.item(),
              "assoc_off": ao.item()}
     if traj_weight and tracks is not None:
@@ -375,7 +376,7 @@ def train(args: argparse.Namespace) -> Path:
         "val_files": split_files(args.split, "val", root),
         "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
         "traj_weight": args.traj_weight, "vector_weight": vector_weight,
-        "residual": args.residual,
+        "conf_weight": args.conf_weight, "residual": args.residual,
     }
     t_start = time.time() - elapsed0
     def end_epoch(epoch: int, train_parts: dict[str, float]) -> float:
@@ -415,7 +416,8 @@ def train(args: argparse.Namespace) -> Path:
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
                 loc, assoc = model(occ, sem, lobs)
             loss, parts = loss_fn(loc.float(), assoc.float(), loc_t, assoc_t,
-                                  collate_tracks(samples), args.traj_weight, vector_weight)
+                                  collate_tracks(samples), args.traj_weight, vector_weight,
+                                  args.conf_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -468,6 +470,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--vector-weight", type=float, default=None,
                    help="weight of the field vectors' MSE (default: 0 with the motion head, "
                         "whose vectors follow from the positions, 1 with --residual field)")
+    p.add_argument("--conf-weight", type=float, default=1.0,
+                   help="weight of the confidences' MSE; 0 keeps them at the prior's (the "
+                        "motion head then learns velocity changes from the trajectory loss only)")
     p.add_argument("--residual", default="motion", choices=("motion", "field"),
                    help="what the head predicts over the constant-velocity prior: each agent's "
                         "velocity change + confidences (motion), or all field channels (field)")
