@@ -473,20 +473,12 @@ def build_network(cfg: NetConfig) -> SSPNet:
 
 
 def count_macs(model: nn.Module, inputs: tuple[Tensor, ...]) -> int:
-    """Multiply-accumulates of the convolutions in one forward (the O(N log N) attention and
-    element-wise ops are not counted)."""
-    total = [0]
+    """Multiply-accumulates of the convolutions in one forward, module or functional (torch's
+    ``FlopCounterMode``, convolution flops / 2; the O(N log N) attention and element-wise ops
+    are not counted)."""
+    from torch.utils.flop_counter import FlopCounterMode
 
-    def conv_hook(m: nn.Module, inp: tuple[Tensor, ...], out: Tensor) -> None:
-        w = m.weight
-        total[0] += out.numel() * (w.numel() // w.shape[0])
-
-    handles = [m.register_forward_hook(conv_hook) for m in model.modules()
-               if isinstance(m, (nn.Conv2d, nn.Conv3d))]
-    try:
-        with torch.no_grad():
-            model(*inputs)
-    finally:
-        for hnd in handles:
-            hnd.remove()
-    return total[0]
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        model(*inputs)
+    flops = counter.get_flop_counts().get("Global", {})
+    return sum(int(v) for op, v in flops.items() if "convolution" in str(op)) // 2
