@@ -96,7 +96,10 @@ class Batcher:
         queue_size: jobs that may wait; more raise :class:`QueueFull`.
         coalesce: False runs one job per batch (dynamic batching off).
         name: model name (thread name, metric label).
-        torch_threads: ``torch.set_num_threads`` in the worker thread (0 = leave as is).
+        torch_threads: ``torch.set_num_threads`` on the torch thread (0 = leave as is).
+
+    The worker thread only queues and coalesces; each batch's stages run on the service's one
+    torch thread (:func:`on_torch_thread`).
     """
 
     def __init__(self, predictor: FieldPredictor, max_windows: int = 16,

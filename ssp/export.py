@@ -48,8 +48,8 @@ TUNING_GRID = [
                     (0.0, 0.05, 0.15), (4.0, 0.2, 0.5))
 ]
 # Val ADE differences below this (metres) are taken as ties, and a tie goes to the cheaper
-# decoder: gate 0 builds no H map (at 1024 agents a 12-step decode costs a few ms instead of
-# ~25, bench/bench_decoder.py). Between 150 val windows' ADEs, 2 mm is well inside the noise.
+# decoder: gate 0 builds no H map (a 12-step decode of 1024 agents took 3.0 ms instead of 18.2,
+# bench/bench_decoder.py). Between 150 val windows' ADEs, 2 mm is well inside the noise.
 TIE_M = 0.002
 
 

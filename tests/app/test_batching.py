@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from prometheus_client import REGISTRY
 
-from app.batching import Batcher, QueueFull
+from app.batching import Batcher, QueueFull, on_torch_thread
 from ssp.geometry import Window
 from ssp.inference import FieldPredictor, WindowInput
 
@@ -100,3 +100,48 @@ def test_bounded_queue_cancellation_and_stop(predictor) -> None:
         b.stop()
     with pytest.raises(RuntimeError, match="shutting down"):
         f3.result(timeout=5)
+
+
+class _ThreadRecorder:
+    """Wraps a predictor and records the thread each stage runs on."""
+
+    def __init__(self, inner: FieldPredictor) -> None:
+        self.inner, self.threads = inner, set()
+
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)
+
+    def _note(self) -> None:
+        import threading
+
+        self.threads.add(threading.current_thread().name)
+
+    def rasterise(self, items):
+        self._note()
+        return self.inner.rasterise(items)
+
+    def forward(self, *a):
+        self._note()
+        return self.inner.forward(*a)
+
+    def decode(self, items, *a):
+        self._note()
+        return self.inner.decode(items, *a)
+
+
+def test_every_models_batches_run_on_the_one_torch_thread(predictor) -> None:
+    """Two models' batch workers hand their stages to the same torch thread (two live torch
+    threads make libgomp stop spinning and the forward ~2.7x slower; see app.batching)."""
+    recs = [_ThreadRecorder(predictor), _ThreadRecorder(predictor)]
+    workers = [Batcher(r, name=f"t-thread-{i}") for i, r in enumerate(recs)]
+    for b in workers:
+        b.start()
+    try:
+        for b in workers:
+            assert b.submit([_item(6.0)], [0]).result(timeout=30).outputs[0] is not None
+    finally:
+        for b in workers:
+            b.stop()
+    names = recs[0].threads | recs[1].threads
+    assert len(names) == 1 and next(iter(names)).startswith("torch")
+    assert on_torch_thread(lambda: __import__("threading").current_thread().name) in names
