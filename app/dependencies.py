@@ -5,7 +5,10 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import Depends, Path, Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
 
+from app.schemas import PredictRequest
 from app.settings import Settings
 from app.store import ModelRegistry, SceneStore, ServedModel
 
@@ -34,3 +37,24 @@ def get_predictor(registry: RegistryDep,
 
 
 PredictorDep = Annotated[ServedModel, Depends(get_predictor)]
+
+
+async def predict_body(request: Request) -> PredictRequest:
+    """The ``POST /predict`` body, parsed and validated in one pass by pydantic's JSON mode
+    (FastAPI would ``json.loads`` it first and validate the Python objects: 4.5 ms instead of
+    3.6 ms for 1024 agents, ``bench/bench_stages.py``). Errors are FastAPI's 422 with ``loc``
+    starting at ``body``; a body that is not JSON answers ``json_invalid`` without echoing it."""
+    raw = await request.body()
+    try:
+        return PredictRequest.model_validate_json(raw)
+    except ValidationError as e:
+        errors = []
+        for err in e.errors(include_url=False):
+            err = {**err, "loc": ("body", *err["loc"])}
+            if err["type"] == "json_invalid":
+                err["input"] = None
+            errors.append(err)
+        raise RequestValidationError(errors) from None
+
+
+PredictBodyDep = Annotated[PredictRequest, Depends(predict_body)]

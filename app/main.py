@@ -19,6 +19,7 @@ from app import errors, metrics
 from app.middleware import BodyLimitMiddleware, MetricsMiddleware
 from app.routers import health, models, predict, scenes
 from app.routers import metrics as metrics_router
+from app.schemas import PredictRequest
 from app.settings import Settings, get_settings
 from app.store import ModelRegistry, SceneStore
 
@@ -58,6 +59,23 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         metrics.mark_process_dead(os.getpid())
 
 
+def _document_request_body(app: FastAPI) -> None:
+    """Put ``PredictRequest`` (parsed by a dependency, so FastAPI does not see it) and its
+    nested models into the OpenAPI components that ``POST /predict`` refers to."""
+    base = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            spec = base()
+            comps = spec.setdefault("components", {}).setdefault("schemas", {})
+            js = PredictRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+            comps.update(js.pop("$defs", {}))
+            comps["PredictRequest"] = js
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the application (nothing is loaded until the lifespan starts)."""
     settings = settings or get_settings()
@@ -71,6 +89,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for r in (predict.router, health.router, models.router, scenes.router,
               metrics_router.router):
         app.include_router(r)
+    _document_request_body(app)
     # Added last = outermost: metrics see every response, including the 413s.
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(MetricsMiddleware)

@@ -170,6 +170,20 @@ class PredictResponse(BaseModel):
     timing_ms: RequestTiming
 
 
+class ValidationErrorItem(BaseModel):
+    """One problem of a 422: where (``loc``, from ``body`` down to the field) and why."""
+
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ValidationErrorBody(BaseModel):
+    """Body of a 422 (FastAPI's format)."""
+
+    detail: list[ValidationErrorItem]
+
+
 class ErrorBody(BaseModel):
     """Body of non-422 errors."""
 

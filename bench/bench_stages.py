@@ -6,7 +6,9 @@
 
 Stages, as the service runs them (app.routers.predict, app.batching):
 
-* ``parse``: pydantic validation of the JSON request body (``PredictRequest``);
+* ``parse``: pydantic validation of the JSON request body (``PredictRequest``, JSON mode, as
+  the service does); ``parse_py`` (not in the total) is FastAPI's default path for comparison:
+  ``json.loads`` then validation of the Python objects;
 * ``plan``: resampling the histories onto the model grid and placing the raster window(s)
   (``app.pipeline.plan_request``);
 * ``rasterise``, ``forward``, ``decode``: the predictor's stages (for Social-LSTM: packing the
@@ -135,6 +137,7 @@ def bench_request(served: ServedModel, n: int, repeats: int, bf16: bool) -> dict
         "model": served.name, "agents": n, "windows": len(plan.items), "body_kb":
         round(len(body) / 1024, 1),
         "parse": _median_ms(lambda: PredictRequest.model_validate_json(body), repeats),
+        "parse_py": _median_ms(lambda: PredictRequest.model_validate(json.loads(body)), repeats),
         "plan": _median_ms(lambda: plan_request(req, served, [None], settings), repeats),
         "rasterise": _median_ms(lambda: pred.rasterise(plan.items), repeats),
         "forward": _median_ms(fwd, repeats),
@@ -242,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
                      ("bf16 forward" if args.bf16 else "fp32") +
                      f", {info['threads']} threads):\n\n")
     sys.stdout.write(_table(req_rows, ["model", "origin", "agents", "windows", "body_kb",
-                                       *STAGES, "total"]) + "\n")
+                                       *STAGES, "total", "parse_py"]) + "\n")
     sys.stdout.write(f"\nForward batches of B windows x {args.batch_agents} agents, median ms:"
                      "\n\n")
     sys.stdout.write(_table(batch_rows, ["model", "origin", "batch_windows", "rasterise",

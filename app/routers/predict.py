@@ -13,10 +13,10 @@ from fastapi.responses import Response
 
 from app import metrics
 from app.batching import Batcher, JobResult
-from app.dependencies import RegistryDep, ScenesDep, SettingsDep
+from app.dependencies import PredictBodyDep, RegistryDep, ScenesDep, SettingsDep
 from app.middleware import AGENTS_KEY, T0_KEY
 from app.pipeline import PlanError, RequestPlan, build_response, plan_request, serialise_response
-from app.schemas import ErrorBody, PredictRequest, PredictResponse, limit_errors
+from app.schemas import ErrorBody, PredictResponse, ValidationErrorBody, limit_errors
 from app.store import ServedModel
 
 router = APIRouter(tags=["predict"])
@@ -24,14 +24,22 @@ router = APIRouter(tags=["predict"])
 _ERRORS: dict[int | str, dict[str, Any]] = {
     404: {"model": ErrorBody, "description": "Unknown model or scene"},
     413: {"model": ErrorBody, "description": "Body over the size limit"},
+    422: {"model": ValidationErrorBody,
+          "description": "Invalid body: each problem's field (loc) and reason"},
     503: {"model": ErrorBody, "description": "Not ready, or queue full (see Retry-After)"},
     504: {"model": ErrorBody, "description": "Prediction took longer than the timeout"},
 }
 
 
+# the body is parsed by PredictBodyDep (pydantic's JSON mode); its schema is documented here
+_BODY_DOC = {"requestBody": {"required": True, "content": {"application/json": {
+    "schema": {"$ref": "#/components/schemas/PredictRequest"}}}}}
+
+
 @router.post("/predict", response_model=PredictResponse, responses=_ERRORS,
+             openapi_extra=_BODY_DOC,
              summary="Predict the next pred_steps positions of every agent")
-async def predict(body: PredictRequest, request: Request, registry: RegistryDep,
+async def predict(body: PredictBodyDep, request: Request, registry: RegistryDep,
                   scenes: ScenesDep, settings: SettingsDep) -> Response:
     """Every agent sent comes back, in the same order (see docs/service.md)."""
     t0 = request.scope.get(T0_KEY) or time.perf_counter()

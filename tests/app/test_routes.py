@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import re
 import time
 
 from app_testlib import PLAZA_WINDOW
@@ -70,4 +72,10 @@ def test_openapi_and_docs(client) -> None:
         assert path in spec["paths"], path
     post = spec["paths"]["/predict"]["post"]
     assert {"200", "404", "413", "422", "503"} <= set(post["responses"])
+    ref = post["requestBody"]["content"]["application/json"]["schema"]["$ref"]
+    body = spec["components"]["schemas"][ref.rsplit("/", 1)[1]]
+    assert {"model", "scenes"} <= set(body["properties"])
+    # every reference in the document resolves
+    refs = re.findall(r'"\$ref": "#/components/schemas/([^"]+)"', json.dumps(spec))
+    assert refs and set(refs) <= set(spec["components"]["schemas"])
     assert client.get("/docs").status_code == 200

@@ -45,8 +45,9 @@ CASES = [
      ["body", "scenes", 0, "agents", 0, "speed"], "extra_forbidden"),
     ("string coordinate", _body({"id": "a", "positions": [["x", 0]]}),
      ["body", "scenes", 0, "agents", 0, "positions", 0, 0], "float_parsing"),
-    ("not json", "{not json", ["body", 1], "json_invalid"),
-    ("body is a list", [1, 2], ["body"], "model_attributes_type"),
+    ("not json", "{not json", ["body"], "json_invalid"),
+    ("empty body", "", ["body"], "json_invalid"),
+    ("body is a list", [1, 2], ["body"], "model_type"),
 ]
 
 
