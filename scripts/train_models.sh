@@ -4,6 +4,8 @@
 # machine (the exports follow: scripts/export_models.sh loo, all, slstm, table). Budgets are wall-clock minutes per run (a run stops at the first epoch
 # boundary past its budget); every model's logs/history.json in model_store/ is the exact record.
 # Usage: scripts/train_models.sh [stage]   stage: ssp (default: I3, I4, Social-LSTM) | ablation (ED)
+#   | conf0 (I3 with the confidences held at the prior: --conf-weight 0, lr step 15 epochs;
+#   runs/c0-i3-<split>, LOO_MINUTES (15) each, then all for ALL_MINUTES (45) in total)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STAGE=${1:-ssp}
@@ -41,5 +43,16 @@ if [[ $STAGE == ablation ]]; then
     for s in eth hotel univ; do ship ed "$s"; done ) &
   ( for s in zara1 zara2; do train ed "$s" "${ED_MINUTES:-4}"; done
     for s in zara1 zara2; do ship ed "$s"; done ) &
+  wait
+fi
+if [[ $STAGE == conf0 ]]; then
+  c0() {  # split minutes
+    env PYTHONPATH=. .venv/bin/python -m ssp.cli train --split "$1" --variant i3 \
+      --epochs 100 --epoch-windows 1000 --max-minutes "$2" --lr 1e-4 --lr-step 15 \
+      --conf-weight 0 --vector-weight 0 --traj-weight 2 --bf16 --threads 1 --no-progress \
+      --resume --out "runs/c0-i3-$1" >> "runs/c0-i3-$1.out" 2>&1
+  }
+  ( for s in eth hotel univ; do c0 "$s" "${LOO_MINUTES:-15}"; done ) &
+  ( for s in zara1 zara2; do c0 "$s" "${LOO_MINUTES:-15}"; done; c0 all "${ALL_MINUTES:-45}" ) &
   wait
 fi
