@@ -18,7 +18,10 @@ ship() {  # run-dir model-dir [export args]
 if [[ $WHAT == loo ]]; then
   for v in ed i3 i4; do
     for s in eth hotel univ zara1 zara2; do
-      [[ -f runs/$v-$s/best.pt ]] && ship "runs/$v-$s" "model_store/ssp-$v-$s" --tune-decoder
+      run=runs/$v-$s
+      # the shipped I3 models are the conf0 runs (scripts/train_models.sh conf0) where present
+      [[ $v == i3 && -f runs/c0-i3-$s/best.pt ]] && run=runs/c0-i3-$s
+      [[ -f $run/best.pt ]] && ship "$run" "model_store/ssp-$v-$s" --tune-decoder
     done
   done
 fi
