@@ -41,8 +41,9 @@ PredictorDep = Annotated[ServedModel, Depends(get_predictor)]
 
 async def predict_body(request: Request) -> PredictRequest:
     """The ``POST /predict`` body, parsed and validated in one pass by pydantic's JSON mode
-    (FastAPI would ``json.loads`` it first and validate the Python objects: 4.5 ms instead of
-    3.6 ms for 1024 agents, ``bench/bench_stages.py``). Errors are FastAPI's 422 with ``loc``
+    (FastAPI would ``json.loads`` it first and validate the Python objects: the ``parse_py`` and
+    ``parse`` columns of ``bench/bench_stages.py``, 7.4 and 3.8 ms for 1024 agents in one run).
+    Errors are FastAPI's 422 with ``loc``
     starting at ``body``; a body that is not JSON answers ``json_invalid`` without echoing it."""
     raw = await request.body()
     try:
