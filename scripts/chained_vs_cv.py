@@ -20,13 +20,9 @@ import json
 import numpy as np
 import torch
 
-from ssp.baselines import constant_velocity
-from ssp.decoder import DecoderConfig, decode
-from ssp.ethucy import view_window
+from ssp.decoder import DecoderConfig
 from ssp.export import load_checkpoint
-from ssp.geometry import DEFAULT_SPEC
-from ssp.inference import last_two
-from ssp.train import collate, load_windows, make_sample, subsample, view_masks
+from ssp.train import decode_windows, load_windows, subsample, view_masks
 
 
 def main() -> None:
@@ -43,25 +39,11 @@ def main() -> None:
     windows = subsample(load_windows(args.split, "val", None, protocol=True), args.windows)
     cfg = DecoderConfig(gate_px=args.gate, assoc_threshold=args.assoc)
     err_m, err_cv, lost_step, conf = [], [], [], []
-    with torch.inference_mode():
-        for i in range(0, len(windows), 20):
-            chunk = windows[i:i + 20]
-            occ, sem, lobs, _, _ = collate([make_sample(w, masks, targets=False) for w in chunk])
-            loc, assoc = model(occ, sem, lobs)
-            loc_np, assoc_np = loc.float().numpy(), assoc.float().numpy()
-            for j, w in enumerate(chunk):
-                win = view_window(w.view)
-                sel = np.isfinite(w.tracks[:, 7]).all(-1)
-                ev = w.eval_mask[sel]
-                last, prev = last_two(win.world_to_pixel(w.tracks[sel, :8]))
-                res = decode(loc_np[j], assoc_np[j], last, prev, DEFAULT_SPEC, cfg)
-                gt = w.tracks[sel][ev, 8:]
-                pred = win.pixel_to_world(res.positions_px)[ev]
-                err_m.append(np.linalg.norm(pred - gt, axis=-1))
-                err_cv.append(np.linalg.norm(constant_velocity(w.tracks[sel, :8])[ev] - gt,
-                                             axis=-1))
-                lost_step.append(res.lost_step[ev])
-                conf.append(res.confidence[ev])
+    for d in decode_windows(model, windows, masks, [cfg]):
+        err_m.append(np.linalg.norm(d.pred - d.gt, axis=-1))
+        err_cv.append(np.linalg.norm(d.cv - d.gt, axis=-1))
+        lost_step.append(d.lost_step)
+        conf.append(d.confidence)
     em, ec = np.concatenate(err_m), np.concatenate(err_cv)
     ls, cf = np.concatenate(lost_step), np.concatenate(conf)
     ok = ls < 0

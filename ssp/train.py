@@ -41,6 +41,7 @@ import shlex
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -249,43 +250,77 @@ def evaluate_checkpoint_model(model: SSPNet, windows: list[SceneWindow],
     return evaluate_decoders(model, windows, masks, [cfg], batch)[0]
 
 
-def evaluate_decoders(model: SSPNet, windows: list[SceneWindow], masks: dict[str, np.ndarray],
-                      cfgs: list[Any], batch: int = 20) -> list[dict[str, float]]:
-    """:func:`evaluate_checkpoint_model` for several decoder configs (None = defaults) from one
-    forward pass per batch: ADE/FDE in metres, ``lost`` share (those get constant velocity)."""
+@dataclass
+class DecodedWindow:
+    """One validation window decoded with one decoder config (:func:`decode_windows`); rows are
+    the window's scored agents.
+
+    Attributes:
+        cfg: index of the decoder config.
+        pred: ``[E, 12, 2]`` decoded positions (metres; the decoder's own continuation where it
+            lost an agent).
+        cv: ``[E, 12, 2]`` constant velocity; gt: ``[E, 12, 2]`` ground truth.
+        lost_step: ``[E]`` first step without association, -1 if chained through.
+        confidence: ``[E, 12]``.
+    """
+
+    cfg: int
+    pred: np.ndarray
+    cv: np.ndarray
+    gt: np.ndarray
+    lost_step: np.ndarray
+    confidence: np.ndarray
+
+
+def decode_windows(model: SSPNet, windows: list[SceneWindow], masks: dict[str, np.ndarray],
+                   cfgs: list[Any], batch: int = 20) -> Iterator[DecodedWindow]:
+    """One eager forward pass per batch of windows, each window decoded with every config of
+    ``cfgs`` (None = defaults). Every agent observed at the last step is decoded, as the
+    service and ``ssp eval --method model`` do (agents compete for peaks); the scored ones
+    come back."""
     from ssp.baselines import constant_velocity
     from ssp.decoder import DecoderConfig, decode
 
-    spec = DEFAULT_SPEC
     cfgs = [c or DecoderConfig() for c in cfgs]
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.inference_mode():
+            for i in range(0, len(windows), batch):
+                chunk = windows[i:i + batch]
+                samples = [make_sample(w, masks, targets=False) for w in chunk]
+                occ, sem, lobs, _, _ = collate(samples)
+                loc, assoc = model(occ, sem, lobs)
+                loc_np, assoc_np = loc.float().numpy(), assoc.float().numpy()
+                for j, w in enumerate(chunk):
+                    win = view_window(w.view)
+                    sel = np.isfinite(w.tracks[:, 7]).all(-1)
+                    ev = w.eval_mask[sel]
+                    last, prev = last_two(win.world_to_pixel(w.tracks[sel, :8]))
+                    cv = constant_velocity(w.tracks[sel, :8])[ev]
+                    gt = w.tracks[sel][ev, 8:]
+                    for k, cfg in enumerate(cfgs):
+                        res = decode(loc_np[j], assoc_np[j], last, prev, DEFAULT_SPEC, cfg)
+                        yield DecodedWindow(k, win.pixel_to_world(res.positions_px)[ev], cv,
+                                            gt, res.lost_step[ev], res.confidence[ev])
+    finally:
+        model.train(was_training)
+
+
+def evaluate_decoders(model: SSPNet, windows: list[SceneWindow], masks: dict[str, np.ndarray],
+                      cfgs: list[Any], batch: int = 20) -> list[dict[str, float]]:
+    """:func:`evaluate_checkpoint_model` for several decoder configs (None = defaults) from one
+    forward pass per batch (:func:`decode_windows`): ADE/FDE in metres, ``lost`` share (those
+    get constant velocity)."""
     sums = np.zeros((len(cfgs), 3))  # ade, fde, lost
     n = 0
-    model.eval()
-    with torch.inference_mode():
-        for i in range(0, len(windows), batch):
-            chunk = windows[i:i + batch]
-            samples = [make_sample(w, masks, targets=False) for w in chunk]
-            occ, sem, lobs, _, _ = collate(samples)
-            loc, assoc = model(occ, sem, lobs)
-            loc_np, assoc_np = loc.float().numpy(), assoc.float().numpy()
-            for j, w in enumerate(chunk):
-                win = view_window(w.view)
-                # decode every agent observed at the last step, as the service and
-                # `ssp eval --method model` do (agents compete for peaks), score the eval ones
-                sel = np.isfinite(w.tracks[:, 7]).all(-1)
-                ev = w.eval_mask[sel]
-                last, prev = last_two(win.world_to_pixel(w.tracks[sel, :8]))
-                cv = constant_velocity(w.tracks[sel, :8])[ev]
-                gt = w.tracks[sel][ev, 8:]
-                for k, cfg in enumerate(cfgs):
-                    res = decode(loc_np[j], assoc_np[j], last, prev, spec, cfg)
-                    pred = win.pixel_to_world(res.positions_px)[ev]
-                    is_lost = res.status[ev] != 0
-                    pred[is_lost] = cv[is_lost]
-                    err = np.linalg.norm(pred - gt, axis=-1)
-                    sums[k] += (err.mean(1).sum(), err[:, -1].sum(), is_lost.sum())
-                n += int(ev.sum())
-    model.train()
+    for d in decode_windows(model, windows, masks, cfgs, batch):
+        is_lost = d.lost_step >= 0
+        pred = np.where(is_lost[:, None, None], d.cv, d.pred)
+        err = np.linalg.norm(pred - d.gt, axis=-1)
+        sums[d.cfg] += (err.mean(1).sum(), err[:, -1].sum(), is_lost.sum())
+        if d.cfg == 0:
+            n += len(d.gt)
     n = max(n, 1)
     return [{"ade": float(a / n), "fde": float(f / n), "lost": float(lo / n), "agents": n}
             for a, f, lo in sums]
