@@ -3,8 +3,8 @@
 # on each split's val files, test metrics in each manifest, training logs beside the model),
 # choose the production model ssp-all between I3 and I4 on the val files, then write the
 # accuracy table. Usage: scripts/export_models.sh [what]
-#   what: loo (every runs/<v>-<split>) | one VARIANT SPLIT | c0 (runs/c0-i3-<split> as
-#   ssp-i3-<split>) | all | slstm | table
+#   what: loo (every runs/<v>-<split>; I3 from runs/c0-i3-<split> where present) |
+#   one VARIANT SPLIT | all | slstm | table
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WHAT=${1:-loo}
@@ -28,11 +28,6 @@ fi
 if [[ $WHAT == one ]]; then
   ship "runs/$2-$3" "model_store/ssp-$2-$3" --tune-decoder
 fi
-if [[ $WHAT == c0 ]]; then  # I3 trained with --conf-weight 0 (scripts/train_models.sh conf0)
-  for s in eth hotel univ zara1 zara2; do
-    [[ -f runs/c0-i3-$s/best.pt ]] && ship "runs/c0-i3-$s" "model_store/ssp-i3-$s" --tune-decoder
-  done
-fi
 if [[ $WHAT == all ]]; then
   # every candidate run on all scenes (runs/<v>-all: i3, i4, c0-i3) is exported to a scratch
   # directory; the lowest val ADE becomes ssp-all (REUSE_EXPORTS=1 keeps existing exports)
@@ -44,24 +39,22 @@ if [[ $WHAT == all ]]; then
       ship "runs/$v-all" "runs/export-$v-all" --name ssp-all --tune-decoder
     fi
   done
-  export CANDS="${cands[*]}"
-  best=$(env PYTHONPATH=. .venv/bin/python - <<'PY'
-import json, os
-ade = {v: json.load(open(f"runs/export-{v}-all/manifest.json"))["metrics"]["val_files"]["ade"]
-       for v in os.environ["CANDS"].split()}
-print(min(ade, key=ade.get))
-PY
-)
-  rm -rf model_store/ssp-all && cp -r "runs/export-$best-all" model_store/ssp-all
-  env PYTHONPATH=. .venv/bin/python - > model_store/ssp-all/logs/selection.json <<'PY'
+  # one pass over the candidates' manifests: the choice, recorded with the numbers behind it
+  best=$(CANDS="${cands[*]}" env PYTHONPATH=. .venv/bin/python - <<'PY'
 import json, os
 sel = {v: json.load(open(f"runs/export-{v}-all/manifest.json"))["metrics"]["val_files"]
        for v in os.environ["CANDS"].split()}
-print(json.dumps({"rule": "lowest ADE on the val files of all scenes (scripts/export_models.sh all)",
-                  "candidates": {v: {k: m[k] for k in ("ade", "fde", "fallback", "windows")}
-                                 for v, m in sel.items()},
-                  "chosen": min(sel, key=lambda v: sel[v]["ade"])}, indent=1))
+best = min(sel, key=lambda v: sel[v]["ade"])
+with open("runs/export-selection.json", "w") as f:
+    json.dump({"rule": "lowest ADE on the val files of all scenes (scripts/export_models.sh all)",
+               "candidates": {v: {k: m[k] for k in ("ade", "fde", "fallback", "windows")}
+                              for v, m in sel.items()}, "chosen": best}, f, indent=1)
+    f.write("\n")
+print(best)
 PY
+)
+  rm -rf model_store/ssp-all && cp -r "runs/export-$best-all" model_store/ssp-all
+  cp runs/export-selection.json model_store/ssp-all/logs/selection.json
   echo "ssp-all <- $best"
 fi
 if [[ $WHAT == slstm ]]; then
