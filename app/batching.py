@@ -40,11 +40,11 @@ T = TypeVar("T")
 # -- the service's one torch thread -----------------------------------------------------------
 # torch's CPU kernels run on an OpenMP thread team per calling thread. While more than one
 # thread that has used torch is alive, the teams together hold more threads than this machine
-# has cores, libgomp then stops spin-waiting between parallel regions, and every one of the
-# forward's ~1000 small regions pays a futex wake-up: the SSP forward measured 65-73 ms instead
-# of 23-27 ms when a second, idle torch thread existed (the model loader's, or another model's
-# batch worker). So every torch call of the service - loading, warm-up and all models'
-# batches - runs on this one thread.
+# has cores, libgomp then stops spin-waiting between parallel regions, and each of the
+# forward's many small regions pays a futex wake-up: `bench/bench_threads.py` times ssp-all's
+# forward at 29-34 ms alone and 83-86 ms beside an idle thread that has used torch (as the model
+# loader's was, or another model's batch worker). So every torch call of the service -
+# loading, warm-up and all models' batches - runs on this one thread.
 _torch_local = threading.local()
 _TORCH_POOL = cf.ThreadPoolExecutor(
     max_workers=1, thread_name_prefix="torch",
