@@ -44,18 +44,13 @@ async def predict_body(request: Request) -> PredictRequest:
     (FastAPI would ``json.loads`` it first and validate the Python objects: the ``parse_py`` and
     ``parse`` columns of ``bench/bench_stages.py``, 7.4 and 3.8 ms for 1024 agents in one run).
     Errors are FastAPI's 422 with ``loc``
-    starting at ``body``; a body that is not JSON answers ``json_invalid`` without echoing it."""
+    starting at ``body`` (``app.errors.validation_detail`` decides what input is echoed)."""
     raw = await request.body()
     try:
         return PredictRequest.model_validate_json(raw)
     except ValidationError as e:
-        errors = []
-        for err in e.errors(include_url=False):
-            err = {**err, "loc": ("body", *err["loc"])}
-            if err["type"] == "json_invalid":
-                err["input"] = None
-            errors.append(err)
-        raise RequestValidationError(errors) from None
+        raise RequestValidationError([{**err, "loc": ("body", *err["loc"])}
+                                      for err in e.errors(include_url=False)]) from None
 
 
 PredictBodyDep = Annotated[PredictRequest, Depends(predict_body)]

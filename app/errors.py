@@ -16,6 +16,8 @@ from app.store import ModelNotFound, NotReady, SceneNotFound
 
 log = logging.getLogger(__name__)
 
+MAX_ECHO_CHARS = 200  # longest string input a 422 echoes back
+
 
 def _json_safe(v: Any) -> Any:
     """Non-finite floats (which JSON cannot carry) as strings, recursively."""
@@ -30,12 +32,15 @@ def _json_safe(v: Any) -> Any:
 
 def validation_detail(errors: Any) -> list[dict[str, Any]]:
     """FastAPI's 422 ``detail`` list, made JSON-safe: the offending ``input`` is kept only when
-    it is a scalar (a NaN coordinate would otherwise make the error itself unserialisable, and
-    echoing whole agent lists back bloats the answer)."""
+    it is a scalar, and a string only up to :data:`MAX_ECHO_CHARS` (a NaN coordinate would
+    otherwise make the error itself unserialisable, and echoing whole agent lists, or the whole
+    body of a ``json_invalid``, back bloats the answer)."""
     out = []
     for e in errors:
         d = {k: v for k, v in dict(e).items() if k not in ("input", "url")}
         inp = e.get("input") if hasattr(e, "get") else None
+        if isinstance(inp, str) and len(inp) > MAX_ECHO_CHARS:
+            inp = None
         if inp is None or isinstance(inp, str | int | float | bool):
             d["input"] = inp
         out.append(_json_safe(jsonable_encoder(d)))

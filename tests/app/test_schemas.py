@@ -109,3 +109,12 @@ def test_schema_accepts_a_valid_body_with_timestamps() -> None:
     assert req.scenes[0].agents[0].timestamps == [10.0, 10.3]
     with pytest.raises(ValidationError):
         PredictRequest.model_validate({"scenes": [{"agents": [OK_AGENT, OK_AGENT]}]})
+
+
+def test_an_invalid_body_is_not_echoed_back(client) -> None:
+    body = '{"scenes": [' + '"x", ' * 20000
+    r = client.post("/predict", content=body, headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    err = r.json()["detail"][0]
+    assert err["type"] == "json_invalid" and err["loc"] == ["body"]
+    assert len(r.content) < 1000
