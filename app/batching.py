@@ -96,7 +96,6 @@ class Batcher:
         queue_size: jobs that may wait; more raise :class:`QueueFull`.
         coalesce: False runs one job per batch (dynamic batching off).
         name: model name (thread name, metric label).
-        torch_threads: ``torch.set_num_threads`` on the torch thread (0 = leave as is).
 
     The worker thread only queues and coalesces; each batch's stages run on the service's one
     torch thread (:func:`on_torch_thread`).
@@ -104,13 +103,12 @@ class Batcher:
 
     def __init__(self, predictor: FieldPredictor, max_windows: int = 16,
                  max_wait_s: float = 0.002, queue_size: int = 64, coalesce: bool = True,
-                 name: str = "model", torch_threads: int = 0) -> None:
+                 name: str = "model") -> None:
         self.predictor = predictor
         self.max_windows = max(1, int(max_windows))
         self.max_wait_s = max(0.0, float(max_wait_s))
         self.coalesce = coalesce
         self.name = name
-        self.torch_threads = int(torch_threads)
         self.queue_size = max(1, int(queue_size))
         self._jobs: deque[_Job] = deque()  # guarded by _cv
         self._cv = threading.Condition()
@@ -240,8 +238,6 @@ class Batcher:
         return batch
 
     def _loop(self) -> None:
-        if self.torch_threads > 0:  # intra-op threads are configured per calling thread
-            on_torch_thread(torch.set_num_threads, self.torch_threads)
         while True:
             batch = self._collect()
             if not batch:

@@ -114,7 +114,7 @@ class ModelRegistry:
         :attr:`error`; never raises."""
         s = self.settings
         try:
-            if s.torch_threads > 0:
+            if s.torch_threads > 0:  # per calling thread: set on the one torch thread
                 on_torch_thread(torch.set_num_threads, s.torch_threads)
             names = s.model_names_to_load(self.available())
             if s.default_model not in names:
@@ -141,7 +141,7 @@ class ModelRegistry:
             on_torch_thread(pred.warmup, s.warmup_passes)
         batcher = Batcher(pred, max_windows=s.max_batch_windows,
                           max_wait_s=s.batch_wait_ms / 1e3, queue_size=s.queue_size,
-                          coalesce=s.batching, name=name, torch_threads=s.torch_threads)
+                          coalesce=s.batching, name=name)
         batcher.start()
         served = ServedModel(name, path, pred, batcher,
                              bool(pred.manifest.get("uses_semantics", False)),
