@@ -27,6 +27,7 @@ from app.schemas import PredictRequest
 from app.settings import Settings
 from app.store import Scene, ServedModel
 from app.tiling import Histories, TooManyWindows, plan_windows, resample_histories, window_members
+from ssp.calibration import within_radius
 from ssp.geometry import Window
 from ssp.inference import WindowInput, last_two
 
@@ -147,6 +148,17 @@ def serialise_response(out: dict[str, Any]) -> bytes:
     return orjson.dumps(out, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
+def _fallback_covariance(pred: Any, tracks_m: np.ndarray, fallback: np.ndarray, cov: np.ndarray,
+                         conf: np.ndarray) -> None:
+    """Fill the fallback agents' covariance (the calibrated constant-velocity one) and their
+    confidence from it, in place; rows the model left without a covariance get it too."""
+    fill = fallback | ~np.isfinite(cov).all((1, 2))
+    if fill.any():
+        cv = pred.fallback_covariance(tracks_m[fill])
+        cov[fill] = cv
+        conf[fill] = within_radius(cv)
+
+
 def _r(x: float) -> float:
     return round(float(x), 3)
 
@@ -169,6 +181,7 @@ def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
         conf = np.zeros((n, t_steps))
         lost = np.zeros(n, bool)
         lost_step = np.full(n, -1, np.int64)
+        cov = np.full((n, t_steps, 3), np.nan) if pred.calibration else None
         for w in range(len(sp.windows)):
             out = result.outputs[off + w]
             a = np.nonzero(sp.assign == w)[0]
@@ -177,6 +190,8 @@ def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
             conf[a] = out.confidence[s]
             lost[a] = out.lost[s]
             lost_step[a] = out.lost_step[s]
+            if cov is not None and out.covariance_m2 is not None:
+                cov[a] = out.covariance_m2[s]
         off += len(sp.windows)
         last = sp.hist.last_m
         single = sp.hist.usable <= 1
@@ -192,6 +207,8 @@ def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
             pos[non_finite] = l2[:, None, :] + steps * vel[:, None, :]
         conf[single | non_finite] = 0.0
         fallback = single | non_finite | chain_lost
+        if cov is not None:
+            _fallback_covariance(pred, sp.hist.tracks_m, fallback, cov, conf)
         reasons: list[str | None] = [None] * n
         for i in np.nonzero(fallback)[0]:
             if still[i]:
@@ -208,12 +225,15 @@ def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
         kinds["chain_lost"] += int(chain_lost.sum())
         counts["fallback"] += int(fallback.sum())
         counts["model"] += int(n - fallback.sum())
-        if not (np.isfinite(pos).all() and np.isfinite(conf).all()):  # the fallbacks above
+        if not (np.isfinite(pos).all() and np.isfinite(conf).all()
+                and (cov is None or np.isfinite(cov).all())):  # the fallbacks above
             raise RuntimeError("non-finite prediction left after the fallbacks")
         # rows of numpy arrays: :func:`serialise_response` writes them without Python floats
         pos_l = np.round(pos, 4)
         conf_l = np.round(np.clip(conf, 0.0, 1.0), 4)
+        cov_l = np.round(cov, 6) if cov is not None else None
         agents = [{"id": sp.ids[i], "positions": pos_l[i], "confidence": conf_l[i],
+                   "covariance": cov_l[i] if cov_l is not None else None,
                    "source": "fallback" if reasons[i] else "model", "reason": reasons[i]}
                   for i in range(n)]
         gt = result.group_timing_ms.get(g, {"rasterise": 0.0, "forward": 0.0, "decode": 0.0})

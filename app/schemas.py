@@ -132,7 +132,14 @@ class AgentOut(BaseModel):
     id: str
     positions: list[tuple[float, float]] = Field(description="pred_steps points, metres, "
                                                              "first one step after 'now'.")
-    confidence: list[float] = Field(description="Per step, in [0, 1]; 0 where extrapolated.")
+    confidence: list[float] = Field(description=(
+        "Per step, in [0, 1]. Models with uncertainty (a 'covariance'): the probability that "
+        "the agent is within 0.5 m of the returned position, from the calibrated covariance. "
+        "Field models: the association field's value; 0 where extrapolated."))
+    covariance: list[tuple[float, float, float]] | None = Field(None, description=(
+        "Per step, the 2-D Gaussian of the position as (sxx, sxy, syy) in m^2, calibrated on "
+        "the model's validation files (fallbacks: the calibrated constant-velocity one); null "
+        "for models without uncertainty."))
     source: Literal["model", "fallback"]
     reason: str | None = Field(None, description="Why the fallback was used.")
 

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from ssp.baselines import constant_velocity, linear_fit
+from ssp.calibration import report as calibration_report
 from ssp.data import OBS_STEPS, PRED_STEPS, SceneWindow, windows_for_split
 from ssp.decoder import STATUS_LOST, DecoderConfig, decode
 from ssp.ethucy import SPLITS, data_dir, view_window
@@ -49,6 +50,7 @@ log = logging.getLogger(__name__)
 METHODS = ("cv", "linear", "oracle", "model")
 CHAIN_TOL_M = 0.3
 CROWD_M = 0.3  # "crowded": a neighbour this close (metres) at some step 7..19
+INTERACT_M = 1.5  # the interaction subset: a neighbour this close at the last observed step
 ORACLE_AGENTS = ("all", "eval")
 ORACLE_FUTURES = ("truth", "cv")
 CHUNK_WINDOWS = 128  # windows per method call (progress logging granularity)
@@ -64,10 +66,13 @@ class MethodOutput:
     Attributes:
         predictions: per window ``[M, 12, 2]`` metres.
         flags: flag name -> per window ``[M]`` bool.
+        covariance: per window ``[M, 12, 3]`` m^2 ``(xx, xy, yy)`` of every prediction, or
+            None for a method without uncertainty.
     """
 
     predictions: list[np.ndarray]
     flags: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    covariance: list[np.ndarray] | None = None
 
 
 def _run(method: Method, windows: list[SceneWindow]) -> MethodOutput:
@@ -227,6 +232,9 @@ class ModelMethod:
 
         preds = cv_method(windows)
         fallback = [~np.isfinite(w.tracks[:, OBS_STEPS - 1]).all(-1) for w in windows]
+        covs: list[np.ndarray] | None = None
+        if self.predictor.calibration:
+            covs = [self.predictor.fallback_covariance(w.obs) for w in windows]
         for b0 in range(0, len(windows), self.batch_size):
             batch = list(range(b0, min(b0 + self.batch_size, len(windows))))
             items, used = [], []
@@ -248,7 +256,9 @@ class ModelMethod:
                 ok = ~wo.lost
                 preds[i][rows[ok]] = wo.positions_m[ok]
                 fallback[i][rows[~ok]] = True
-        return MethodOutput(preds, {"fallback": fallback})
+                if covs is not None and wo.covariance_m2 is not None:
+                    covs[i][rows[ok]] = wo.covariance_m2[ok]
+        return MethodOutput(preds, {"fallback": fallback}, covs)
 
     def __call__(self, windows: list[SceneWindow]) -> list[np.ndarray]:
         return self.run(windows).predictions
@@ -274,6 +284,14 @@ def make_method(name: str, model: str | Path | None = None, root: str | Path | N
 
 # --- metrics --------------------------------------------------------------------------------
 
+def interacting(last: np.ndarray, radius_m: float = INTERACT_M) -> np.ndarray:
+    """``last [M, 2]`` positions at the last observed step (NaN = absent) -> ``[M]`` bool: another
+    agent of the window is within ``radius_m`` (the interaction subset)."""
+    d = np.linalg.norm(last[:, None] - last[None, :], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    return (np.nan_to_num(d, nan=np.inf) <= radius_m).any(1)
+
+
 def displacement_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """``[N, T, 2]`` predictions and ground truth -> ``[N, T]`` L2 errors (same unit)."""
     return np.linalg.norm(np.asarray(pred, np.float64) - np.asarray(gt, np.float64), axis=-1)
@@ -284,7 +302,9 @@ def evaluate_windows(method: Method, windows: list[SceneWindow],
     """Score a method on windows: ``{"ade", "fde", "ade_norm", "fde_norm", "windows",
     "agents", <flag fractions>}`` (see module docstring)."""
     errs: list[np.ndarray] = []
-    flags: dict[str, list[np.ndarray]] = {}
+    flags: dict[str, list[np.ndarray]] = {"interact": []}
+    cal_err: list[np.ndarray] = []
+    cal_cov: list[np.ndarray] = []
     t0 = last_log = time.perf_counter()
     for c0 in range(0, len(windows), CHUNK_WINDOWS):
         chunk = windows[c0:c0 + CHUNK_WINDOWS]
@@ -297,6 +317,10 @@ def evaluate_windows(method: Method, windows: list[SceneWindow],
                 raise ValueError(f"prediction shape {p.shape}, expected "
                                  f"{(w.n_agents, PRED_STEPS, 2)}")
             errs.append(displacement_errors(p[w.eval_mask], w.fut[w.eval_mask]))
+            flags["interact"].append(interacting(w.tracks[:, OBS_STEPS - 1])[w.eval_mask])
+            if out.covariance is not None:
+                cal_err.append(p[w.eval_mask] - w.fut[w.eval_mask])
+                cal_cov.append(out.covariance[j][w.eval_mask])
             for name, per_window in out.flags.items():
                 flags.setdefault(name, []).append(np.asarray(per_window[j])[w.eval_mask])
         now = time.perf_counter()
@@ -311,6 +335,12 @@ def evaluate_windows(method: Method, windows: list[SceneWindow],
     res: dict[str, Any] = {"ade": ade, "fde": fde, "ade_norm": ade / spec.extent_m,
                            "fde_norm": fde / spec.extent_m, "windows": len(windows), "agents": n}
     flag_arrays = {k: np.concatenate(v) if v else np.zeros(0, bool) for k, v in flags.items()}
+    inter = flag_arrays.pop("interact")
+    res["interact"] = float(inter.mean()) if n else float("nan")
+    res["ade_interact"] = float(e[inter].mean()) if inter.any() else float("nan")
+    res["fde_interact"] = float(e[inter, -1].mean()) if inter.any() else float("nan")
+    if cal_err:
+        res.update(calibration_report(np.concatenate(cal_err), np.concatenate(cal_cov)))
     if "lost" in flag_arrays:
         lost = flag_arrays["lost"]
         chained = ~lost & (e < CHAIN_TOL_M).all(1)

@@ -98,7 +98,11 @@ def training_record(meta: dict[str, Any], ckpt: dict[str, Any], **extra: Any
 
 
 def default_name(meta: dict[str, Any]) -> str:
-    return "ssp-all" if meta["split"] == "all" else f"ssp-{meta['variant']}-{meta['split']}"
+    if meta["split"] == "all":
+        return "ssp-all"
+    if meta.get("readout") == "agent":
+        return f"ssp-{meta['split']}"
+    return f"ssp-{meta['variant']}-{meta['split']}"
 
 
 def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
@@ -158,6 +162,79 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
     return manifest
 
 
+def calibrate_readout(model: Any, split: str) -> dict[str, Any]:
+    """The manifest's ``calibration`` block, fitted on every protocol window of the split's
+    *val* files: per-step factors of the model's covariances, and the constant-velocity
+    covariance of the fallbacks (:mod:`ssp.calibration`)."""
+    import numpy as np
+
+    from ssp.calibration import fit_cv_covariance, fit_scales, report
+    from ssp.train import load_windows, view_masks
+    from ssp.train_readout import predict_windows
+
+    windows = load_windows(split, "val", None, protocol=True)
+    res = predict_windows(model, windows, view_masks(model.cfg.variant == "i4"))
+    mod = np.concatenate([r[3] for r in res])
+    err = np.concatenate([r[0] - r[2] for r in res])[mod]
+    cov = np.concatenate([r[1] for r in res])[mod]
+    scales = fit_scales(err, cov)
+    obs = np.concatenate([w.obs[w.eval_mask] for w in windows])
+    gt = np.concatenate([w.fut[w.eval_mask] for w in windows])
+    cv = fit_cv_covariance(obs, gt, model.cfg.pred_steps)
+    cal = {"fitted_on": f"{split} val files, {len(windows)} protocol windows",
+           "model_scales": scales, "cv": cv,
+           "val_model": report(err, cov * np.asarray(scales)[:, None]),
+           "val_model_uncalibrated": report(err, cov)}
+    log.info("calibration on val: %s", json.dumps(cal["val_model"]))
+    return cal
+
+
+def export_readout(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
+                   version: str | None = None, evaluate_metrics: bool = True
+                   ) -> dict[str, Any]:
+    """Export an agent read-out checkpoint (:mod:`ssp.readout`): ``model.pt`` and a manifest
+    with the covariance calibration fitted on the split's val files."""
+    from ssp.readout import ReadoutConfig, ReadoutNet
+
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    meta = ckpt["meta"]
+    cfg = NetConfig.from_dict(meta["net"])
+    rcfg = ReadoutConfig.from_dict(meta["readout_cfg"])
+    model = ReadoutNet(cfg, rcfg, DEFAULT_SPEC.size)
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    pt = out / "model.pt"
+    torch.jit.script(model).save(str(pt))
+    s = DEFAULT_SPEC.size
+    manifest: dict[str, Any] = {
+        "manifest_version": MANIFEST_VERSION, "kind": "ssp", "readout": "agent",
+        "name": name or default_name(meta),
+        "version": version or dt.date.today().strftime("%Y.%m.%d"),
+        "variant": cfg.variant, "uses_semantics": cfg.variant == "i4",
+        "obs_steps": cfg.obs_steps, "pred_steps": cfg.pred_steps, "step_s": 0.4,
+        "units": "metres", "raster": DEFAULT_SPEC.to_dict(), "net": cfg.to_dict(),
+        "readout_cfg": rcfg.to_dict(), "params": sum(p.numel() for p in model.parameters()),
+        "split": meta["split"], "training": training_record(meta, ckpt),
+        "calibration": calibrate_readout(model, meta["split"]),
+        "model_sha256": hashlib.sha256(pt.read_bytes()).hexdigest(),
+        "io": {
+            "inputs": {"occupancy": [None, cfg.obs_steps, s, s],
+                       "semantics": [None, cfg.semantic_classes, s, s],
+                       "tracks": [None, None, cfg.obs_steps, 2]},
+            "outputs": {"positions": [None, None, cfg.pred_steps, 2],
+                        "covariance": [None, None, cfg.pred_steps, 3]},
+        },
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    if evaluate_metrics:
+        manifest["metrics"] = measure_metrics(out, meta["split"])
+        (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    log.info("exported %s to %s", manifest["name"], out)
+    return manifest
+
+
 def measure_metrics(model_dir: Path, split: str) -> dict[str, Any]:
     """ADE/FDE of an exported model: split's test files, or val files for ``all``."""
     from ssp.evaluation import ModelMethod, evaluate, evaluate_windows
@@ -188,9 +265,13 @@ def add_parser(sub: Any) -> None:
 def _run(args: argparse.Namespace) -> int:
     from ssp import social_lstm
 
+    meta = torch.load(args.checkpoint, map_location="cpu", weights_only=False).get("meta", {})
     if social_lstm.is_slstm_checkpoint(args.checkpoint):
         m = social_lstm.export(args.checkpoint, args.out_dir, args.name, args.version,
                                evaluate_metrics=not args.no_metrics)
+    elif meta.get("readout") == "agent":
+        m = export_readout(args.checkpoint, args.out_dir, args.name, args.version,
+                           evaluate_metrics=not args.no_metrics)
     else:
         m = export(args.checkpoint, args.out_dir, args.name, args.version,
                    evaluate_metrics=not args.no_metrics, tune=args.tune_decoder)

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ssp.calibration import apply_scales, cv_covariance, within_radius
 from ssp.decoder import STATUS_LOST, DecoderConfig, decode
 from ssp.fields import encode_observation
 from ssp.geometry import RasterSpec, Window
@@ -72,12 +73,15 @@ class WindowOutput:
         lost: ``[N]`` bool: the decoder could not chain the agent (positions are then a
             constant-velocity continuation from where the chain broke).
         lost_step: ``[N]`` int, first step without association, -1 if none.
+        covariance_m2: ``[N, pred_steps, 3]`` calibrated 2-D Gaussian of each position as
+            ``(xx, xy, yy)`` in m^2, or None for models without uncertainty.
     """
 
     positions_m: np.ndarray
     confidence: np.ndarray
     lost: np.ndarray
     lost_step: np.ndarray
+    covariance_m2: np.ndarray | None = None
 
 
 @dataclass
@@ -128,6 +132,16 @@ class StagedPredictor:
     :meth:`predict`. :class:`FieldPredictor` and ``ssp.social_lstm.TrackPredictor`` fill in the
     three stages."""
 
+    # the manifest's ``calibration`` block (:mod:`ssp.calibration`), None without uncertainty
+    calibration: dict[str, Any] | None = None
+
+    def fallback_covariance(self, tracks_m: np.ndarray) -> np.ndarray | None:
+        """``[N, pred_steps, 3]`` m^2: the calibrated constant-velocity covariance for agents
+        ``tracks_m [N, T, 2]`` answered by a fallback, or None without calibration."""
+        if not self.calibration or "cv" not in self.calibration:
+            return None
+        return cv_covariance(tracks_m, self.calibration["cv"], self.pred_steps)
+
     def rasterise(self, items: list[WindowInput]) -> Any:
         raise NotImplementedError
 
@@ -152,22 +166,22 @@ class StagedPredictor:
                                   "decode": (t3 - t2) * 1e3})
 
 
-class FieldPredictor(StagedPredictor):
-    """A loaded SSP model: TorchScript module, manifest, raster spec and decoder thresholds."""
+class TorchScriptPredictor(StagedPredictor):
+    """A loaded TorchScript model with its manifest: raster spec, steps, name, calibration."""
 
     def __init__(self, module: torch.jit.ScriptModule, manifest: dict[str, Any]) -> None:
         self.module = module
         self.manifest = manifest
         self.spec = RasterSpec.from_dict(manifest["raster"])
-        self.decoder = DecoderConfig.from_dict(manifest.get("decoder", {}))
         self.obs_steps = int(manifest.get("obs_steps", 8))
         self.pred_steps = int(manifest.get("pred_steps", 12))
         self.step_s = float(manifest.get("step_s", 0.4))
         self.name = str(manifest.get("name", "ssp"))
         self.version = str(manifest.get("version", "0"))
+        self.calibration = manifest.get("calibration")
 
     @classmethod
-    def load(cls, path: str | Path) -> FieldPredictor:
+    def load(cls, path: str | Path) -> TorchScriptPredictor:
         """Load ``model.pt`` + ``manifest.json`` from a model directory (or a model.pt path)."""
         p = Path(path)
         model_dir = p if p.is_dir() else p.parent
@@ -177,22 +191,44 @@ class FieldPredictor(StagedPredictor):
         module.eval()
         return cls(module, manifest)
 
+    def warmup(self, n: int = 2) -> None:
+        """Run a few forward passes on an empty window (TorchScript profiles on first calls)."""
+        w = Window(0.0, 0.0, self.spec)
+        item = WindowInput(w, np.full((1, self.obs_steps, 2), self.spec.extent_m / 2))
+        for _ in range(n):
+            self.predict([item])
+
+    def occupancy(self, items: list[WindowInput]) -> tuple[np.ndarray, np.ndarray]:
+        """``occupancy [B, T, S, S]`` and ``semantics [B, 5, S, S]`` float32 of a batch."""
+        b, s = len(items), self.spec.size
+        occ = np.zeros((b, self.obs_steps, s, s), dtype=np.float32)
+        sem = np.zeros((b, N_SEMANTIC_CLASSES, s, s), dtype=np.float32)
+        for i, it in enumerate(items):
+            occ[i] = rasterize(it.pixels[0], self.spec)
+            if it.semantics is not None:
+                sem[i] = it.semantics
+        return occ, sem
+
+
+class FieldPredictor(TorchScriptPredictor):
+    """An SSP model with the paper's field read-out: decoder thresholds from the manifest."""
+
+    def __init__(self, module: torch.jit.ScriptModule, manifest: dict[str, Any]) -> None:
+        super().__init__(module, manifest)
+        self.decoder = DecoderConfig.from_dict(manifest.get("decoder", {}))
+
     # -- stages ---------------------------------------------------------------------------
 
     def rasterise(self, items: list[WindowInput]
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Inputs of the network: ``occupancy [B,8,S,S]``, ``semantics [B,5,S,S]``,
         ``l_obs [B,5,g,g]`` (float32 tensors)."""
-        b, s, g = len(items), self.spec.size, self.spec.field_size
-        occ = np.zeros((b, self.obs_steps, s, s), dtype=np.float32)
-        sem = np.zeros((b, N_SEMANTIC_CLASSES, s, s), dtype=np.float32)
+        b, g = len(items), self.spec.field_size
+        occ, sem = self.occupancy(items)
         lobs = np.zeros((b, 5, g, g), dtype=np.float32)
         for i, it in enumerate(items):
-            px, last, prev = it.pixels
-            occ[i] = rasterize(px, self.spec)
+            _, last, prev = it.pixels
             lobs[i] = observed_fields(last, prev, self.spec.field_stride, g)
-            if it.semantics is not None:
-                sem[i] = it.semantics
         return torch.from_numpy(occ), torch.from_numpy(sem), torch.from_numpy(lobs)
 
     def forward(self, occ: torch.Tensor, sem: torch.Tensor, lobs: torch.Tensor
@@ -217,18 +253,53 @@ class FieldPredictor(StagedPredictor):
         return outs
 
 
-    def warmup(self, n: int = 2) -> None:
-        """Run a few forward passes on an empty window (TorchScript profiles on first calls)."""
-        w = Window(0.0, 0.0, self.spec)
-        item = WindowInput(w, np.full((1, self.obs_steps, 2), self.spec.extent_m / 2))
-        for _ in range(n):
-            self.predict([item])
+class ReadoutPredictor(TorchScriptPredictor):
+    """An SSP model with the agent read-out (:mod:`ssp.readout`): positions and calibrated
+    covariances per agent, no field decoding. TorchScript contract:
+
+        forward(occupancy [B, 8, S, S], semantics [B, 5, S, S],
+                tracks [B, N, 8, 2] raster pixels, NaN = missing, padding rows all NaN)
+            -> (positions [B, N, 12, 2] px, covariance [B, N, 12, 3] px^2 as (xx, xy, yy))
+
+    ``confidence`` is :func:`ssp.calibration.within_radius` of the calibrated covariance: the
+    probability that the agent is within 0.5 m of the returned position at that step.
+    """
+
+    def rasterise(self, items: list[WindowInput]
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        occ, sem = self.occupancy(items)
+        n = max(1, max(len(it.tracks_m) for it in items))
+        tracks = np.full((len(items), n, self.obs_steps, 2), np.nan, dtype=np.float32)
+        for i, it in enumerate(items):
+            tracks[i, :len(it.tracks_m)] = it.pixels[0]
+        return torch.from_numpy(occ), torch.from_numpy(sem), torch.from_numpy(tracks)
+
+    def forward(self, occ: torch.Tensor, sem: torch.Tensor, tracks: torch.Tensor
+                ) -> tuple[np.ndarray, np.ndarray]:
+        with torch.inference_mode():
+            pos, cov = self.module(occ, sem, tracks)
+        return pos.double().numpy(), cov.double().numpy()
+
+    def decode(self, items: list[WindowInput], pos: np.ndarray, cov: np.ndarray
+               ) -> list[WindowOutput]:
+        scales = (self.calibration or {}).get("model_scales")
+        res2 = self.spec.resolution ** 2
+        outs: list[WindowOutput] = []
+        for i, it in enumerate(items):
+            n = len(it.tracks_m)
+            c = apply_scales(cov[i, :n] * res2, scales)
+            outs.append(WindowOutput(
+                positions_m=it.window.pixel_to_world(pos[i, :n]),
+                confidence=within_radius(c),
+                lost=np.zeros(n, bool), lost_step=np.full(n, -1, np.int64), covariance_m2=c))
+        return outs
 
 
 def load_predictor(path: str | Path) -> Any:
     """Load a model directory (or its model.pt) with the predictor its manifest asks for.
 
-    ``manifest["kind"]``: absent or ``"ssp"`` -> :class:`FieldPredictor`; ``"social-lstm"`` ->
+    ``manifest["kind"]``: absent or ``"ssp"`` -> :class:`FieldPredictor`, or
+    :class:`ReadoutPredictor` when ``manifest["readout"]`` is ``"agent"``; ``"social-lstm"`` ->
     :class:`ssp.social_lstm.TrackPredictor` (same ``load/predict/warmup`` interface and
     attributes).
 
@@ -237,7 +308,10 @@ def load_predictor(path: str | Path) -> Any:
     """
     p = Path(path)
     model_dir = p if p.is_dir() else p.parent
-    kind = json.loads((model_dir / "manifest.json").read_text()).get("kind") or "ssp"
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    kind = manifest.get("kind") or "ssp"
+    if kind == "ssp" and manifest.get("readout") == "agent":
+        return ReadoutPredictor.load(path)
     if kind == "ssp":
         return FieldPredictor.load(path)
     if kind == "social-lstm":

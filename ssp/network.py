@@ -330,7 +330,7 @@ class SSPNet(nn.Module):
 
     __ignored_properties__ = ["cfg"]
 
-    def __init__(self, cfg: NetConfig) -> None:
+    def __init__(self, cfg: NetConfig, decoder: bool = True) -> None:
         super().__init__()
         self.cfg = cfg
         self.variant: str = cfg.variant
@@ -360,6 +360,9 @@ class SSPNet(nn.Module):
         self.nonlocal_block = (NonLocalBlock(c, cfg.nl_channels, cfg.nl_pool)
                                if cfg.variant in ("i3", "i4") else None)
         self.semantic = SemanticNet(cfg.semantic_classes) if cfg.variant == "i4" else None
+        if not decoder:  # the trunk of ssp.readout.ReadoutNet: encoder + interaction only
+            _he_init(self)
+            return
         d = cfg.dec_channels
         self.dec_static = nn.Conv2d(feat_ch, 4 * d, 3, padding=1)
         # [L_{t-1}, L_{t-2}, flow] ([3 + 3 + 2, 64, 64]) pixel-unshuffled to 32 channels at

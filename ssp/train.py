@@ -472,6 +472,11 @@ def train(args: argparse.Namespace) -> Path:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if getattr(args, "readout", "fields") == "agent":
+        from ssp.train_readout import train_readout  # imports this module: load lazily
+
+        train_readout(args)
+        return 0
     if args.variant == "slstm":
         from ssp.social_lstm import train as train_slstm
 
@@ -511,6 +516,16 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--residual", default="motion", choices=("motion", "field"),
                    help="what the head predicts over the constant-velocity prior: each agent's "
                         "velocity change + confidences (motion), or all field channels (field)")
+    p.add_argument("--readout", default="fields", choices=("fields", "agent"),
+                   help="fields: the paper's future-motion decoder (fields decoded into tracks); "
+                        "agent: per-agent read-out of the dense features (ssp.readout)")
+    p.add_argument("--nll-weight", type=float, default=0.1,
+                   help="agent read-out: weight of the covariances' Gaussian NLL")
+    p.add_argument("--scale-aug", type=float, default=0.0,
+                   help="agent read-out: scale each training window about its centre by a "
+                        "random factor in [1 - x, 1 + x] (speeds and distances alike)")
+    p.add_argument("--no-context", action="store_true",
+                   help="agent read-out without dense features (the agent-only ablation)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=int(os.environ.get("SSP_THREADS", "2")))
     p.add_argument("--bf16", action="store_true", help="bf16 autocast for the forward pass")

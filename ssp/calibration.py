@@ -1,0 +1,160 @@
+"""Calibrated 2-D Gaussian uncertainty of predicted positions (numpy; metres).
+
+A covariance is stored per agent and step as ``(xx, xy, yy)`` in m^2. Its ``p`` ellipse is
+``{e : e^T S^-1 e <= q(p)}`` with ``q(p) = -2 ln(1 - p)`` (the chi-square quantile with two degrees
+of freedom), so a calibrated predictor has a share ``p`` of the ground-truth points inside it.
+
+* :func:`fit_scales` chooses, per future step, the factor that makes the 50 % and 90 % ellipses of
+  a predictor's covariances on the *val* files hold as close to 50 % and 90 % as one factor can
+  (a grid over factors; the model's learned covariances and the constant-velocity ones are both
+  calibrated this way at export).
+* :func:`cv_covariance` is the covariance of the constant-velocity fallback: per step, variances
+  along and across each agent's heading, fitted on val errors (isotropic for agents that stand).
+* :func:`within_radius` turns a covariance into the ``confidence`` the service returns: the
+  probability that the agent is within ``radius`` metres of the returned position.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+NOMINAL = (0.5, 0.9)
+# A scale grid from 1/30 to 30 (multiplicative steps of about 1.2 %).
+SCALE_GRID = np.exp(np.linspace(math.log(1 / 30), math.log(30), 600))
+# The confidence radius (metres): about a pedestrian's personal space.
+CONFIDENCE_RADIUS_M = 0.5
+# Below this speed (metres per step) an agent has no heading: the CV covariance is isotropic.
+MIN_HEADING_M = 0.01
+
+
+def chi2_2(p: float) -> float:
+    """The ``p`` quantile of the chi-square distribution with 2 degrees of freedom."""
+    return -2.0 * math.log(1.0 - p)
+
+
+def mahalanobis2(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Squared Mahalanobis distances of ``err [..., 2]`` under ``cov [..., 3]``."""
+    xx, xy, yy = cov[..., 0], cov[..., 1], cov[..., 2]
+    det = np.maximum(xx * yy - xy * xy, 1e-18)
+    ex, ey = err[..., 0], err[..., 1]
+    return (yy * ex * ex - 2.0 * xy * ex * ey + xx * ey * ey) / det
+
+
+def nll(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Per-point negative log-likelihood (nats) of ``err`` under ``N(0, cov)``."""
+    det = np.maximum(cov[..., 0] * cov[..., 2] - cov[..., 1] ** 2, 1e-18)
+    return 0.5 * mahalanobis2(err, cov) + 0.5 * np.log(det) + math.log(2.0 * math.pi)
+
+
+def coverage(err: np.ndarray, cov: np.ndarray, p: float) -> float:
+    """Share of ``err`` inside the ``p`` ellipse of ``cov`` (over all leading dimensions)."""
+    return float((mahalanobis2(err, cov) <= chi2_2(p)).mean())
+
+
+def fit_scale(d2: np.ndarray) -> float:
+    """The factor ``s`` (covariance -> ``s`` covariance) whose 50 % and 90 % coverages of the
+    squared Mahalanobis distances ``d2`` are closest to nominal (sum of absolute gaps)."""
+    d2 = np.sort(np.asarray(d2, dtype=np.float64).ravel())
+    if not len(d2):
+        return 1.0
+    gaps = np.zeros(len(SCALE_GRID))
+    for p in NOMINAL:
+        inside = np.searchsorted(d2, chi2_2(p) * SCALE_GRID, side="right") / len(d2)
+        gaps += np.abs(inside - p)
+    return float(SCALE_GRID[int(np.argmin(gaps))])
+
+
+def fit_scales(err: np.ndarray, cov: np.ndarray) -> list[float]:
+    """Per-step :func:`fit_scale` for ``err [n, T, 2]``, ``cov [n, T, 3]``."""
+    d2 = mahalanobis2(err, cov)
+    return [fit_scale(d2[:, t]) for t in range(err.shape[1])]
+
+
+def apply_scales(cov: np.ndarray, scales: list[float] | np.ndarray | None) -> np.ndarray:
+    """``cov [..., T, 3]`` times the per-step factors (unchanged when ``scales`` is None)."""
+    if scales is None:
+        return cov
+    return cov * np.asarray(scales, dtype=cov.dtype)[:, None]
+
+
+def heading(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(cos, sin, moving)`` ``[N]`` of each agent's last per-step displacement of
+    ``obs [N, T, 2]`` (metres, NaN gaps; :func:`ssp.baselines.constant_velocity`'s velocity)."""
+    from ssp.baselines import constant_velocity
+
+    last_v = constant_velocity(obs, 1)[:, 0]
+    ok = np.isfinite(obs).all(-1)
+    idx = np.arange(obs.shape[1])[None, :]
+    last_i = np.where(ok, idx, -1).max(1)
+    last = obs[np.arange(len(obs)), np.maximum(last_i, 0)]
+    vel = np.nan_to_num(last_v - last)
+    speed = np.linalg.norm(vel, axis=-1)
+    moving = speed > MIN_HEADING_M
+    safe = np.where(moving, speed, 1.0)
+    return np.where(moving, vel[:, 0] / safe, 1.0), np.where(moving, vel[:, 1] / safe, 0.0), moving
+
+
+def rotate(aa: np.ndarray, cc: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
+    """Diagonal heading-frame covariances (``aa`` along, ``cc`` across; ``[N, T]``) -> world
+    ``(xx, xy, yy)`` ``[N, T, 3]``."""
+    c, s = cos[:, None], sin[:, None]
+    return np.stack([c * c * aa + s * s * cc, c * s * (aa - cc), s * s * aa + c * c * cc], -1)
+
+
+def fit_cv_covariance(obs: np.ndarray, gt: np.ndarray, pred_steps: int) -> dict[str, Any]:
+    """Fit the constant-velocity covariance on val: per step the mean squared error along and
+    across the heading (moving agents) and isotropic (standing agents), then per-step scales
+    (:func:`fit_scales`). Returns the manifest block ``{"along", "across", "still", "scales"}``
+    (m^2 per step, factors)."""
+    from ssp.baselines import constant_velocity
+
+    err = gt - constant_velocity(obs, pred_steps)
+    cos, sin, moving = heading(obs)
+    along = cos[:, None] * err[..., 0] + sin[:, None] * err[..., 1]
+    across = -sin[:, None] * err[..., 0] + cos[:, None] * err[..., 1]
+    block = {
+        "along": (along[moving] ** 2).mean(0).tolist() if moving.any() else [1.0] * pred_steps,
+        "across": (across[moving] ** 2).mean(0).tolist() if moving.any() else [1.0] * pred_steps,
+        "still": ((err[~moving] ** 2).sum(-1).mean(0) / 2).tolist() if (~moving).any()
+        else [1.0] * pred_steps,
+        "scales": None,
+    }
+    block["scales"] = fit_scales(err, cv_covariance(obs, block, pred_steps, scaled=False))
+    return block
+
+
+def cv_covariance(obs: np.ndarray, block: dict[str, Any], pred_steps: int,
+                  scaled: bool = True) -> np.ndarray:
+    """``[N, pred_steps, 3]`` m^2: the constant-velocity covariance of :func:`fit_cv_covariance`'s
+    ``block`` for ``obs [N, T, 2]``."""
+    cos, sin, moving = heading(obs)
+    n = len(obs)
+    aa = np.broadcast_to(np.asarray(block["along"], np.float64), (n, pred_steps))
+    cc = np.broadcast_to(np.asarray(block["across"], np.float64), (n, pred_steps))
+    st = np.broadcast_to(np.asarray(block["still"], np.float64), (n, pred_steps))
+    aa = np.where(moving[:, None], aa, st)
+    cc = np.where(moving[:, None], cc, st)
+    cov = rotate(aa, cc, cos, sin)
+    return apply_scales(cov, block.get("scales")) if scaled else cov
+
+
+def within_radius(cov: np.ndarray, radius: float = CONFIDENCE_RADIUS_M) -> np.ndarray:
+    """Probability that a 2-D Gaussian point lies within ``radius`` of its mean, with the
+    covariance ``cov [..., 3]`` taken as isotropic of the same determinant (its geometric-mean
+    variance ``sqrt(det)``): ``1 - exp(-r^2 / (2 sqrt(det)))``."""
+    det = np.maximum(cov[..., 0] * cov[..., 2] - cov[..., 1] ** 2, 1e-18)
+    return 1.0 - np.exp(-(radius ** 2) / (2.0 * np.sqrt(det)))
+
+
+def report(err: np.ndarray, cov: np.ndarray) -> dict[str, float]:
+    """Calibration of ``cov`` for ``err`` (``[n, T, 2]`` / ``[n, T, 3]``): coverage of the 50 %
+    and 90 % ellipses, mean NLL (nats per point), and the mean confidence
+    (:func:`within_radius`) beside the observed share within that radius."""
+    inside_r = np.linalg.norm(err, axis=-1) <= CONFIDENCE_RADIUS_M
+    return {"cover50": coverage(err, cov, 0.5), "cover90": coverage(err, cov, 0.9),
+            "nll": float(nll(err, cov).mean()),
+            "confidence": float(within_radius(cov).mean()),
+            "within_radius": float(inside_r.mean())}
