@@ -1,0 +1,112 @@
+"""Calibrated covariances (ssp.calibration): known values, the scale fit on samples drawn from
+known Gaussians, the constant-velocity covariance's frame."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ssp.calibration import (
+    chi2_2,
+    coverage,
+    cv_covariance,
+    fit_cv_covariance,
+    fit_scale,
+    fit_scales,
+    mahalanobis2,
+    nll,
+    report,
+    within_radius,
+)
+
+
+def _draw(rng: np.random.Generator, cov: np.ndarray) -> np.ndarray:
+    """One sample per row of ``cov [n, 3]`` from ``N(0, cov)``."""
+    m = np.stack([np.stack([cov[:, 0], cov[:, 1]], -1), np.stack([cov[:, 1], cov[:, 2]], -1)], -2)
+    chol = np.linalg.cholesky(m)
+    return np.einsum("nij,nj->ni", chol, rng.normal(size=(len(cov), 2)))
+
+
+def _random_cov(rng: np.random.Generator, n: int) -> np.ndarray:
+    sa, sb = rng.uniform(0.1, 2.0, n), rng.uniform(0.1, 2.0, n)
+    rho = rng.uniform(-0.8, 0.8, n)
+    return np.stack([sa * sa, rho * sa * sb, sb * sb], -1)
+
+
+def test_chi2_quantiles_known_values() -> None:
+    assert math.isclose(chi2_2(0.5), 2 * math.log(2))
+    assert math.isclose(chi2_2(0.9), 2 * math.log(10))
+
+
+def test_mahalanobis_and_nll_match_torch() -> None:
+    rng = np.random.default_rng(0)
+    cov = _random_cov(rng, 50)
+    err = rng.normal(size=(50, 2))
+    m = np.stack([np.stack([cov[:, 0], cov[:, 1]], -1), np.stack([cov[:, 1], cov[:, 2]], -1)], -2)
+    d2 = np.einsum("ni,nij,nj->n", err, np.linalg.inv(m), err)
+    np.testing.assert_allclose(mahalanobis2(err, cov), d2, rtol=1e-9)
+    ref = -torch.distributions.MultivariateNormal(torch.zeros(2, dtype=torch.float64),
+                                                  torch.from_numpy(m)).log_prob(
+        torch.from_numpy(err)).numpy()
+    np.testing.assert_allclose(nll(err, cov), ref, rtol=1e-9)
+
+
+def test_fit_scale_recovers_the_true_factor_and_nominal_coverage() -> None:
+    rng = np.random.default_rng(1)
+    cov = _random_cov(rng, 20000)
+    err = _draw(rng, 3.0 * cov)  # the predicted covariances are 3x too small
+    assert coverage(err, cov, 0.5) < 0.3
+    s = fit_scale(mahalanobis2(err, cov))
+    assert 2.8 < s < 3.2
+    assert abs(coverage(err, s * cov, 0.5) - 0.5) < 0.01
+    assert abs(coverage(err, s * cov, 0.9) - 0.9) < 0.01
+
+
+def test_fit_scales_per_step() -> None:
+    rng = np.random.default_rng(2)
+    cov = np.stack([_random_cov(rng, 5000) for _ in range(3)], 1)  # [n, 3 steps, 3]
+    factors = [0.5, 1.0, 4.0]
+    err = np.stack([_draw(rng, f * cov[:, t]) for t, f in enumerate(factors)], 1)
+    got = fit_scales(err, cov)
+    np.testing.assert_allclose(got, factors, rtol=0.08)
+
+
+def test_within_radius_known_value_and_report() -> None:
+    cov = np.array([[1.0, 0.0, 1.0], [4.0, 0.0, 1.0]])
+    np.testing.assert_allclose(within_radius(cov, 0.5), [1 - math.exp(-0.125),
+                                                         1 - math.exp(-0.25 / 4)])
+    rng = np.random.default_rng(3)
+    c = np.broadcast_to(np.array([0.09, 0.0, 0.09]), (40000, 1, 3))
+    err = _draw(rng, c[:, 0])[:, None]
+    rep = report(err, c)
+    # isotropic sigma 0.3 m: P(|e| < 0.5) = 1 - exp(-0.25 / 0.18), observed alike
+    want = 1 - math.exp(-0.25 / 0.18)
+    assert abs(rep["confidence"] - want) < 1e-9
+    assert abs(rep["within_radius"] - want) < 0.01
+    assert abs(rep["cover50"] - 0.5) < 0.01 and abs(rep["cover90"] - 0.9) < 0.01
+
+
+def test_cv_covariance_along_and_across_the_heading() -> None:
+    """Agents walking along +y with along-track noise 0.4 m and across-track noise 0.1 m (per
+    step k: times k): the fit finds those variances, and the covariance of an agent walking
+    along +y has them on yy and xx."""
+    rng = np.random.default_rng(4)
+    n, k = 4000, np.arange(1, 4)
+    obs = np.zeros((n, 8, 2))
+    obs[..., 1] = 0.5 * np.arange(8)  # 0.5 m per step along +y
+    cv = obs[:, -1:] + k[None, :, None] * np.array([0.0, 0.5])
+    noise = np.stack([rng.normal(0, 0.1, (n, 3)) * k, rng.normal(0, 0.4, (n, 3)) * k], -1)
+    block = fit_cv_covariance(obs, cv + noise, 3)
+    np.testing.assert_allclose(block["along"], (0.4 * k) ** 2, rtol=0.1)
+    np.testing.assert_allclose(block["across"], (0.1 * k) ** 2, rtol=0.1)
+    np.testing.assert_allclose(block["scales"], 1.0, rtol=0.1)  # already Gaussian
+    cov = cv_covariance(obs[:1], block, 3, scaled=False)
+    np.testing.assert_allclose(cov[0, :, 0], block["across"])
+    np.testing.assert_allclose(cov[0, :, 2], block["along"])
+    np.testing.assert_allclose(cov[0, :, 1], 0.0, atol=1e-12)
+    # an agent that stands gets the isotropic "still" variance
+    still = cv_covariance(np.zeros((1, 8, 2)), block, 3, scaled=False)
+    np.testing.assert_allclose(still[0, :, 0], block["still"])
+    np.testing.assert_allclose(still[0, :, 2], block["still"])

@@ -1,0 +1,200 @@
+"""The agent read-out network (ssp.readout): constant velocity at initialisation, the heading
+frame, rotation equivariance, context sampling against a bilinear reference, the NLL."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ssp.baselines import constant_velocity
+from ssp.network import NetConfig
+from ssp.readout import (
+    SIGMA0_M,
+    AgentHead,
+    ReadoutConfig,
+    ReadoutNet,
+    from_heading,
+    gaussian_nll,
+    heading_frame,
+    patch_offsets,
+    rotate_covariance,
+    to_heading,
+)
+
+PX_M = 0.1
+
+
+def _tracks(rng: np.random.Generator, n: int, gaps: bool = True) -> np.ndarray:
+    """``[n, 8, 2]`` pixel tracks walking in random directions, some with NaN gaps."""
+    start = rng.uniform(60, 190, (n, 1, 2))
+    vel = rng.normal(0, 4, (n, 1, 2))
+    tr = start + vel * np.arange(8)[None, :, None] + rng.normal(0, 0.3, (n, 8, 2))
+    if gaps:
+        tr[0, :5] = np.nan  # three observations
+        tr[1, 6] = np.nan  # a gap before the last step
+        tr[2, :7] = np.nan  # one observation: stands still
+    return tr
+
+
+@pytest.mark.parametrize("variant,context", [("i3", True), ("ed", True), ("i3", False)])
+def test_untrained_network_is_constant_velocity(variant: str, context: bool) -> None:
+    rng = np.random.default_rng(0)
+    tr = _tracks(rng, 6)
+    net = ReadoutNet(NetConfig(variant=variant, enc_channels=8, dec_channels=8),
+                     ReadoutConfig(context=context)).eval()
+    occ = (torch.rand(1, 8, 256, 256) > 0.98).float()
+    with torch.no_grad():
+        pos, cov = net(occ, torch.zeros(1, 5, 256, 256), torch.from_numpy(tr[None]).float())
+    np.testing.assert_allclose(pos[0].numpy(), constant_velocity(tr), atol=2e-3)
+    # untrained covariance: isotropic, standard deviation SIGMA0_M * k metres
+    k = np.arange(1, 13)
+    var_px = (SIGMA0_M * k / PX_M) ** 2
+    np.testing.assert_allclose(cov[0, :, :, 0].numpy(), np.broadcast_to(var_px, (6, 12)),
+                               rtol=1e-4)
+    np.testing.assert_allclose(cov[0, :, :, 1].numpy(), 0.0, atol=1e-3)
+    np.testing.assert_allclose(cov[0, :, :, 2].numpy(), np.broadcast_to(var_px, (6, 12)),
+                               rtol=1e-4)
+
+
+def test_heading_frame_known_values() -> None:
+    tr = np.full((1, 3, 8, 2), np.nan, np.float32)
+    tr[0, 0] = np.stack([np.full(8, 50.0), 10.0 + 3.0 * np.arange(8)], -1)  # +y, 3 px/step
+    tr[0, 1, 7] = (20.0, 20.0)  # one observation
+    tr[0, 1, 3] = (12.0, 20.0)  # ... and one 4 steps earlier: 2 px/step along +x
+    tr[0, 2, 6:] = [(5.0, 5.0), (5.0, 5.05)]  # 5 mm per step: below the heading threshold
+    ok, last, vel, cos, sin = heading_frame(torch.from_numpy(tr), PX_M)
+    assert ok[0, 1].tolist() == [False, False, False, True, False, False, False, True]
+    np.testing.assert_allclose(last[0].numpy(), [[50, 31], [20, 20], [5, 5.05]], atol=1e-5)
+    np.testing.assert_allclose(vel[0].numpy(), [[0, 3], [2, 0], [0, 0.05]], atol=1e-5)
+    np.testing.assert_allclose(cos[0].numpy(), [0, 1, 1], atol=1e-6)
+    np.testing.assert_allclose(sin[0].numpy(), [1, 0, 0], atol=1e-6)
+
+
+def test_heading_rotations_are_inverse_and_match_matrices() -> None:
+    rng = np.random.default_rng(1)
+    ang = torch.from_numpy(rng.uniform(-math.pi, math.pi, (2, 3))).float()
+    cos, sin = torch.cos(ang), torch.sin(ang)
+    d = torch.from_numpy(rng.normal(size=(2, 3, 4, 2))).float()
+    local = to_heading(d, cos, sin)
+    torch.testing.assert_close(from_heading(local, cos, sin), d, atol=1e-5, rtol=0)
+    # a unit vector along the heading has local coordinates (1, 0)
+    head = torch.stack([cos, sin], -1).unsqueeze(2)
+    torch.testing.assert_close(to_heading(head, cos, sin)[..., 0], torch.ones(2, 3, 1))
+    # covariance rotation = R diag-ish S R^T with R = [[c, -s], [s, c]]
+    aa, ac, cc = (torch.from_numpy(rng.uniform(0.1, 1, (2, 3, 5))).float() for _ in range(3))
+    ac = ac * 0.1
+    out = rotate_covariance(aa, ac, cc, cos, sin)
+    for b in range(2):
+        for n in range(3):
+            c, s = float(cos[b, n]), float(sin[b, n])
+            r = np.array([[c, -s], [s, c]])
+            for t in range(5):
+                m = np.array([[aa[b, n, t], ac[b, n, t]], [ac[b, n, t], cc[b, n, t]]])
+                want = r @ m @ r.T
+                np.testing.assert_allclose(out[b, n, t].numpy(),
+                                           [want[0, 0], want[0, 1], want[1, 1]], atol=1e-5)
+
+
+def test_agent_only_head_is_rotation_equivariant() -> None:
+    """Rotating every track about a point rotates the predictions and their covariances the
+    same way (the heading frame), for a head with random weights."""
+    torch.manual_seed(0)
+    head = AgentHead(4, ReadoutConfig(context=False), 8, 12, 256).eval()
+    for p in head.mlp.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    rng = np.random.default_rng(2)
+    tr = _tracks(rng, 5, gaps=False)
+    a = 0.7
+    r = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    centre = np.array([128.0, 128.0])
+    tr_rot = (tr - centre) @ r.T + centre
+    feats = torch.zeros(1, 4, 32, 32)
+    with torch.no_grad():
+        p0, c0 = head(feats, torch.from_numpy(tr[None]).float())
+        p1, c1 = head(feats, torch.from_numpy(tr_rot[None]).float())
+    np.testing.assert_allclose(p1[0].numpy(), (p0[0].numpy() - centre) @ r.T + centre,
+                               atol=2e-3)
+    assert np.abs(p1[0].numpy() - constant_velocity(tr_rot)).max() > 0.5  # not just CV
+    cov0 = c0[0].numpy()
+    m0 = np.stack([np.stack([cov0[..., 0], cov0[..., 1]], -1),
+                   np.stack([cov0[..., 1], cov0[..., 2]], -1)], -2)
+    m1 = r @ m0 @ r.T
+    np.testing.assert_allclose(c1[0].numpy(), np.stack([m1[..., 0, 0], m1[..., 0, 1],
+                                                        m1[..., 1, 1]], -1),
+                               rtol=1e-3, atol=1e-3)
+
+
+def _bilinear(img: np.ndarray, u: float, v: float) -> np.ndarray:
+    """Reference bilinear sample of ``img [C, h, w]`` at continuous pixel ``(u, v)`` of a
+    ``256``-pixel raster (cell centres of the ``h x w`` map at ``(i + 0.5) * 256 / w``),
+    zeros outside."""
+    c, h, w = img.shape
+    x = u / 256 * w - 0.5
+    y = v / 256 * h - 0.5
+    x0, y0 = math.floor(x), math.floor(y)
+    out = np.zeros(c)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            xi, yi = x0 + dx, y0 + dy
+            wgt = (1 - abs(x - xi)) * (1 - abs(y - yi))
+            if 0 <= xi < w and 0 <= yi < h:
+                out += wgt * img[:, yi, xi]
+    return out
+
+
+def test_context_samples_the_heading_frame_patch() -> None:
+    cfg = ReadoutConfig(context_channels=3, patch=3, patch_m=0.8)
+    head = AgentHead(3, cfg, 8, 12, 256)
+    with torch.no_grad():  # the 1x1 context convolution as the identity
+        head.ctx.weight.copy_(torch.eye(3).view(3, 3, 1, 1))
+        head.ctx.bias.zero_()
+    rng = np.random.default_rng(3)
+    feats = torch.from_numpy(rng.normal(size=(1, 3, 32, 32))).float()
+    last = torch.tensor([[[100.0, 120.0], [250.0, 10.0]]])
+    ang = torch.tensor([[0.3, 2.5]])
+    with torch.no_grad():
+        got = head.sample_context(feats, last, torch.cos(ang), torch.sin(ang)).numpy()
+    offs = patch_offsets(3, 8.0).numpy()  # 0.8 m = 8 px
+    for n in range(2):
+        c, s = math.cos(float(ang[0, n])), math.sin(float(ang[0, n]))
+        for j, (a, b) in enumerate(offs):
+            u = float(last[0, n, 0]) + c * a - s * b
+            v = float(last[0, n, 1]) + s * a + c * b
+            np.testing.assert_allclose(got[0, n, j * 3:(j + 1) * 3],
+                                       _bilinear(feats[0].numpy(), u, v), atol=1e-5)
+
+
+def test_gaussian_nll_matches_torch_distribution() -> None:
+    rng = np.random.default_rng(4)
+    err = torch.from_numpy(rng.normal(size=(20, 2)))
+    a = rng.normal(size=(20, 2, 2))
+    m = a @ a.transpose(0, 2, 1) + 0.1 * np.eye(2)
+    cov = torch.from_numpy(np.stack([m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]], -1))
+    ref = -torch.distributions.MultivariateNormal(torch.zeros(2), torch.from_numpy(m)
+                                                  ).log_prob(err)
+    torch.testing.assert_close(gaussian_nll(err, cov), ref)
+
+
+def test_scripted_network_matches_eager_on_padded_batches() -> None:
+    """TorchScript export of the read-out: same outputs, padding rows do not change the real
+    agents' predictions."""
+    torch.manual_seed(1)
+    net = ReadoutNet(NetConfig(variant="i3", enc_channels=8, dec_channels=8),
+                     ReadoutConfig()).eval()
+    for p in net.agent_head.mlp.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    rng = np.random.default_rng(5)
+    tr = torch.from_numpy(_tracks(rng, 4)[None]).float()
+    padded = torch.cat([tr, torch.full((1, 3, 8, 2), float("nan"))], dim=1)
+    occ = (torch.rand(1, 8, 256, 256) > 0.98).float()
+    sem = torch.zeros(1, 5, 256, 256)
+    scripted = torch.jit.script(net)
+    with torch.no_grad():
+        p0, c0 = net(occ, sem, tr)
+        p1, c1 = scripted(occ, sem, padded)
+    torch.testing.assert_close(p1[:, :4], p0, atol=1e-4, rtol=0)
+    torch.testing.assert_close(c1[:, :4], c0, atol=1e-4, rtol=1e-4)
+    assert torch.isfinite(p1).all() and torch.isfinite(c1).all()
