@@ -231,7 +231,8 @@ def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
         # rows of numpy arrays: :func:`serialise_response` writes them without Python floats
         pos_l = np.round(pos, 4)
         conf_l = np.round(np.clip(conf, 0.0, 1.0), 4)
-        cov_l = np.round(cov, 6) if cov is not None else None
+        # float32: about 7 significant digits of every variance, however small
+        cov_l = cov.astype(np.float32) if cov is not None else None
         agents = [{"id": sp.ids[i], "positions": pos_l[i], "confidence": conf_l[i],
                    "covariance": cov_l[i] if cov_l is not None else None,
                    "source": "fallback" if reasons[i] else "model", "reason": reasons[i]}

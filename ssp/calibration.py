@@ -6,8 +6,12 @@ of freedom), so a calibrated predictor has a share ``p`` of the ground-truth poi
 
 * :func:`fit_scales` chooses, per future step, the factor that makes the 50 % and 90 % ellipses of
   a predictor's covariances on the *val* files hold as close to 50 % and 90 % as one factor can
-  (a grid over factors; the model's learned covariances and the constant-velocity ones are both
-  calibrated this way at export).
+  (a grid over factors; the constant-velocity covariances are calibrated this way).
+* :func:`fit_power` also re-maps each covariance's size: ``S' = s (g / g_ref)^(gamma - 1) S``
+  with ``g = sqrt(det S)``, per step. A factor alone cannot hold both ellipses when the
+  predicted sizes are right in order but too alike (the errors are then heavier-tailed than the
+  Gaussians say: measured on the models' val files, docs/accuracy.md); ``gamma > 1`` spreads
+  them. The model's learned covariances are calibrated this way at export.
 * :func:`cv_covariance` is the covariance of the constant-velocity fallback: per step, variances
   along and across each agent's heading, fitted on val errors (isotropic for agents that stand).
 * :func:`within_radius` turns a covariance into the ``confidence`` the service returns: the
@@ -26,6 +30,9 @@ NOMINAL = (0.5, 0.9)
 SCALE_GRID = np.exp(np.linspace(math.log(1 / 30), math.log(30), 600))
 # The confidence radius (metres): about a pedestrian's personal space.
 CONFIDENCE_RADIUS_M = 0.5
+# The smallest variance returned along x and y (m^2): 1 cm standard deviation, below the
+# precision of the tracks themselves.
+VAR_FLOOR_M2 = 1e-4
 # Below this speed (metres per step) an agent has no heading: the CV covariance is isotropic.
 MIN_HEADING_M = 0.01
 
@@ -56,14 +63,15 @@ def coverage(err: np.ndarray, cov: np.ndarray, p: float) -> float:
 
 def fit_scale(d2: np.ndarray) -> float:
     """The factor ``s`` (covariance -> ``s`` covariance) whose 50 % and 90 % coverages of the
-    squared Mahalanobis distances ``d2`` are closest to nominal (sum of absolute gaps)."""
+    squared Mahalanobis distances ``d2`` are closest to nominal (the larger of the two gaps is
+    the smallest)."""
     d2 = np.sort(np.asarray(d2, dtype=np.float64).ravel())
     if not len(d2):
         return 1.0
     gaps = np.zeros(len(SCALE_GRID))
     for p in NOMINAL:
         inside = np.searchsorted(d2, chi2_2(p) * SCALE_GRID, side="right") / len(d2)
-        gaps += np.abs(inside - p)
+        gaps = np.maximum(gaps, np.abs(inside - p))
     return float(SCALE_GRID[int(np.argmin(gaps))])
 
 
@@ -74,10 +82,62 @@ def fit_scales(err: np.ndarray, cov: np.ndarray) -> list[float]:
 
 
 def apply_scales(cov: np.ndarray, scales: list[float] | np.ndarray | None) -> np.ndarray:
-    """``cov [..., T, 3]`` times the per-step factors (unchanged when ``scales`` is None)."""
-    if scales is None:
-        return cov
-    return cov * np.asarray(scales, dtype=cov.dtype)[:, None]
+    """``cov [..., T, 3]`` times the per-step factors (none when ``scales`` is None), with the
+    variances along x and y raised to at least :data:`VAR_FLOOR_M2` (adding a non-negative
+    diagonal keeps the matrix positive definite)."""
+    out = cov if scales is None else cov * np.asarray(scales, dtype=cov.dtype)[:, None]
+    out = out.copy() if out is cov else out
+    out[..., 0] = np.maximum(out[..., 0], VAR_FLOOR_M2)
+    out[..., 2] = np.maximum(out[..., 2], VAR_FLOOR_M2)
+    return out
+
+
+POWER_GRID = np.linspace(0.5, 3.0, 26)
+# A power other than 1 is used only when it brings the larger coverage gap down by more than this.
+POWER_TIE = 0.01
+
+
+def _size(cov: np.ndarray) -> np.ndarray:
+    """Geometric-mean variance ``sqrt(det)`` of ``cov [..., 3]`` (m^2)."""
+    return np.sqrt(np.maximum(cov[..., 0] * cov[..., 2] - cov[..., 1] ** 2, 1e-18))
+
+
+def _gap(d2: np.ndarray, s: float) -> float:
+    return max(abs(float((d2 <= chi2_2(p) * s).mean()) - p) for p in NOMINAL)
+
+
+def fit_power(err: np.ndarray, cov: np.ndarray) -> list[dict[str, float]]:
+    """Per step ``{"scale", "power", "ref"}`` for :func:`apply_power`, fitted on ``err [n, T, 2]``
+    and ``cov [n, T, 3]``: for every ``power`` of :data:`POWER_GRID` the best scale
+    (:func:`fit_scale`), and among the pairs within :data:`POWER_TIE` of the smallest coverage
+    gap the one whose power is nearest 1. ``ref`` is the median size, so ``scale`` stays the
+    factor of a typical agent."""
+    d2 = mahalanobis2(err, cov)
+    size = _size(cov)
+    out = []
+    for t in range(err.shape[1]):
+        ref = float(np.median(size[:, t]))
+        cands = []
+        for g in POWER_GRID:
+            d2g = d2[:, t] / (size[:, t] / ref) ** (g - 1.0)
+            sc = fit_scale(d2g)
+            cands.append((_gap(d2g, sc), abs(g - 1.0), float(g), sc))
+        best = min(c[0] for c in cands)
+        _, _, g, sc = min((c for c in cands if c[0] <= best + POWER_TIE), key=lambda c: c[1])
+        out.append({"scale": sc, "power": g, "ref": ref})
+    return out
+
+
+def apply_power(cov: np.ndarray, params: list[dict[str, float]] | None) -> np.ndarray:
+    """``cov [..., T, 3]`` re-mapped by :func:`fit_power`'s per-step parameters, with the
+    variance floor of :func:`apply_scales`."""
+    if not params:
+        return apply_scales(cov, None)
+    scale = np.asarray([p["scale"] for p in params])
+    power = np.asarray([p["power"] for p in params])
+    ref = np.asarray([p["ref"] for p in params])
+    factor = scale * (_size(cov) / ref) ** (power - 1.0)
+    return apply_scales(cov * factor[..., None], None)
 
 
 def heading(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

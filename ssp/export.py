@@ -164,11 +164,11 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
 
 def calibrate_readout(model: Any, split: str) -> dict[str, Any]:
     """The manifest's ``calibration`` block, fitted on every protocol window of the split's
-    *val* files: per-step factors of the model's covariances, and the constant-velocity
-    covariance of the fallbacks (:mod:`ssp.calibration`)."""
+    *val* files: the per-step re-mapping of the model's covariances
+    (:func:`ssp.calibration.fit_power`) and the constant-velocity covariance of the fallbacks."""
     import numpy as np
 
-    from ssp.calibration import fit_cv_covariance, fit_scales, report
+    from ssp.calibration import apply_power, fit_cv_covariance, fit_power, report
     from ssp.train import load_windows, view_masks
     from ssp.train_readout import predict_windows
 
@@ -177,13 +177,13 @@ def calibrate_readout(model: Any, split: str) -> dict[str, Any]:
     mod = np.concatenate([r[3] for r in res])
     err = np.concatenate([r[0] - r[2] for r in res])[mod]
     cov = np.concatenate([r[1] for r in res])[mod]
-    scales = fit_scales(err, cov)
+    power = fit_power(err, cov)
     obs = np.concatenate([w.obs[w.eval_mask] for w in windows])
     gt = np.concatenate([w.fut[w.eval_mask] for w in windows])
     cv = fit_cv_covariance(obs, gt, model.cfg.pred_steps)
     cal = {"fitted_on": f"{split} val files, {len(windows)} protocol windows",
-           "model_scales": scales, "cv": cv,
-           "val_model": report(err, cov * np.asarray(scales)[:, None]),
+           "model_power": power, "cv": cv,
+           "val_model": report(err, apply_power(cov, power)),
            "val_model_uncalibrated": report(err, cov)}
     log.info("calibration on val: %s", json.dumps(cal["val_model"]))
     return cal

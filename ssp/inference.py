@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ssp.calibration import apply_scales, cv_covariance, within_radius
+from ssp.calibration import apply_power, cv_covariance, within_radius
 from ssp.decoder import STATUS_LOST, DecoderConfig, decode
 from ssp.fields import encode_observation
 from ssp.geometry import RasterSpec, Window
@@ -282,12 +282,12 @@ class ReadoutPredictor(TorchScriptPredictor):
 
     def decode(self, items: list[WindowInput], pos: np.ndarray, cov: np.ndarray
                ) -> list[WindowOutput]:
-        scales = (self.calibration or {}).get("model_scales")
+        params = (self.calibration or {}).get("model_power")
         res2 = self.spec.resolution ** 2
         outs: list[WindowOutput] = []
         for i, it in enumerate(items):
             n = len(it.tracks_m)
-            c = apply_scales(cov[i, :n] * res2, scales)
+            c = apply_power(cov[i, :n] * res2, params)
             outs.append(WindowOutput(
                 positions_m=it.window.pixel_to_world(pos[i, :n]),
                 confidence=within_radius(c),

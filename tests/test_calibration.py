@@ -9,10 +9,12 @@ import numpy as np
 import torch
 
 from ssp.calibration import (
+    apply_power,
     chi2_2,
     coverage,
     cv_covariance,
     fit_cv_covariance,
+    fit_power,
     fit_scale,
     fit_scales,
     mahalanobis2,
@@ -110,3 +112,23 @@ def test_cv_covariance_along_and_across_the_heading() -> None:
     still = cv_covariance(np.zeros((1, 8, 2)), block, 3, scaled=False)
     np.testing.assert_allclose(still[0, :, 0], block["still"])
     np.testing.assert_allclose(still[0, :, 2], block["still"])
+
+
+def test_fit_power_spreads_sizes_that_are_too_alike() -> None:
+    """Predicted covariances whose sizes are the square roots of the true ones (right order, too
+    alike): one factor cannot hold both ellipses, the power re-mapping can (gamma = 2 exactly;
+    the fit may stop nearer 1 within POWER_TIE of the best gap)."""
+    rng = np.random.default_rng(5)
+    true = _random_cov(rng, 30000) * rng.uniform(0.05, 20, 30000)[:, None]
+    g = np.sqrt(true[:, 0] * true[:, 2] - true[:, 1] ** 2)
+    pred = true / np.sqrt(g)[:, None]  # sizes sqrt(g): compressed
+    err = _draw(rng, true)[:, None]
+    pred = pred[:, None]
+    s = fit_scales(err, pred)[0]
+    gap_scale = abs(coverage(err, s * pred, 0.5) - 0.5) + abs(coverage(err, s * pred, 0.9) - 0.9)
+    params = fit_power(err, pred)
+    assert 1.3 <= params[0]["power"] <= 2.2  # 2 is exact; nearer 1 within POWER_TIE's gap
+    cal = apply_power(pred, params)
+    assert abs(coverage(err, cal, 0.5) - 0.5) < 0.015
+    assert abs(coverage(err, cal, 0.9) - 0.9) < 0.015
+    assert gap_scale > 0.05  # what a single factor left
