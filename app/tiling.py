@@ -85,15 +85,40 @@ def resample_histories(positions: Sequence[Sequence[Sequence[float]]],
     Returns:
         :class:`Histories` for the N agents, in order.
     """
-    n, k = len(positions), obs_steps
+    n = len(positions)
     flat, lengths = _flatten(positions)
+    has_t = np.fromiter((t is not None for t in timestamps), dtype=bool, count=n)
+    times = np.full(len(flat), np.nan)
+    if has_t.any():
+        times[np.repeat(has_t, lengths)] = np.concatenate(
+            [np.asarray(timestamps[i], dtype=np.float64) for i in np.nonzero(has_t)[0]])
+    return resample_flat(flat, lengths, has_t, times, step_s, obs_steps)
+
+
+def resample_flat(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, times: np.ndarray,
+                  step_s: float, obs_steps: int) -> Histories:
+    """:func:`resample_histories` on the points of all agents in one array (no Python loop
+    over points: what ``POST /v2/models/{name}/infer`` sends as tensors).
+
+    Args:
+        flat: ``[P, 2]`` metres, the agents' points one agent after the other, oldest first.
+        lengths: ``[N]`` points per agent (``>= 1``, summing to ``P``).
+        has_t: ``[N]`` bool, agents whose points carry timestamps.
+        times: ``[P]`` seconds, strictly increasing within each agent; only read for the
+            points of agents with ``has_t``.
+        step_s: model step (0.4 s).
+        obs_steps: grid length (8).
+    """
+    n, k = len(lengths), obs_steps
+    flat = np.asarray(flat, dtype=np.float64).reshape(-1, 2)
+    lengths = np.asarray(lengths, dtype=np.int64)
+    has_t = np.asarray(has_t, dtype=bool)
     ends = np.cumsum(lengths)
     starts = ends - lengths
     tracks = np.full((n, k, 2), np.nan)
     raw_vel = np.full((n, 2), np.nan)
     if n == 0:
         return Histories(tracks, np.zeros(0, np.int64), raw_vel)
-    has_t = np.fromiter((t is not None for t in timestamps), dtype=bool, count=n)
 
     # Raw per-step velocity from the last two points.
     two = lengths >= 2
@@ -114,11 +139,12 @@ def resample_histories(positions: Sequence[Sequence[Sequence[float]]],
     # -- with timestamps: linear interpolation onto the grid ending at the last time --------
     if has_t.any():
         idx = np.nonzero(has_t)[0]
-        t_flat = np.concatenate([np.asarray(timestamps[i], dtype=np.float64) for i in idx])
+        sel = np.repeat(has_t, lengths)
+        t_flat = np.asarray(times, dtype=np.float64)[sel]
         sub_len = lengths[idx]
         sub_ends = np.cumsum(sub_len)
         sub_starts = sub_ends - sub_len
-        xy = np.concatenate([flat[starts[i]:ends[i]] for i in idx])
+        xy = flat[sel]
         owner = np.repeat(np.arange(len(idx)), sub_len)
         tau = t_flat - t_flat[sub_ends - 1][owner]  # <= 0, 0 at "now"
         grid = -(k - 1 - np.arange(k)) * step_s  # [k], relative to now
