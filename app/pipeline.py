@@ -29,7 +29,7 @@ from app.store import Scene, ServedModel
 from app.tiling import Histories, TooManyWindows, plan_windows, resample_histories, window_members
 from ssp.calibration import within_radius
 from ssp.geometry import Window
-from ssp.inference import WindowInput, last_two
+from ssp.inference import WindowInput, WindowOutput, last_two
 
 REASON_SINGLE = "only one observed position: standing still"
 REASON_SHORT = ("history shorter than one model step: constant velocity from the last two "
@@ -116,25 +116,42 @@ def _scene_windows(sp: ScenePlan, spec: Any, scene: Scene | None, uses_semantics
 
 def plan_request(req: PredictRequest, model: ServedModel, scenes: list[Scene | None],
                  settings: Settings) -> RequestPlan:
-    """Resample every agent onto the model grid and cover each scene with windows.
+    """Resample every agent of a ``POST /predict`` body onto the model grid and cover each
+    scene with windows (:func:`plan_scenes`).
 
     Raises:
         PlanError: the agents need more windows than ``max_windows_per_request``, or a scene
             bundle does not fit the model.
     """
     pred = model.predictor
-    plans: list[ScenePlan] = []
+    plans = [ScenePlan(s.scene_id, [a.id for a in s.agents],
+                       resample_histories([a.positions for a in s.agents],
+                                          [a.timestamps for a in s.agents],
+                                          pred.step_s, pred.obs_steps))
+             for s in req.scenes]
+    return plan_scenes(plans, model, scenes, settings)
+
+
+def plan_scenes(plans: list[ScenePlan], model: ServedModel, scenes: list[Scene | None],
+                settings: Settings) -> RequestPlan:
+    """Cover each scene (its agents' :class:`Histories` already on the model grid) with
+    windows: what ``POST /predict`` and ``POST /v2/models/{name}/infer`` both run.
+
+    Args:
+        plans: one per scene, without windows yet (filled in place).
+        scenes: per scene, its bundle (``scene_id``) or None.
+
+    Raises:
+        PlanError: as :func:`plan_request`; ``loc`` is ``("body", "scenes", i, field)``.
+    """
+    pred = model.predictor
     items: list[WindowInput] = []
     groups: list[int] = []
     budget = settings.max_windows_per_request
-    for i, (s, scene) in enumerate(zip(req.scenes, scenes, strict=True)):
-        hist = resample_histories([a.positions for a in s.agents],
-                                  [a.timestamps for a in s.agents], pred.step_s, pred.obs_steps)
-        sp = ScenePlan(s.scene_id, [a.id for a in s.agents], hist)
+    for i, (sp, scene) in enumerate(zip(plans, scenes, strict=True)):
         _scene_windows(sp, pred.spec, scene, model.uses_semantics, settings.window_margin_m,
                        budget, i)
         budget -= len(sp.windows)
-        plans.append(sp)
         items.extend(sp.windows)
         groups.extend([i] * len(sp.windows))
         metrics.SCENE_AGENTS.observe(len(sp.ids))
@@ -163,91 +180,126 @@ def _r(x: float) -> float:
     return round(float(x), 3)
 
 
+@dataclass
+class SceneAnswer:
+    """One scene's merged predictions after the fallbacks, rounded as ``POST /predict`` sends
+    them (positions and confidence to 4 decimals, covariance to 6).
+
+    Attributes:
+        positions: ``[N, pred_steps, 2]`` metres.
+        confidence: ``[N, pred_steps]`` in [0, 1].
+        covariance: ``[N, pred_steps, 3]`` m^2 as ``(xx, xy, yy)``, or None (no calibration).
+        fallback: ``[N]`` bool, agents answered by a fallback.
+        reasons: per agent, the fallback's reason text or None.
+        kinds: agents per fallback kind (:data:`app.metrics.FALLBACK_REASONS`).
+    """
+
+    positions: np.ndarray
+    confidence: np.ndarray
+    covariance: np.ndarray | None
+    fallback: np.ndarray
+    reasons: list[str | None]
+    kinds: dict[str, int]
+
+
+def merge_scene(sp: ScenePlan, outputs: list[WindowOutput], pred: Any) -> SceneAnswer:
+    """The outputs of a scene's windows, back in request order, with the fallbacks applied
+    (see the module docstring)."""
+    t_steps = pred.pred_steps
+    steps = np.arange(1, t_steps + 1, dtype=np.float64)[None, :, None]
+    n = len(sp.ids)
+    pos = np.zeros((n, t_steps, 2))
+    conf = np.zeros((n, t_steps))
+    lost = np.zeros(n, bool)
+    lost_step = np.full(n, -1, np.int64)
+    cov = np.full((n, t_steps, 3), np.nan) if pred.calibration else None
+    for w, out in enumerate(outputs):
+        a = np.nonzero(sp.assign == w)[0]
+        s = sp.slot[a]
+        pos[a] = out.positions_m[s]
+        conf[a] = out.confidence[s]
+        lost[a] = out.lost[s]
+        lost_step[a] = out.lost_step[s]
+        if cov is not None and out.covariance_m2 is not None:
+            cov[a] = out.covariance_m2[s]
+    last = sp.hist.last_m
+    single = sp.hist.usable <= 1
+    short = single & np.isfinite(sp.hist.raw_velocity).all(-1)
+    still = single & ~short
+    non_finite = ~single & ~(np.isfinite(pos).all((1, 2)) & np.isfinite(conf).all(1))
+    chain_lost = lost & ~single & ~non_finite
+    pos[still] = last[still][:, None, :]
+    pos[short] = last[short][:, None, :] + steps * sp.hist.raw_velocity[short][:, None, :]
+    if non_finite.any():
+        l2, p2 = last_two(sp.hist.tracks_m[non_finite])
+        vel = np.nan_to_num(l2 - p2)
+        pos[non_finite] = l2[:, None, :] + steps * vel[:, None, :]
+    conf[single | non_finite] = 0.0
+    fallback = single | non_finite | chain_lost
+    if cov is not None:
+        _fallback_covariance(pred, sp.hist.tracks_m, fallback, cov, conf)
+    reasons: list[str | None] = [None] * n
+    for i in np.nonzero(fallback)[0]:
+        if still[i]:
+            reasons[i] = REASON_SINGLE
+        elif short[i]:
+            reasons[i] = REASON_SHORT
+        elif non_finite[i]:
+            reasons[i] = REASON_NON_FINITE
+        else:
+            reasons[i] = reason_chain_lost(int(lost_step[i]), t_steps)
+    if not (np.isfinite(pos).all() and np.isfinite(conf).all()
+            and (cov is None or np.isfinite(cov).all())):  # the fallbacks above
+        raise RuntimeError("non-finite prediction left after the fallbacks")
+    kinds = {"single_point": int(still.sum()), "short_history": int(short.sum()),
+             "non_finite": int(non_finite.sum()), "chain_lost": int(chain_lost.sum())}
+    return SceneAnswer(np.round(pos, 4), np.round(np.clip(conf, 0.0, 1.0), 4),
+                       np.round(cov, 6) if cov is not None else None, fallback, reasons, kinds)
+
+
+def merge_request(plan: RequestPlan, result: JobResult, model: ServedModel
+                  ) -> list[SceneAnswer]:
+    """:func:`merge_scene` for every scene of the plan, counted in ``ssp_predictions_total``
+    and ``ssp_fallbacks_total``."""
+    answers = []
+    off = 0
+    for sp in plan.scenes:
+        answers.append(merge_scene(sp, result.outputs[off:off + len(sp.windows)],
+                                   model.predictor))
+        off += len(sp.windows)
+    fallbacks = sum(int(a.fallback.sum()) for a in answers)
+    counts = {"model": plan.agent_count - fallbacks, "fallback": fallbacks}
+    for source, c in counts.items():
+        if c:
+            metrics.PREDICTIONS.labels(source=source).inc(c)
+    for kind in metrics.FALLBACK_REASONS:
+        c = sum(a.kinds[kind] for a in answers)
+        if c:
+            metrics.FALLBACKS.labels(reason=kind).inc(c)
+    return answers
+
+
 def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
                    t_start: float) -> dict[str, Any]:
     """Merge the windows' outputs into the response body (agents in request order; each
     agent's ``positions`` ``[T, 2]`` and ``confidence`` ``[T]`` are numpy rows, rounded to
     4 decimals: see :func:`serialise_response`)."""
-    pred = model.predictor
-    t_steps = pred.pred_steps
-    steps = np.arange(1, t_steps + 1, dtype=np.float64)[None, :, None]
-    counts = {"model": 0, "fallback": 0}
-    kinds = dict.fromkeys(metrics.FALLBACK_REASONS, 0)
     scenes_out = []
-    off = 0
-    for g, sp in enumerate(plan.scenes):
-        n = len(sp.ids)
-        pos = np.zeros((n, t_steps, 2))
-        conf = np.zeros((n, t_steps))
-        lost = np.zeros(n, bool)
-        lost_step = np.full(n, -1, np.int64)
-        cov = np.full((n, t_steps, 3), np.nan) if pred.calibration else None
-        for w in range(len(sp.windows)):
-            out = result.outputs[off + w]
-            a = np.nonzero(sp.assign == w)[0]
-            s = sp.slot[a]
-            pos[a] = out.positions_m[s]
-            conf[a] = out.confidence[s]
-            lost[a] = out.lost[s]
-            lost_step[a] = out.lost_step[s]
-            if cov is not None and out.covariance_m2 is not None:
-                cov[a] = out.covariance_m2[s]
-        off += len(sp.windows)
-        last = sp.hist.last_m
-        single = sp.hist.usable <= 1
-        short = single & np.isfinite(sp.hist.raw_velocity).all(-1)
-        still = single & ~short
-        non_finite = ~single & ~(np.isfinite(pos).all((1, 2)) & np.isfinite(conf).all(1))
-        chain_lost = lost & ~single & ~non_finite
-        pos[still] = last[still][:, None, :]
-        pos[short] = last[short][:, None, :] + steps * sp.hist.raw_velocity[short][:, None, :]
-        if non_finite.any():
-            l2, p2 = last_two(sp.hist.tracks_m[non_finite])
-            vel = np.nan_to_num(l2 - p2)
-            pos[non_finite] = l2[:, None, :] + steps * vel[:, None, :]
-        conf[single | non_finite] = 0.0
-        fallback = single | non_finite | chain_lost
-        if cov is not None:
-            _fallback_covariance(pred, sp.hist.tracks_m, fallback, cov, conf)
-        reasons: list[str | None] = [None] * n
-        for i in np.nonzero(fallback)[0]:
-            if still[i]:
-                reasons[i] = REASON_SINGLE
-            elif short[i]:
-                reasons[i] = REASON_SHORT
-            elif non_finite[i]:
-                reasons[i] = REASON_NON_FINITE
-            else:
-                reasons[i] = reason_chain_lost(int(lost_step[i]), t_steps)
-        kinds["single_point"] += int(still.sum())
-        kinds["short_history"] += int(short.sum())
-        kinds["non_finite"] += int(non_finite.sum())
-        kinds["chain_lost"] += int(chain_lost.sum())
-        counts["fallback"] += int(fallback.sum())
-        counts["model"] += int(n - fallback.sum())
-        if not (np.isfinite(pos).all() and np.isfinite(conf).all()
-                and (cov is None or np.isfinite(cov).all())):  # the fallbacks above
-            raise RuntimeError("non-finite prediction left after the fallbacks")
-        # rows of numpy arrays: :func:`serialise_response` writes them without Python floats
-        pos_l = np.round(pos, 4)
-        conf_l = np.round(np.clip(conf, 0.0, 1.0), 4)
-        cov_l = np.round(cov, 6) if cov is not None else None
-        agents = [{"id": sp.ids[i], "positions": pos_l[i], "confidence": conf_l[i],
+    for g, (sp, ans) in enumerate(zip(plan.scenes, merge_request(plan, result, model),
+                                      strict=True)):
+        cov_l = ans.covariance
+        agents = [{"id": sp.ids[i], "positions": ans.positions[i],
+                   "confidence": ans.confidence[i],
                    "covariance": cov_l[i] if cov_l is not None else None,
-                   "source": "fallback" if reasons[i] else "model", "reason": reasons[i]}
-                  for i in range(n)]
+                   "source": "fallback" if ans.reasons[i] else "model",
+                   "reason": ans.reasons[i]}
+                  for i in range(len(sp.ids))]
         gt = result.group_timing_ms.get(g, {"rasterise": 0.0, "forward": 0.0, "decode": 0.0})
         scenes_out.append({
             "scene_id": sp.scene_id, "agents": agents, "windows": len(sp.windows),
             "timing_ms": {"rasterise": _r(gt["rasterise"]), "forward": _r(gt["forward"]),
                           "decode": _r(gt["decode"]),
                           "total": _r(gt["rasterise"] + gt["forward"] + gt["decode"])}})
-    for source, c in counts.items():
-        if c:
-            metrics.PREDICTIONS.labels(source=source).inc(c)
-    for kind, c in kinds.items():
-        if c:
-            metrics.FALLBACKS.labels(reason=kind).inc(c)
     tm = result.timing_ms
     timing = {k: _r(tm.get(k, 0.0)) for k in ("queue", "rasterise", "forward", "decode")}
     timing["total"] = _r((time.perf_counter() - t_start) * 1e3)

@@ -2,21 +2,20 @@
 
 from __future__ import annotations
 
-import asyncio
 import time
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 
-from app import metrics
-from app.batching import Batcher, JobResult
+from app.batching import JobResult
 from app.dependencies import PredictBodyDep, RegistryDep, ScenesDep, SettingsDep
 from app.middleware import AGENTS_KEY, T0_KEY
 from app.pipeline import PlanError, RequestPlan, build_response, plan_request, serialise_response
 from app.schemas import ErrorBody, PredictResponse, ValidationErrorBody, limit_errors
+from app.serving import run_plan
 from app.store import ServedModel
 
 router = APIRouter(tags=["predict"])
@@ -57,19 +56,9 @@ async def predict(body: PredictBodyDep, request: Request, registry: RegistryDep,
         plan = await run_in_threadpool(plan_request, body, model, bundles, settings)
     except PlanError as e:
         raise RequestValidationError(e.errors) from None
-    fut = model.batcher.submit(plan.items, plan.groups)
-    try:
-        result = await asyncio.wait_for(asyncio.wrap_future(fut), settings.request_timeout_s)
-    except TimeoutError:
-        Batcher.cancel(fut)
-        raise HTTPException(504, f"prediction took longer than {settings.request_timeout_s} s"
-                            ) from None
+    result = await run_plan(model, plan, settings.request_timeout_s)
     # Merge and serialise off the event loop (a 1024-agent answer is ~0.4 MB of JSON).
     payload = await run_in_threadpool(_respond, plan, result, model, t0)
-    band = metrics.agents_band(plan.agent_count)
-    for stage in metrics.STAGES:
-        metrics.STAGE_DURATION.labels(stage=stage, agents=band).observe(
-            result.timing_ms.get(stage, 0.0) / 1e3)
     request.scope[AGENTS_KEY] = plan.agent_count
     return Response(payload, media_type="application/json")
 
