@@ -1,4 +1,8 @@
-"""Exception handlers: every client mistake gets a 4xx JSON body, never a 500."""
+"""Exception handlers: every client mistake gets a 4xx JSON body, never a 500.
+
+Bodies are ``{"detail": ...}`` (FastAPI's format) except under ``/v2``, where the Open Inference
+Protocol's ``{"error": "..."}`` is used (tritonclient reads the message from there).
+"""
 
 from __future__ import annotations
 
@@ -8,10 +12,13 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.batching import QueueFull
+from app.oip import OIPError
 from app.store import ModelNotFound, NotReady, SceneNotFound
 
 log = logging.getLogger(__name__)
@@ -47,37 +54,63 @@ def validation_detail(errors: Any) -> list[dict[str, Any]]:
     return out
 
 
+V2_PREFIX = "/v2"
+
+
+def is_v2(path: str) -> bool:
+    """Whether ``path`` belongs to the Open Inference Protocol routes."""
+    return path == V2_PREFIX or path.startswith(V2_PREFIX + "/")
+
+
+def _error(request: Request, status: int, message: str,
+           headers: dict[str, str] | None = None) -> JSONResponse:
+    key = "error" if is_v2(request.url.path) else "detail"
+    return JSONResponse(status_code=status, content={key: message}, headers=headers)
+
+
 def install(app: FastAPI, retry_after_s: int) -> None:
     """Register the handlers on ``app``."""
     retry = {"Retry-After": str(retry_after_s)}
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        if is_v2(request.url.path):
+            msg = "; ".join(f"{'.'.join(map(str, e.get('loc', ())))}: {e.get('msg')}"
+                            for e in exc.errors())
+            return _error(request, 400, msg)
         return JSONResponse(status_code=422, content={"detail": validation_detail(exc.errors())})
+
+    @app.exception_handler(OIPError)
+    async def _oip(request: Request, exc: OIPError) -> JSONResponse:
+        return _error(request, exc.status, exc.message)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> Any:
+        if is_v2(request.url.path):
+            return _error(request, exc.status_code, str(exc.detail), exc.headers)
+        return await http_exception_handler(request, exc)
 
     @app.exception_handler(ModelNotFound)
     async def _model_not_found(request: Request, exc: ModelNotFound) -> JSONResponse:
         registry = request.app.state.registry
-        return JSONResponse(status_code=404, content={
-            "detail": f"unknown model {exc.args[0]!r}; served: {sorted(registry.models)}"})
+        return _error(request, 404,
+                      f"unknown model {exc.args[0]!r}; served: {sorted(registry.models)}")
 
     @app.exception_handler(SceneNotFound)
     async def _scene_not_found(request: Request, exc: SceneNotFound) -> JSONResponse:
         scenes = request.app.state.scenes
-        return JSONResponse(status_code=404, content={
-            "detail": f"unknown scene {exc.args[0]!r}; known: {sorted(scenes.scenes)}"})
+        return _error(request, 404,
+                      f"unknown scene {exc.args[0]!r}; known: {sorted(scenes.scenes)}")
 
     @app.exception_handler(NotReady)
     async def _not_ready(request: Request, exc: NotReady) -> JSONResponse:
-        return JSONResponse(status_code=503, headers=retry,
-                            content={"detail": f"not ready: {exc}"})
+        return _error(request, 503, f"not ready: {exc}", retry)
 
     @app.exception_handler(QueueFull)
     async def _queue_full(request: Request, exc: QueueFull) -> JSONResponse:
-        return JSONResponse(status_code=503, headers=retry,
-                            content={"detail": f"overloaded, retry later: {exc}"})
+        return _error(request, 503, f"overloaded, retry later: {exc}", retry)
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return JSONResponse(status_code=500, content={"detail": "internal server error"})
+        return _error(request, 500, "internal server error")

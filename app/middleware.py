@@ -15,6 +15,7 @@ from starlette.routing import compile_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app import metrics
+from app.errors import is_v2
 
 T0_KEY = "ssp.t0"
 AGENTS_KEY = "ssp.agents"
@@ -47,13 +48,14 @@ class BodyLimitMiddleware:
         if scope["type"] != "http" or scope.get("method") not in _BODY_METHODS:
             await self.app(scope, receive, send)
             return
-        too_large = {"detail": f"request body exceeds the limit of {self.max_bytes} bytes"}
+        key = "error" if is_v2(scope.get("path", "")) else "detail"  # the OIP's error bodies
+        too_large = {key: f"request body exceeds the limit of {self.max_bytes} bytes"}
         for k, v in scope.get("headers", []):
             if k == b"content-length":
                 try:
                     announced = int(v)
                 except ValueError:
-                    await _send_json(send, 400, {"detail": "invalid Content-Length header"})
+                    await _send_json(send, 400, {key: "invalid Content-Length header"})
                     return
                 if announced > self.max_bytes:
                     await _send_json(send, 413, too_large)

@@ -1,0 +1,167 @@
+"""The Open Inference Protocol (KServe v2 / Triton HTTP): health, metadata and inference.
+
+``POST /v2/models/{name}/infer`` decodes the tensors (:mod:`app.oip`), turns them into the
+agents' histories (:mod:`app.oip_tracks`) and then runs exactly what ``POST /predict`` runs:
+:func:`app.pipeline.plan_scenes`, the model's batcher (:func:`app.serving.run_plan`) and
+:func:`app.pipeline.merge_request` (fallbacks, covariances, prediction metrics). Every route also
+answers under ``/v2/models/{name}/versions/{version}/...`` for the model's version. Errors are
+``{"error": "..."}`` (see :mod:`app.errors`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse, Response
+from starlette.datastructures import Headers
+
+from app import oip, oip_tracks
+from app.batching import JobResult
+from app.dependencies import RegistryDep, ScenesDep, SettingsDep
+from app.middleware import AGENTS_KEY
+from app.oip import OIPError
+from app.pipeline import PlanError, RequestPlan, ScenePlan, merge_request, plan_scenes
+from app.serving import run_plan
+from app.settings import Settings
+from app.store import ModelRegistry, SceneNotFound, SceneStore, ServedModel
+
+router = APIRouter(prefix="/v2", tags=["v2 (Open Inference Protocol)"])
+
+SERVER_NAME = "ssp-serve"
+EXTENSIONS = ["binary_tensor_data", "parameters"]
+# request-level parameters understood here (binary_data_output is the codec's)
+PARAMETERS = ("scene_id", "binary_data_output", "timeout", "priority")
+
+_ERR = {"content": {"application/json": {"example": {"error": "..."}}}}
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    400: {"description": "Bad tensor, shape, datatype, size or parameter", **_ERR},
+    404: {"description": "Unknown model or version", **_ERR},
+    413: {"description": "Body over the size limit", **_ERR},
+    503: {"description": "Not ready, or queue full (see Retry-After)", **_ERR},
+    504: {"description": "Prediction took longer than the timeout", **_ERR},
+}
+
+
+def _served(registry: ModelRegistry, name: str, version: str | None) -> ServedModel:
+    """The served model (ModelNotFound -> 404, NotReady -> 503); 404 for another version."""
+    model = registry.get(name)
+    if version is not None and version != model.predictor.version:
+        raise OIPError(f"model {name!r} has no version {version!r}; served: "
+                       f"{model.predictor.version!r}", status=404)
+    return model
+
+
+@router.get("/health/live", summary="Liveness (200 while the process answers)")
+async def live() -> dict[str, bool]:
+    return {"live": True}
+
+
+@router.get("/health/ready", summary="Readiness: every model loaded and warmed up",
+            responses={503: {"description": "Loading, or loading failed", **_ERR}})
+async def ready(registry: RegistryDep, settings: SettingsDep) -> JSONResponse:
+    if registry.ready:
+        return JSONResponse({"ready": True})
+    why = registry.error or "models are loading"
+    return JSONResponse({"error": f"not ready: {why}"}, status_code=503,
+                        headers={"Retry-After": str(settings.retry_after_s)})
+
+
+@router.get("", summary="Server metadata")
+async def server_metadata(request: Request) -> dict[str, Any]:
+    return {"name": SERVER_NAME, "version": request.app.version, "extensions": EXTENSIONS}
+
+
+@router.get("/models/{name}", summary="Model metadata: inputs and outputs", responses=_ERRORS)
+@router.get("/models/{name}/versions/{version}", include_in_schema=False)
+async def model_metadata(name: str, request: Request, registry: RegistryDep) -> dict[str, Any]:
+    model = _served(registry, name, request.path_params.get("version"))
+    return oip_tracks.model_metadata(model)
+
+
+@router.get("/models/{name}/ready", summary="Model readiness", responses=_ERRORS)
+@router.get("/models/{name}/versions/{version}/ready", include_in_schema=False)
+async def model_ready(name: str, request: Request, registry: RegistryDep) -> dict[str, Any]:
+    model = _served(registry, name, request.path_params.get("version"))
+    return {"name": model.name, "ready": True}
+
+
+@router.post("/models/{name}/infer", responses=_ERRORS,
+             summary="Predict every agent of one scene from tensors (JSON or binary)")
+@router.post("/models/{name}/versions/{version}/infer", include_in_schema=False)
+async def infer(name: str, request: Request, registry: RegistryDep, scenes: ScenesDep,
+                settings: SettingsDep) -> Response:
+    """Inputs ``positions`` FP32 ``[N, T, 2]`` (T <= obs_steps, oldest first, NaN = not
+    observed), optional ``valid`` BOOL ``[N, T]`` and ``timestamps`` FP64 ``[N, T]``; request
+    parameter ``scene_id``. Outputs ``positions`` FP32 ``[N, 12, 2]``, ``confidence`` FP32
+    ``[N, 12]``, ``fallback`` BOOL ``[N]`` and, for calibrated models, ``covariance`` FP32
+    ``[N, 12, 3]`` (see docs/service.md)."""
+    model = _served(registry, name, request.path_params.get("version"))
+    body = await request.body()
+    req, plan, timeout_s = await run_in_threadpool(_prepare, body, request.headers, model,
+                                                   scenes, settings)
+    result = await run_plan(model, plan, timeout_s)
+    payload, header_len = await run_in_threadpool(_respond, req, plan, result, model)
+    request.scope[AGENTS_KEY] = plan.agent_count
+    if header_len is None:
+        return Response(payload, media_type=oip.JSON_TYPE)
+    return Response(payload, media_type=oip.BINARY_TYPE,
+                    headers={oip.HEADER_LENGTH: str(header_len)})
+
+
+def _parameters(req: oip.InferRequest, scenes: SceneStore, settings: Settings
+                ) -> tuple[Any, float]:
+    """The scene bundle named by ``scene_id`` (or None) and the timeout in seconds."""
+    unknown = sorted(set(req.parameters) - set(PARAMETERS))
+    if unknown:
+        raise OIPError(f"parameters: unknown request parameter {unknown[0]!r} (known: "
+                       f"{', '.join(PARAMETERS)})")
+    scene_id = req.parameters.get("scene_id")
+    bundle = None
+    if scene_id is not None:
+        if not isinstance(scene_id, str):
+            raise OIPError("parameters.scene_id must be a string")
+        try:
+            bundle = scenes.get(scene_id)
+        except SceneNotFound:
+            raise OIPError(f"parameters.scene_id: unknown scene {scene_id!r}; known: "
+                           f"{sorted(scenes.scenes)}") from None
+    timeout_s = settings.request_timeout_s
+    t_us = req.parameters.get("timeout")
+    if t_us is not None:  # Triton's request timeout, microseconds
+        if not isinstance(t_us, int) or isinstance(t_us, bool) or t_us <= 0:
+            raise OIPError("parameters.timeout must be a positive integer (microseconds)")
+        timeout_s = min(timeout_s, t_us / 1e6)
+    return bundle, timeout_s
+
+
+def _prepare(body: bytes, headers: Headers, model: ServedModel, scenes: SceneStore,
+             settings: Settings) -> tuple[oip.InferRequest, RequestPlan, float]:
+    """Decode, check and plan the request (off the event loop)."""
+    encoding = headers.get("content-encoding", "identity").lower()
+    if encoding != "identity":
+        raise OIPError(f"Content-Encoding {encoding!r} is not supported; send the body "
+                       "uncompressed")
+    req = oip.parse_infer_request(body, headers.get(oip.HEADER_LENGTH))
+    oip_tracks.check_outputs(model, req.outputs)
+    bundle, timeout_s = _parameters(req, scenes, settings)
+    pred = model.predictor
+    hist = oip_tracks.histories(req.inputs, pred.obs_steps, pred.step_s,
+                                settings.max_agents_per_scene)
+    sp = ScenePlan(bundle.scene_id if bundle else None,
+                   [str(i) for i in range(len(hist.tracks_m))], hist)
+    try:
+        plan = plan_scenes([sp], model, [bundle], settings)
+    except PlanError as e:
+        field = {"scene_id": "parameters.scene_id"}.get(str(e.errors[0]["loc"][-1]),
+                                                        "input 'positions'")
+        raise OIPError(f"{field}: {e}") from None
+    return req, plan, timeout_s
+
+
+def _respond(req: oip.InferRequest, plan: RequestPlan, result: JobResult, model: ServedModel
+             ) -> tuple[bytes, int | None]:
+    (ans,) = merge_request(plan, result, model)
+    outputs = oip_tracks.output_tensors(model, ans, req.outputs, req.binary_output)
+    return oip.encode_infer_response(model.name, model.predictor.version, req.id, outputs)
