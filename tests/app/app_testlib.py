@@ -110,3 +110,45 @@ def metric_value(text: str, name: str, **labels: str) -> float:
         if m.group(1) == name and all(got.get(k) == v for k, v in labels.items()):
             return float(m.group(3))
     return 0.0
+
+
+class SyntheticReadout(torch.nn.Module):
+    """A read-out model (``readout: agent``, :class:`ssp.inference.ReadoutPredictor`'s
+    contract): every agent moves ``drift_px`` pixels per step along +x from its last observed
+    pixel, with the covariance ``(k, 0, k) * var_px2`` px^2 at future step ``k``."""
+
+    def __init__(self, drift_px: float = 1.0, var_px2: float = 4.0, pred_steps: int = 12
+                 ) -> None:
+        super().__init__()
+        self.drift_px = drift_px
+        self.var_px2 = var_px2
+        self.pred_steps = pred_steps
+
+    def forward(self, occupancy: torch.Tensor, semantics: torch.Tensor, tracks: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        last = tracks[:, :, -1]  # [B, N, 2], "now" (NaN for padding rows)
+        k = torch.arange(1, self.pred_steps + 1, dtype=torch.float32).view(1, 1, -1)
+        dx = (k * self.drift_px).unsqueeze(-1)
+        pos = last.unsqueeze(2) + torch.cat([dx, torch.zeros_like(dx)], -1)
+        var = (k * self.var_px2).expand(tracks.shape[0], tracks.shape[1], -1)
+        cov = torch.stack([var, torch.zeros_like(var), var], -1)
+        return pos, cov
+
+
+# A calibration block as ssp export writes it (ssp.calibration): model scales and the
+# constant-velocity covariance of the fallbacks, m^2 per step.
+CALIBRATION = {
+    "model_scales": [1.5] * 12,
+    "cv": {"along": [0.01 * (k + 1) ** 2 for k in range(12)],
+           "across": [0.005 * (k + 1) ** 2 for k in range(12)],
+           "still": [0.02 * (k + 1) for k in range(12)], "scales": [1.0] * 12},
+}
+
+
+def write_readout_model(store: Path, name: str) -> Path:
+    """:class:`SyntheticReadout` as a calibrated read-out model of the store."""
+    d = write_model(store, name, SyntheticReadout())
+    manifest = json.loads((d / "manifest.json").read_text())
+    manifest.update({"readout": "agent", "calibration": CALIBRATION})
+    (d / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return d
