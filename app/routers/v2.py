@@ -44,6 +44,19 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 }
 
 
+# the body is read raw (JSON header, then binary tensors); documented here for /docs
+_INFER_DOC = {"requestBody": {"required": True, "content": {
+    "application/json": {"example": {
+        "id": "42", "parameters": {"scene_id": "eth"},
+        "inputs": [{"name": "positions", "datatype": "FP32", "shape": [1, 2, 2],
+                    "data": [4.5, 7.2, 4.9, 7.4]}],
+        "outputs": [{"name": "positions"}, {"name": "fallback"}]}},
+    "application/octet-stream": {"schema": {"type": "string", "format": "binary",
+                                            "description": (
+        "The JSON inference header (Inference-Header-Content-Length bytes), then the inputs "
+        "with parameters.binary_data_size, raw little-endian, in order")}}}}}
+
+
 def _served(registry: ModelRegistry, name: str, version: str | None) -> ServedModel:
     """The served model (ModelNotFound -> 404, NotReady -> 503); 404 for another version."""
     model = registry.get(name)
@@ -74,22 +87,25 @@ async def server_metadata(request: Request) -> dict[str, Any]:
 
 
 @router.get("/models/{name}", summary="Model metadata: inputs and outputs", responses=_ERRORS)
-@router.get("/models/{name}/versions/{version}", include_in_schema=False)
+@router.get("/models/{name}/versions/{version}", responses=_ERRORS,
+            summary="Model metadata, for the model's version")
 async def model_metadata(name: str, request: Request, registry: RegistryDep) -> dict[str, Any]:
     model = _served(registry, name, request.path_params.get("version"))
     return oip_tracks.model_metadata(model)
 
 
 @router.get("/models/{name}/ready", summary="Model readiness", responses=_ERRORS)
-@router.get("/models/{name}/versions/{version}/ready", include_in_schema=False)
+@router.get("/models/{name}/versions/{version}/ready", responses=_ERRORS,
+            summary="Model readiness, for the model's version")
 async def model_ready(name: str, request: Request, registry: RegistryDep) -> dict[str, Any]:
     model = _served(registry, name, request.path_params.get("version"))
     return {"name": model.name, "ready": True}
 
 
-@router.post("/models/{name}/infer", responses=_ERRORS,
+@router.post("/models/{name}/infer", responses=_ERRORS, openapi_extra=_INFER_DOC,
              summary="Predict every agent of one scene from tensors (JSON or binary)")
-@router.post("/models/{name}/versions/{version}/infer", include_in_schema=False)
+@router.post("/models/{name}/versions/{version}/infer", responses=_ERRORS,
+             openapi_extra=_INFER_DOC, summary="Inference, for the model's version")
 async def infer(name: str, request: Request, registry: RegistryDep, scenes: ScenesDep,
                 settings: SettingsDep) -> Response:
     """Inputs ``positions`` FP32 ``[N, T, 2]`` (T <= obs_steps, oldest first, NaN = not

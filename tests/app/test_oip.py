@@ -360,6 +360,13 @@ def test_limits_and_availability_errors(make_oc) -> None:
         assert "retry" in r.json()["error"]
     held.result(timeout=30)
     assert c.post(url, json=json_body({"positions": ("FP32", P1)})).status_code == 200
+    # Triton's timeout parameter (microseconds) shortens the wait: 504, the job dropped
+    with batcher.paused():
+        r = c.post(url, json=json_body({"positions": ("FP32", P1)},
+                                       parameters={"timeout": 200_000}))
+        assert r.status_code == 504 and "0.2 s" in r.json()["error"]
+    r = c.post(url, json=json_body({"positions": ("FP32", P1)}, parameters={"timeout": -1}))
+    assert r.status_code == 400 and "parameters.timeout" in r.json()["error"]
     bad = make_oc(default_model="ssp-missing")
     r = bad.get("/v2/health/ready")
     assert r.status_code == 503 and "ssp-missing" in r.json()["error"]
