@@ -1,0 +1,83 @@
+"""Agent read-out benchmark (ssp.readout): the whole TorchScript forward at batch 1 and 16, and
+the agent head alone at 1 and 1024 agents (the per-agent cost the dense trunk does not have).
+
+    .venv/bin/python bench/bench_readout.py [--model model_store/ssp-all] [--threads 1]
+        [--repeats 30]
+
+With ``--model`` the shipped TorchScript file is timed (its head is rebuilt from the manifest's
+config for the head-only rows, random weights: the cost does not depend on them); without, a
+fresh I3 read-out network. Prints JSON lines and a markdown table. Run it on an otherwise idle
+machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+from pathlib import Path
+
+import torch
+from common import median_ms
+
+from ssp.network import NetConfig
+from ssp.readout import ReadoutConfig, ReadoutNet
+
+
+def _tracks(b: int, n: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(0)
+    start = torch.rand(b, n, 1, 2, generator=g) * 180 + 30
+    vel = torch.randn(b, n, 1, 2, generator=g) * 4
+    return start + vel * torch.arange(8, dtype=torch.float32).view(1, 1, 8, 1)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default=None, help="a model directory with the agent read-out")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=30)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.model:
+        manifest = json.loads((Path(args.model) / "manifest.json").read_text())
+        cfg = NetConfig.from_dict(manifest["net"])
+        rcfg = ReadoutConfig.from_dict(manifest["readout_cfg"])
+        scripted = torch.jit.load(str(Path(args.model) / "model.pt"))
+        name = manifest["name"]
+    else:
+        cfg, rcfg = NetConfig(variant="i3"), ReadoutConfig()
+        scripted = torch.jit.script(ReadoutNet(cfg, rcfg).eval())
+        name = "untrained i3"
+    scripted.eval()
+    net = ReadoutNet(cfg, rcfg).eval()
+    head = torch.jit.script(net.agent_head)
+    rows = []
+    g = torch.Generator().manual_seed(1)
+    with torch.inference_mode():
+        for b, n in ((1, 1), (1, 1024), (16, 21)):
+            occ = (torch.rand(b, 8, 256, 256, generator=g) > 0.99).float()
+            sem = torch.zeros(b, 5, 256, 256)
+            tr = _tracks(b, n)
+            ms = median_ms(lambda o=occ, s=sem, t=tr: scripted(o, s, t), args.repeats, 3)
+            rows.append({"part": "forward (TorchScript)", "batch": b, "agents": n, "ms": ms})
+        feats = net.features((torch.rand(1, 8, 256, 256, generator=g) > 0.99).float(),
+                             torch.zeros(1, 5, 256, 256))
+        for n in (1, 1024):
+            tr = _tracks(1, n)
+            rows.append({"part": "agent head (TorchScript)", "batch": 1, "agents": n,
+                         "ms": median_ms(lambda t=tr: head(feats, t), args.repeats * 3, 5)})
+    for r in rows:
+        print(json.dumps({"model": name, "threads": args.threads, **r}))
+    head_1 = next(r["ms"] for r in rows if r["part"].startswith("agent") and r["agents"] == 1)
+    head_n = next(r["ms"] for r in rows if r["part"].startswith("agent") and r["agents"] == 1024)
+    print(f"\n{name}, {args.threads} thread(s), torch {torch.__version__}, "
+          f"{platform.processor() or platform.machine()}\n")
+    print("| part | batch | agents | ms |")
+    print("|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['part']} | {r['batch']} | {r['agents']} | {r['ms']:.2f} |")
+    print(f"\nagent head: 1023 more agents add {head_n - head_1:.2f} ms")
+
+
+if __name__ == "__main__":
+    main()
