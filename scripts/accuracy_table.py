@@ -1,13 +1,15 @@
-"""Accuracy table: every leave-one-out model in model_store/ on its own test split, beside cv
-and linear, and the per-split choice between the SSP variants made on val.
+"""Accuracy tables: every leave-one-out model in model_store/ on its own test split, beside cv,
+linear and published deterministic results; the interaction subset; the calibration of the
+covariances.
 
-    python scripts/accuracy_table.py [--rerun] > docs/accuracy.md   # JSON in docs/accuracy.json
+    .venv/bin/python scripts/accuracy_table.py [--rerun] > docs/accuracy_tables.md
+    # JSON in docs/accuracy.json
 
 The model rows are the ``metrics.test`` that ``ssp export`` measured into each manifest with
 the code of ``ssp eval --method model --model model_store/<name> --splits <split>``; ``--rerun``
-evaluates them again instead. "SSP (best on val)" takes, per split, the variant whose exported
-model scored the lowest ADE on the split's *val* files (the decoder-tuning table in its
-manifest; the test files are never looked at for the choice).
+(or a manifest measured before the interaction subset existed) evaluates them again. The
+"constant velocity + calibrated covariance" row scores constant velocity with the fallback
+covariance fitted on the split's val files (the ``cv`` block of ``ssp-<split>``'s manifest).
 """
 
 from __future__ import annotations
@@ -18,93 +20,139 @@ import logging
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from ssp.baselines import constant_velocity
+from ssp.calibration import cv_covariance, report
+from ssp.data import windows_for_split
 from ssp.ethucy import SPLITS
 from ssp.evaluation import average, evaluate, make_method
 
 ROOT = Path(__file__).resolve().parent.parent
-MODELS = (("ed", "SSP ED+F", "ssp-ed-{}"), ("i3", "SSP I3", "ssp-i3-{}"),
-          ("i4", "SSP I4", "ssp-i4-{}"), ("slstm", "Social-LSTM", "slstm-{}"))
-CHOICE = ("i3", "i4")
+MODELS = (("agent", "SSP agent read-out (I3)", "ssp-{}"),
+          ("ed", "SSP ED+F, field read-out", "ssp-ed-{}"),
+          ("i3", "SSP I3, field read-out", "ssp-i3-{}"),
+          ("i4", "SSP I4, field read-out", "ssp-i4-{}"),
+          ("slstm", "Social-LSTM", "slstm-{}"))
+# Published deterministic (single-answer) results on the same leave-one-out protocol, average
+# ADE / FDE in metres, as quoted in the project's accuracy issue (#11).
+PUBLISHED = (("EqMotion (Xu et al., CVPR 2023)", 0.49, 1.03),
+             ("Trajectron++ deterministic (Salzmann et al., ECCV 2020)", 0.53, 1.11),
+             ("Transformer TF (Giuliari et al., ICPR 2020)", 0.54, 1.17),
+             ("MemoNet (Xu et al., CVPR 2022)", 0.55, 1.15))
+NEEDED = ("ade_interact", "fde_interact")
+CAL_KEYS = ("cover50", "cover90", "nll", "confidence", "within_radius")
 
 
-def val_ade(manifest: dict[str, Any]) -> float:
-    tuning = manifest.get("decoder_tuning") or []
-    if tuning:
-        return min(r["ade"] for r in tuning)
-    return float(manifest["training"]["val"]["ade"])
+def model_rows(rerun: bool) -> tuple[dict[str, dict], dict[str, str], dict[str, dict]]:
+    rows: dict[str, dict[str, dict]] = {}
+    labels: dict[str, str] = {}
+    info: dict[str, dict[str, dict[str, Any]]] = {}
+    for split in SPLITS:
+        for name in ("cv", "linear"):
+            rows.setdefault(name, {})[split] = evaluate(make_method(name), [split])[split]
+        labels.update(cv="constant velocity", linear="linear")
+        for key, label, pattern in MODELS:
+            model = ROOT / "model_store" / pattern.format(split)
+            if not (model / "manifest.json").is_file():
+                continue
+            manifest = json.loads((model / "manifest.json").read_text())
+            test = manifest.get("metrics", {}).get("test", {})
+            if rerun or not all(k in test for k in NEEDED):
+                test = evaluate(make_method("model", model), [split])[split]
+            labels[key] = label
+            rows.setdefault(key, {})[split] = test
+            info.setdefault(key, {})[split] = {"model": model.name,
+                                               "epoch": manifest["training"].get("epoch")}
+    return rows, labels, info
+
+
+def cv_calibration() -> dict[str, dict[str, float]]:
+    """Constant velocity with the calibrated fallback covariance of each split's model."""
+    out = {}
+    for split in SPLITS:
+        mf = ROOT / "model_store" / f"ssp-{split}" / "manifest.json"
+        if not mf.is_file():
+            continue
+        block = json.loads(mf.read_text())["calibration"]["cv"]
+        ws = windows_for_split(split, "test", protocol=True)
+        obs = np.concatenate([w.obs[w.eval_mask] for w in ws])
+        gt = np.concatenate([w.fut[w.eval_mask] for w in ws])
+        rep = report(gt - constant_velocity(obs), cv_covariance(obs, block, 12))
+        out[split] = {**rep, "agents": len(obs)}
+    return out
+
+
+def pooled(per_split: dict[str, dict[str, float]]) -> dict[str, float]:
+    """Agent-weighted means (every agent has 12 points, so coverage means pool exactly)."""
+    w = np.array([per_split[s]["agents"] for s in SPLITS if s in per_split], float)
+    return {k: float(np.dot(w, [per_split[s][k] for s in SPLITS if s in per_split]) / w.sum())
+            for k in CAL_KEYS}
+
+
+def _cells(r: dict[str, dict], a: str, b: str, cols: list[str]) -> str:
+    return " | ".join(f"{r[c][a]:.3f} / {r[c][b]:.3f}" for c in cols)
+
+
+def print_tables(rows: dict, labels: dict, info: dict, cvcal: dict) -> None:
+    cols = [*SPLITS, "average"]
+    print("ADE / FDE in metres, each model on its own leave-one-out test split "
+          "(`ssp eval --method model --model model_store/<name> --splits <split>`).\n")
+    print("| method | " + " | ".join(cols) + " |")
+    print("|---|" + "---|" * len(cols))
+    for name, r in rows.items():
+        print(f"| {labels[name]} | {_cells(r, 'ade', 'fde', cols)} |")
+    for name in ("cv", "agent"):
+        if name in rows:
+            print(f"| {labels[name]} (normalised, the paper's unit: m / 25.6) | "
+                  f"{_cells(rows[name], 'ade_norm', 'fde_norm', cols).replace('0.0', '.0')} |")
+    for label, ade, fde in PUBLISHED:
+        print(f"| {label} | " + " | " * (len(cols) - 1) + f"{ade:.2f} / {fde:.2f} |")
+    print("\nThe interaction subset: agents with another agent within 1.5 m at the last observed "
+          "step (share of the split's agents in the last row).\n")
+    print("| method | " + " | ".join(cols) + " |")
+    print("|---|" + "---|" * len(cols))
+    for name, r in rows.items():
+        print(f"| {labels[name]} | {_cells(r, 'ade_interact', 'fde_interact', cols)} |")
+    r = rows["cv"]
+    print("| share of agents | " + " | ".join(f"{r[c]['interact']:.2f}" for c in cols) + " |")
+    print("\n| model | " + " | ".join(SPLITS) + " |")
+    print("|---|" + "---|" * len(SPLITS))
+    for name in rows:
+        if name in info:
+            print(f"| {labels[name]}: epoch kept (0 = untrained) | " + " | ".join(
+                str(info[name][s]["epoch"]) for s in SPLITS) + " |")
+    if "agent" not in rows:
+        return
+    cal = {s: rows["agent"][s] for s in SPLITS}
+    print("\n<a id=\"uncertainty\"></a>Calibration on the test splits: share of ground-truth "
+          "points inside the 50 % and 90 % ellipses (nominal 0.50 / 0.90), mean negative "
+          "log-likelihood (nats per point), mean `confidence` (predicted probability of being "
+          "within 0.5 m) beside the observed share within 0.5 m.\n")
+    print("| predictor | split | inside 50 % | inside 90 % | NLL | confidence | within 0.5 m |")
+    print("|---|---|---|---|---|---|---|")
+    for label, per in (("SSP agent read-out", cal), ("constant velocity + calibrated "
+                                                     "covariance", cvcal)):
+        for s, m in [*per.items(), ("pooled", pooled(per))]:
+            print(f"| {label} | {s} | {m['cover50']:.3f} | {m['cover90']:.3f} | "
+                  f"{m['nll']:.2f} | {m['confidence']:.3f} | {m['within_radius']:.3f} |")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rerun", action="store_true", help="re-evaluate the models")
     args = ap.parse_args()
-    logging.basicConfig(level=logging.INFO)
-    rows: dict[str, dict[str, dict]] = {"cv": {}, "linear": {}}
-    labels = {"cv": "constant velocity", "linear": "linear"}
-    val: dict[str, dict[str, float]] = {}
-    info: dict[str, dict[str, dict[str, Any]]] = {}  # labels per model and split
-    for split in SPLITS:
-        for name in ("cv", "linear"):
-            rows[name][split] = evaluate(make_method(name), [split])[split]
-        for key, label, pattern in MODELS:
-            model = ROOT / "model_store" / pattern.format(split)
-            if not (model / "manifest.json").is_file():
-                continue
-            manifest = json.loads((model / "manifest.json").read_text())
-            labels[key] = label
-            if args.rerun or "test" not in manifest.get("metrics", {}):
-                res = evaluate(make_method("model", model), [split])[split]
-            else:
-                res = manifest["metrics"]["test"]
-            rows.setdefault(key, {})[split] = res
-            info.setdefault(key, {})[split] = {"model": model.name,
-                                               "epoch": manifest["training"].get("epoch")}
-            val.setdefault(key, {})[split] = val_ade(manifest)
-    have = [k for k in CHOICE if k in rows and len(rows[k]) == len(SPLITS)]
-    if have:
-        rows["best"] = {}
-        labels["best"] = "SSP (best on val)"
-        for split in SPLITS:
-            k = min(have, key=lambda v: val[v][split])
-            rows["best"][split] = rows[k][split]
-            info.setdefault("best", {})[split] = {**info[k][split], "variant": k,
-                                                  "val_ade": val[k][split]}
-    complete = {k: r for k, r in rows.items() if len(r) == len(SPLITS)}
-    for r in complete.values():
+    logging.basicConfig(level=logging.WARNING)
+    rows, labels, info = model_rows(args.rerun)
+    rows = {k: r for k, r in rows.items() if len(r) == len(SPLITS)}
+    for r in rows.values():
         r["average"] = average(r)
+    cvcal = cv_calibration()
     (ROOT / "docs" / "accuracy.json").write_text(json.dumps(
-        {k: {s: {**m, **info.get(k, {}).get(s, {})} for s, m in r.items()}
-         for k, r in complete.items()}, indent=1))
-    cols = [*SPLITS, "average"]
-    print("ADE / FDE in metres, each model on its own leave-one-out test split "
-          "(`ssp eval --method model --model model_store/<name> --splits <split>`); "
-          "normalised = metres / 25.6 (the raster window); `fallback` = share of agents "
-          "answered by constant velocity because the decoder lost them.\n")
-    print("| method | " + " | ".join(cols) + " |")
-    print("|---|" + "---|" * len(cols))
-    for name, r in complete.items():
-        cells = [f"{r[c]['ade']:.3f} / {r[c]['fde']:.3f}" for c in cols]
-        print(f"| {labels[name]} | " + " | ".join(cells) + " |")
-    for name, r in complete.items():
-        if name in ("cv", "linear", "slstm"):
-            continue
-        print(f"| {labels[name]} (normalised) | " + " | ".join(
-            f"{r[c]['ade_norm']:.4f} / {r[c]['fde_norm']:.4f}" for c in cols) + " |")
-    for name, r in complete.items():
-        if name in ("cv", "linear"):
-            continue
-        print(f"| {labels[name]} fallback share | " + " | ".join(
-            f"{r[c].get('fallback', 0.0):.2f}" for c in cols) + " |")
-    for name in complete:
-        if name in ("cv", "linear"):
-            continue
-        print(f"| {labels[name]} epoch kept (0 = untrained) | " + " | ".join(
-            str(info[name][c]["epoch"]) for c in SPLITS) + " | |")
-    if "best" in complete:
-        print("\nVariant chosen on val per split (val ADE of each candidate, metres): " + "; ".join(
-            f"{s}: **{info['best'][s]['variant'].upper()}** ("
-            + ", ".join(f"{v.upper()} {val[v][s]:.3f}" for v in have) + ")" for s in SPLITS)
-            + ".")
+        {"models": {k: {s: {**m, **info.get(k, {}).get(s, {})} for s, m in r.items()}
+                    for k, r in rows.items()},
+         "cv_calibration": cvcal, "published": PUBLISHED}, indent=1))
+    print_tables(rows, labels, info, cvcal)
 
 
 if __name__ == "__main__":
