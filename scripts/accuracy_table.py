@@ -90,8 +90,8 @@ def pooled(per_split: dict[str, dict[str, float]]) -> dict[str, float]:
             for k in CAL_KEYS}
 
 
-def _cells(r: dict[str, dict], a: str, b: str, cols: list[str]) -> str:
-    return " | ".join(f"{r[c][a]:.3f} / {r[c][b]:.3f}" for c in cols)
+def _cells(r: dict[str, dict], a: str, b: str, cols: list[str], digits: int = 3) -> str:
+    return " | ".join(f"{r[c][a]:.{digits}f} / {r[c][b]:.{digits}f}" for c in cols)
 
 
 def print_tables(rows: dict, labels: dict, info: dict, cvcal: dict) -> None:
@@ -105,7 +105,7 @@ def print_tables(rows: dict, labels: dict, info: dict, cvcal: dict) -> None:
     for name in ("cv", "agent"):
         if name in rows:
             print(f"| {labels[name]} (normalised, the paper's unit: m / 25.6) | "
-                  f"{_cells(rows[name], 'ade_norm', 'fde_norm', cols).replace('0.0', '.0')} |")
+                  f"{_cells(rows[name], 'ade_norm', 'fde_norm', cols, 4)} |")
     for label, ade, fde in PUBLISHED:
         print(f"| {label} | " + " | " * (len(cols) - 1) + f"{ade:.2f} / {fde:.2f} |")
     print("\nThe interaction subset: agents with another agent within 1.5 m at the last observed "
