@@ -17,7 +17,7 @@ from fastapi import FastAPI
 
 from app import errors, metrics
 from app.middleware import BodyLimitMiddleware, MetricsMiddleware
-from app.routers import health, models, predict, scenes, v2
+from app.routers import demo, health, models, predict, scenes, v2
 from app.routers import metrics as metrics_router
 from app.schemas import PredictRequest
 from app.settings import Settings, get_settings
@@ -87,7 +87,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.scenes = SceneStore(app.state.registry.root)
     errors.install(app, settings.retry_after_s)
     for r in (predict.router, health.router, models.router, scenes.router,
-              metrics_router.router, v2.router):
+              metrics_router.router, v2.router, demo.router):
         app.include_router(r)
     _document_request_body(app)
     # Added last = outermost: metrics see every response, including the 413s.
