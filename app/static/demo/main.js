@@ -20,6 +20,8 @@ const state = {
   step: 0, steps: 0, speed: Number(params.get("speed")) || 1,
   crowd: Math.min(1024, Math.max(0, Number(params.get("crowd")) || 0)),
   requests: 0, answered: 0, failures: 0, attempt: 0, retrying: false, error: null,
+  inFlight: false, scaleBarM: 0, mapLoaded: false,
+  timings: [], // the chart's samples: [{agents, total}]
   sent: null, // the last request: {step, scene, model, agents, ids}
   last: null, // the last answer drawn (see render)
 };
@@ -78,7 +80,7 @@ async function tick() {
   if (busy || !replay) return; // a running tick re-kicks if its answer went stale
   if (advanceNext && state.playing) state.step = (state.step + 1) % replay.length;
   advanceNext = false;
-  busy = true;
+  busy = state.inFlight = true;
   const myGen = gen;
   const step = state.step;
   const t0 = performance.now();
@@ -94,7 +96,7 @@ async function tick() {
   } catch (e) {
     error = e;
   }
-  busy = false;
+  busy = state.inFlight = false;
   if (myGen !== gen) { kick(0); return; }
   if (error) { onFailure(error); return; }
   const recovered = state.retrying;
@@ -137,6 +139,7 @@ function drawOpts() {
 function redraw() {
   if (!shown) return null;
   const counts = view.render(shown.agents, shown.answers, drawOpts());
+  state.scaleBarM = view.scaleBarM;
   if (state.last && shown.answers) {
     Object.assign(state.last, counts);
     state.last.fallbackAgents = view.points.filter((p) => p.answer && p.answer.source === "fallback")
@@ -158,6 +161,7 @@ function render(step, agents, answer, clientMs) {
   };
   redraw();
   chart.add(answer.agent_count, answer.timing_ms, clientMs);
+  state.timings = chart.samples.map((c) => ({ agents: c.agents, total: c.timing.total }));
   const t = answer.timing_ms;
   $("timing-info").textContent = `${answer.agent_count} agents: total ${t.total.toFixed(1)} ms ` +
     `(queue ${t.queue.toFixed(1)}, rasterise ${t.rasterise.toFixed(1)}, forward ` +
@@ -195,8 +199,9 @@ function updatePlay() {
 
 function onHover(ev) {
   const tip = $("tooltip");
-  const r = $("scene").getBoundingClientRect();
-  const hit = view.pick(ev.clientX - r.left, ev.clientY - r.top);
+  const c = $("scene");
+  const r = c.getBoundingClientRect();
+  const hit = view.pick(ev.clientX - r.left - c.clientLeft, ev.clientY - r.top - c.clientTop);
   if (!hit) { tip.hidden = true; return; }
   const a = hit.agent;
   const ans = hit.answer;
@@ -209,8 +214,8 @@ function onHover(ev) {
       (ans.covariance ? "" : " · no covariance from this model");
   }
   tip.textContent = `${who} · ${a.positions.length} observed · ${what}`;
-  tip.style.left = `${hit.px + 14}px`;
-  tip.style.top = `${hit.py + 10}px`;
+  tip.style.left = `${hit.px + c.clientLeft + 14}px`;
+  tip.style.top = `${hit.py + c.clientTop + 10}px`;
   tip.hidden = false;
 }
 
@@ -277,6 +282,7 @@ async function loadScene(id, attempt = 0) {
   clearError();
   replay = new Replay(rep);
   view.setScene(scenes[id].window, img);
+  state.mapLoaded = img.naturalWidth > 0;
   state.scene = id;
   state.steps = replay.length;
   state.step = Math.min(Math.max(0, Number(params.get("step")) || 0), replay.length - 1);
