@@ -15,6 +15,18 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	$(BIN)/pip install -q -c constraints.txt -e '.[test,loadtest]'
 	touch $@
 
+# Headless Chromium for the browser tests (tests/app/test_demo.py): the OS package, installed
+# once (as root, apt-get); nothing to do when $(SSP_CHROMIUM) is already there.
+export SSP_CHROMIUM ?= /usr/bin/chromium
+.PHONY: browser-deps
+browser-deps:
+	@test -x "$(SSP_CHROMIUM)" || { \
+	  test "$$(id -u)" = 0 || { echo "browser-deps: $(SSP_CHROMIUM) missing; as root run" \
+	    "'apt-get install chromium' (or set SSP_CHROMIUM)" >&2; exit 1; }; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium \
+	    >/dev/null && test -x "$(SSP_CHROMIUM)"; }
+test: browser-deps
+
 lint: install
 	$(BIN)/ruff check .
 
