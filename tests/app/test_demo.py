@@ -286,6 +286,57 @@ def test_a_service_error_is_shown_and_the_page_recovers(server: DemoServer, page
     assert banner.is_hidden() and state(page)["error"] is None
 
 
+def test_page_helpers_ellipses_errors_and_crowd(server: DemoServer, page: Page) -> None:
+    """The page's own modules, run in the browser: the ellipse of a covariance, the error line
+    of each kind of service error, the retry delays and the crowd's copies."""
+    page.goto(f"{server.url}/demo?play=0")
+    page.wait_for_function("window.demoState.ready")
+    got = page.evaluate("""async () => {
+        const d = await import('./demo/static/draw.js');
+        const a = await import('./demo/static/api.js');
+        const r = await import('./demo/static/replay.js');
+        const rep = new r.Replay(await (await fetch('demo/scenes/hotel/replay.json')).json());
+        const crowd = r.crowdAgents(rep, 5, 1024);
+        return {
+          k50: d.ellipseScale('0.5'), k90: d.ellipseScale('0.9'), k1: d.ellipseScale('sigma'),
+          off: d.ellipseScale('off'),
+          axisX: d.ellipseAxes([4, 0, 1], 1), axisY: d.ellipseAxes([1, 0, 4], 1),
+          diag: d.ellipseAxes([2.5, 1.5, 2.5], 1),
+          e404: a.describeDetail({detail: "unknown model 'x'"}),
+          e422: a.describeDetail({detail: [{loc: ['body', 'scenes', 0, 'agents'], msg: 'too many'},
+                                           {loc: ['body'], msg: 'bad'}]}),
+          eOip: a.describeDetail({error: 'oops'}),
+          delays: [0, 1, 2, 3, 4, 5, 9].map((i) => a.retryDelayMs(i)),
+          delayRA: a.retryDelayMs(0, 3),
+          retryable: [0, 404, 422, 429, 500, 503].map((s) => new a.ServiceError(s, '').retryable),
+          n: crowd.length, ids: new Set(crowd.map((c) => c.id)).size,
+          recorded: crowd.filter((c) => c.copy === 0).length, atStep: rep.byStep[5].length,
+          maxHist: Math.max(...crowd.map((c) => c.positions.length)),
+          again: JSON.stringify(r.crowdAgents(rep, 5, 1024)) === JSON.stringify(crowd),
+          small: r.crowdAgents(rep, 5, 1).length,
+        };
+    }""")
+    assert got["k50"] == pytest.approx(1.3863, abs=1e-4)
+    assert got["k90"] == pytest.approx(4.6052, abs=1e-4)
+    assert got["k1"] == 1 and got["off"] == 0
+    assert got["axisX"] == {"rx": 2, "ry": 1, "angle": 0}
+    assert got["axisY"]["rx"] == 2 and got["axisY"]["ry"] == 1
+    assert got["axisY"]["angle"] == pytest.approx(1.5708, abs=1e-4)  # the long axis along +y
+    # eigenvalues 4 and 1 along the diagonals
+    assert got["diag"]["rx"] == pytest.approx(2) and got["diag"]["ry"] == pytest.approx(1)
+    assert got["diag"]["angle"] == pytest.approx(0.7854, abs=1e-4)
+    assert got["e404"] == "unknown model 'x'"
+    assert got["e422"] == "scenes.0.agents: too many; bad"
+    assert got["eOip"] == "oops"
+    assert got["delays"] == [500, 1000, 2000, 4000, 8000, 8000, 8000]
+    assert got["delayRA"] == 3000
+    assert got["retryable"] == [True, False, False, True, True, True]
+    assert got["n"] == got["ids"] == 1024 and got["recorded"] == got["atStep"]
+    assert got["maxHist"] == 8 and got["again"]
+    assert got["small"] == got["atStep"]  # never fewer than the recording's walkers
+
+
+# last: it restarts the module's server with other settings
 def test_the_page_keeps_working_when_the_service_restarts(server: DemoServer,
                                                           page: Page) -> None:
     page.goto(f"{server.url}/demo?scene=zara&speed=4&timeout_s=2")

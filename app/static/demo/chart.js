@@ -64,6 +64,13 @@ export class TimingChart {
       ctx.strokeStyle = color;
       ctx.lineWidth = stage === "total" ? 2 : 1.5;
       ctx.stroke();
+      const n = this.samples.length;
+      if (n) { // the latest value, as a dot (a single sample has no line)
+        ctx.fillStyle = color;
+        ctx.beginPath();
+        ctx.arc(xs(n - 1), ys(this.samples[n - 1].timing[stage] || 0), 2.5, 0, 2 * Math.PI);
+        ctx.fill();
+      }
     }
     const amax = Math.max(1, ...this.samples.map((s) => s.agents));
     ctx.fillStyle = "rgba(154,163,173,0.55)";

@@ -160,6 +160,9 @@ function render(step, agents, answer, clientMs) {
     timing: answer.timing_ms, clientMs,
   };
   redraw();
+  $("cov-info").textContent = state.last.withCovariance
+    ? `ellipses from the answer's covariance (${state.last.withCovariance} agents)`
+    : `${answer.model.name} answers no covariance: no ellipses`;
   chart.add(answer.agent_count, answer.timing_ms, clientMs);
   state.timings = chart.samples.map((c) => ({ agents: c.agents, total: c.timing.total }));
   const t = answer.timing_ms;
