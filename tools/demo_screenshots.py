@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=args.chromium, args=CHROMIUM_ARGS)
-        page = browser.new_page(viewport={"width": 1160, "height": 830})
+        page = browser.new_page(viewport={"width": 1160, "height": 880})
         page.set_default_timeout(60_000)
         for sid in args.scenes:
             rep = json.loads((args.store / "scenes" / sid / "replay.json").read_text())

@@ -113,7 +113,7 @@ export class SceneView {
     ctx.font = "11px system-ui, sans-serif";
     ctx.fillStyle = "rgba(255,255,255,0.75)";
     const { x0, y0 } = this.window;
-    ctx.fillText(`(${x0.toFixed(1)}, ${y0.toFixed(1)}) m`, 6, this.canvas.clientHeight - 40);
+    ctx.fillText(`(${x0.toFixed(1)}, ${y0.toFixed(1)}) m`, 6, this.canvas.clientHeight - 48);
     const x1 = x0 + this.extentM;
     const y1 = y0 + this.extentM;
     const label = `(${x1.toFixed(1)}, ${y1.toFixed(1)}) m`;
