@@ -4,7 +4,10 @@
 # choose the production model ssp-all between I3 and I4 on the val files, then write the
 # accuracy table. Usage: scripts/export_models.sh [what]
 #   what: loo (every runs/<v>-<split>; I3 from runs/c0-i3-<split> where present) |
-#   one VARIANT SPLIT | all | slstm | table
+#   one VARIANT SPLIT | all | slstm | table |
+#   readout (the agent read-out runs of scripts/train_readout.sh: runs/agent-i3-<split> ->
+#   model_store/ssp-<split>, runs/agent-i3-all -> model_store/ssp-all; covariances calibrated on
+#   each split's val files)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WHAT=${1:-loo}
@@ -56,6 +59,13 @@ PY
   rm -rf model_store/ssp-all && cp -r "runs/export-$best-all" model_store/ssp-all
   cp runs/export-selection.json model_store/ssp-all/logs/selection.json
   echo "ssp-all <- $best"
+fi
+if [[ $WHAT == readout ]]; then
+  for s in eth hotel univ zara1 zara2 all; do
+    [[ -f runs/agent-i3-$s/best.pt ]] || continue
+    rm -rf "model_store/ssp-$s"
+    ship "runs/agent-i3-$s" "model_store/ssp-$s" --name "ssp-$s"
+  done
 fi
 if [[ $WHAT == slstm ]]; then
   for s in hotel univ zara1 zara2; do
