@@ -159,6 +159,12 @@ class Batcher:
         with self._cv:
             return len(self._jobs)
 
+    @property
+    def full(self) -> bool:
+        """True when :meth:`submit` would raise :class:`QueueFull` now."""
+        with self._cv:
+            return len(self._jobs) >= self.queue_size
+
     # -- submission --------------------------------------------------------------------------
 
     def submit(self, items: Sequence[WindowInput], groups: Sequence[int] | None = None

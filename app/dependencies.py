@@ -4,11 +4,15 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Depends, Path, Request
+import orjson
+from fastapi import Depends, HTTPException, Path, Request
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 
-from app.schemas import PredictRequest
+from app.batching import QueueFull
+from app.errors import capped, clip
+from app.limits import MAX_ERRORS, Limits, count_errors, json_agent_counts, json_model_name
+from app.schemas import PredictRequest, limit_errors
 from app.settings import Settings
 from app.store import ModelRegistry, SceneStore, ServedModel
 
@@ -39,18 +43,81 @@ def get_predictor(registry: RegistryDep,
 PredictorDep = Annotated[ServedModel, Depends(get_predictor)]
 
 
-async def predict_body(request: Request) -> PredictRequest:
-    """The ``POST /predict`` body, parsed and validated in one pass by pydantic's JSON mode
-    (FastAPI would ``json.loads`` it first and validate the Python objects: the ``parse_py`` and
-    ``parse`` columns of ``bench/bench_stages.py``, 7.4 and 3.8 ms for 1024 agents in one run).
-    Errors are FastAPI's 422 with ``loc``
-    starting at ``body`` (``app.errors.validation_detail`` decides what input is echoed)."""
-    raw = await request.body()
+JSON_MEDIA_TYPE = "application/json"
+PRECHECK_BYTES = 64 * 1024  # bodies larger than this are counted before they are validated
+
+
+def require_json(request: Request) -> None:
+    """415 unless the body is ``application/json`` (any parameters, e.g. ``charset``) without
+    a ``Content-Encoding`` other than ``identity``."""
+    ctype = request.headers.get("content-type", "")
+    media = ctype.split(";", 1)[0].strip().lower()
+    if media != JSON_MEDIA_TYPE:
+        got = repr(clip(ctype, 100)) if ctype else "none"
+        raise HTTPException(415, f"unsupported Content-Type {got}; send {JSON_MEDIA_TYPE}")
+    enc = request.headers.get("content-encoding", "identity").strip().lower()
+    if enc not in ("", "identity"):
+        raise HTTPException(415, f"unsupported Content-Encoding {clip(enc, 100)!r}; send the "
+                                 "body uncompressed (identity)")
+
+
+def check_queue(model: ServedModel) -> None:
+    """503 (:class:`QueueFull`) when the model's queue has no free slot: refused before the
+    request is validated or planned."""
+    if model.batcher.full:
+        raise QueueFull(f"model {model.name!r}: {model.batcher.queue_size} requests queued")
+
+
+def _precheck(raw: bytes, registry: ModelRegistry, limits: Limits) -> None:
+    """The cheap refusals of a large body, from a plain JSON parse (no validation): unknown
+    model (404), not ready or full queue (503), counts over the limits (422)."""
+    try:
+        doc = orjson.loads(raw)
+    except orjson.JSONDecodeError:
+        return  # validation reports it, with pydantic's message
+    ok, name = json_model_name(doc)
+    if ok:
+        check_queue(registry.get(name))
+    counts = json_agent_counts(doc)
+    if counts is not None:
+        errs = count_errors(counts, limits)
+        if errs:
+            raise RequestValidationError(errs)
+
+
+def _validate(raw: bytes) -> PredictRequest:
     try:
         return PredictRequest.model_validate_json(raw)
     except ValidationError as e:
-        raise RequestValidationError([{**err, "loc": ("body", *err["loc"])}
-                                      for err in e.errors(include_url=False)]) from None
+        first = [{**err, "loc": ("body", *err["loc"])}
+                 for err in e.errors(include_url=False)[:MAX_ERRORS]]
+        raise RequestValidationError(capped(first, e.error_count())) from None
+
+
+async def predict_body(request: Request, registry: RegistryDep, settings: SettingsDep
+                       ) -> PredictRequest:
+    """The ``POST /predict`` body, parsed and validated in one pass by pydantic's JSON mode
+    (FastAPI would ``json.loads`` it first and validate the Python objects: the ``parse_py`` and
+    ``parse`` columns of ``bench/bench_stages.py``, 7.4 and 3.8 ms for 1024 agents in one run).
+
+    Cheap refusals first: 415 for another content type or encoding; for a body over
+    :data:`PRECHECK_BYTES`, the model's queue (503) and the counts (scenes, agents per scene
+    and in all, windows at least: 422) from a plain JSON parse, before any per-agent
+    validation. After validation the counts and the queue are checked again (small bodies,
+    and what a plain parse could not read). Errors are FastAPI's 422 with ``loc`` starting at
+    ``body``, at most ``MAX_ERRORS`` of them (``app.errors.validation_detail`` decides what
+    input is echoed)."""
+    require_json(request)
+    raw = await request.body()
+    limits = Limits.from_settings(settings)
+    if len(raw) > PRECHECK_BYTES:
+        _precheck(raw, registry, limits)
+    req = _validate(raw)
+    errs = limit_errors(req, limits)
+    if errs:
+        raise RequestValidationError(errs)
+    check_queue(registry.get(req.model))
+    return req
 
 
 PredictBodyDep = Annotated[PredictRequest, Depends(predict_body)]

@@ -12,11 +12,18 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from app.batching import QueueFull
+from app.limits import MAX_ECHO_CHARS, MAX_ERRORS
 from app.store import ModelNotFound, NotReady, SceneNotFound
 
 log = logging.getLogger(__name__)
 
-MAX_ECHO_CHARS = 200  # longest string input a 422 echoes back
+MAX_LOC_CHARS = 100  # longest field name a ``loc`` echoes back (an unknown key may be 1 MB)
+MAX_MSG_CHARS = 500
+
+
+def clip(s: str, n: int = MAX_ECHO_CHARS) -> str:
+    """``s`` cut to ``n`` characters, saying how long it was."""
+    return s if len(s) <= n else f"{s[:n]}...({len(s)} characters)"
 
 
 def _json_safe(v: Any) -> Any:
@@ -30,14 +37,53 @@ def _json_safe(v: Any) -> Any:
     return v
 
 
+def _clip_ctx(v: Any) -> Any:
+    if isinstance(v, str):
+        return clip(v)
+    if isinstance(v, dict):
+        return {k: _clip_ctx(x) for k, x in list(v.items())[:MAX_ERRORS]}
+    if isinstance(v, list | tuple):
+        return [_clip_ctx(x) for x in v[:MAX_ERRORS]]
+    return v
+
+
+def capped(errors: Any, total: int | None = None) -> list[Any]:
+    """The first :data:`MAX_ERRORS` of ``errors``, then one ``too_many_errors`` item with the
+    number of the others (``total``: how many there are, when ``errors`` holds only some)."""
+    total = len(errors) if total is None else total
+    out = list(errors[:MAX_ERRORS])
+    if total > MAX_ERRORS:
+        more = total - MAX_ERRORS
+        out.append({"type": "too_many_errors", "loc": ("body",), "input": None,
+                    "msg": f"{more} more problems not listed (the first {MAX_ERRORS} are)",
+                    "ctx": {"not_listed": more}})
+    return out
+
+
+def _is_capped(errors: list[Any]) -> bool:
+    n = len(errors)
+    return n <= MAX_ERRORS or (n == MAX_ERRORS + 1 and hasattr(errors[-1], "get")
+                               and errors[-1].get("type") == "too_many_errors")
+
+
 def validation_detail(errors: Any) -> list[dict[str, Any]]:
-    """FastAPI's 422 ``detail`` list, made JSON-safe: the offending ``input`` is kept only when
-    it is a scalar, and a string only up to :data:`MAX_ECHO_CHARS` (a NaN coordinate would
-    otherwise make the error itself unserialisable, and echoing whole agent lists, or the whole
-    body of a ``json_invalid``, back bloats the answer)."""
+    """FastAPI's 422 ``detail`` list, JSON-safe and bounded in size: at most
+    :data:`MAX_ERRORS` problems (:func:`capped`); the offending ``input`` kept only when it is
+    a scalar, and a string only up to :data:`MAX_ECHO_CHARS` (a NaN coordinate would otherwise
+    make the error itself unserialisable, and echoing whole agent lists, or the whole body of a
+    ``json_invalid``, back bloats the answer); field names in ``loc`` and strings in ``msg``
+    and ``ctx`` cut."""
+    errors = list(errors)
+    if not _is_capped(errors):
+        errors = capped(errors)
     out = []
     for e in errors:
         d = {k: v for k, v in dict(e).items() if k not in ("input", "url")}
+        d["loc"] = [clip(x, MAX_LOC_CHARS) if isinstance(x, str) else x
+                    for x in d.get("loc", ())][:16]
+        d["msg"] = clip(str(d.get("msg", "")), MAX_MSG_CHARS)
+        if "ctx" in d:
+            d["ctx"] = _clip_ctx(d["ctx"])
         inp = e.get("input") if hasattr(e, "get") else None
         if isinstance(inp, str) and len(inp) > MAX_ECHO_CHARS:
             inp = None
@@ -59,13 +105,15 @@ def install(app: FastAPI, retry_after_s: int) -> None:
     async def _model_not_found(request: Request, exc: ModelNotFound) -> JSONResponse:
         registry = request.app.state.registry
         return JSONResponse(status_code=404, content={
-            "detail": f"unknown model {exc.args[0]!r}; served: {sorted(registry.models)}"})
+            "detail": f"unknown model {clip(str(exc.args[0]))!r}; served: "
+                      f"{sorted(registry.models)}"})
 
     @app.exception_handler(SceneNotFound)
     async def _scene_not_found(request: Request, exc: SceneNotFound) -> JSONResponse:
         scenes = request.app.state.scenes
         return JSONResponse(status_code=404, content={
-            "detail": f"unknown scene {exc.args[0]!r}; known: {sorted(scenes.scenes)}"})
+            "detail": f"unknown scene {clip(str(exc.args[0]))!r}; known: "
+                      f"{sorted(scenes.scenes)}"})
 
     @app.exception_handler(NotReady)
     async def _not_ready(request: Request, exc: NotReady) -> JSONResponse:

@@ -23,6 +23,7 @@ import orjson
 
 from app import metrics
 from app.batching import JobResult
+from app.limits import MAX_ERRORS, bound_positions, speed_errors, window_error
 from app.schemas import PredictRequest
 from app.settings import Settings
 from app.store import Scene, ServedModel
@@ -45,9 +46,16 @@ def reason_chain_lost(step: int, pred_steps: int) -> str:
 class PlanError(ValueError):
     """A request that validates but cannot be served as sent (answered as a 422)."""
 
-    def __init__(self, loc: tuple[str | int, ...], msg: str, type_: str) -> None:
+    def __init__(self, loc: tuple[str | int, ...], msg: str, type_: str,
+                 more: list[dict[str, Any]] | None = None) -> None:
         super().__init__(msg)
-        self.errors = [{"type": type_, "loc": loc, "msg": msg, "input": None}]
+        self.errors = [{"type": type_, "loc": loc, "msg": msg, "input": None}, *(more or [])]
+
+    @classmethod
+    def of(cls, errors: list[dict[str, Any]]) -> PlanError:
+        """From errors in pydantic's format (:func:`app.limits.error`)."""
+        first = errors[0]
+        return cls(first["loc"], first["msg"], first["type"], errors[1:])
 
 
 @dataclass
@@ -75,8 +83,20 @@ class RequestPlan:
     agent_count: int
 
 
+@dataclass
+class _Budget:
+    """Raster windows of the whole request: the limit and those planned so far."""
+
+    limit: int
+    used: int = 0
+
+    @property
+    def left(self) -> int:
+        return self.limit - self.used
+
+
 def _scene_windows(sp: ScenePlan, spec: Any, scene: Scene | None, uses_semantics: bool,
-                   margin_m: float, budget: int, index: int) -> None:
+                   margin_m: float, budget: _Budget, index: int) -> None:
     last = sp.hist.last_m
     n = len(last)
     assign = np.full(n, -1, np.int64)
@@ -97,13 +117,17 @@ def _scene_windows(sp: ScenePlan, spec: Any, scene: Scene | None, uses_semantics
             rest = ~inside
     if rest.any():
         try:
-            wp = plan_windows(last[rest], spec, margin_m, budget - len(windows))
+            wp = plan_windows(last[rest], spec, margin_m, budget.left - len(windows))
         except TooManyWindows as e:
-            raise PlanError(("body", "scenes", index, "agents"),
-                            f"{e} (windows per request)", "too_many_windows") from e
+            raise PlanError.of([window_error(budget.used + len(windows) + e.needed, budget.limit,
+                                             ("body", "scenes", index, "agents"))]) from e
         assign[rest] = wp.assign + len(windows)
         windows.extend(wp.windows)
         sems.extend([None] * len(wp.windows))
+    if len(windows) > budget.left:  # the scene's fixed or single window over the budget
+        raise PlanError.of([window_error(budget.used + len(windows), budget.limit,
+                                         ("body", "scenes", index, "agents"))])
+    budget.used += len(windows)
     slot = np.zeros(n, np.int64)
     for w, (window, sem) in enumerate(zip(windows, sems, strict=True)):
         mine = assign == w
@@ -119,21 +143,30 @@ def plan_request(req: PredictRequest, model: ServedModel, scenes: list[Scene | N
     """Resample every agent onto the model grid and cover each scene with windows.
 
     Raises:
-        PlanError: the agents need more windows than ``max_windows_per_request``, or a scene
-            bundle does not fit the model.
+        PlanError: an agent moves faster than ``MAX_SPEED_M_S`` between two observed points
+            (checked for every scene before any window is planned), the scenes need more
+            windows than ``max_windows_per_request`` together, or a scene bundle does not fit
+            the model.
     """
     pred = model.predictor
+    hists = []
+    too_fast: list[dict[str, Any]] = []
+    for i, s in enumerate(req.scenes):
+        hist = resample_histories([a.positions for a in s.agents],
+                                  [a.timestamps for a in s.agents], pred.step_s, pred.obs_steps)
+        too_fast += speed_errors(hist.max_speed_m_s, ("body", "scenes", i, "agents"),
+                                 MAX_ERRORS + 1 - len(too_fast))
+        hists.append(hist)
+    if too_fast:
+        raise PlanError.of(too_fast)
     plans: list[ScenePlan] = []
     items: list[WindowInput] = []
     groups: list[int] = []
-    budget = settings.max_windows_per_request
-    for i, (s, scene) in enumerate(zip(req.scenes, scenes, strict=True)):
-        hist = resample_histories([a.positions for a in s.agents],
-                                  [a.timestamps for a in s.agents], pred.step_s, pred.obs_steps)
+    budget = _Budget(settings.max_windows_per_request)
+    for i, (s, scene, hist) in enumerate(zip(req.scenes, scenes, hists, strict=True)):
         sp = ScenePlan(s.scene_id, [a.id for a in s.agents], hist)
         _scene_windows(sp, pred.spec, scene, model.uses_semantics, settings.window_margin_m,
                        budget, i)
-        budget -= len(sp.windows)
         plans.append(sp)
         items.extend(sp.windows)
         groups.extend([i] * len(sp.windows))
@@ -206,6 +239,8 @@ def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
             vel = np.nan_to_num(l2 - p2)
             pos[non_finite] = l2[:, None, :] + steps * vel[:, None, :]
         conf[single | non_finite] = 0.0
+        bound_positions(pos, last, pred.step_s)  # finite, at most MAX_SPEED_M_S from "now"
+        conf = np.nan_to_num(conf, nan=0.0)
         fallback = single | non_finite | chain_lost
         if cov is not None:
             _fallback_covariance(pred, sp.hist.tracks_m, fallback, cov, conf)

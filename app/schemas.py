@@ -1,9 +1,10 @@
 """Request and response bodies (pydantic v2).
 
-Static rules live here (finite coordinates within +-1e5 m, at least one position, timestamps as
-many as positions and strictly increasing, unique agent ids per scene, at least one agent and one
-scene); the limits that are settings (agents per scene, scenes per request) are checked by
-:func:`limit_errors` in the same error format. Every violation answers FastAPI's 422
+Static rules live here (numbers strictly typed: no strings or booleans; finite coordinates
+within +-1e5 m, at least one position, timestamps as many as positions and strictly increasing
+by at least 1 ms, unique agent ids per scene, at least one agent and one scene, non-empty names);
+the bounds are constants of :mod:`app.limits`, whose count-based functions check the limits
+that are settings in the same error format. Every violation answers FastAPI's 422
 ``{"detail": [{"loc", "msg", "type"}]}`` with ``loc`` naming the field.
 """
 
@@ -11,15 +12,24 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationInfo, field_validator
 from pydantic_core import PydanticCustomError
 
-MAX_ABS_COORD_M = 1e5
-MAX_ABS_TIME_S = 1e12
+from app.limits import (
+    MAX_ABS_COORD_M,
+    MAX_ABS_TIME_S,
+    MAX_NAME_CHARS,
+    MIN_TIME_STEP_S,
+    Limits,
+    count_errors,
+)
 
-Coord = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_ABS_COORD_M, le=MAX_ABS_COORD_M)]
+# Strict: a JSON number (integer or float), never a string ("1") or a boolean.
+Coord = Annotated[float, Strict(),
+                  Field(allow_inf_nan=False, ge=-MAX_ABS_COORD_M, le=MAX_ABS_COORD_M)]
 Point = tuple[Coord, Coord]
-Time = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_ABS_TIME_S, le=MAX_ABS_TIME_S)]
+Time = Annotated[float, Strict(),
+                 Field(allow_inf_nan=False, ge=-MAX_ABS_TIME_S, le=MAX_ABS_TIME_S)]
 
 
 class AgentIn(BaseModel):
@@ -27,15 +37,17 @@ class AgentIn(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    id: str = Field(min_length=1, max_length=200, description="Unique within the scene.")
+    id: str = Field(min_length=1, max_length=MAX_NAME_CHARS,
+                    description="Unique within the scene.")
     positions: list[Point] = Field(
         min_length=1,
         description="[[x, y], ...] metres, oldest first, the last one 'now'. 1..8 usable points "
                     "after resampling; longer histories are cut to the newest.")
     timestamps: list[Time] | None = Field(
         None,
-        description="Seconds, strictly increasing, one per position (any rate, gaps allowed). "
-                    "Without them the positions are taken one model step (0.4 s) apart.")
+        description="Seconds, strictly increasing by at least 1 ms, one per position (any "
+                    "rate, gaps allowed). Without them the positions are taken one model step "
+                    "(0.4 s) apart.")
 
     @field_validator("timestamps")
     @classmethod
@@ -55,6 +67,11 @@ class AgentIn(BaseModel):
                     "timestamps_not_increasing",
                     "timestamps must be strictly increasing (index {i}: {b} after {a})",
                     {"i": i, "a": v[i - 1], "b": v[i]})
+            if not v[i] - v[i - 1] >= MIN_TIME_STEP_S:
+                raise PydanticCustomError(
+                    "timestamps_too_close",
+                    "timestamps must be at least {min_step} s apart (index {i}: {b} after {a})",
+                    {"i": i, "a": v[i - 1], "b": v[i], "min_step": MIN_TIME_STEP_S})
         return v
 
 
@@ -64,7 +81,7 @@ class SceneIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     scene_id: str | None = Field(
-        None, max_length=200,
+        None, min_length=1, max_length=MAX_NAME_CHARS,
         description="A scene of the model store (GET /v1/scenes): its window placement and "
                     "semantic map are used. Without it the service places the window(s).")
     agents: list[AgentIn] = Field(min_length=1)
@@ -72,13 +89,14 @@ class SceneIn(BaseModel):
     @field_validator("agents")
     @classmethod
     def _unique_ids(cls, v: list[AgentIn]) -> list[AgentIn]:
-        seen: set[str] = set()
-        for a in v:
+        seen: dict[str, int] = {}
+        for j, a in enumerate(v):
             if a.id in seen:
-                raise PydanticCustomError("duplicate_agent_id",
-                                          "agent id {id!r} appears more than once in the scene",
-                                          {"id": a.id})
-            seen.add(a.id)
+                raise PydanticCustomError(
+                    "duplicate_agent_id",
+                    "agent id '{id}' appears more than once in the scene (agents {first} and "
+                    "{index})", {"id": a.id, "first": seen[a.id], "index": j})
+            seen[a.id] = j
         return v
 
 
@@ -87,29 +105,17 @@ class PredictRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid", protected_namespaces=())
 
-    model: str | None = Field(None, max_length=200,
-                              description="Model name (GET /v1/models); default: the service's "
-                                          "default model.")
+    model: str | None = Field(None, min_length=1, max_length=MAX_NAME_CHARS,
+                              description="Model name (GET /v1/models); absent or null: the "
+                                          "service's default model (an empty string is "
+                                          "refused).")
     scenes: list[SceneIn] = Field(min_length=1)
 
 
-def limit_errors(req: PredictRequest, max_scenes: int, max_agents: int) -> list[dict[str, Any]]:
-    """Errors for the configurable limits, in pydantic's format (loc without ``body``)."""
-    errs: list[dict[str, Any]] = []
-    if len(req.scenes) > max_scenes:
-        errs.append({"type": "too_long", "loc": ("body", "scenes"),
-                     "msg": f"List should have at most {max_scenes} items after validation, "
-                            f"not {len(req.scenes)}",
-                     "input": None, "ctx": {"field_type": "List", "max_length": max_scenes,
-                                            "actual_length": len(req.scenes)}})
-    for i, s in enumerate(req.scenes):
-        if len(s.agents) > max_agents:
-            errs.append({"type": "too_long", "loc": ("body", "scenes", i, "agents"),
-                         "msg": f"List should have at most {max_agents} items after "
-                                f"validation, not {len(s.agents)}",
-                         "input": None, "ctx": {"field_type": "List", "max_length": max_agents,
-                                                "actual_length": len(s.agents)}})
-    return errs
+def limit_errors(req: PredictRequest, limits: Limits) -> list[dict[str, Any]]:
+    """Errors for the configurable limits of a validated request (see
+    :func:`app.limits.count_errors`, which works from the counts alone)."""
+    return count_errors([len(s.agents) for s in req.scenes], limits)
 
 
 # -- responses ----------------------------------------------------------------------------

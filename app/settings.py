@@ -34,8 +34,11 @@ class Settings(BaseSettings):
     # -- request limits ---------------------------------------------------------------------
     max_scenes: int = Field(64, ge=1, description="Scenes per request.")
     max_agents_per_scene: int = Field(2048, ge=1, description="Agents per scene.")
+    max_agents_per_request: int = Field(8192, ge=1, description="Agents of all scenes of one "
+                                                                "request together.")
     max_windows_per_request: int = Field(64, ge=1, description="Raster windows one request "
-                                                               "may need (area it covers).")
+                                                               "may need, all scenes together "
+                                                               "(the area it covers).")
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1, description="Request body limit (413).")
     window_margin_m: float = Field(3.0, ge=0, lt=12.8,
                                    description="Distance kept between an agent's last position "
@@ -53,6 +56,9 @@ class Settings(BaseSettings):
     request_timeout_s: float = Field(60.0, gt=0, description="Time a request may wait for its "
                                                              "prediction (504 after).")
     torch_threads: int = Field(0, ge=0, description="torch.set_num_threads (0 = torch default).")
+    max_concurrency: int = Field(128, ge=1, description="HTTP requests in progress at once "
+                                                        "(health, readiness and metrics not "
+                                                        "counted); 503 beyond.")
 
     # -- server -----------------------------------------------------------------------------
     host: str = Field("127.0.0.1", validation_alias=AliasChoices("SSP_HOST", "HOST", "host"),
@@ -61,6 +67,14 @@ class Settings(BaseSettings):
                       description="Bind port (python -m app).")
     workers: int = Field(1, ge=1, description="uvicorn worker processes (python -m app).")
     log_level: str = Field("info", description="Logging level.")
+    header_timeout_s: float = Field(10.0, gt=0, description="Time a connection may take to send "
+                                                           "a request's headers (closed after; "
+                                                           "python -m app).")
+    body_timeout_s: float = Field(30.0, gt=0, description="Time a request may take to send its "
+                                                         "body (408 after).")
+    shutdown_timeout_s: int = Field(30, ge=1, description="Graceful shutdown: how long requests "
+                                                          "in progress may finish after SIGTERM "
+                                                          "(python -m app).")
 
     def model_names_to_load(self, available: list[str]) -> list[str]:
         """The models to load, default first, restricted to ``available``."""

@@ -51,11 +51,14 @@ class Histories:
         raw_velocity: ``[N, 2]`` metres per model step from the agent's last two *raw* points
             (NaN when it has only one); used to extrapolate agents whose history is shorter than
             one model step.
+        max_speed_m_s: ``[N]`` highest speed between two consecutive raw points (m/s; 0 with
+            one point, inf where two points have the same time).
     """
 
     tracks_m: np.ndarray
     usable: np.ndarray
     raw_velocity: np.ndarray
+    max_speed_m_s: np.ndarray
 
     @property
     def last_m(self) -> np.ndarray:
@@ -92,8 +95,9 @@ def resample_histories(positions: Sequence[Sequence[Sequence[float]]],
     tracks = np.full((n, k, 2), np.nan)
     raw_vel = np.full((n, 2), np.nan)
     if n == 0:
-        return Histories(tracks, np.zeros(0, np.int64), raw_vel)
+        return Histories(tracks, np.zeros(0, np.int64), raw_vel, np.zeros(0))
     has_t = np.fromiter((t is not None for t in timestamps), dtype=bool, count=n)
+    t_all = (np.arange(len(flat)) - np.repeat(starts, lengths)) * float(step_s)
 
     # Raw per-step velocity from the last two points.
     two = lengths >= 2
@@ -115,6 +119,7 @@ def resample_histories(positions: Sequence[Sequence[Sequence[float]]],
     if has_t.any():
         idx = np.nonzero(has_t)[0]
         t_flat = np.concatenate([np.asarray(timestamps[i], dtype=np.float64) for i in idx])
+        t_all[np.repeat(has_t, lengths)] = t_flat
         sub_len = lengths[idx]
         sub_ends = np.cumsum(sub_len)
         sub_starts = sub_ends - sub_len
@@ -150,7 +155,21 @@ def resample_histories(positions: Sequence[Sequence[Sequence[float]]],
         raw_vel[idx] = v
 
     usable = np.isfinite(tracks).all(-1).sum(1)
-    return Histories(tracks, usable, raw_vel)
+    return Histories(tracks, usable, raw_vel, _max_speeds(flat, t_all, lengths))
+
+
+def _max_speeds(flat: np.ndarray, t: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """``[N]`` highest speed between consecutive points of each agent (m/s)."""
+    n = len(lengths)
+    owner = np.repeat(np.arange(n), lengths)
+    same = owner[1:] == owner[:-1]
+    dist = np.hypot(*(flat[1:] - flat[:-1]).T)[same]
+    dt = (t[1:] - t[:-1])[same]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.where(dt > 0, dist / np.where(dt > 0, dt, 1.0), np.inf)
+    out = np.zeros(n)
+    np.maximum.at(out, owner[1:][same], v)
+    return out
 
 
 def resample_reference(positions: np.ndarray, timestamps: np.ndarray | None, step_s: float,

@@ -16,17 +16,22 @@ from app.batching import Batcher, JobResult
 from app.dependencies import PredictBodyDep, RegistryDep, ScenesDep, SettingsDep
 from app.middleware import AGENTS_KEY, T0_KEY
 from app.pipeline import PlanError, RequestPlan, build_response, plan_request, serialise_response
-from app.schemas import ErrorBody, PredictResponse, ValidationErrorBody, limit_errors
+from app.schemas import ErrorBody, PredictResponse, ValidationErrorBody
 from app.store import ServedModel
 
 router = APIRouter(tags=["predict"])
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
     404: {"model": ErrorBody, "description": "Unknown model or scene"},
+    408: {"model": ErrorBody, "description": "Body not received within the body timeout"},
     413: {"model": ErrorBody, "description": "Body over the size limit"},
+    415: {"model": ErrorBody,
+          "description": "Content-Type not application/json, or a Content-Encoding"},
     422: {"model": ValidationErrorBody,
-          "description": "Invalid body: each problem's field (loc) and reason"},
-    503: {"model": ErrorBody, "description": "Not ready, or queue full (see Retry-After)"},
+          "description": "Invalid body: each problem's field (loc) and reason (at most 20)"},
+    503: {"model": ErrorBody,
+          "description": "Not ready, queue full or too many requests in progress (see "
+                         "Retry-After)"},
     504: {"model": ErrorBody, "description": "Prediction took longer than the timeout"},
 }
 
@@ -43,10 +48,7 @@ async def predict(body: PredictBodyDep, request: Request, registry: RegistryDep,
                   scenes: ScenesDep, settings: SettingsDep) -> Response:
     """Every agent sent comes back, in the same order (see docs/service.md)."""
     t0 = request.scope.get(T0_KEY) or time.perf_counter()
-    errs = limit_errors(body, settings.max_scenes, settings.max_agents_per_scene)
-    if errs:
-        raise RequestValidationError(errs)
-    model = registry.get(body.model)
+    model = registry.get(body.model)  # limits and queue already checked by PredictBodyDep
     bundles = []
     for s in body.scenes:
         if s.scene_id is None:

@@ -1,0 +1,165 @@
+"""Request limits and plausibility bounds, as functions of counts and arrays.
+
+Shared by every front end that turns a request into a plan (``POST /predict``, and any other
+protocol that sends the same scenes and agents): each function takes counts or numpy arrays,
+not a pydantic request, and returns errors in pydantic's format (``type``, ``loc`` from
+``body`` down, ``msg``) that ``RequestValidationError`` answers as FastAPI's 422.
+
+Static bounds (documented in docs/service.md, "Limits and bounds"):
+
+* positions finite, ``|x|, |y| <=`` :data:`MAX_ABS_COORD_M`; timestamps finite,
+  ``|t| <=`` :data:`MAX_ABS_TIME_S`, strictly increasing by at least :data:`MIN_TIME_STEP_S`;
+* an agent moving faster than :data:`MAX_SPEED_M_S` between two observed points is refused
+  (a unit mistake: millimetres for metres, frames for seconds);
+* every returned position lies within ``k * step_s * MAX_SPEED_M_S`` of the agent's last
+  observed position at future step ``k`` (:func:`bound_positions`);
+* a 422 lists at most :data:`MAX_ERRORS` problems and echoes no string longer than
+  :data:`MAX_ECHO_CHARS` characters.
+
+Limits that are settings (``SSP_MAX_SCENES``, ``SSP_MAX_AGENTS_PER_SCENE``,
+``SSP_MAX_AGENTS_PER_REQUEST``, ``SSP_MAX_WINDOWS_PER_REQUEST``) come in :class:`Limits`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+MAX_ABS_COORD_M = 1e5
+MAX_ABS_TIME_S = 1e12
+MIN_TIME_STEP_S = 1e-3
+MAX_SPEED_M_S = 50.0
+MAX_ERRORS = 20
+MAX_ECHO_CHARS = 200
+MAX_NAME_CHARS = 200  # model names, scene ids, agent ids
+
+Loc = tuple[str | int, ...]
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The configurable request limits (from :class:`app.settings.Settings`)."""
+
+    max_scenes: int
+    max_agents_per_scene: int
+    max_agents_per_request: int
+    max_windows_per_request: int
+
+    @classmethod
+    def from_settings(cls, s: Any) -> Limits:
+        return cls(s.max_scenes, s.max_agents_per_scene, s.max_agents_per_request,
+                   s.max_windows_per_request)
+
+
+def error(type_: str, loc: Loc, msg: str, **ctx: Any) -> dict[str, Any]:
+    """One error in pydantic's format."""
+    e: dict[str, Any] = {"type": type_, "loc": loc, "msg": msg, "input": None}
+    if ctx:
+        e["ctx"] = ctx
+    return e
+
+
+def _too_long(loc: Loc, limit: int, actual: int) -> dict[str, Any]:
+    return error("too_long", loc, f"List should have at most {limit} items after validation, "
+                                  f"not {actual}",
+                 field_type="List", max_length=limit, actual_length=actual)
+
+
+def count_errors(agents_per_scene: Sequence[int], limits: Limits) -> list[dict[str, Any]]:
+    """Errors for a request of ``len(agents_per_scene)`` scenes with these agent counts.
+
+    Checked over the whole request: scenes, agents per scene, agents in all, and the windows
+    the scenes need at least (one each). At most :data:`MAX_ERRORS` per-scene errors.
+    """
+    errs: list[dict[str, Any]] = []
+    n_scenes = len(agents_per_scene)
+    if n_scenes > limits.max_scenes:
+        errs.append(_too_long(("body", "scenes"), limits.max_scenes, n_scenes))
+    elif n_scenes > limits.max_windows_per_request:
+        errs.append(window_error(n_scenes, limits.max_windows_per_request, ("body", "scenes"),
+                                 at_least=True))
+    for i, n in enumerate(agents_per_scene):
+        if n > limits.max_agents_per_scene:
+            errs.append(_too_long(("body", "scenes", i, "agents"),
+                                  limits.max_agents_per_scene, n))
+            if len(errs) > MAX_ERRORS:
+                break
+    total = int(sum(agents_per_scene))
+    if total > limits.max_agents_per_request:
+        errs.append(error("too_many_agents", ("body", "scenes"),
+                          f"the request has {total} agents in all; at most "
+                          f"{limits.max_agents_per_request} per request",
+                          max_agents=limits.max_agents_per_request, agents=total))
+    return errs
+
+
+def window_error(needed: int, limit: int, loc: Loc, at_least: bool = False) -> dict[str, Any]:
+    """The request needs ``needed`` raster windows (``at_least``: or more), over ``limit``."""
+    return error("too_many_windows", loc,
+                 f"the request needs {'at least ' if at_least else ''}{needed} windows of "
+                 f"25.6 m, all scenes together (one per scene, more where agents are spread "
+                 f"out); the limit is {limit} windows per request",
+                 needed=needed, max_windows=limit)
+
+
+def json_agent_counts(doc: Any) -> list[int] | None:
+    """Agents per scene of a parsed JSON body ``{"scenes": [{"agents": [...]}, ...]}``, counted
+    without validating anything else; None when the body does not have that shape (validation
+    then says why). A scene whose ``agents`` is not a list counts 0."""
+    if not isinstance(doc, dict):
+        return None
+    scenes = doc.get("scenes")
+    if not isinstance(scenes, list):
+        return None
+    out = []
+    for s in scenes:
+        agents = s.get("agents") if isinstance(s, dict) else None
+        out.append(len(agents) if isinstance(agents, list) else 0)
+    return out
+
+
+def json_model_name(doc: Any) -> tuple[bool, str | None]:
+    """``(ok, name)``: the ``model`` of a parsed JSON body when it is absent, null or a valid
+    name (``ok`` False otherwise: validation then reports it)."""
+    if not isinstance(doc, dict):
+        return False, None
+    name = doc.get("model")
+    if name is None:
+        return True, None
+    if isinstance(name, str) and 1 <= len(name) <= MAX_NAME_CHARS:
+        return True, name
+    return False, None
+
+
+def speed_errors(max_speed_m_s: np.ndarray, loc_prefix: Loc, limit: int = MAX_ERRORS
+                 ) -> list[dict[str, Any]]:
+    """Errors for the agents (``[N]`` highest speed between observed points) faster than
+    :data:`MAX_SPEED_M_S`, located at ``(*loc_prefix, j, "positions")``; at most ``limit``."""
+    fast = np.nonzero(~(max_speed_m_s <= MAX_SPEED_M_S))[0][:max(0, limit)]
+    return [error("implausible_speed", (*loc_prefix, int(j), "positions"),
+                  f"the agent moves at {float(max_speed_m_s[j]):.4g} m/s between two observed "
+                  f"points; at most {MAX_SPEED_M_S:g} m/s (positions in metres, timestamps in "
+                  "seconds, one model step apart without timestamps)",
+                  max_speed=MAX_SPEED_M_S)
+            for j in fast]
+
+
+def bound_positions(pos: np.ndarray, last: np.ndarray, step_s: float) -> np.ndarray:
+    """Predictions ``[N, T, 2]`` bounded in place: non-finite points replaced by the last
+    position, and each point at future step ``k`` (1-based) pulled back towards the last
+    position ``[N, 2]`` to within ``k * step_s * MAX_SPEED_M_S``. Returns ``pos``."""
+    anchor = last[:, None, :]
+    bad = ~np.isfinite(pos)
+    if bad.any():
+        pos[bad] = np.broadcast_to(anchor, pos.shape)[bad]
+    d = pos - anchor
+    r = np.arange(1, pos.shape[1] + 1, dtype=np.float64)[None, :] * (step_s * MAX_SPEED_M_S)
+    norm = np.hypot(d[..., 0], d[..., 1])
+    over = norm > r
+    if over.any():
+        scale = np.where(over, r / np.maximum(norm, 1e-300), 1.0)
+        pos[...] = anchor + d * scale[..., None]
+    return pos
