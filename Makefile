@@ -22,8 +22,9 @@ test: install
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q
 
+# python -m app: uvicorn with the SSP_* server settings (header and shutdown timeouts).
 serve: install
-	$(BIN)/uvicorn app.main:app --host $(HOST) --port $(PORT)
+	HOST=$(HOST) PORT=$(PORT) $(BIN)/python -m app
 
 bench: install
 	$(BIN)/python bench/bench_core.py

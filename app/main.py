@@ -16,7 +16,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from app import errors, metrics
-from app.middleware import BodyLimitMiddleware, MetricsMiddleware
+from app.middleware import BodyLimitMiddleware, ConcurrencyLimitMiddleware, MetricsMiddleware
 from app.routers import health, models, predict, scenes
 from app.routers import metrics as metrics_router
 from app.schemas import PredictRequest
@@ -90,8 +90,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
               metrics_router.router):
         app.include_router(r)
     _document_request_body(app)
-    # Added last = outermost: metrics see every response, including the 413s.
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    # Added last = outermost: metrics see every response, including the 413s, 408s and the
+    # 503s of the concurrency limit, which refuses before any body is read.
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes,
+                       timeout_s=settings.body_timeout_s)
+    app.add_middleware(ConcurrencyLimitMiddleware, limit=settings.max_concurrency,
+                       retry_after_s=settings.retry_after_s)
     app.add_middleware(MetricsMiddleware)
     return app
 

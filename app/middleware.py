@@ -1,4 +1,5 @@
-"""Pure ASGI middleware: request body limit (413) and per-request metrics.
+"""Pure ASGI middleware: concurrency limit (503), request body limit (413) and body-read
+timeout (408), per-request metrics.
 
 Pure ASGI (not ``BaseHTTPMiddleware``) so the request scope is shared with the route and no
 extra task is spawned per request.
@@ -6,6 +7,7 @@ extra task is spawned per request.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import re
 import time
@@ -19,6 +21,9 @@ from app import metrics
 T0_KEY = "ssp.t0"
 AGENTS_KEY = "ssp.agents"
 _BODY_METHODS = {"POST", "PUT", "PATCH"}
+# Probes and scrapes are answered whatever the load (the concurrency limit does not count them).
+UNLIMITED_PATHS = frozenset({"/healthz", "/readyz", "/metrics"})
+CLIENT_CLOSED = 499  # status counted for a request whose client left before any response
 
 
 async def _send_json(send: Send, status: int, body: dict[str, Any],
@@ -31,17 +36,46 @@ async def _send_json(send: Send, status: int, body: dict[str, Any],
     await send({"type": "http.response.body", "body": data})
 
 
+class ConcurrencyLimitMiddleware:
+    """Answer 503 (with ``Retry-After``) when ``limit`` HTTP requests are already in progress,
+    before anything of the request is read; :data:`UNLIMITED_PATHS` are not counted."""
+
+    def __init__(self, app: ASGIApp, limit: int, retry_after_s: int) -> None:
+        self.app = app
+        self.limit = limit
+        self.retry_after_s = retry_after_s
+        self.in_flight = 0
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("path") in UNLIMITED_PATHS:
+            await self.app(scope, receive, send)
+            return
+        if self.in_flight >= self.limit:
+            await _send_json(send, 503, {"detail": f"overloaded, retry later: {self.limit} "
+                                                   "requests in progress"},
+                             [(b"retry-after", str(self.retry_after_s).encode())])
+            return
+        self.in_flight += 1
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            self.in_flight -= 1
+
+
 class BodyLimitMiddleware:
-    """Answer 413 when a request body exceeds ``max_bytes``.
+    """Answer 413 when a request body exceeds ``max_bytes``, 408 when it has not arrived
+    whole within ``timeout_s`` of the first read.
 
     The ``Content-Length`` header is checked first (no byte is read for an announced oversize
     body); bodies without it (chunked) are counted while they stream. The accepted body is then
-    replayed to the application.
+    replayed to the application. A client that disconnects while sending gets no answer (the
+    metrics count it as :data:`CLIENT_CLOSED`).
     """
 
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, max_bytes: int, timeout_s: float = 30.0) -> None:
         self.app = app
         self.max_bytes = max_bytes
+        self.timeout_s = timeout_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope.get("method") not in _BODY_METHODS:
@@ -60,8 +94,15 @@ class BodyLimitMiddleware:
                     return
         chunks: list[bytes] = []
         size = 0
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.timeout_s
         while True:
-            msg = await receive()
+            try:
+                msg = await asyncio.wait_for(receive(), max(0.0, deadline - loop.time()))
+            except TimeoutError:
+                await _send_json(send, 408, {"detail": f"request body not received within "
+                                                       f"{self.timeout_s:g} s"})
+                return
             if msg["type"] == "http.disconnect":
                 return
             body = msg.get("body", b"")
@@ -87,8 +128,10 @@ class BodyLimitMiddleware:
 class MetricsMiddleware:
     """Count every request (``ssp_requests_total{endpoint,code}``) and time /predict.
 
-    ``endpoint`` is the route template (``/v1/models/{name}``), or ``unmatched``; the arrival
-    time is put in the scope under ``ssp.t0`` for the route's own ``timing_ms.total``.
+    ``endpoint`` is the route template (``/v1/models/{name}``, ``/docs``, ``/openapi.json``),
+    or ``unmatched`` for paths of no route; ``code`` is the status sent, :data:`CLIENT_CLOSED`
+    (499) when the client left before any response. The arrival time is put in the scope under
+    ``ssp.t0`` for the route's own ``timing_ms.total``.
     """
 
     def __init__(self, app: ASGIApp) -> None:
@@ -99,14 +142,19 @@ class MetricsMiddleware:
         path = getattr(scope.get("route"), "path", None)
         if path:
             return str(path)
-        # Answered before routing (413, 400): match the path against the API's templates.
+        # Routes that do not put themselves in the scope (FastAPI's /docs, /openapi.json), and
+        # requests answered before routing (413, 408, 503): match the path against every route.
         if self._templates is None:
             app = scope.get("app")
             try:
                 paths = list(app.openapi()["paths"]) if app is not None else []
-            except Exception:  # no OpenAPI schema: label by "unmatched" only
+            except Exception:  # no OpenAPI schema: label by the plain routes only
                 paths = []
-            self._templates = [(compile_path(p)[0], p) for p in paths]
+            templates = [(compile_path(p)[0], p) for p in paths]
+            for r in getattr(app, "routes", None) or []:  # plain routes: /docs, /openapi.json
+                if hasattr(r, "path_regex") and isinstance(getattr(r, "path", None), str):
+                    templates.append((r.path_regex, r.path))
+            self._templates = templates
         for regex, template in self._templates:
             if regex.match(scope.get("path", "")):
                 return template
@@ -118,7 +166,8 @@ class MetricsMiddleware:
             return
         t0 = time.perf_counter()
         scope[T0_KEY] = t0
-        status = 500
+        status: int | None = None
+        failed = True
 
         async def send_wrapper(msg: Message) -> None:
             nonlocal status
@@ -128,7 +177,10 @@ class MetricsMiddleware:
 
         try:
             await self.app(scope, receive, send_wrapper)
+            failed = False
         finally:
+            if status is None:
+                status = 500 if failed else CLIENT_CLOSED
             endpoint = self._endpoint(scope)
             metrics.REQUESTS.labels(endpoint=endpoint, code=str(status)).inc()
             n = scope.get(AGENTS_KEY)
