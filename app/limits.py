@@ -152,7 +152,7 @@ def bound_positions(pos: np.ndarray, last: np.ndarray, step_s: float) -> np.ndar
     position, and each point at future step ``k`` (1-based) pulled back towards the last
     position ``[N, 2]`` to within ``k * step_s * MAX_SPEED_M_S``. Returns ``pos``."""
     anchor = last[:, None, :]
-    bad = ~np.isfinite(pos)
+    bad = ~np.isfinite(pos).all(-1)  # [N, T]: the whole point, not one coordinate
     if bad.any():
         pos[bad] = np.broadcast_to(anchor, pos.shape)[bad]
     d = pos - anchor
