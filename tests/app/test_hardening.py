@@ -142,6 +142,19 @@ def test_windows_are_counted_over_the_whole_request(make_client) -> None:
     assert err["type"] == "too_many_windows" and err["loc"] == ["body", "scenes"]
 
 
+def test_the_default_limits_refuse_the_issue_probes(client) -> None:
+    """64 scenes x 2048 agents (131k agents) and 63 one-window scenes plus a two-window one
+    (65 windows) were accepted; the first was a 39.5 MB answer, the second's kind a 504."""
+    scene = {"agents": [{"id": str(i), "positions": [[i * 1e-3, 0.0]]} for i in range(2048)]}
+    (err,) = _detail(_post(client, {"scenes": [scene] * 64}))
+    assert err["type"] == "too_many_agents" and "131072 agents" in err["msg"]
+    one = {"agents": [agent("a", (1.0, 1.0))]}
+    two = {"agents": [agent("a", (0.0, 0.0)), agent("b", (40.0, 0.0))]}
+    (err,) = _detail(_post(client, {"scenes": [one] * 63 + [two]}))
+    assert err["type"] == "too_many_windows" and "65 windows" in err["msg"]
+    assert err["loc"] == ["body", "scenes", 63, "agents"]
+
+
 # -- echoes --------------------------------------------------------------------------------
 
 def test_a_1_mb_unknown_key_is_not_echoed(client) -> None:
