@@ -4,15 +4,15 @@ from __future__ import annotations
 
 from typing import Annotated
 
-import orjson
 from fastapi import Depends, HTTPException, Path, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 
 from app.batching import QueueFull
-from app.errors import capped, clip
-from app.limits import MAX_ERRORS, Limits, count_errors, json_agent_counts, json_model_name
-from app.schemas import PredictRequest, limit_errors
+from app.errors import capped, clip, too_many_errors
+from app.limits import MAX_ERRORS, Limits, count_errors, json_model_name
+from app.schemas import REQUEST_SHAPE, PredictRequest, limit_errors, shape_counts
 from app.settings import Settings
 from app.store import ModelRegistry, SceneStore, ServedModel
 
@@ -44,7 +44,10 @@ PredictorDep = Annotated[ServedModel, Depends(get_predictor)]
 
 
 JSON_MEDIA_TYPE = "application/json"
-PRECHECK_BYTES = 64 * 1024  # bodies larger than this are counted before they are validated
+# Bodies over this size are outlined and counted before they are validated, in a worker thread
+# (pydantic lets the event loop run meanwhile). Smaller ones hold at most ~8000 agents.
+PRECHECK_BYTES = 256 * 1024
+MAX_COLLECTED_ERRORS = 1000  # more are not listed at all: each costs ~4 us to build
 
 
 def require_json(request: Request) -> None:
@@ -68,30 +71,44 @@ def check_queue(model: ServedModel) -> None:
         raise QueueFull(f"model {model.name!r}: {model.batcher.queue_size} requests queued")
 
 
+def body_errors(e: ValidationError) -> list[dict]:
+    """A ``ValidationError`` of the body as at most ``MAX_ERRORS`` errors, ``loc`` from
+    ``body``; none are built when there are over :data:`MAX_COLLECTED_ERRORS` (a body of
+    unknown keys has one per key), only their count."""
+    n = e.error_count()
+    if n > MAX_COLLECTED_ERRORS:
+        return [too_many_errors(n, 0)]
+    first = [{**err, "loc": ("body", *err["loc"])}
+             for err in e.errors(include_url=False)[:MAX_ERRORS]]
+    return capped(first, n)
+
+
 def _precheck(raw: bytes, registry: ModelRegistry, limits: Limits) -> None:
-    """The cheap refusals of a large body, from a plain JSON parse (no validation): unknown
-    model (404), not ready or full queue (503), counts over the limits (422)."""
+    """The cheap refusals of a large body, from its outline (no per-agent validation): the
+    outline's own errors (422), unknown model (404), not ready or full queue (503), counts
+    over the limits (422)."""
     try:
-        doc = orjson.loads(raw)
-    except orjson.JSONDecodeError:
-        return  # validation reports it, with pydantic's message
-    ok, name = json_model_name(doc)
+        shape = REQUEST_SHAPE.validate_json(raw)
+    except ValidationError as e:
+        raise RequestValidationError(body_errors(e)) from None
+    ok, name = json_model_name(shape)
     if ok:
         check_queue(registry.get(name))
-    counts = json_agent_counts(doc)
-    if counts is not None:
-        errs = count_errors(counts, limits)
-        if errs:
-            raise RequestValidationError(errs)
+    errs = count_errors(shape_counts(shape), limits)
+    if errs:
+        raise RequestValidationError(errs)
 
 
 def _validate(raw: bytes) -> PredictRequest:
     try:
         return PredictRequest.model_validate_json(raw)
     except ValidationError as e:
-        first = [{**err, "loc": ("body", *err["loc"])}
-                 for err in e.errors(include_url=False)[:MAX_ERRORS]]
-        raise RequestValidationError(capped(first, e.error_count())) from None
+        raise RequestValidationError(body_errors(e)) from None
+
+
+def _parse_large(raw: bytes, registry: ModelRegistry, limits: Limits) -> PredictRequest:
+    _precheck(raw, registry, limits)
+    return _validate(raw)
 
 
 async def predict_body(request: Request, registry: RegistryDep, settings: SettingsDep
@@ -102,17 +119,18 @@ async def predict_body(request: Request, registry: RegistryDep, settings: Settin
 
     Cheap refusals first: 415 for another content type or encoding; for a body over
     :data:`PRECHECK_BYTES`, the model's queue (503) and the counts (scenes, agents per scene
-    and in all, windows at least: 422) from a plain JSON parse, before any per-agent
-    validation. After validation the counts and the queue are checked again (small bodies,
-    and what a plain parse could not read). Errors are FastAPI's 422 with ``loc`` starting at
+    and in all, windows at least: 422) from its outline (``app.schemas.REQUEST_SHAPE``), before
+    any per-agent validation, both in a worker thread. After validation the counts and the
+    queue are checked again (small bodies). Errors are FastAPI's 422 with ``loc`` starting at
     ``body``, at most ``MAX_ERRORS`` of them (``app.errors.validation_detail`` decides what
     input is echoed)."""
     require_json(request)
     raw = await request.body()
     limits = Limits.from_settings(settings)
     if len(raw) > PRECHECK_BYTES:
-        _precheck(raw, registry, limits)
-    req = _validate(raw)
+        req = await run_in_threadpool(_parse_large, raw, registry, limits)
+    else:
+        req = _validate(raw)
     errs = limit_errors(req, limits)
     if errs:
         raise RequestValidationError(errs)

@@ -53,16 +53,22 @@ def capped(errors: Any, total: int | None = None) -> list[Any]:
     total = len(errors) if total is None else total
     out = list(errors[:MAX_ERRORS])
     if total > MAX_ERRORS:
-        more = total - MAX_ERRORS
-        out.append({"type": "too_many_errors", "loc": ("body",), "input": None,
-                    "msg": f"{more} more problems not listed (the first {MAX_ERRORS} are)",
-                    "ctx": {"not_listed": more}})
+        out.append(too_many_errors(total, MAX_ERRORS))
     return out
+
+
+def too_many_errors(total: int, listed: int) -> dict[str, Any]:
+    """The item that stands for the ``total - listed`` problems a 422 does not list."""
+    more = total - listed
+    msg = (f"{more} more problems not listed (the first {listed} are)" if listed else
+           f"{total} problems, too many to list (each unknown field is one)")
+    return {"type": "too_many_errors", "loc": ("body",), "input": None, "msg": msg,
+            "ctx": {"not_listed": more}}
 
 
 def _is_capped(errors: list[Any]) -> bool:
     n = len(errors)
-    return n <= MAX_ERRORS or (n == MAX_ERRORS + 1 and hasattr(errors[-1], "get")
+    return n <= MAX_ERRORS or (n <= MAX_ERRORS + 1 and hasattr(errors[-1], "get")
                                and errors[-1].get("type") == "too_many_errors")
 
 

@@ -105,24 +105,8 @@ def window_error(needed: int, limit: int, loc: Loc, at_least: bool = False) -> d
                  needed=needed, max_windows=limit)
 
 
-def json_agent_counts(doc: Any) -> list[int] | None:
-    """Agents per scene of a parsed JSON body ``{"scenes": [{"agents": [...]}, ...]}``, counted
-    without validating anything else; None when the body does not have that shape (validation
-    then says why). A scene whose ``agents`` is not a list counts 0."""
-    if not isinstance(doc, dict):
-        return None
-    scenes = doc.get("scenes")
-    if not isinstance(scenes, list):
-        return None
-    out = []
-    for s in scenes:
-        agents = s.get("agents") if isinstance(s, dict) else None
-        out.append(len(agents) if isinstance(agents, list) else 0)
-    return out
-
-
 def json_model_name(doc: Any) -> tuple[bool, str | None]:
-    """``(ok, name)``: the ``model`` of a parsed JSON body when it is absent, null or a valid
+    """``(ok, name)``: the ``model`` of a parsed JSON object when it is absent, null or a valid
     name (``ok`` False otherwise: validation then reports it)."""
     if not isinstance(doc, dict):
         return False, None

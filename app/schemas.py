@@ -6,14 +6,27 @@ by at least 1 ms, unique agent ids per scene, at least one agent and one scene, 
 the bounds are constants of :mod:`app.limits`, whose count-based functions check the limits
 that are settings in the same error format. Every violation answers FastAPI's 422
 ``{"detail": [{"loc", "msg", "type"}]}`` with ``loc`` naming the field.
+
+Validation stops at the first invalid agent of each scene and the first invalid point (or
+timestamp) of each agent (``fail_fast``), so an invalid body costs no more than a valid one and
+its errors are few (a body of 100k bad coordinates took seconds to list them all).
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, NotRequired
 
-from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationInfo, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    TypeAdapter,
+    ValidationInfo,
+    field_validator,
+)
 from pydantic_core import PydanticCustomError
+from typing_extensions import TypedDict
 
 from app.limits import (
     MAX_ABS_COORD_M,
@@ -40,10 +53,10 @@ class AgentIn(BaseModel):
     id: str = Field(min_length=1, max_length=MAX_NAME_CHARS,
                     description="Unique within the scene.")
     positions: list[Point] = Field(
-        min_length=1,
+        min_length=1, fail_fast=True,
         description="[[x, y], ...] metres, oldest first, the last one 'now'. 1..8 usable points "
                     "after resampling; longer histories are cut to the newest.")
-    timestamps: list[Time] | None = Field(
+    timestamps: Annotated[list[Time], Field(fail_fast=True)] | None = Field(
         None,
         description="Seconds, strictly increasing by at least 1 ms, one per position (any "
                     "rate, gaps allowed). Without them the positions are taken one model step "
@@ -84,7 +97,7 @@ class SceneIn(BaseModel):
         None, min_length=1, max_length=MAX_NAME_CHARS,
         description="A scene of the model store (GET /v1/scenes): its window placement and "
                     "semantic map are used. Without it the service places the window(s).")
-    agents: list[AgentIn] = Field(min_length=1)
+    agents: list[AgentIn] = Field(min_length=1, fail_fast=True)
 
     @field_validator("agents")
     @classmethod
@@ -110,6 +123,33 @@ class PredictRequest(BaseModel):
                                           "service's default model (an empty string is "
                                           "refused).")
     scenes: list[SceneIn] = Field(min_length=1)
+
+
+class _AgentShape(TypedDict, total=False):
+    __pydantic_config__ = ConfigDict(extra="ignore")  # type: ignore[misc]
+
+
+class _SceneShape(TypedDict):
+    __pydantic_config__ = ConfigDict(extra="ignore")  # type: ignore[misc]
+    agents: Annotated[list[_AgentShape], Field(fail_fast=True)]
+
+
+class _RequestShape(TypedDict):
+    __pydantic_config__ = ConfigDict(extra="ignore")  # type: ignore[misc]
+    model: NotRequired[Any]
+    scenes: Annotated[list[_SceneShape], Field(fail_fast=True)]
+
+
+REQUEST_SHAPE = TypeAdapter(_RequestShape)
+"""The outline of a ``POST /predict`` body: ``{"model"?, "scenes": [{"agents": [{...}]}]}``,
+each agent only checked to be an object (its fields are skipped, not parsed into Python
+objects): what the counts need, at about half the cost of a full validation. Its errors are
+errors of :class:`PredictRequest` too."""
+
+
+def shape_counts(shape: dict[str, Any]) -> list[int]:
+    """Agents per scene of a :data:`REQUEST_SHAPE` result."""
+    return [len(s["agents"]) for s in shape["scenes"]]
 
 
 def limit_errors(req: PredictRequest, limits: Limits) -> list[dict[str, Any]]:

@@ -108,12 +108,46 @@ def test_100k_agents_with_string_coordinates_are_refused_by_count_before_validat
 
 
 def test_a_422_lists_at_most_20_problems(client) -> None:
-    agents = [{"id": str(i), "positions": [["1", "2"]] * 8} for i in range(1500)]
-    detail = _detail(_post(client, {"scenes": [{"agents": agents}]}))
+    """Validation stops at the first invalid agent of a scene and the first invalid point of
+    an agent; over all scenes at most 20 problems are listed, then their count."""
+    bad = {"id": 7, "positions": [["1", "2"]] * 8, "timestamps": ["0"] * 8}
+    one = [{"id": str(i), "positions": [["1", "2"]] * 8} for i in range(1500)]
+    detail = _detail(_post(client, {"scenes": [{"agents": one}]}))
+    assert [e["loc"] for e in detail] == [["body", "scenes", 0, "agents", 0, "positions", 0, c]
+                                          for c in (0, 1)]
+    detail = _detail(_post(client, {"scenes": [{"agents": [bad] * 3}] * 30}))
     assert len(detail) == 21
-    assert all(e["type"] == "float_type" for e in detail[:20])
+    assert {e["type"] for e in detail[:20]} == {"string_type", "float_type"}
+    assert all(e["loc"][3:5] == ["agents", 0] for e in detail[:20])
     assert detail[20]["type"] == "too_many_errors"
-    assert detail[20]["ctx"]["not_listed"] == 1500 * 16 - 20
+    assert detail[20]["ctx"]["not_listed"] == 30 * 4 - 20
+
+
+@pytest.mark.parametrize("n_keys", [50, 5000, 200_000])
+def test_thousands_of_unknown_keys_are_counted_not_listed(client, n_keys: int) -> None:
+    keys = {f"k{i}": 0 for i in range(n_keys)}
+    detail = _detail(_post(client, {"scenes": [{"agents": [{**agent("a", (1.0, 1.0)),
+                                                              **keys}]}]}))
+    assert detail[-1]["type"] == "too_many_errors"
+    if n_keys <= 1000:
+        assert len(detail) == 21 and detail[0]["type"] == "extra_forbidden"
+    else:  # not even built: the count only
+        assert len(detail) == 1 and str(n_keys) in detail[0]["msg"]
+
+
+def test_a_large_body_is_outlined_before_validation(client, monkeypatch) -> None:
+    """The outline's own errors answer without the per-agent validation."""
+    calls = []
+    validate = dependencies._validate
+    monkeypatch.setattr(dependencies, "_validate", lambda raw: calls.append(1) or validate(raw))
+    agents = [{**agent(str(i), (1.0, 1.0)), "timestamps": [i + 0.4 * k for k in range(8)]}
+              for i in range(2000)] + [7]
+    assert len(orjson.dumps(agents)) > dependencies.PRECHECK_BYTES
+    (err,) = _detail(_post(client, {"scenes": [{"agents": agents}]}))
+    assert err["loc"] == ["body", "scenes", 0, "agents", 2000] and err["type"] == "dict_type"
+    assert calls == []
+    assert _post(client, {"scenes": [{"agents": agents[:2000]}]}).status_code == 200
+    assert calls == [1]
 
 
 def test_agents_per_request_are_limited_over_all_scenes(make_client) -> None:
@@ -221,7 +255,8 @@ def test_a_full_queue_refuses_before_validation_and_planning(
     monkeypatch.setattr("app.routers.predict.plan_request",
                         lambda *a: planned.append(1) or plan(*a))
     big_invalid = {"scenes": [{"agents": [{"id": str(i), "positions": [["1", 2]] * 8}
-                                          for i in range(1000)]}]}
+                                          for i in range(1500)]}] * 3}
+    assert len(orjson.dumps(big_invalid)) > dependencies.PRECHECK_BYTES
     small = {"scenes": [{"agents": [agent("a", (1.0, 1.0))]}]}
     with batcher.paused():
         held = batcher.submit([WindowInput(Window(0.0, 0.0), np.full((1, 8, 2), 5.0))])
