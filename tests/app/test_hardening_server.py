@@ -10,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -123,6 +124,34 @@ def test_the_probes_answer_as_specified(server) -> None:
             assert r.status_code == status, (status, r.text[:300])
             assert len(r.content) < 64 * 1024
         assert http.get("/v1/scenes/" + "x" * 60_000).status_code == 404
+
+
+def test_healthz_answers_while_a_large_invalid_body_is_refused(server) -> None:
+    """The issue's probe: 100k agents with string coordinates (4.4 MB) blocked /healthz for
+    6.5 s and answered a 33.8 MB 422. The bound here is generous (a loaded CI machine)."""
+    base, _ = server
+    agents = [{"id": str(i), "positions": [["1", "2"]]} for i in range(100_000)]
+    data = orjson.dumps({"scenes": [{"agents": agents}]})
+    answers: list[httpx.Response] = []
+
+    def big() -> None:
+        with httpx.Client(base_url=base, timeout=60) as http:
+            for _ in range(3):
+                answers.append(http.post("/predict", content=data,
+                                         headers={"content-type": "application/json"}))
+
+    worst = 0.0
+    t = threading.Thread(target=big)
+    with httpx.Client(base_url=base, timeout=30) as http:
+        t.start()
+        while t.is_alive():
+            t0 = time.monotonic()
+            assert http.get("/healthz").status_code == 200
+            worst = max(worst, time.monotonic() - t0)
+        t.join()
+    assert [r.status_code for r in answers] == [422] * 3
+    assert all(len(r.content) < 2000 for r in answers)
+    assert worst < 2.0, worst
 
 
 def test_partial_headers_are_answered_408_and_closed(server) -> None:
