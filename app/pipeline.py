@@ -10,6 +10,11 @@ Fallbacks (``source: "fallback"``, always with a ``reason``; counted in ``ssp_fa
 * the decoder lost the agent's chain at step k: the decoder's own continuation (model steps
   before k, then constant velocity from the last chained step; ``chain_lost``);
 * non-finite model output: constant velocity from the last two observed steps (``non_finite``).
+
+Then every position is bounded (:func:`app.limits.bound_positions`): finite, and at future step
+k within ``k * step_s * MAX_SPEED_M_S`` of the agent's last observed position. Before any of
+this, :func:`plan_request` refuses agents faster than ``MAX_SPEED_M_S`` between observed points
+and counts the windows over the whole request.
 """
 
 from __future__ import annotations
@@ -196,6 +201,29 @@ def _r(x: float) -> float:
     return round(float(x), 3)
 
 
+def _merge_windows(sp: ScenePlan, outputs: list[Any], t_steps: int, with_cov: bool
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """Per agent of the scene, from the window it was assigned to: positions ``[N, T, 2]``,
+    confidence ``[N, T]``, lost ``[N]``, lost step ``[N]`` and covariance ``[N, T, 3]`` (NaN
+    where the model gave none; None for models without)."""
+    n = len(sp.ids)
+    pos = np.zeros((n, t_steps, 2))
+    conf = np.zeros((n, t_steps))
+    lost = np.zeros(n, bool)
+    lost_step = np.full(n, -1, np.int64)
+    cov = np.full((n, t_steps, 3), np.nan) if with_cov else None
+    for w, out in enumerate(outputs):
+        a = np.nonzero(sp.assign == w)[0]
+        s = sp.slot[a]
+        pos[a] = out.positions_m[s]
+        conf[a] = out.confidence[s]
+        lost[a] = out.lost[s]
+        lost_step[a] = out.lost_step[s]
+        if cov is not None and out.covariance_m2 is not None:
+            cov[a] = out.covariance_m2[s]
+    return pos, conf, lost, lost_step, cov
+
+
 def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
                    t_start: float) -> dict[str, Any]:
     """Merge the windows' outputs into the response body (agents in request order; each
@@ -210,21 +238,8 @@ def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
     off = 0
     for g, sp in enumerate(plan.scenes):
         n = len(sp.ids)
-        pos = np.zeros((n, t_steps, 2))
-        conf = np.zeros((n, t_steps))
-        lost = np.zeros(n, bool)
-        lost_step = np.full(n, -1, np.int64)
-        cov = np.full((n, t_steps, 3), np.nan) if pred.calibration else None
-        for w in range(len(sp.windows)):
-            out = result.outputs[off + w]
-            a = np.nonzero(sp.assign == w)[0]
-            s = sp.slot[a]
-            pos[a] = out.positions_m[s]
-            conf[a] = out.confidence[s]
-            lost[a] = out.lost[s]
-            lost_step[a] = out.lost_step[s]
-            if cov is not None and out.covariance_m2 is not None:
-                cov[a] = out.covariance_m2[s]
+        pos, conf, lost, lost_step, cov = _merge_windows(
+            sp, result.outputs[off:off + len(sp.windows)], t_steps, bool(pred.calibration))
         off += len(sp.windows)
         last = sp.hist.last_m
         single = sp.hist.usable <= 1
