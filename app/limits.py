@@ -10,7 +10,7 @@ Static bounds (documented in docs/service.md, "Limits and bounds"):
 * positions finite, ``|x|, |y| <=`` :data:`MAX_ABS_COORD_M`; timestamps finite,
   ``|t| <=`` :data:`MAX_ABS_TIME_S`, strictly increasing by at least :data:`MIN_TIME_STEP_S`;
 * an agent moving faster than :data:`MAX_SPEED_M_S` between two observed points is refused
-  (a unit mistake: millimetres for metres, frames for seconds);
+  (a unit mistake: millimetres or pixels for metres; ETH/UCY's fastest agent moves 6.5 m/s);
 * every returned position lies within ``k * step_s * MAX_SPEED_M_S`` of the agent's last
   observed position at future step ``k`` (:func:`bound_positions`);
 * a 422 lists at most :data:`MAX_ERRORS` problems and echoes no string longer than
