@@ -1,6 +1,7 @@
 """The FastAPI application: ``create_app(settings)`` and the module-level ``app``.
 
-Entry points: ``uvicorn app.main:app`` (``make serve``), ``python -m app``, the Dockerfile.
+Entry points: ``python -m app`` (``make serve``; with the server options of :mod:`app.server`),
+``uvicorn app.main:app`` (the Dockerfile).
 Models are loaded and warmed up in the lifespan, by default in a background thread so that
 ``/healthz`` answers at once and ``/readyz`` answers 503 until every model is ready.
 """

@@ -237,3 +237,15 @@ def test_sigterm_waits_at_most_the_shutdown_timeout(model_store: Path) -> None:
         assert "timeout graceful shutdown exceeded" in out, out[-2000:]
     finally:
         _stop(proc)
+
+
+def test_make_serve_and_python_m_app_use_the_server_options() -> None:
+    from app.server import HTTP_PROTOCOL, uvicorn_options
+    from app.settings import Settings
+
+    opts = uvicorn_options(Settings(shutdown_timeout_s=7, port=9001))
+    assert opts["http"] == HTTP_PROTOCOL and opts["timeout_graceful_shutdown"] == 7
+    assert opts["port"] == 9001
+    out = subprocess.run(["make", "-n", "serve", "PORT=9001"], cwd=REPO, capture_output=True,
+                         text=True, timeout=30).stdout
+    assert "python -m app" in out.splitlines()[-1] and "PORT=9001" in out.splitlines()[-1]
