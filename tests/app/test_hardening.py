@@ -201,6 +201,16 @@ def test_a_1_mb_unknown_key_is_not_echoed(client) -> None:
     assert len(r_text := str(err)) < 1000, r_text
 
 
+def test_the_largest_422_is_a_few_kb(client) -> None:
+    """20 problems, each echoing as much as it can: long scene ids, agent ids, unknown keys."""
+    long = "x" * 50_000
+    scene = {"scene_id": long, "agents": [{"id": long, "positions": [[0, 0]], long: long}]}
+    r = _post(client, {"scenes": [scene] * 21})
+    detail = _detail(r)
+    assert len(detail) == 21 and detail[-1]["ctx"]["not_listed"] == 21 * 3 - 20
+    assert len(r.content) < 16 * 1024, len(r.content)
+
+
 @pytest.mark.parametrize("path", ["/v1/scenes/{}", "/v1/scenes/{}/map.png", "/v1/models/{}"])
 def test_long_ids_in_paths_are_not_echoed(client, path: str) -> None:
     r = client.get(path.format("x" * 60_000))
@@ -260,7 +270,7 @@ def test_a_full_queue_refuses_before_validation_and_planning(
     small = {"scenes": [{"agents": [agent("a", (1.0, 1.0))]}]}
     with batcher.paused():
         held = batcher.submit([WindowInput(Window(0.0, 0.0), np.full((1, 8, 2), 5.0))])
-        r = _post(c, big_invalid)  # > 64 kB: refused from a plain parse, not validated
+        r = _post(c, big_invalid)  # > 256 kB: refused from its outline, not validated
         assert r.status_code == 503 and "retry-after" in r.headers
         assert _post(c, small).status_code == 503
         assert planned == []
