@@ -1,6 +1,7 @@
 """The FastAPI application: ``create_app(settings)`` and the module-level ``app``.
 
-Entry points: ``uvicorn app.main:app`` (``make serve``), ``python -m app``, the Dockerfile.
+Entry points: ``python -m app`` (``make serve``; with the server options of :mod:`app.server`),
+``uvicorn app.main:app`` (the Dockerfile).
 Models are loaded and warmed up in the lifespan, by default in a background thread so that
 ``/healthz`` answers at once and ``/readyz`` answers 503 until every model is ready.
 """
@@ -16,7 +17,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from app import errors, metrics
-from app.middleware import BodyLimitMiddleware, MetricsMiddleware
+from app.middleware import BodyLimitMiddleware, ConcurrencyLimitMiddleware, MetricsMiddleware
 from app.routers import health, models, predict, scenes, v2
 from app.routers import metrics as metrics_router
 from app.schemas import PredictRequest
@@ -90,8 +91,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
               metrics_router.router, v2.router):
         app.include_router(r)
     _document_request_body(app)
-    # Added last = outermost: metrics see every response, including the 413s.
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    # Added last = outermost: metrics see every response, including the 413s, 408s and the
+    # 503s of the concurrency limit, which refuses before any body is read.
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes,
+                       timeout_s=settings.body_timeout_s)
+    app.add_middleware(ConcurrencyLimitMiddleware, limit=settings.max_concurrency,
+                       retry_after_s=settings.retry_after_s)
     app.add_middleware(MetricsMiddleware)
     return app
 

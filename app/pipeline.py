@@ -10,6 +10,11 @@ Fallbacks (``source: "fallback"``, always with a ``reason``; counted in ``ssp_fa
 * the decoder lost the agent's chain at step k: the decoder's own continuation (model steps
   before k, then constant velocity from the last chained step; ``chain_lost``);
 * non-finite model output: constant velocity from the last two observed steps (``non_finite``).
+
+Then every position is bounded (:func:`app.limits.bound_positions`): finite, and at future step
+k within ``k * step_s * MAX_SPEED_M_S`` of the agent's last observed position. Before any of
+this, :func:`plan_request` refuses agents faster than ``MAX_SPEED_M_S`` between observed points
+and counts the windows over the whole request.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import orjson
 
 from app import metrics
 from app.batching import JobResult
+from app.limits import MAX_ERRORS, bound_positions, speed_errors, window_error
 from app.schemas import PredictRequest
 from app.settings import Settings
 from app.store import Scene, ServedModel
@@ -45,9 +51,16 @@ def reason_chain_lost(step: int, pred_steps: int) -> str:
 class PlanError(ValueError):
     """A request that validates but cannot be served as sent (answered as a 422)."""
 
-    def __init__(self, loc: tuple[str | int, ...], msg: str, type_: str) -> None:
+    def __init__(self, loc: tuple[str | int, ...], msg: str, type_: str,
+                 more: list[dict[str, Any]] | None = None) -> None:
         super().__init__(msg)
-        self.errors = [{"type": type_, "loc": loc, "msg": msg, "input": None}]
+        self.errors = [{"type": type_, "loc": loc, "msg": msg, "input": None}, *(more or [])]
+
+    @classmethod
+    def of(cls, errors: list[dict[str, Any]]) -> PlanError:
+        """From errors in pydantic's format (:func:`app.limits.error`)."""
+        first = errors[0]
+        return cls(first["loc"], first["msg"], first["type"], errors[1:])
 
 
 @dataclass
@@ -75,8 +88,20 @@ class RequestPlan:
     agent_count: int
 
 
+@dataclass
+class _Budget:
+    """Raster windows of the whole request: the limit and those planned so far."""
+
+    limit: int
+    used: int = 0
+
+    @property
+    def left(self) -> int:
+        return self.limit - self.used
+
+
 def _scene_windows(sp: ScenePlan, spec: Any, scene: Scene | None, uses_semantics: bool,
-                   margin_m: float, budget: int, index: int) -> None:
+                   margin_m: float, budget: _Budget, index: int) -> None:
     last = sp.hist.last_m
     n = len(last)
     assign = np.full(n, -1, np.int64)
@@ -97,13 +122,17 @@ def _scene_windows(sp: ScenePlan, spec: Any, scene: Scene | None, uses_semantics
             rest = ~inside
     if rest.any():
         try:
-            wp = plan_windows(last[rest], spec, margin_m, budget - len(windows))
+            wp = plan_windows(last[rest], spec, margin_m, budget.left - len(windows))
         except TooManyWindows as e:
-            raise PlanError(("body", "scenes", index, "agents"),
-                            f"{e} (windows per request)", "too_many_windows") from e
+            raise PlanError.of([window_error(budget.used + len(windows) + e.needed, budget.limit,
+                                             ("body", "scenes", index, "agents"))]) from e
         assign[rest] = wp.assign + len(windows)
         windows.extend(wp.windows)
         sems.extend([None] * len(wp.windows))
+    if len(windows) > budget.left:  # the scene's fixed or single window over the budget
+        raise PlanError.of([window_error(budget.used + len(windows), budget.limit,
+                                         ("body", "scenes", index, "agents"))])
+    budget.used += len(windows)
     slot = np.zeros(n, np.int64)
     for w, (window, sem) in enumerate(zip(windows, sems, strict=True)):
         mine = assign == w
@@ -120,8 +149,10 @@ def plan_request(req: PredictRequest, model: ServedModel, scenes: list[Scene | N
     scene with windows (:func:`plan_scenes`).
 
     Raises:
-        PlanError: the agents need more windows than ``max_windows_per_request``, or a scene
-            bundle does not fit the model.
+        PlanError: an agent moves faster than ``MAX_SPEED_M_S`` between two observed points
+            (checked for every scene before any window is planned), the scenes need more
+            windows than ``max_windows_per_request`` together, or a scene bundle does not fit
+            the model.
     """
     pred = model.predictor
     plans = [ScenePlan(s.scene_id, [a.id for a in s.agents],
@@ -145,13 +176,18 @@ def plan_scenes(plans: list[ScenePlan], model: ServedModel, scenes: list[Scene |
         PlanError: as :func:`plan_request`; ``loc`` is ``("body", "scenes", i, field)``.
     """
     pred = model.predictor
+    too_fast: list[dict[str, Any]] = []
+    for i, sp in enumerate(plans):
+        too_fast += speed_errors(sp.hist.max_speed_m_s, ("body", "scenes", i, "agents"),
+                                 MAX_ERRORS + 1 - len(too_fast))
+    if too_fast:
+        raise PlanError.of(too_fast)
     items: list[WindowInput] = []
     groups: list[int] = []
-    budget = settings.max_windows_per_request
+    budget = _Budget(settings.max_windows_per_request)
     for i, (sp, scene) in enumerate(zip(plans, scenes, strict=True)):
         _scene_windows(sp, pred.spec, scene, model.uses_semantics, settings.window_margin_m,
                        budget, i)
-        budget -= len(sp.windows)
         items.extend(sp.windows)
         groups.extend([i] * len(sp.windows))
         metrics.SCENE_AGENTS.observe(len(sp.ids))
@@ -183,7 +219,7 @@ def _r(x: float) -> float:
 @dataclass
 class SceneAnswer:
     """One scene's merged predictions after the fallbacks, rounded as ``POST /predict`` sends
-    them (positions and confidence to 4 decimals, covariance to 6).
+    them (positions and confidence to 4 decimals, covariance as float32).
 
     Attributes:
         positions: ``[N, pred_steps, 2]`` metres.
@@ -235,6 +271,8 @@ def merge_scene(sp: ScenePlan, outputs: list[WindowOutput], pred: Any) -> SceneA
         vel = np.nan_to_num(l2 - p2)
         pos[non_finite] = l2[:, None, :] + steps * vel[:, None, :]
     conf[single | non_finite] = 0.0
+    bound_positions(pos, last, pred.step_s)  # finite, at most MAX_SPEED_M_S from "now"
+    conf = np.nan_to_num(conf, nan=0.0)
     fallback = single | non_finite | chain_lost
     if cov is not None:
         _fallback_covariance(pred, sp.hist.tracks_m, fallback, cov, conf)

@@ -51,11 +51,14 @@ class Histories:
         raw_velocity: ``[N, 2]`` metres per model step from the agent's last two *raw* points
             (NaN when it has only one); used to extrapolate agents whose history is shorter than
             one model step.
+        max_speed_m_s: ``[N]`` highest speed between two consecutive raw points (m/s; 0 with
+            one point, inf where two points have the same time).
     """
 
     tracks_m: np.ndarray
     usable: np.ndarray
     raw_velocity: np.ndarray
+    max_speed_m_s: np.ndarray
 
     @property
     def last_m(self) -> np.ndarray:
@@ -118,7 +121,9 @@ def resample_flat(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, time
     tracks = np.full((n, k, 2), np.nan)
     raw_vel = np.full((n, 2), np.nan)
     if n == 0:
-        return Histories(tracks, np.zeros(0, np.int64), raw_vel)
+        return Histories(tracks, np.zeros(0, np.int64), raw_vel, np.zeros(0))
+    # each point's time (s): its timestamp, or its place one model step apart
+    t_all = (np.arange(len(flat)) - np.repeat(starts, lengths)) * float(step_s)
 
     # Raw per-step velocity from the last two points.
     two = lengths >= 2
@@ -141,6 +146,7 @@ def resample_flat(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, time
         idx = np.nonzero(has_t)[0]
         sel = np.repeat(has_t, lengths)
         t_flat = np.asarray(times, dtype=np.float64)[sel]
+        t_all[sel] = t_flat
         sub_len = lengths[idx]
         sub_ends = np.cumsum(sub_len)
         sub_starts = sub_ends - sub_len
@@ -176,7 +182,21 @@ def resample_flat(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, time
         raw_vel[idx] = v
 
     usable = np.isfinite(tracks).all(-1).sum(1)
-    return Histories(tracks, usable, raw_vel)
+    return Histories(tracks, usable, raw_vel, _max_speeds(flat, t_all, lengths))
+
+
+def _max_speeds(flat: np.ndarray, t: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """``[N]`` highest speed between consecutive points of each agent (m/s)."""
+    n = len(lengths)
+    owner = np.repeat(np.arange(n), lengths)
+    same = owner[1:] == owner[:-1]
+    dist = np.hypot(*(flat[1:] - flat[:-1]).T)[same]
+    dt = (t[1:] - t[:-1])[same]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.where(dt > 0, dist / np.where(dt > 0, dt, 1.0), np.inf)
+    out = np.zeros(n)
+    np.maximum.at(out, owner[1:][same], v)
+    return out
 
 
 def resample_reference(positions: np.ndarray, timestamps: np.ndarray | None, step_s: float,
