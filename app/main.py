@@ -2,7 +2,8 @@
 
 Entry points: ``uvicorn app.main:app`` (``make serve``), ``python -m app``, the Dockerfile.
 Models are loaded and warmed up in the lifespan, by default in a background thread so that
-``/healthz`` answers at once and ``/readyz`` answers 503 until every model is ready.
+``/healthz`` answers at once and ``/readyz`` answers 503 until the default model is ready (the
+other models load after it).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from fastapi_offline import FastAPIOffline
 
 from app import errors, metrics
 from app.middleware import BodyLimitMiddleware, MetricsMiddleware
@@ -80,8 +82,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the application (nothing is loaded until the lifespan starts)."""
     settings = settings or get_settings()
     _configure_logging(settings.log_level)
-    app = FastAPI(title="ssp-serve", version="0.1.0", description=DESCRIPTION,
-                  lifespan=lifespan)
+    # /docs (Swagger UI) and /redoc with their scripts and styles served by the app itself
+    # (fastapi-offline's bundle under /static-offline-docs): they work without internet.
+    app = FastAPIOffline(title="ssp-serve", version="0.1.0", description=DESCRIPTION,
+                         lifespan=lifespan)
     app.state.settings = settings
     app.state.registry = ModelRegistry(settings)
     app.state.scenes = SceneStore(app.state.registry.root)

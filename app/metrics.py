@@ -78,7 +78,7 @@ MODEL_INFO = Gauge("ssp_model_info", "Loaded models (value 1).",
                    ["model", "version", "variant", "default"], multiprocess_mode="livemax")
 QUEUE_DEPTH = Gauge("ssp_queue_depth", "Requests waiting for the batch worker.", ["model"],
                     multiprocess_mode="livesum")
-READY = Gauge("ssp_ready", "1 once every model is loaded and warmed up.",
+READY = Gauge("ssp_ready", "1 once the default model is loaded and warmed up.",
               multiprocess_mode="livemin")
 
 for _s in ("model", "fallback"):

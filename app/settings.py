@@ -26,10 +26,14 @@ class Settings(BaseSettings):
     default_model: str = Field("ssp-all", description="Model used when a request names none.")
     load_models: str = Field("*", description="Comma-separated models to load at start-up; "
                                               "'*' = every model in the store. The default "
-                                              "model is always loaded.")
+                                              "model is always loaded, and first.")
     warmup_passes: int = Field(2, ge=0, description="Forward passes run per model at start-up.")
     background_load: bool = Field(True, description="Load models after the server starts "
-                                                    "(/readyz answers 503 meanwhile).")
+                                                    "(/readyz answers 503 until the default "
+                                                    "model is warmed up; the others follow).")
+    allow_reload: bool = Field(True, description="Serve POST /v1/models/reload (pick up new "
+                                                 "or re-exported models and scene bundles "
+                                                 "without a restart).")
 
     # -- request limits ---------------------------------------------------------------------
     max_scenes: int = Field(64, ge=1, description="Scenes per request.")

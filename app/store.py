@@ -78,16 +78,42 @@ class ServedModel:
                 "obs_steps": p.obs_steps, "pred_steps": p.pred_steps}
 
 
+def _files_stamp(path: Path) -> tuple[float, ...]:
+    """Modification times of a model directory's files (0 for a missing one): a re-export
+    changes them, so :meth:`ModelRegistry.reload` knows what to load again."""
+    return tuple(f.stat().st_mtime if f.exists() else 0.0
+                 for f in (path / "manifest.json", path / "model.pt"))
+
+
+def _retire(batcher: Batcher, timeout_s: float) -> None:
+    """Stop a replaced model's worker once its queue is empty (new requests already go to its
+    successor; the windows it has taken are always finished), waiting at most ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while batcher.depth and time.monotonic() < deadline:
+        time.sleep(0.01)
+    batcher.stop()
+
+
 class ModelRegistry:
-    """Finds, loads, warms up and serves the models of the store."""
+    """Finds, loads, warms up and serves the models of the store.
+
+    The default model is loaded first: once it is warmed up the registry is :attr:`ready`
+    (``/readyz`` 200) while the other configured models keep loading (:attr:`pending`;
+    :attr:`complete` once they are all in). A request for a model still pending answers 503
+    with ``Retry-After``, not 404.
+    """
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.root = resolve_store(settings.model_store)
         self.models: dict[str, ServedModel] = {}
+        self.pending: list[str] = []
         self.ready = False
+        self.complete = False
         self.error: str | None = None
         self._lock = threading.Lock()
+        self._load_lock = threading.Lock()  # one loading pass at a time (start-up, reloads)
+        self._stamps: dict[str, tuple[float, ...]] = {}
         metrics.READY.set(0)
 
     # -- discovery ----------------------------------------------------------------------------
@@ -110,26 +136,97 @@ class ModelRegistry:
     # -- loading ------------------------------------------------------------------------------
 
     def load_all(self) -> None:
-        """Load and warm up the configured models (blocking). Sets :attr:`ready` or
-        :attr:`error`; never raises."""
+        """Load and warm up the configured models (blocking), the default first: :attr:`ready`
+        is set as soon as it is served, :attr:`complete` after the others
+        (``SSP_LOAD_MODELS``). A default model that fails sets :attr:`error`; another model
+        that fails is logged and skipped. Never raises."""
         s = self.settings
+        with self._load_lock:
+            try:
+                if s.torch_threads > 0:  # per calling thread: set on the one torch thread
+                    on_torch_thread(torch.set_num_threads, s.torch_threads)
+                names = s.model_names_to_load(self.available())
+                if s.default_model not in names:
+                    raise FileNotFoundError(
+                        f"default model {s.default_model!r} not found in {self.root} "
+                        f"(expected {self.root / s.default_model}/manifest.json and model.pt; "
+                        f"available: {self.available() or 'none'})")
+                self.pending = list(names)
+                self._load_one(s.default_model)
+                self.ready = True
+                metrics.READY.set(1)
+                log.info("ready: default model %s (%d more to load)", s.default_model,
+                         len(self.pending))
+                for name in list(self.pending):
+                    self._load_safely(name)
+                self.complete = True
+                log.info("all models loaded: %s", ", ".join(self.models))
+            except Exception as e:  # reported on /readyz and in the log
+                self.error = f"{type(e).__name__}: {e}"
+                self.pending = []
+                log.error("model loading failed: %s", self.error)
+
+    def _load_safely(self, name: str) -> bool:
+        """:meth:`_load_one`, logging instead of raising (a broken extra model must not take
+        the served ones down); returns whether it loaded."""
         try:
-            if s.torch_threads > 0:  # per calling thread: set on the one torch thread
-                on_torch_thread(torch.set_num_threads, s.torch_threads)
-            names = s.model_names_to_load(self.available())
-            if s.default_model not in names:
-                raise FileNotFoundError(
-                    f"default model {s.default_model!r} not found in {self.root} "
-                    f"(expected {self.root / s.default_model}/manifest.json and model.pt; "
-                    f"available: {self.available() or 'none'})")
-            for name in names:
-                self._load_one(name)
-            self.ready = True
-            metrics.READY.set(1)
-            log.info("ready: %s (default %s)", ", ".join(self.models), s.default_model)
-        except Exception as e:  # reported on /readyz and in the log
-            self.error = f"{type(e).__name__}: {e}"
-            log.error("model loading failed: %s", self.error)
+            self._load_one(name)
+            return True
+        except Exception as e:
+            log.error("model %s could not be loaded: %s: %s", name, type(e).__name__, e)
+            with self._lock:
+                if name in self.pending:
+                    self.pending.remove(name)
+            return False
+
+    def reload(self, names: list[str] | None = None) -> dict[str, list[str]]:
+        """Pick up what changed in the store without a restart (``POST /v1/models/reload``).
+
+        With ``names``, exactly those models are (re)loaded. Without, every model that
+        ``SSP_LOAD_MODELS`` selects and is not served yet is loaded, a served model whose
+        ``manifest.json`` or ``model.pt`` changed since it was loaded is loaded again (the
+        old one keeps answering until the new one is warmed up), and a served model whose
+        directory is gone is dropped (never the default). Blocks while a start-up load runs.
+
+        Raises:
+            ModelNotFound: a name in ``names`` is not in the store.
+        """
+        available = self.available()
+        missing = [n for n in names or [] if n not in available]
+        if missing:
+            raise ModelNotFound(missing[0])
+        report: dict[str, list[str]] = {"loaded": [], "reloaded": [], "unloaded": [],
+                                        "failed": [], "unchanged": []}
+        with self._load_lock:
+            wanted = names if names is not None else \
+                self.settings.model_names_to_load(available)
+            for name in wanted:
+                served = self.models.get(name)
+                if served is not None and names is None \
+                        and self._stamps.get(name) == _files_stamp(served.path):
+                    report["unchanged"].append(name)
+                    continue
+                key = "reloaded" if served is not None else "loaded"
+                report[key if self._load_safely(name) else "failed"].append(name)
+            if names is None:
+                for name in [n for n in self.models if n not in available]:
+                    if name != self.settings.default_model:
+                        self._drop(name)
+                        report["unloaded"].append(name)
+            if self.settings.default_model in self.models and self.error:
+                self.error = None  # a default model that failed at start-up is served now
+                self.ready = True
+                metrics.READY.set(1)
+        log.info("reload: %s", {k: v for k, v in report.items() if v})
+        return report
+
+    def _drop(self, name: str) -> None:
+        with self._lock:
+            served = self.models.pop(name)
+        _retire(served.batcher, self.settings.request_timeout_s)
+        metrics.MODEL_INFO.remove(name, served.predictor.version,
+                                  str(served.manifest.get("variant", "")),
+                                  str(name == self.settings.default_model).lower())
 
     def _load_one(self, name: str) -> None:
         s = self.settings
@@ -143,11 +240,22 @@ class ModelRegistry:
                           max_wait_s=s.batch_wait_ms / 1e3, queue_size=s.queue_size,
                           coalesce=s.batching, name=name)
         batcher.start()
+        stamp = _files_stamp(path)
         served = ServedModel(name, path, pred, batcher,
                              bool(pred.manifest.get("uses_semantics", False)),
                              time.perf_counter() - t0)
         with self._lock:
+            old = self.models.get(name)
             self.models[name] = served
+            self._stamps[name] = stamp
+            if name in self.pending:
+                self.pending.remove(name)
+        if old is not None:  # a reload: the old worker finishes what it was given, then stops
+            _retire(old.batcher, s.request_timeout_s)
+            if old.predictor.version != pred.version:
+                metrics.MODEL_INFO.remove(name, old.predictor.version,
+                                          str(old.manifest.get("variant", "")),
+                                          str(name == s.default_model).lower())
         metrics.MODEL_INFO.labels(model=name, version=pred.version,
                                   variant=str(pred.manifest.get("variant", "")),
                                   default=str(name == s.default_model).lower()).set(1)
@@ -167,12 +275,20 @@ class ModelRegistry:
             return m
         if not self.ready:
             raise NotReady(self.error or "models are loading")
+        if name in self.pending:
+            raise NotReady(f"model {name!r} is still loading")
         raise ModelNotFound(name)
 
     def close(self) -> None:
         """Stop every batch worker."""
         for m in list(self.models.values()):
             m.batcher.stop()
+
+
+def map_legend(classes: list[str]) -> dict[str, str]:
+    """Colour (``#rrggbb``) of each class in ``map.png``; black is no class."""
+    colors = getattr(_semantics, "CLASS_COLORS_RGB", {})
+    return {c: "#{:02x}{:02x}{:02x}".format(*colors[c]) for c in classes if c in colors}
 
 
 @dataclass
@@ -195,20 +311,24 @@ class SceneStore:
         self.scenes: dict[str, Scene] = {}
         self.error: str | None = None
 
-    def load(self) -> None:
-        """Read every bundle; a broken store is logged and served as empty."""
+    def load(self) -> list[str]:
+        """Read every bundle (again, on a reload: the new set replaces the old one at once);
+        a broken store is logged and the scenes already served are kept. Returns the ids."""
         if _semantics is None or not (self.root / SCENES_DIR).is_dir():
-            return
+            return sorted(self.scenes)
         try:
             bundles = _semantics.list_scene_bundles(self.root)
         except Exception as e:
             self.error = f"{type(e).__name__}: {e}"
             log.error("scene bundles could not be read: %s", self.error)
-            return
+            return sorted(self.scenes)
+        scenes = {}
         for b in bundles:
             sem = (np.asarray(b.mask) != 0).astype(np.float32)
-            self.scenes[str(b.scene_id)] = Scene(b, sem)
+            scenes[str(b.scene_id)] = Scene(b, sem)
+        self.scenes, self.error = scenes, None
         log.info("scenes: %s", ", ".join(self.scenes) or "none")
+        return sorted(self.scenes)
 
     def get(self, scene_id: str) -> Scene:
         try:
@@ -224,7 +344,8 @@ class SceneStore:
                   "classes": list(b.classes),
                   "class_shares": {c: round(float(scene.semantics[i].mean()), 6)
                                    for i, c in enumerate(b.classes)},
-                  "map_url": f"/v1/scenes/{scene.scene_id}/map.png"})
+                  "map_url": f"/v1/scenes/{scene.scene_id}/map.png",
+                  "map_legend": map_legend(b.classes)})
         return d
 
     def map_png(self, scene: Scene) -> bytes:

@@ -313,7 +313,7 @@ def service(store: Path, models: list[str], batching: bool, log_path: Path,
             if proc.poll() is not None:
                 raise RuntimeError(f"service exited with {proc.returncode}; see {log_path}")
             try:
-                code, body = _get(url + "/readyz", 2.0)
+                code, body = _get(url + "/readyz?all=true", 2.0)  # every model
             except OSError:
                 code, body = 0, ""
             if code == 200:

@@ -11,7 +11,7 @@ WHAT=${1:-loo}
 SSP="env PYTHONPATH=. .venv/bin/python -m ssp.cli"
 ship() {  # run-dir model-dir [export args]
   local run=$1 dst=$2; shift 2
-  $SSP export "$run/best.pt" "$dst" "$@"
+  $SSP export --force "$run/best.pt" "$dst" "$@"  # re-exports replace the model
   mkdir -p "$dst/logs"
   cp "$run/train.log" "$run/history.json" "$dst/logs/"
 }

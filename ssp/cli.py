@@ -22,7 +22,25 @@ SUBCOMMANDS: list[tuple[str, str]] = [
     ("eval", "ssp.evaluation"),
     ("train", "ssp.train"),
     ("export", "ssp.export"),
+    ("scene", "ssp.scene_def"),
 ]
+
+#: Exit code of a command that failed on its inputs (as argparse's own usage errors).
+EXIT_USAGE = 2
+
+
+class UserError(Exception):
+    """A mistake in what the user asked for (a refused overwrite, a malformed input file):
+    reported by :func:`main` as one ``ssp: error: ...`` line, exit code 2, no traceback."""
+
+
+def error_line(exc: BaseException) -> str:
+    """The one-line message :func:`main` prints for ``exc`` (file errors name the path)."""
+    if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+        msg = str(exc.args[-1]) if len(exc.args) == 1 else f"{exc.strerror}: {exc.filename}"
+    else:
+        msg = str(exc) or type(exc).__name__
+    return "ssp: error: " + " ".join(msg.split())
 
 
 def _import(module: str, required: bool) -> ModuleType | None:
@@ -75,7 +93,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger().setLevel(level)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except (OSError, UserError) as e:  # missing data, model store, checkpoint, scene files
+        log.debug("command failed", exc_info=True)
+        print(error_line(e), file=sys.stderr)
+        return EXIT_USAGE
 
 
 if __name__ == "__main__":

@@ -304,10 +304,14 @@ def load_predictor(path: str | Path) -> Any:
     attributes).
 
     Raises:
+        FileNotFoundError: no manifest.json at ``path``.
         ValueError: unknown kind.
     """
     p = Path(path)
     model_dir = p if p.is_dir() else p.parent
+    if not (model_dir / "manifest.json").is_file():
+        raise FileNotFoundError(f"no model at {model_dir} (expected manifest.json and model.pt "
+                                "there; a model store holds one such directory per model)")
     manifest = json.loads((model_dir / "manifest.json").read_text())
     kind = manifest.get("kind") or "ssp"
     if kind == "ssp" and manifest.get("readout") == "agent":

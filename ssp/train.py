@@ -50,6 +50,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ssp.budget import TimeBudget
 from ssp.data import SceneWindow, windows_for_split
 from ssp.ethucy import SPLITS, data_dir, view_window
 from ssp.fields import encode_targets
@@ -375,6 +376,22 @@ def save_epoch(out: Path, state_path: Path, model: torch.nn.Module,
     return best
 
 
+def train_step(model: SSPNet, opt: torch.optim.Optimizer, samples: list[Sample],
+               args: argparse.Namespace, vector_weight: float, autocast: bool
+               ) -> tuple[torch.Tensor, dict[str, float]]:
+    """One optimiser step on a batch of samples; returns the loss and its parts."""
+    occ, sem, lobs, loc_t, assoc_t = collate(samples)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        loc, assoc = model(occ, sem, lobs)
+    loss, parts = loss_fn(loc.float(), assoc.float(), loc_t, assoc_t, collate_tracks(samples),
+                          args.traj_weight, vector_weight, args.conf_weight)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+    opt.step()
+    return loss, parts
+
+
 def train(args: argparse.Namespace) -> Path:
     """Run (or resume) a training run; returns the path of the best checkpoint."""
     out = Path(args.out or f"runs/{args.variant}-{args.split}")
@@ -414,11 +431,16 @@ def train(args: argparse.Namespace) -> Path:
         "conf_weight": args.conf_weight, "residual": args.residual,
     }
     t_start = time.time() - elapsed0
-    def end_epoch(epoch: int, train_parts: dict[str, float]) -> float:
+    budget = TimeBudget(args.max_minutes * 60, t_start)
+
+    def end_epoch(epoch: int, train_parts: dict[str, float], partial: bool = False) -> float:
         """Validate, record, log and checkpoint; returns the best validation ADE so far."""
+        t_val = time.time()
         val = evaluate_checkpoint_model(model, val_w, masks)
+        budget.note_validation(time.time() - t_val)
         rec = {"epoch": epoch, "step": step, "elapsed_min": (time.time() - t_start) / 60,
-               "lr": opt.param_groups[0]["lr"], "train": train_parts, "val": val}
+               "lr": opt.param_groups[0]["lr"], "train": train_parts, "val": val,
+               "partial": partial}
         history.append(rec)
         log.info("epoch %d%s done: %s", epoch, " (untrained)" if epoch == 0 else "",
                  json.dumps(rec))
@@ -432,8 +454,8 @@ def train(args: argparse.Namespace) -> Path:
     rng = np.random.default_rng(args.seed + epoch0)
     autocast = args.bf16
     for epoch in range(epoch0, args.epochs):
-        if args.max_minutes and (time.time() - t_start) / 60 > args.max_minutes:
-            log.info("time budget of %.0f min reached", args.max_minutes)
+        if budget.must_stop():
+            log.info("time budget of %.2f min reached", args.max_minutes)
             break
         model.train()
         order = rng.permutation(len(train_w))
@@ -443,29 +465,37 @@ def train(args: argparse.Namespace) -> Path:
         bar = tqdm(range(n_batches), desc=f"epoch {epoch + 1}/{args.epochs}", file=sys.stderr,
                    mininterval=10, disable=args.no_progress)
         sums: dict[str, float] = {}
+        done = 0  # steps of this epoch
         for bi in bar:
+            if budget.must_stop():  # within the epoch too: the budget includes validation
+                break
+            t_step = time.time()
             idx = order[bi * args.batch_size:(bi + 1) * args.batch_size]
             samples = [make_sample(train_w[i], masks, k=int(rng.integers(4)),
                                    flip=bool(rng.integers(2))) for i in idx]
-            occ, sem, lobs, loc_t, assoc_t = collate(samples)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
-                loc, assoc = model(occ, sem, lobs)
-            loss, parts = loss_fn(loc.float(), assoc.float(), loc_t, assoc_t,
-                                  collate_tracks(samples), args.traj_weight, vector_weight,
-                                  args.conf_weight)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-            opt.step()
+            loss, parts = train_step(model, opt, samples, args, vector_weight, autocast)
             step += 1
+            done += 1
+            budget.note_step(time.time() - t_step)
             for k_, v in parts.items():
                 sums[k_] = sums.get(k_, 0.0) + v
             bar.set_postfix(loss=f"{loss.item():.4f}")
             if step % 25 == 0:
                 log.info("epoch %d step %d loss %.4f %s", epoch + 1, step, loss.item(),
                          " ".join(f"{k_}={v:.4f}" for k_, v in parts.items()))
+        bar.close()
+        partial = done < n_batches
+        if partial and done == 0:
+            log.info("time budget of %.2f min reached before epoch %d", args.max_minutes,
+                     epoch + 1)
+            break
         sched.step()
-        best = end_epoch(epoch + 1, {k_: v / max(n_batches, 1) for k_, v in sums.items()})
+        best = end_epoch(epoch + 1, {k_: v / max(done, 1) for k_, v in sums.items()}, partial)
+        if partial:
+            log.info("time budget of %.2f min reached after %d of %d steps of epoch %d "
+                     "(validated and checkpointed as epoch %d)", args.max_minutes, done,
+                     n_batches, epoch + 1, epoch + 1)
+            break
         rng = np.random.default_rng(args.seed + epoch + 1)
     log.info("done: best val ADE %.4f m", best)
     return out / "best.pt"
@@ -498,7 +528,10 @@ def add_parser(sub: Any) -> None:
                    help="windows drawn per epoch (0 = all train windows)")
     p.add_argument("--val-windows", type=int, default=300,
                    help="validation windows used for model selection (0 = all)")
-    p.add_argument("--max-minutes", type=float, default=0.0, help="stop after this time budget")
+    p.add_argument("--max-minutes", type=float, default=0.0,
+                   help="wall-clock budget of the whole run, validations included (0 = none): "
+                        "checked before every step, a partial last epoch is validated and "
+                        "checkpointed")
     p.add_argument("--batch-size", type=int, default=20)
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--lr-step", type=int, default=4, help="epochs between lr decays")
@@ -512,7 +545,8 @@ def add_parser(sub: Any) -> None:
                         "whose vectors follow from the positions, 1 with --residual field)")
     p.add_argument("--conf-weight", type=float, default=1.0,
                    help="weight of the confidences' MSE; 0 keeps them at the prior's (the "
-                        "motion head then learns velocity changes from the trajectory loss only)")
+                        "motion head then learns velocity changes from the trajectory loss "
+                        "only; every shipped I3 model used 0)")
     p.add_argument("--residual", default="motion", choices=("motion", "field"),
                    help="what the head predicts over the constant-velocity prior: each agent's "
                         "velocity change + confidences (motion), or all field channels (field)")

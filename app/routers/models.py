@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import asyncio
 from typing import Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, HTTPException, Request
+from pydantic import BaseModel, ConfigDict, Field
 
-from app.dependencies import PredictorDep, RegistryDep, SettingsDep
+from app.dependencies import PredictorDep, RegistryDep, ScenesDep, SettingsDep
 from app.store import ServedModel
 
 router = APIRouter(prefix="/v1/models", tags=["models"])
@@ -22,7 +24,35 @@ async def list_models(registry: RegistryDep, settings: SettingsDep) -> dict[str,
     served = [_summary(m, settings.default_model) for m in registry.models.values()]
     return {"default": settings.default_model, "ready": registry.ready,
             "models": sorted(served, key=lambda d: d["name"]),
-            "in_store_not_loaded": [n for n in registry.available() if n not in registry.models]}
+            "loading": list(registry.pending),
+            "in_store_not_loaded": [n for n in registry.available()
+                                    if n not in registry.models and n not in registry.pending]}
+
+
+class ReloadRequest(BaseModel):
+    """Body of ``POST /v1/models/reload`` (optional)."""
+
+    model_config = ConfigDict(extra="forbid")
+    models: list[str] | None = Field(
+        None, description="Models to (re)load; omitted: every model SSP_LOAD_MODELS selects "
+                          "that is new or whose files changed.")
+
+
+@router.post("/reload", summary="Pick up new or re-exported models and scene bundles",
+             responses={403: {"description": "Reloading is off (SSP_ALLOW_RELOAD=false)"},
+                        404: {"description": "A named model is not in the store"}})
+async def reload_store(request: Request, registry: RegistryDep, scenes: ScenesDep,
+                       settings: SettingsDep, body: ReloadRequest | None = None
+                       ) -> dict[str, Any]:
+    """Rescan ``SSP_MODEL_STORE``: load the models exported since start-up, load again the
+    ones whose ``model.pt`` or ``manifest.json`` changed (the old one answers until the new
+    one is warmed up), drop the ones removed, and re-read ``scenes/``. Answers when done."""
+    if not settings.allow_reload:
+        raise HTTPException(403, "reloading is off (SSP_ALLOW_RELOAD=false): restart instead")
+    names = body.models if body is not None else None
+    report = await asyncio.to_thread(registry.reload, names)
+    scene_ids = await asyncio.to_thread(scenes.load)
+    return {**report, "models": sorted(registry.models), "scenes": scene_ids}
 
 
 @router.get("/{name}", summary="One model's manifest",
