@@ -1,4 +1,5 @@
-# Fresh-machine entry points: `make serve` (start the service) and `make test` (run the tests).
+# Fresh-machine entry points: `make serve` (start the service; `make up` / `make down` in the
+# background) and `make test` (run the tests).
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -6,7 +7,7 @@ HOST ?= 127.0.0.1
 PORT ?= 8000
 export SSP_DATA ?= $(abspath ../shared/datasets/ethucy)
 
-.PHONY: install test lint serve bench bench-stages loadtest loadtest-quick clean
+.PHONY: install test lint serve up down bench bench-stages loadtest loadtest-quick clean
 
 install: $(VENV)/.installed
 
@@ -24,6 +25,14 @@ test: install
 
 serve: install
 	$(BIN)/uvicorn app.main:app --host $(HOST) --port $(PORT)
+
+# One-terminal quick start: the server in the background (log .ssp-serve.log), back once
+# /readyz answers (the default model is warmed up); `make down` stops it.
+up: install
+	$(BIN)/python scripts/serve_bg.py up --host $(HOST) --port $(PORT)
+
+down:
+	$(BIN)/python scripts/serve_bg.py down
 
 bench: install
 	$(BIN)/python bench/bench_core.py
