@@ -10,6 +10,7 @@ directory if it exists there, else from the repository root)::
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import threading
@@ -78,11 +79,14 @@ class ServedModel:
                 "obs_steps": p.obs_steps, "pred_steps": p.pred_steps}
 
 
-def _files_stamp(path: Path) -> tuple[float, ...]:
-    """Modification times of a model directory's files (0 for a missing one): a re-export
-    changes them, so :meth:`ModelRegistry.reload` knows what to load again."""
-    return tuple(f.stat().st_mtime if f.exists() else 0.0
-                 for f in (path / "manifest.json", path / "model.pt"))
+def _files_stamp(path: Path) -> tuple[Any, ...]:
+    """What identifies a model directory's export: the manifest's sha256 (every export writes
+    a new one) and model.pt's size and modification time; :meth:`ModelRegistry.reload` loads a
+    model again when it changed."""
+    man, pt = path / "manifest.json", path / "model.pt"
+    digest = hashlib.sha256(man.read_bytes()).hexdigest() if man.is_file() else ""
+    st = pt.stat() if pt.is_file() else None
+    return digest, st.st_size if st else -1, st.st_mtime_ns if st else -1
 
 
 def _retire(batcher: Batcher, timeout_s: float) -> None:
@@ -113,7 +117,7 @@ class ModelRegistry:
         self.error: str | None = None
         self._lock = threading.Lock()
         self._load_lock = threading.Lock()  # one loading pass at a time (start-up, reloads)
-        self._stamps: dict[str, tuple[float, ...]] = {}
+        self._stamps: dict[str, tuple[Any, ...]] = {}
         metrics.READY.set(0)
 
     # -- discovery ----------------------------------------------------------------------------

@@ -308,7 +308,7 @@ def load_predictor(path: str | Path) -> Any:
         ValueError: unknown kind.
     """
     p = Path(path)
-    model_dir = p if p.is_dir() else p.parent
+    model_dir = p if p.is_dir() or not p.exists() else p.parent
     if not (model_dir / "manifest.json").is_file():
         raise FileNotFoundError(f"no model at {model_dir} (expected manifest.json and model.pt "
                                 "there; a model store holds one such directory per model)")

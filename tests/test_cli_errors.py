@@ -1,0 +1,80 @@
+"""Every `ssp` command answers a missing data directory, model, checkpoint or scene file with
+one `ssp: error: ...` line and exit code 2, never a traceback."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ssp.cli import EXIT_USAGE, main
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _one_error_line(capsys: pytest.CaptureFixture[str], *needles: str) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    errors = [line for line in err if line.startswith("ssp: error: ")]
+    assert len(errors) == 1, err
+    assert "Traceback" not in "\n".join(err)
+    for n in needles:
+        assert n in errors[0], errors[0]
+    return errors[0]
+
+
+@pytest.mark.parametrize("argv", [
+    ["eval", "--method", "cv", "--splits", "hotel", "--data", "{missing}"],
+    ["train", "--split", "hotel", "--data", "{missing}", "--out", "{tmp}/run"],
+])
+def test_missing_data_directory(argv: list[str], tmp_path: Path,
+                                capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "no-such-data"
+    argv = [a.format(missing=missing, tmp=tmp_path) for a in argv]
+    assert main(argv) == EXIT_USAGE
+    _one_error_line(capsys, str(missing), "SSP_DATA")
+
+
+def test_missing_model_directory(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "model_store" / "nope"
+    assert main(["eval", "--method", "model", "--model", str(missing), "--splits",
+                 "hotel"]) == EXIT_USAGE
+    _one_error_line(capsys, "no model at", str(missing), "manifest.json")
+
+
+def test_missing_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["export", str(tmp_path / "best.pt"), str(tmp_path / "m")]) == EXIT_USAGE
+    _one_error_line(capsys, str(tmp_path / "best.pt"))
+    assert not (tmp_path / "m").exists()
+
+
+def test_export_refuses_to_overwrite_a_model(tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    model = tmp_path / "model_store" / "ssp-all"
+    model.mkdir(parents=True)
+    (model / "manifest.json").write_text('{"name": "ssp-all"}')
+    assert main(["export", str(tmp_path / "best.pt"), str(model)]) == EXIT_USAGE
+    _one_error_line(capsys, "already holds a model", "--force")
+    assert json.loads((model / "manifest.json").read_text()) == {"name": "ssp-all"}
+    assert main(["export", str(tmp_path / "best.pt")]) == EXIT_USAGE
+    _one_error_line(capsys, "OUT_DIR", "--name")
+
+
+def test_missing_scene_definition(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["scene", "build", str(tmp_path / "my_scene.json"), "--store",
+                 str(tmp_path)]) == EXIT_USAGE
+    _one_error_line(capsys, "my_scene.json")
+
+
+def test_console_command_prints_one_line(tmp_path: Path) -> None:
+    env = {**os.environ, "SSP_DATA": str(tmp_path / "nothing-here"), "PYTHONPATH": str(REPO)}
+    r = subprocess.run([sys.executable, "-m", "ssp.cli", "eval", "--method", "cv", "--splits",
+                        "hotel"], capture_output=True, text=True, env=env, cwd=tmp_path,
+                       timeout=120)
+    assert r.returncode == EXIT_USAGE
+    assert r.stderr.strip().splitlines() == [
+        f"ssp: error: no ETH/UCY data at {tmp_path / 'nothing-here'} (expected splits.json); "
+        "pass --data DIR or set SSP_DATA"]
