@@ -1,0 +1,116 @@
+"""ssp_client against a real HTTP server (uvicorn on a loopback port, in a thread), and
+scripts/serve_bg.py (`make up` / `make down`) as a background process."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import uvicorn
+from app_testlib import CELL_M, DRIFT_CELLS, REPO, make_settings
+
+from app.main import create_app
+from ssp_client import Agent, Scene, SSPClient, SSPError
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(model_store: Path) -> Iterator[str]:
+    port = _free_port()
+    app = create_app(make_settings(model_store, load_models="*"))
+    srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    t = threading.Thread(target=srv.run, daemon=True)
+    t.start()
+    url = f"http://127.0.0.1:{port}"
+    SSPClient(url).wait_ready(30)
+    yield url
+    srv.should_exit = True
+    t.join(10)
+
+
+def test_predict_typed(server: str) -> None:
+    c = SSPClient(server)
+    assert c.health()
+    walk = [(1.0 + 0.3 * k, 2.0) for k in range(8)]
+    pred = c.predict([Agent("a", walk), Agent("b", [(8.0, 8.0)])])
+    assert pred.model["name"] == "ssp-all" and pred.model["pred_steps"] == 12
+    a, b = pred.scenes[0].agents
+    assert (a.id, a.source, b.source) == ("a", "model", "fallback")
+    # the synthetic model drifts DRIFT_CELLS cells per step along +x from the last position
+    xs = np.array(a.positions)[:, 0]
+    assert np.allclose(xs, walk[-1][0] + DRIFT_CELLS * CELL_M * np.arange(1, 13), atol=1e-3)
+    assert b.positions == [(8.0, 8.0)] * 12 and "one observed" in b.reason
+    assert pred.scenes[0].by_id()["a"] is a
+
+
+def test_scene_id_timestamps_and_model_by_name(server: str) -> None:
+    c = SSPClient(server)
+    assert [s["scene_id"] for s in c.scenes()] == ["plaza"]
+    assert c.scene_map_png("plaza")[:4] == b"\x89PNG"
+    ts = [0.0, 0.2, 0.4, 0.6, 0.8]  # 5 Hz: resampled to 0.4 s
+    agent = Agent("t", [(1.0 + 0.15 * i, 1.0) for i in range(5)], ts)
+    pred = c.predict_scenes([Scene([agent], "plaza")], model="ssp-lost")
+    assert pred.model["name"] == "ssp-lost" and pred.scenes[0].scene_id == "plaza"
+    assert pred.scenes[0].agents[0].source == "fallback"  # ssp-lost loses every chain
+    assert "ssp-sem" in [m["name"] for m in c.models()["models"]]
+    assert c.model("ssp-sem")["manifest"]["uses_semantics"] is True
+
+
+def test_errors_raise_ssp_error(server: str) -> None:
+    c = SSPClient(server)
+    with pytest.raises(SSPError) as e:
+        c.predict([Agent("a", [(1.0, 1.0)]), Agent("a", [(2.0, 2.0)])])
+    assert e.value.status == 422 and isinstance(e.value.detail, list)
+    assert "body.scenes.0.agents" in str(e.value)
+    with pytest.raises(SSPError) as e:
+        c.predict([Agent("a", [(1.0, 1.0)])], model="nope")
+    assert e.value.status == 404 and "unknown model 'nope'" in str(e.value)
+    with pytest.raises(SSPError) as e:
+        SSPClient(f"http://127.0.0.1:{_free_port()}", timeout_s=2).models()
+    assert e.value.status == 0 and "cannot reach" in str(e.value)
+
+
+def test_make_up_and_down(tmp_path: Path, model_store: Path) -> None:
+    port = _free_port()
+    env = {**os.environ, "SSP_MODEL_STORE": str(model_store), "SSP_LOAD_MODELS": "ssp-all",
+           "SSP_WARMUP_PASSES": "1", "PYTHONPATH": str(REPO)}
+    script = [sys.executable, str(REPO / "scripts" / "serve_bg.py")]
+    up = subprocess.run([*script, "up", "--port", str(port), "--timeout-s", "60"], cwd=tmp_path,
+                        env=env, capture_output=True, text=True, timeout=90)
+    try:
+        assert up.returncode == 0, up.stderr
+        assert f"ready at http://127.0.0.1:{port}" in up.stdout
+        assert SSPClient(f"http://127.0.0.1:{port}").ready()["models"] == ["ssp-all"]
+        again = subprocess.run([*script, "up", "--port", str(port)], cwd=tmp_path, env=env,
+                               capture_output=True, text=True, timeout=30)
+        assert again.returncode == 1 and "already running" in again.stderr
+    finally:
+        down = subprocess.run([*script, "down"], cwd=tmp_path, env=env, capture_output=True,
+                              text=True, timeout=30)
+    assert down.returncode == 0 and "stopped" in down.stdout
+    assert not (tmp_path / ".ssp-serve.pid").exists()
+    time.sleep(0.2)
+    assert not SSPClient(f"http://127.0.0.1:{port}", timeout_s=2).health()
+
+
+def test_make_up_reports_a_failed_start(tmp_path: Path) -> None:
+    env = {**os.environ, "SSP_MODEL_STORE": str(tmp_path / "empty"), "PYTHONPATH": str(REPO)}
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "serve_bg.py"), "up", "--port",
+                        str(_free_port()), "--timeout-s", "60"], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=90)
+    assert r.returncode == 1
+    assert "failed to load its default model" in r.stderr and "ssp-all" in r.stderr
+    assert not (tmp_path / ".ssp-serve.pid").exists()

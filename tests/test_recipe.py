@@ -1,0 +1,80 @@
+"""The README's recipe end to end on a tiny budget: `ssp train` (a few seconds, stopped inside
+its epoch by --max-minutes with the validation inside the budget), `ssp export` (the served
+name is the directory's name; overwriting refused; an untrained export flagged), then the
+running service picks the model up with POST /v1/models/reload and answers by its name."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.settings import Settings
+from ssp.cli import EXIT_USAGE, main
+
+REPO = Path(__file__).resolve().parents[1]
+BUDGET_MIN = 0.05  # 3 s
+WALKERS = {"scenes": [{"agents": [  # hotel, biwi_hotel.txt-like walkers (metres)
+    {"id": "a", "positions": [[1.0 + 0.35 * k, -3.0] for k in range(8)]},
+    {"id": "b", "positions": [[4.0, -8.0 + 0.3 * k] for k in range(8)]}]}]}
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Path:
+    """A model store holding the shipped default model (linked) and nothing else."""
+    s = tmp_path / "model_store"
+    s.mkdir()
+    (s / "ssp-all").symlink_to(REPO / "model_store" / "ssp-all")
+    return s
+
+
+def test_train_export_reload_predict(tmp_path: Path, store: Path,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    settings = Settings(model_store=store, background_load=False, warmup_passes=1)
+    with TestClient(create_app(settings), raise_server_exceptions=False) as service:
+        assert service.get("/readyz").json()["models"] == ["ssp-all"]
+
+        run = tmp_path / "runs" / "my-i3-hotel"
+        assert main(["train", "--split", "hotel", "--variant", "i3", "--conf-weight", "0",
+                     "--max-minutes", str(BUDGET_MIN), "--epochs", "3", "--epoch-windows",
+                     "2000", "--batch-size", "2", "--val-windows", "4", "--threads", "1",
+                     "--no-progress", "--out", str(run)]) == 0
+        history = json.loads((run / "history.json").read_text())
+        last = history[-1]
+        assert [r["epoch"] for r in history] == [0, 1]  # stopped inside epoch 1 of 3
+        assert last["partial"] is True and 0 < last["step"] < 1000
+        assert last["elapsed_min"] * 60 <= BUDGET_MIN * 60 + 1.5  # validation included
+        assert (run / "epoch001.pt").is_file() and (run / "best.pt").is_file()
+
+        # the untrained epoch 0 exported: said loudly, and flagged in the manifest
+        assert main(["export", str(run / "epoch000.pt"), str(store / "my-untrained"),
+                     "--no-metrics"]) == 0
+        assert "WARNING: my-untrained is the UNTRAINED network" in capsys.readouterr().err
+        man = json.loads((store / "my-untrained" / "manifest.json").read_text())
+        assert man["untrained"] is True and man["name"] == "my-untrained"
+
+        assert main(["export", str(run / "epoch001.pt"), str(store / "my-i3-hotel"),
+                     "--no-metrics"]) == 0
+        printed = json.loads(capsys.readouterr().out)
+        assert printed["name"] == "my-i3-hotel" and printed["untrained"] is False
+        man = json.loads((store / "my-i3-hotel" / "manifest.json").read_text())
+        assert man["name"] == "my-i3-hotel" and man["training"]["epoch"] == 1
+        assert main(["export", str(run / "epoch000.pt"), str(store / "my-i3-hotel"),
+                     "--no-metrics"]) == EXIT_USAGE  # no silent overwrite
+        assert "--force" in capsys.readouterr().err
+        assert json.loads((store / "my-i3-hotel" / "manifest.json").read_text()) == man
+
+        rep = service.post("/v1/models/reload").json()
+        assert sorted(rep["loaded"]) == ["my-i3-hotel", "my-untrained"]
+        assert service.get("/v1/models/my-i3-hotel").json()["manifest"]["untrained"] is False
+        r = service.post("/predict", json={**WALKERS, "model": "my-i3-hotel"})
+        assert r.status_code == 200, r.text
+        out = r.json()
+        assert out["model"]["name"] == "my-i3-hotel"
+        agents = out["scenes"][0]["agents"]
+        assert [a["id"] for a in agents] == ["a", "b"]
+        assert all(len(a["positions"]) == 12 and a["source"] == "model" for a in agents)
+        assert agents[0]["positions"][-1][0] > 1.0 + 0.35 * 7  # keeps walking along +x
