@@ -29,6 +29,8 @@ from pathlib import Path
 
 import pytest
 
+from ssp.ethucy import data_dir
+
 REPO = Path(__file__).resolve().parents[1]
 DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md")), REPO / "loadtest" / "README.md"]
 SHELLS = {"sh", "bash", "shell"}
@@ -277,8 +279,7 @@ def _run(block: Block, clone: Path, port: int | None) -> str:
     if port is not None:
         text = re.sub(r"(localhost|127\.0\.0\.1):8000", rf"\g<1>:{port}", text)
     env = {"PATH": "/usr/bin:/bin", "HOME": str(clone), "PYTHONPATH": str(REPO),
-           "SSP_DATA": __import__("ssp.ethucy", fromlist=["data_dir"]).data_dir().as_posix(),
-           "OMP_NUM_THREADS": "1"}
+           "SSP_DATA": str(data_dir()), "OMP_NUM_THREADS": "1"}
     if block.lang == "python":
         script = clone / f"_block_{block.line}.py"
         script.write_text(text)
