@@ -221,6 +221,8 @@ class ModelRegistry:
                 self.error = None  # a default model that failed at start-up is served now
                 self.ready = True
                 metrics.READY.set(1)
+            if self.ready and names is None:
+                self.complete = not self.pending
         log.info("reload: %s", {k: v for k, v in report.items() if v})
         return report
 

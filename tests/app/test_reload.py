@@ -127,6 +127,20 @@ def test_reload_reads_new_scene_bundles_with_a_map_legend(tmp_path: Path, model_
         assert r.status_code == 200 and r.json()["scenes"][0]["windows"] == 1
 
 
+def test_reload_serves_a_default_model_that_was_missing(tmp_path: Path, model_store: Path
+                                                        ) -> None:
+    store = tmp_path / "store"
+    store.mkdir()
+    with TestClient(create_app(make_settings(store)), raise_server_exceptions=False) as c:
+        r = c.get("/readyz")
+        assert r.status_code == 503 and r.json()["status"] == "error"
+        shutil.copytree(model_store / "ssp-all", store / "ssp-all")
+        assert c.post("/v1/models/reload").json()["loaded"] == ["ssp-all"]
+        assert c.get("/readyz").status_code == 200
+        assert c.get("/readyz", params={"all": "true"}).status_code == 200
+        assert c.post("/predict", json=BODY).status_code == 200
+
+
 def test_reload_can_be_switched_off(make_client) -> None:
     c = make_client(allow_reload=False)
     r = c.post("/v1/models/reload")
