@@ -11,12 +11,14 @@ Blocks marked `<!-- doc-test -->` on the line before the fence are run as printe
 document order, in a copy of the clone (links to the repository, with a model store of its own,
 so what they write stays there), after the set-up; blocks marked `<!-- doc-test: server -->`
 run against a service started from that copy (the real default model), with its port in place
-of 8000. A `curl` block must not answer an error (`"detail"`).
+of 8000. A `curl` block must not answer an error (`"detail"`), and where a ```json block follows
+it, the answer's trajectories must be the ones printed there.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import shlex
 import socket
@@ -27,6 +29,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ssp.ethucy import data_dir
@@ -297,9 +300,22 @@ def _run(block: Block, clone: Path, port: int | None) -> str:
                          ids=lambda d: str(d.relative_to(REPO)))
 def test_marked_blocks_run_as_printed(doc: Path, clone: Path,
                                       request: pytest.FixtureRequest) -> None:
-    for block in blocks(doc):
+    bs = blocks(doc)
+    for k, block in enumerate(bs):
         if block.mark is None:
             continue
         port = request.getfixturevalue("server") if block.mark == "server" else None
         out = _run(block, clone, port)
         assert out.strip(), f"{block.where()} printed nothing"
+        if k + 1 < len(bs) and bs[k + 1].lang == "json" and "curl" in block.text:
+            _same_trajectories(json.loads(out), json.loads(bs[k + 1].text), bs[k + 1])
+
+
+def _same_trajectories(got: dict, printed: dict, where: Block) -> None:
+    """The printed answer's model, agents, sources and positions (to 2 mm) are the real ones."""
+    assert got["model"]["name"] == printed["model"]["name"], where.where()
+    for gs, ps in zip(got["scenes"], printed["scenes"], strict=True):
+        for ga, pa in zip(gs["agents"], ps["agents"], strict=True):
+            assert (ga["id"], ga["source"]) == (pa["id"], pa["source"]), where.where()
+            err = np.abs(np.asarray(ga["positions"]) - np.asarray(pa["positions"])).max()
+            assert err < 2e-3, f"{where.where()}: agent {pa['id']} is {err:.4f} m off"
