@@ -78,3 +78,12 @@ def test_console_command_prints_one_line(tmp_path: Path) -> None:
     assert r.stderr.strip().splitlines() == [
         f"ssp: error: no ETH/UCY data at {tmp_path / 'nothing-here'} (expected splits.json); "
         "pass --data DIR or set SSP_DATA"]
+
+
+def test_scene_tool_missing_data(tmp_path: Path) -> None:
+    env = {**os.environ, "SSP_DATA": str(tmp_path / "nothing-here"), "PYTHONPATH": str(REPO)}
+    r = subprocess.run([sys.executable, str(REPO / "tools" / "scene_tool.py"), "check"],
+                       capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
+    assert r.returncode == EXIT_USAGE
+    (line,) = r.stderr.strip().splitlines()
+    assert line.startswith("scene_tool: error: no ETH/UCY data at ")

@@ -416,9 +416,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run a subcommand; a missing data directory, annotation or bundle is one
+    ``scene_tool: error: ...`` line and exit code 2 (as ``ssp``), not a traceback."""
+    from ssp.cli import EXIT_USAGE, UserError, error_line
+
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     args = build_parser().parse_args(argv)
-    return int(args.func(args))
+    try:
+        return int(args.func(args))
+    except (OSError, UserError) as e:
+        print(error_line(e).replace("ssp:", "scene_tool:", 1), file=sys.stderr)
+        return EXIT_USAGE
 
 
 if __name__ == "__main__":

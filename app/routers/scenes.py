@@ -8,6 +8,12 @@ from fastapi import APIRouter
 from fastapi.responses import Response
 
 from app.dependencies import ScenesDep
+from app.store import map_legend
+
+try:
+    from ssp.semantics import CLASSES
+except ImportError:  # pragma: no cover - the service lists no scenes then
+    CLASSES = ()
 
 router = APIRouter(prefix="/v1/scenes", tags=["scenes"])
 
@@ -23,7 +29,14 @@ async def get_scene(scene_id: str, scenes: ScenesDep) -> dict[str, Any]:
     return scenes.describe(scenes.get(scene_id))
 
 
+_LEGEND = ", ".join(f"{c} {h}" for c, h in map_legend(list(CLASSES)).items())
+
+
 @router.get("/{scene_id}/map.png", summary="The scene's classes as a picture (+y up)",
+            description="512 x 512 px over the scene's 25.6 m window (0.05 m per pixel), "
+                        f"+x right, +y up. Colours: {_LEGEND}; overlapping classes are "
+                        "blended, black is no class (not annotated). The same legend is "
+                        "`map_legend` of GET /v1/scenes/{scene_id}.",
             response_class=Response,
             responses={200: {"content": {"image/png": {}}}, 404: {"description": "Unknown"}})
 async def get_scene_map(scene_id: str, scenes: ScenesDep) -> Response:

@@ -39,3 +39,9 @@ def test_swagger_bundle_is_the_real_library(client) -> None:
     js = client.get("/static-offline-docs/swagger-ui-bundle.js")
     assert js.status_code == 200 and len(js.content) > 500_000
     assert "SwaggerUIBundle" in js.text[:2_000_000]
+
+
+def test_map_png_legend_is_in_the_api_description(client) -> None:
+    op = client.get("/openapi.json").json()["paths"]["/v1/scenes/{scene_id}/map.png"]["get"]
+    assert "walkable #e6c878" in op["description"] and "+y up" in op["description"]
+    assert client.get("/v1/scenes/plaza").json()["map_legend"]["non_drivable"] == "#d23232"
