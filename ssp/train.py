@@ -392,6 +392,59 @@ def train_step(model: SSPNet, opt: torch.optim.Optimizer, samples: list[Sample],
     return loss, parts
 
 
+def run_meta(args: argparse.Namespace, cfg: NetConfig, root: Path, vector_weight: float
+             ) -> dict[str, Any]:
+    """The ``meta`` block of every checkpoint: how to rebuild and reproduce the run."""
+    return {
+        "split": args.split, "variant": args.variant, "net": cfg.to_dict(), "seed": args.seed,
+        "command": "ssp " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
+        "train_files": split_files(args.split, "train", root),
+        "val_files": split_files(args.split, "val", root),
+        "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
+        "traj_weight": args.traj_weight, "vector_weight": vector_weight,
+        "conf_weight": args.conf_weight, "residual": args.residual,
+    }
+
+
+def run_epoch(model: SSPNet, opt: torch.optim.Optimizer, train_w: list[SceneWindow],
+              masks: dict[str, np.ndarray], rng: np.random.Generator, args: argparse.Namespace,
+              vector_weight: float, budget: TimeBudget, epoch: int, step: int
+              ) -> tuple[dict[str, float], int, int]:
+    """One epoch of training steps (``args.epoch_windows`` windows, all if 0), stopped early
+    when the time budget would not hold another step and the validation after it.
+
+    Returns ``(sums of the loss parts, steps done, steps the full epoch has)``; ``step`` is the
+    run's step count before the epoch (for the log).
+    """
+    model.train()
+    order = rng.permutation(len(train_w))
+    if args.epoch_windows:
+        order = order[: args.epoch_windows]
+    n_batches = len(order) // args.batch_size
+    bar = tqdm(range(n_batches), desc=f"epoch {epoch + 1}/{args.epochs}", file=sys.stderr,
+               mininterval=10, disable=args.no_progress)
+    sums: dict[str, float] = {}
+    done = 0
+    for bi in bar:
+        if budget.must_stop():  # within the epoch too: the budget includes validation
+            break
+        t_step = time.time()
+        idx = order[bi * args.batch_size:(bi + 1) * args.batch_size]
+        samples = [make_sample(train_w[i], masks, k=int(rng.integers(4)),
+                               flip=bool(rng.integers(2))) for i in idx]
+        loss, parts = train_step(model, opt, samples, args, vector_weight, args.bf16)
+        done += 1
+        budget.note_step(time.time() - t_step)
+        for k_, v in parts.items():
+            sums[k_] = sums.get(k_, 0.0) + v
+        bar.set_postfix(loss=f"{loss.item():.4f}")
+        if (step + done) % 25 == 0:
+            log.info("epoch %d step %d loss %.4f %s", epoch + 1, step + done, loss.item(),
+                     " ".join(f"{k_}={v:.4f}" for k_, v in parts.items()))
+    bar.close()
+    return sums, done, n_batches
+
+
 def train(args: argparse.Namespace) -> Path:
     """Run (or resume) a training run; returns the path of the best checkpoint."""
     out = Path(args.out or f"runs/{args.variant}-{args.split}")
@@ -421,15 +474,7 @@ def train(args: argparse.Namespace) -> Path:
     state_path = out / "last.pt"
     epoch0, step, best, history, elapsed0 = resume_state(
         state_path if args.resume else None, model, opt, sched)
-    meta = {
-        "split": args.split, "variant": args.variant, "net": cfg.to_dict(), "seed": args.seed,
-        "command": "ssp " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
-        "train_files": split_files(args.split, "train", root),
-        "val_files": split_files(args.split, "val", root),
-        "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
-        "traj_weight": args.traj_weight, "vector_weight": vector_weight,
-        "conf_weight": args.conf_weight, "residual": args.residual,
-    }
+    meta = run_meta(args, cfg, root, vector_weight)
     t_start = time.time() - elapsed0
     budget = TimeBudget(args.max_minutes * 60, t_start)
 
@@ -452,38 +497,13 @@ def train(args: argparse.Namespace) -> Path:
         # takes part in model selection, so training only replaces it when val improves.
         best = end_epoch(0, {})
     rng = np.random.default_rng(args.seed + epoch0)
-    autocast = args.bf16
     for epoch in range(epoch0, args.epochs):
         if budget.must_stop():
             log.info("time budget of %.2f min reached", args.max_minutes)
             break
-        model.train()
-        order = rng.permutation(len(train_w))
-        if args.epoch_windows:
-            order = order[: args.epoch_windows]
-        n_batches = len(order) // args.batch_size
-        bar = tqdm(range(n_batches), desc=f"epoch {epoch + 1}/{args.epochs}", file=sys.stderr,
-                   mininterval=10, disable=args.no_progress)
-        sums: dict[str, float] = {}
-        done = 0  # steps of this epoch
-        for bi in bar:
-            if budget.must_stop():  # within the epoch too: the budget includes validation
-                break
-            t_step = time.time()
-            idx = order[bi * args.batch_size:(bi + 1) * args.batch_size]
-            samples = [make_sample(train_w[i], masks, k=int(rng.integers(4)),
-                                   flip=bool(rng.integers(2))) for i in idx]
-            loss, parts = train_step(model, opt, samples, args, vector_weight, autocast)
-            step += 1
-            done += 1
-            budget.note_step(time.time() - t_step)
-            for k_, v in parts.items():
-                sums[k_] = sums.get(k_, 0.0) + v
-            bar.set_postfix(loss=f"{loss.item():.4f}")
-            if step % 25 == 0:
-                log.info("epoch %d step %d loss %.4f %s", epoch + 1, step, loss.item(),
-                         " ".join(f"{k_}={v:.4f}" for k_, v in parts.items()))
-        bar.close()
+        sums, done, n_batches = run_epoch(model, opt, train_w, masks, rng, args, vector_weight,
+                                          budget, epoch, step)
+        step += done
         partial = done < n_batches
         if partial and done == 0:
             log.info("time budget of %.2f min reached before epoch %d", args.max_minutes,
