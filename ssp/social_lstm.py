@@ -479,6 +479,7 @@ def train(args: argparse.Namespace) -> Path:
 
 
 def _train(args: argparse.Namespace, out: Path) -> Path:
+    from ssp.budget import TimeBudget
     from ssp.ethucy import data_dir
     from ssp.train import git_commit, load_windows, resume_state, save_epoch, split_files, subsample
 
@@ -511,10 +512,11 @@ def _train(args: argparse.Namespace, out: Path) -> Path:
         "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
     }
     t_start = time.time() - elapsed0
+    budget = TimeBudget(args.max_minutes * 60, t_start)  # every step, validations included
     rng = np.random.default_rng(args.seed + epoch0)
     for epoch in range(epoch0, args.epochs):
-        if args.max_minutes and (time.time() - t_start) / 60 > args.max_minutes:
-            log.info("time budget of %.0f min reached", args.max_minutes)
+        if budget.must_stop():
+            log.info("time budget of %.2f min reached", args.max_minutes)
             break
         model.train()
         order = rng.permutation(len(train_s))
@@ -524,7 +526,11 @@ def _train(args: argparse.Namespace, out: Path) -> Path:
         bar = tqdm(range(n_batches), desc=f"epoch {epoch + 1}/{args.epochs}", file=sys.stderr,
                    mininterval=10, disable=args.no_progress)
         loss_sum = 0.0
+        done = 0
         for bi in bar:
+            if budget.must_stop():
+                break
+            t_step = time.time()
             idx = order[bi * args.batch_size:(bi + 1) * args.batch_size]
             obs, counts, fut = collate_tracks([augment(train_s[i], rng) for i in idx])
             loss = position_loss(model(obs, counts), fut)
@@ -533,19 +539,30 @@ def _train(args: argparse.Namespace, out: Path) -> Path:
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
             opt.step()
             step += 1
+            done += 1
+            budget.note_step(time.time() - t_step)
             loss_sum += loss.item()
             bar.set_postfix(loss=f"{loss.item():.4f}")
             if step % 25 == 0:
                 log.info("epoch %d step %d loss %.4f", epoch + 1, step, loss.item())
+        bar.close()
+        if done == 0:
+            log.info("time budget of %.2f min reached", args.max_minutes)
+            break
         sched.step()
+        t_val = time.time()
         val = evaluate_samples(model, val_s)
+        budget.note_validation(time.time() - t_val)
         rec = {"epoch": epoch + 1, "step": step, "elapsed_min": (time.time() - t_start) / 60,
                "lr": opt.param_groups[0]["lr"],
-               "train": {"mse_m2": loss_sum / max(n_batches, 1)}, "val": val}
+               "train": {"mse_m2": loss_sum / max(done, 1)}, "val": val,
+               "partial": done < n_batches}
         history.append(rec)
         log.info("epoch %d done: %s", epoch + 1, json.dumps(rec))
         best = save_epoch(out, state_path, model, opt, sched, meta, epoch + 1, step, val, best,
                           history, t_start)
+        if done < n_batches:
+            break
         rng = np.random.default_rng(args.seed + epoch + 1)
     log.info("done: best val ADE %.4f m", best)
     return out / "best.pt"
