@@ -238,6 +238,7 @@ class ModelRegistry:
         s = self.settings
         t0 = time.perf_counter()
         path = self.root / name
+        stamp = _files_stamp(path)  # before reading: a change during the load is seen later
         # loading and warm-up on the torch thread, as every batch (see app.batching)
         pred = on_torch_thread(load_predictor, path)
         if s.warmup_passes:
@@ -246,7 +247,6 @@ class ModelRegistry:
                           max_wait_s=s.batch_wait_ms / 1e3, queue_size=s.queue_size,
                           coalesce=s.batching, name=name)
         batcher.start()
-        stamp = _files_stamp(path)
         served = ServedModel(name, path, pred, batcher,
                              bool(pred.manifest.get("uses_semantics", False)),
                              time.perf_counter() - t0)
