@@ -304,7 +304,7 @@ def load_predictor(path: str | Path) -> Any:
     attributes).
 
     Raises:
-        FileNotFoundError: no manifest.json at ``path``.
+        FileNotFoundError: no manifest.json or model.pt at ``path``.
         ValueError: unknown kind.
     """
     p = Path(path)
@@ -312,6 +312,9 @@ def load_predictor(path: str | Path) -> Any:
     if not (model_dir / "manifest.json").is_file():
         raise FileNotFoundError(f"no model at {model_dir} (expected manifest.json and model.pt "
                                 "there; a model store holds one such directory per model)")
+    pt = model_dir / "model.pt" if p.is_dir() else p
+    if not pt.is_file():
+        raise FileNotFoundError(f"{model_dir} has a manifest.json but no {pt.name}")
     manifest = json.loads((model_dir / "manifest.json").read_text())
     kind = manifest.get("kind") or "ssp"
     if kind == "ssp" and manifest.get("readout") == "agent":

@@ -45,6 +45,15 @@ def test_missing_model_directory(tmp_path: Path, capsys: pytest.CaptureFixture[s
     _one_error_line(capsys, "no model at", str(missing), "manifest.json")
 
 
+def test_model_directory_without_weights(tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m" / "manifest.json").write_text("{}")
+    assert main(["eval", "--method", "model", "--model", str(tmp_path / "m"), "--splits",
+                 "hotel"]) == EXIT_USAGE
+    _one_error_line(capsys, "no model.pt")
+
+
 def test_missing_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["export", str(tmp_path / "best.pt"), str(tmp_path / "m")]) == EXIT_USAGE
     _one_error_line(capsys, str(tmp_path / "best.pt"))
