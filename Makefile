@@ -22,8 +22,9 @@ test: install
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q
 
+# SSP_WORKERS=N: N uvicorn worker processes, metrics added up across them (app/__main__.py).
 serve: install
-	$(BIN)/uvicorn app.main:app --host $(HOST) --port $(PORT)
+	HOST=$(HOST) PORT=$(PORT) $(BIN)/python -m app
 
 bench: install
 	$(BIN)/python bench/bench_core.py

@@ -1,26 +1,51 @@
-"""``python -m app``: run uvicorn with the settings' host, port and workers.
+"""``python -m app``: run uvicorn with the settings' host, port and workers (``make serve``,
+the Docker image).
 
-``HOST``/``PORT`` (or ``SSP_HOST``/``SSP_PORT``) choose the address, as ``make serve`` does. With
-``SSP_WORKERS`` > 1 set ``PROMETHEUS_MULTIPROC_DIR`` to an empty directory so /metrics adds up
-all workers (it is created, under the system temp dir, when unset).
+``HOST``/``PORT`` (or ``SSP_HOST``/``SSP_PORT``) choose the address. ``PROMETHEUS_MULTIPROC_DIR``
+(``Settings.prometheus_multiproc_dir``), when set, is created if missing and emptied of the
+``*.db`` files a previous run left there, before any worker starts; with ``SSP_WORKERS`` > 1 and
+no directory set one is created under the system temp dir. The workers inherit it through the
+environment (prometheus-client reads it when it is imported), so ``/metrics`` on any worker adds
+up all of them. This process imports neither the app nor prometheus-client: a metric created
+here would be a live process of its own in the directory.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import tempfile
+from pathlib import Path
 
 import uvicorn
 
 from app.settings import Settings
 
+log = logging.getLogger("app.launch")
+
+
+def prepare_multiprocess_dir(path: Path) -> int:
+    """Create ``path`` if needed and remove the ``*.db`` files left in it (stale samples of
+    processes of an earlier run); returns how many were removed."""
+    path.mkdir(parents=True, exist_ok=True)
+    stale = list(path.glob("*.db"))
+    for f in stale:
+        f.unlink(missing_ok=True)
+    return len(stale)
+
 
 def main() -> None:
     s = Settings()
-    if s.workers > 1 and not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
-        os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="ssp-prom-")
+    mp_dir = s.prometheus_multiproc_dir
+    if mp_dir is None and s.workers > 1:
+        mp_dir = Path(tempfile.mkdtemp(prefix="ssp-prom-"))
+    if mp_dir is not None:
+        removed = prepare_multiprocess_dir(mp_dir)
+        os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(mp_dir)  # for the workers
+        logging.basicConfig(level=s.log_level.upper())
+        log.info("multiprocess metrics in %s (%d stale files removed)", mp_dir, removed)
     uvicorn.run("app.main:app", host=s.host, port=s.port, workers=s.workers,
-                log_level=s.log_level.lower())
+                log_level=s.log_level.lower(), access_log=s.access_log)
 
 
 if __name__ == "__main__":

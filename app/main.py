@@ -56,7 +56,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if loader is not None:
             await loader  # a thread cannot be interrupted; loading finishes first
         registry.close()
-        metrics.mark_process_dead(os.getpid())
+        metrics.mark_process_dead(os.getpid(), app.state.settings.prometheus_multiproc_dir)
 
 
 def _document_request_body(app: FastAPI) -> None:

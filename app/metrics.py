@@ -1,8 +1,12 @@
 """Prometheus metrics (prometheus-client, base units, bounded label sets).
 
 With several worker processes set ``PROMETHEUS_MULTIPROC_DIR`` to an empty directory before the
-processes start: every process then writes its samples there and ``GET /metrics`` on any worker
-aggregates all of them (prometheus-client's multiprocess mode), so counts add up.
+processes start (``python -m app`` does: it empties the directory, or creates one, first): every
+process then writes its samples there and ``GET /metrics`` on any worker aggregates all of them
+(prometheus-client's multiprocess mode), so counts add up. The directory reaches this module as
+``Settings.prometheus_multiproc_dir``; each scrape first drops the live gauges of worker processes
+that are gone (killed workers never reach their own ``mark_process_dead``), while their counters
+and histograms stay, so totals never go down.
 
 Metrics:
 
@@ -25,6 +29,7 @@ Metrics:
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
@@ -45,9 +50,11 @@ TOP_BAND = "513+"
 STAGES = ("queue", "rasterise", "forward", "decode")
 FALLBACK_REASONS = ("single_point", "short_history", "chain_lost", "non_finite")
 
-# 1 ms .. 10 s, denser where the service lives (tens to hundreds of ms).
+# 1 ms .. 60 s, denser where the service lives (tens to hundreds of ms); the top buckets cover
+# requests up to the longest SSP_REQUEST_TIMEOUT_S in use (60 s), so slow ones are not only +Inf.
 LATENCY_BUCKETS = (0.001, 0.002, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1,
-                   0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0, 7.5, 10.0)
+                   0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 20.0,
+                   30.0, 45.0, 60.0)
 AGENT_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096)
 BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 128)
 
@@ -87,26 +94,53 @@ for _r in FALLBACK_REASONS:
     FALLBACKS.labels(reason=_r)
 
 
-def multiprocess_dir() -> str | None:
-    """The multiprocess directory when multiprocess mode is on, else None."""
-    return os.environ.get("PROMETHEUS_MULTIPROC_DIR") or None
+def _process_gone(pid: int) -> bool:
+    """True when no process ``pid`` runs here (a zombie, killed but not yet reaped, is gone)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # another user's process: alive
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except (OSError, IndexError):
+        return False
 
 
-def exposition() -> tuple[bytes, str]:
-    """``(body, content type)`` of the Prometheus text exposition for this process or, in
-    multiprocess mode, for all worker processes together."""
-    if multiprocess_dir():
+def mark_dead_workers(multiproc_dir: Path | str) -> list[int]:
+    """Mark every process that left live gauges in ``multiproc_dir`` but no longer runs as dead
+    (its live gauges no longer count); returns those pids."""
+    from prometheus_client import multiprocess
+
+    pids = set()
+    for f in Path(multiproc_dir).glob("gauge_live*_*.db"):
+        tail = f.stem.rsplit("_", 1)[1]
+        if tail.isdigit():
+            pids.add(int(tail))
+    dead = sorted(p for p in pids if p != os.getpid() and _process_gone(p))
+    for pid in dead:
+        multiprocess.mark_process_dead(pid, str(multiproc_dir))
+    return dead
+
+
+def exposition(multiproc_dir: Path | str | None = None) -> tuple[bytes, str]:
+    """``(body, content type)`` of the Prometheus text exposition for this process or, with a
+    multiprocess directory, for all worker processes together."""
+    if multiproc_dir:
         from prometheus_client import multiprocess
 
+        mark_dead_workers(multiproc_dir)
         registry = CollectorRegistry()
-        multiprocess.MultiProcessCollector(registry)
+        multiprocess.MultiProcessCollector(registry, path=str(multiproc_dir))
         return generate_latest(registry), CONTENT_TYPE_LATEST
     return generate_latest(REGISTRY), CONTENT_TYPE_LATEST
 
 
-def mark_process_dead(pid: int) -> None:
+def mark_process_dead(pid: int, multiproc_dir: Path | str | None = None) -> None:
     """Drop a finished worker's live gauges (multiprocess mode only)."""
-    if multiprocess_dir():
+    if multiproc_dir:
         from prometheus_client import multiprocess
 
-        multiprocess.mark_process_dead(pid)
+        multiprocess.mark_process_dead(pid, str(multiproc_dir))

@@ -9,7 +9,7 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import AliasChoices, Field
+from pydantic import AliasChoices, Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -60,7 +60,19 @@ class Settings(BaseSettings):
     port: int = Field(8000, validation_alias=AliasChoices("SSP_PORT", "PORT", "port"),
                       description="Bind port (python -m app).")
     workers: int = Field(1, ge=1, description="uvicorn worker processes (python -m app).")
+    prometheus_multiproc_dir: Path | None = Field(
+        None, validation_alias=AliasChoices("PROMETHEUS_MULTIPROC_DIR", "prometheus_multiproc_dir"),
+        description="prometheus-client's multiprocess directory (also read by prometheus-client "
+                    "itself at import); python -m app empties it at start, or creates one "
+                    "when unset and workers > 1.")
     log_level: str = Field("info", description="Logging level.")
+    access_log: bool = Field(True, description="uvicorn's per-request access log "
+                                               "(python -m app).")
+
+    @field_validator("prometheus_multiproc_dir", mode="before")
+    @classmethod
+    def _empty_is_unset(cls, v: object) -> object:
+        return None if v == "" else v
 
     def model_names_to_load(self, available: list[str]) -> list[str]:
         """The models to load, default first, restricted to ``available``."""
