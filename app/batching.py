@@ -117,6 +117,7 @@ class Batcher:
         self._pending: deque[tuple[_Job, int]] = deque()  # worker thread only
         self._thread: threading.Thread | None = None
         self._depth = metrics.QUEUE_DEPTH.labels(model=name)
+        metrics.QUEUE_CAPACITY.labels(model=name).set(self.queue_size)
 
     # -- lifecycle ---------------------------------------------------------------------------
 

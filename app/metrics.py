@@ -20,7 +20,9 @@ Metrics:
   ``ssp_fallbacks_total{reason}`` splits the fallbacks by reason kind.
 * ``ssp_requests_total{endpoint,code}``: every HTTP request by route template and status.
 * ``ssp_model_info{model,version,variant,default}`` (1 per loaded model),
-  ``ssp_queue_depth{model}``, ``ssp_ready`` (1 once every model is loaded and warmed up).
+  ``ssp_queue_depth{model}``, ``ssp_queue_capacity{model}`` (``SSP_QUEUE_SIZE``; with several
+  workers both are summed over the live workers, so their ratio is the pod's queue fill),
+  ``ssp_ready`` (1 once every model is loaded and warmed up).
 
 ``agents`` is a band of the request's total agent count: ``1``, ``2-8``, ``9-32``, ``33-128``,
 ``129-512``, ``513+``.
@@ -85,6 +87,8 @@ MODEL_INFO = Gauge("ssp_model_info", "Loaded models (value 1).",
                    ["model", "version", "variant", "default"], multiprocess_mode="livemax")
 QUEUE_DEPTH = Gauge("ssp_queue_depth", "Requests waiting for the batch worker.", ["model"],
                     multiprocess_mode="livesum")
+QUEUE_CAPACITY = Gauge("ssp_queue_capacity", "Requests that may wait before 503 (queue_size).",
+                       ["model"], multiprocess_mode="livesum")
 READY = Gauge("ssp_ready", "1 once every model is loaded and warmed up.",
               multiprocess_mode="livemin")
 
