@@ -92,6 +92,12 @@ QUEUE_CAPACITY = Gauge("ssp_queue_capacity", "Requests that may wait before 503 
 READY = Gauge("ssp_ready", "1 once every model is loaded and warmed up.",
               multiprocess_mode="livemin")
 
+# Every label set exists from the start (at 0), so that rates and increases over a range count
+# the first requests of a band too (a series that appears with its first sample has no increase).
+for _band in (*(name for _, name in AGENT_BANDS), TOP_BAND):
+    REQUEST_DURATION.labels(agents=_band)
+    for _stage in STAGES:
+        STAGE_DURATION.labels(stage=_stage, agents=_band)
 for _s in ("model", "fallback"):
     PREDICTIONS.labels(source=_s)
 for _r in FALLBACK_REASONS:

@@ -22,9 +22,14 @@ groups:
       # --- errors and throughput (probes and scrapes left out) ------------------------------
       - record: job:ssp_requests:rate5m
         expr: sum by (namespace, job) (rate(ssp_requests_total{endpoint!~"/metrics|/healthz|/readyz"}[5m]))
+      # "or ... * 0": 0, not no series, while no 5xx has ever been answered
       - record: job:ssp_requests_errors:ratio_rate5m
         expr: |
-          sum by (namespace, job) (rate(ssp_requests_total{endpoint!~"/metrics|/healthz|/readyz", code=~"5.."}[5m]))
+          (
+            sum by (namespace, job) (rate(ssp_requests_total{endpoint!~"/metrics|/healthz|/readyz", code=~"5.."}[5m]))
+            or
+            sum by (namespace, job) (rate(ssp_requests_total{endpoint!~"/metrics|/healthz|/readyz"}[5m])) * 0
+          )
           /
           sum by (namespace, job) (rate(ssp_requests_total{endpoint!~"/metrics|/healthz|/readyz"}[5m]))
       - record: job:ssp_scenes:rate5m

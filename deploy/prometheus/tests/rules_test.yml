@@ -198,3 +198,31 @@ tests:
             exp_annotations:
               summary: "ssp-serve target b not scraped for 2 minutes"
               description: "Prometheus cannot scrape /metrics of b."
+
+  # A healthy pod that never answered 5xx: the error ratio is 0 (a series, not none), no alert.
+  - interval: 1m
+    input_series:
+      - series: 'ssp_requests_total{job="ssp-serve",instance="c",endpoint="/predict",code="200"}'
+        values: '0+60x20'
+      - series: 'ssp_requests_total{job="ssp-serve",instance="c",endpoint="/predict",code="422"}'
+        values: '0+6x20'
+      - series: 'ssp_ready{job="ssp-serve",instance="c"}'
+        values: '1x20'
+      - series: 'up{job="ssp-serve",instance="c"}'
+        values: '1x20'
+    promql_expr_test:
+      - expr: job:ssp_requests_errors:ratio_rate5m
+        eval_time: 10m
+        exp_samples:
+          - labels: 'job:ssp_requests_errors:ratio_rate5m{job="ssp-serve"}'
+            value: 0
+    alert_rule_test:
+      - alertname: SspErrorRatioHigh
+        eval_time: 15m
+        exp_alerts: []
+      - alertname: SspNotReady
+        eval_time: 15m
+        exp_alerts: []
+      - alertname: SspDown
+        eval_time: 15m
+        exp_alerts: []

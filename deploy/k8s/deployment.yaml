@@ -1,0 +1,127 @@
+# ssp-serve on Kubernetes (docs/operations.md): the Dockerfile's image, 2 worker processes x 1
+# torch thread on 2 CPUs (the threading rule), read-only root filesystem, metrics added up
+# across the workers in an emptyDir.
+#   docker build -t ssp-serve:0.1.0 . && kubectl apply -k deploy/k8s
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: ssp-serve
+  labels:
+    app.kubernetes.io/name: ssp-serve
+    app.kubernetes.io/component: api
+spec:
+  replicas: 2  # the HPA owns this once applied (minReplicas 2)
+  revisionHistoryLimit: 5
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: ssp-serve
+  strategy:
+    type: RollingUpdate
+    rollingUpdate:
+      maxSurge: 1
+      maxUnavailable: 0
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: ssp-serve
+        app.kubernetes.io/component: api
+    spec:
+      # > preStop (5 s) + the longest a request may run (SSP_REQUEST_TIMEOUT_S, 20 s) + the
+      # model registry's close; tests/test_deploy.py checks the margin.
+      terminationGracePeriodSeconds: 45
+      automountServiceAccountToken: false
+      enableServiceLinks: false
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001  # the image's user ssp
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile:
+          type: RuntimeDefault
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels:
+              app.kubernetes.io/name: ssp-serve
+      containers:
+        - name: ssp-serve
+          image: ssp-serve:0.1.0
+          imagePullPolicy: IfNotPresent
+          ports:
+            - name: http
+              containerPort: 8000
+              protocol: TCP
+          env:
+            - name: HOST
+              value: "0.0.0.0"
+            - name: PORT
+              value: "8000"
+            # Threading rule (docs/operations.md): workers x torch threads = CPU limit, one
+            # torch thread per worker.
+            - name: SSP_WORKERS
+              value: "2"
+            - name: SSP_TORCH_THREADS
+              value: "1"
+            - name: OMP_NUM_THREADS
+              value: "1"
+            - name: SSP_REQUEST_TIMEOUT_S
+              value: "20"
+            - name: PROMETHEUS_MULTIPROC_DIR
+              value: /var/run/ssp-metrics
+            - name: SSP_ACCESS_LOG
+              value: "false"
+          resources:
+            requests:
+              cpu: "2"
+              memory: 1536Mi
+            limits:
+              cpu: "2"
+              memory: 2Gi
+          # Loading and warming up the models: /readyz answers 503 until done (up to 2 min).
+          startupProbe:
+            httpGet:
+              path: /readyz
+              port: http
+            periodSeconds: 2
+            timeoutSeconds: 2
+            failureThreshold: 60
+          readinessProbe:
+            httpGet:
+              path: /readyz
+              port: http
+            periodSeconds: 5
+            timeoutSeconds: 2
+            failureThreshold: 2
+          livenessProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 3
+          lifecycle:
+            preStop:
+              # Keep serving while the endpoint is removed from the Service, then SIGTERM.
+              exec:
+                command: ["sleep", "5"]
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            runAsNonRoot: true
+            capabilities:
+              drop: ["ALL"]
+          volumeMounts:
+            - name: tmp
+              mountPath: /tmp
+            - name: metrics
+              mountPath: /var/run/ssp-metrics
+      volumes:
+        - name: tmp
+          emptyDir:
+            sizeLimit: 256Mi
+        - name: metrics
+          emptyDir:
+            medium: Memory
+            sizeLimit: 64Mi

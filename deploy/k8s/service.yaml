@@ -1,0 +1,15 @@
+apiVersion: v1
+kind: Service
+metadata:
+  name: ssp-serve
+  labels:
+    app.kubernetes.io/name: ssp-serve
+spec:
+  type: ClusterIP
+  selector:
+    app.kubernetes.io/name: ssp-serve
+  ports:
+    - name: http
+      port: 80
+      targetPort: http
+      protocol: TCP
