@@ -6,7 +6,8 @@ HOST ?= 127.0.0.1
 PORT ?= 8000
 export SSP_DATA ?= $(abspath ../shared/datasets/ethucy)
 
-.PHONY: install test lint serve bench bench-stages loadtest loadtest-quick clean
+.PHONY: install test lint serve bench bench-stages loadtest loadtest-quick clean \
+	monitor prometheus-tools
 
 install: $(VENV)/.installed
 
@@ -18,13 +19,27 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 lint: install
 	$(BIN)/ruff check .
 
-test: install
+# prometheus + promtool, the OS package (tests/test_deploy.py, tests/test_monitoring.py,
+# `make monitor`, `make loadtest`): installed when missing, as root or through sudo.
+prometheus-tools:
+	@command -v promtool >/dev/null 2>&1 && command -v prometheus >/dev/null 2>&1 || { \
+	  SUDO=; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
+	  $$SUDO apt-get install -y -qq --no-install-recommends prometheus >/dev/null; }
+
+test: install prometheus-tools
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q
 
 # SSP_WORKERS=N: N uvicorn worker processes, metrics added up across them (app/__main__.py).
 serve: install
 	HOST=$(HOST) PORT=$(PORT) $(BIN)/python -m app
+
+# Prometheus (deploy/prometheus/: rules, alerts) scraping `make serve` on HOST:PORT, on
+# 127.0.0.1:$(PROM_PORT); Ctrl-C stops it. MONITOR_ARGS e.g. --duration 600 --data .prometheus
+PROM_PORT ?= 9090
+monitor: install prometheus-tools
+	$(BIN)/python tools/prom_local.py --target $(HOST):$(PORT) --listen 127.0.0.1:$(PROM_PORT) $(MONITOR_ARGS)
 
 bench: install
 	$(BIN)/python bench/bench_core.py
@@ -34,9 +49,10 @@ bench-stages: install
 
 # Load test (loadtest/README.md): starts the service on a free loopback port, runs locust for
 # ssp-all and slstm-all, writes loadtest/results/<UTC date_time>/ and docs/performance.md's
-# block; <= 15 min. LOADTEST_ARGS for more options (e.g. --models ssp-all).
-loadtest: install
-	$(BIN)/python loadtest/sweep.py --update-docs docs/performance.md $(LOADTEST_ARGS)
+# block (with --prometheus: the server-side quantiles Prometheus computes beside
+# locust's); <= 15 min. LOADTEST_ARGS for more options (e.g. --models ssp-all).
+loadtest: install prometheus-tools
+	$(BIN)/python loadtest/sweep.py --prometheus --update-docs docs/performance.md $(LOADTEST_ARGS)
 
 loadtest-quick: install
 	$(BIN)/python loadtest/sweep.py --quick $(LOADTEST_ARGS)

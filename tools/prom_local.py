@@ -3,6 +3,7 @@ load test's server-side quantiles (``loadtest/sweep.py --prometheus``) and the t
 
     python tools/prom_local.py --target 127.0.0.1:8000 --listen 127.0.0.1:9090   # make monitor
     python tools/prom_local.py --target 127.0.0.1:8000 --duration 600            # stops itself
+    python tools/prom_local.py --write-prometheusrule   # deploy/k8s/prometheusrule.yaml from rules
 
 ``LocalPrometheus`` renders ``deploy/prometheus/prometheus.yml`` with the given scrape targets and
 interval (rule files made absolute) into a temporary directory, starts ``prometheus`` on a
@@ -36,6 +37,29 @@ CONFIG = PROM_DIR / "prometheus.yml"
 JOB = "ssp-serve"
 INSTALL_HINT = ("the OS package prometheus is not installed: `make monitor` installs it, or "
                 "`apt-get install -y prometheus`")
+
+
+PROMETHEUS_RULE = REPO / "deploy" / "k8s" / "prometheusrule.yaml"
+RULE_FILES = ("recording.yml", "alerts.yml")
+
+
+def prometheus_rule_text() -> str:
+    """deploy/k8s/prometheusrule.yaml: the groups of deploy/prometheus/rules/ as a
+    prometheus-operator PrometheusRule."""
+    groups = [g for f in RULE_FILES
+              for g in yaml.safe_load((PROM_DIR / "rules" / f).read_text())["groups"]]
+    doc = {"apiVersion": "monitoring.coreos.com/v1", "kind": "PrometheusRule",
+           "metadata": {"name": JOB, "labels": {"app.kubernetes.io/name": JOB}},
+           "spec": {"groups": groups}}
+
+    class Dumper(yaml.SafeDumper):
+        pass
+
+    Dumper.add_representer(str, lambda d, v: d.represent_scalar(
+        "tag:yaml.org,2002:str", v, style="|" if "\n" in v else None))
+    head = ("# deploy/prometheus/rules/{recording,alerts}.yml for prometheus-operator, written\n"
+            "# by `python tools/prom_local.py --write-prometheusrule` (checked by the tests).\n")
+    return head + yaml.dump(doc, Dumper=Dumper, sort_keys=False, width=200)
 
 
 class PrometheusError(RuntimeError):
@@ -201,7 +225,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", default=None, help="TSDB directory (default: temporary)")
     p.add_argument("--scrape-interval", default="5s")
     p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0: ^C)")
+    p.add_argument("--write-prometheusrule", action="store_true",
+                   help=f"write {PROMETHEUS_RULE.relative_to(REPO)} from the rule files, exit")
     a = p.parse_args(argv)
+    if a.write_prometheusrule:
+        PROMETHEUS_RULE.write_text(prometheus_rule_text())
+        return 0
     prom = LocalPrometheus(a.target or ["127.0.0.1:8000"], listen=a.listen,
                            data_dir=Path(a.data) if a.data else None,
                            scrape_interval=a.scrape_interval, log_path=Path("/dev/stderr"))

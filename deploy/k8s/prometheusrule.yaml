@@ -1,5 +1,5 @@
-# deploy/prometheus/rules/{recording,alerts}.yml for prometheus-operator (same groups;
-# tests/test_deploy.py checks they match). Regenerate after editing those files.
+# deploy/prometheus/rules/{recording,alerts}.yml for prometheus-operator, written
+# by `python tools/prom_local.py --write-prometheusrule` (checked by the tests).
 apiVersion: monitoring.coreos.com/v1
 kind: PrometheusRule
 metadata:
