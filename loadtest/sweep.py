@@ -3,6 +3,7 @@
     python loadtest/sweep.py                    # full sweep (about 7 minutes, bounded by 15)
     python loadtest/sweep.py --quick            # about 2 minutes, for a smoke check
     python loadtest/sweep.py --models ssp-all --points 1,21,1024 --point-s 30
+    python loadtest/sweep.py --prometheus       # + the quantiles a real Prometheus computes
 
 Steps (all on loopback, a free port picked at start):
 
@@ -19,6 +20,11 @@ Steps (all on loopback, a free port picked at start):
    per-request CSV per run (``*_raw.csv``), ``summary.md`` (machine, models, p50/p95/p99 per
    agent count and model, the ratio p50(largest)/p50(smallest) per model, throughput with
    batching on/off), ``summary.json`` and ``latency.png`` (latency against agent count, log x).
+
+With ``--prometheus`` a local Prometheus (the OS package, ``deploy/prometheus/`` config and rules)
+scrapes each service every ``--prometheus-scrape-s`` seconds, and the p50/p95/p99 that its
+``histogram_quantile`` gives for each point's span are written beside locust's
+(``summary.json`` ``prometheus_ms``, a table in ``summary.md``; ``loadtest/promstats.py``).
 
 Percentiles are exact order statistics of the raw per-request times (locust's own CSVs round
 them), excluding the warm-up requests of each point. ``--update-docs docs/performance.md``
@@ -52,6 +58,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import promstats
 
 log = logging.getLogger("loadtest.sweep")
 
@@ -230,10 +237,15 @@ def markdown_throughput(sat: dict[str, dict[str, dict[str, float]]], users: int,
              "request.", "",
              "| model | batching | scenes/s | requests | failures | p50 ms |",
              "|---|---|---:|---:|---:|---:|"]
+    prom = any("prometheus_p50_ms" in r for modes in sat.values() for r in modes.values())
+    if prom:
+        lines[-2] += " p50 ms (Prometheus) |"
+        lines[-1] += "---:|"
     for model, modes in sat.items():
         for mode, r in modes.items():
             lines.append(f"| {model} | {mode} | {_f(r['scenes_per_s'], 2)} | {r['requests']} | "
-                         f"{r['failures']} | {_f(r['p50_ms'])} |")
+                         f"{r['failures']} | {_f(r['p50_ms'])} |"
+                         + (f" {_f(r.get('prometheus_p50_ms', float('nan')))} |" if prom else ""))
     return "\n".join(lines)
 
 
@@ -417,6 +429,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refuse to start a sweep estimated longer than this")
     p.add_argument("--out", default=None, help="results directory (default "
                    "loadtest/results/<UTC date_time>)")
+    p.add_argument("--prometheus", action="store_true",
+                   help="run a local Prometheus (OS package) scraping the service and report "
+                        "its quantiles beside locust's")
+    p.add_argument("--prometheus-scrape-s", type=float, default=1.0,
+                   help="scrape interval of that Prometheus (s)")
     p.add_argument("--update-docs", default=None, metavar="MD",
                    help=f"replace the {BEGIN}...{END} block of this file with summary.md")
     return p
@@ -452,11 +469,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     tables: dict[str, dict[int, PointStats]] = {}
     server: dict[str, dict[int, float]] = {}
     satr: dict[str, dict[str, dict[str, float]]] = {m: {} for m in models}
-    with service(store, models, True, out / "service_batching-on.log") as url:
+    promq: dict[str, dict[int, dict[str, Any]]] = {}
+    scrape_s = args.prometheus_scrape_s
+    with (service(store, models, True, out / "service_batching-on.log") as url,
+          promstats.prometheus_for(url, out / "prometheus_batching-on.log", args.prometheus,
+                                   scrape_s) as prom):
         for m in models:
             _, before = _get(url + "/metrics")
             rows = run_locust(url, out / f"{m}_sweep", m, args.points, 1, args.point_s,
                               args.warmup_s)
+            if prom is not None:
+                promq[m] = promstats.point_quantiles(prom, rows, NAME_RE, scrape_s)
             _, after = _get(url + "/metrics")
             (out / f"{m}_metrics.txt").write_text(after)
             tables[m] = latency_table(rows)
@@ -469,12 +492,22 @@ def main(argv: Sequence[str] | None = None) -> int:
                 rows = run_locust(url, out / f"{m}_sat_batching-on", m, [args.sat_agents],
                                   args.sat_users, args.sat_s, args.warmup_s)
                 satr[m]["on"] = throughput(rows)
+                if prom is not None:
+                    q = promstats.point_quantiles(prom, rows, NAME_RE, scrape_s)
+                    satr[m]["on"]["prometheus_p50_ms"] = q.get(args.sat_agents, {}).get(
+                        "p50", float("nan"))
     if sat:
-        with service(store, models, False, out / "service_batching-off.log") as url:
+        with (service(store, models, False, out / "service_batching-off.log") as url,
+              promstats.prometheus_for(url, out / "prometheus_batching-off.log",
+                                       args.prometheus, scrape_s) as prom):
             for m in models:
                 rows = run_locust(url, out / f"{m}_sat_batching-off", m, [args.sat_agents],
                                   args.sat_users, args.sat_s, args.warmup_s)
                 satr[m]["off"] = throughput(rows)
+                if prom is not None:
+                    q = promstats.point_quantiles(prom, rows, NAME_RE, scrape_s)
+                    satr[m]["off"]["prometheus_p50_ms"] = q.get(args.sat_agents, {}).get(
+                        "p50", float("nan"))
     elapsed = time.time() - t_start
     info = machine_info()
     plot_latency(tables, out / "latency.png",
@@ -496,15 +529,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                               for m, t in tables.items()},
                "server_p50_ms": {m: {str(n): v for n, v in s.items()} for m, s in server.items()},
                "p50_ratio": {m: p50_ratio(t) for m, t in tables.items()},
-               "throughput": satr if sat else {}}
+               "throughput": satr if sat else {},
+               "prometheus_ms": {m: {str(n): v for n, v in q.items()} for m, q in promq.items()}}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    md = render_summary(summary, tables, server, satr if sat else {}, out, "latency.png")
+    md = render_summary(summary, tables, server, satr if sat else {}, out, "latency.png", promq)
     (out / "summary.md").write_text(md)
     if args.update_docs:
         docs = Path(args.update_docs)
         img = os.path.relpath(out / "latency.png", docs.resolve().parent)
         update_docs(docs, render_summary(summary, tables, server, satr if sat else {}, out,
-                                         img))
+                                         img, promq))
     sys.stdout.write(md + "\n")
     log.info("done in %.1f min: %s", elapsed / 60, out)
     return 0
@@ -512,8 +546,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def render_summary(summary: dict[str, Any], tables: dict[str, dict[int, PointStats]],
                    server: dict[str, dict[int, float]],
-                   sat: dict[str, dict[str, dict[str, float]]], out: Path, image: str
-                   ) -> str:
+                   sat: dict[str, dict[str, dict[str, float]]], out: Path, image: str,
+                   prom: dict[str, dict[int, dict[str, Any]]] | None = None) -> str:
     """The markdown report of a sweep (``image``: path of latency.png from the document)."""
     mi = summary["machine"]
     st = summary["settings"]
@@ -539,6 +573,11 @@ def render_summary(summary: dict[str, Any], tables: dict[str, dict[int, PointSta
               "included).", "", markdown_latency(tables, server), "",
               "Ratio p50(most agents) / p50(fewest agents):", "", markdown_ratios(tables), "",
               f"![latency against agent count]({image})", ""]
+    if prom:
+        lines += ["Server side as a real Prometheus computes it (`--prometheus`: "
+                  "`histogram_quantile` of `ssp_request_duration_seconds` over each point's "
+                  "span, warm-up left out to one scrape interval), beside locust's client-side "
+                  "numbers, ms:", "", promstats.markdown_prometheus(tables, prom), ""]
     if sat:
         lines += ["Throughput at saturation, dynamic batching on (`SSP_BATCHING=true`) and off "
                   "(`SSP_BATCHING=false`, service restarted):", "",

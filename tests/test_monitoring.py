@@ -26,7 +26,10 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "app"))
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "loadtest"))
 
+import promstats  # noqa: E402
+import sweep  # noqa: E402
 from app_testlib import DRIFT_CELLS, SyntheticSSP, agent, write_model  # noqa: E402
 
 from tools.prom_local import LocalPrometheus, quantiles_between, render_config  # noqa: E402
@@ -218,3 +221,31 @@ def test_server_side_quantiles_between_two_times(prom: LocalPrometheus,
     q = quantiles_between(prom, t0, t1)
     assert set(q) == {"33-128"}, q  # the earlier 1-3 agent traffic is outside the range
     assert 0 < q["33-128"][0.5] <= q["33-128"][0.95] <= q["33-128"][0.99] < 10
+
+
+def test_sweep_reads_prometheus_quantiles_per_point(prom: LocalPrometheus,
+                                                   service_url: str) -> None:
+    """``sweep.py --prometheus``'s path on rows as locust writes them (wall-clock starts): a
+    point's quantiles come from its own span and band, warm-up rows left out."""
+    rows = []
+    for n, reps in ((200, 8), (1, 8)):
+        for k in range(reps):
+            body = {"scenes": [{"agents": [agent(f"a{i}", (5.0 + i % 15, 3.0 + i // 15))
+                                           for i in range(n)]}]}
+            t = time.time()
+            assert _http("POST", service_url + "/predict", body) == 200
+            name = f"/predict [agents={n}]" + (" warmup" if k == 0 else "")
+            rows.append({"start_s": t, "name": name, "ms": 1e3 * (time.time() - t),
+                         "ok": True, "bytes": 0})
+        time.sleep(1.5)
+    got = promstats.point_quantiles(prom, rows, sweep.NAME_RE, scrape_s=1.0)
+    assert set(got) == {200, 1}
+    assert got[200]["band"] == "129-512" and not got[200]["shared_band"]
+    client = sweep.latency_table(rows)
+    for n in (200, 1):
+        assert 0 < got[n]["p50"] <= got[n]["p95"] <= got[n]["p99"] < 10_000
+        # The server's time is part of the client's: its p50 cannot be far above it
+        # (bucket interpolation can put it up to one bucket higher).
+        assert got[n]["p50"] < 2.0 * client[n].p99 + 5.0, (got[n], client[n])
+    md = promstats.markdown_prometheus({"m": client}, {"m": got})
+    assert md.count("\n") == 3 and "| m | 200 |" in md
