@@ -304,9 +304,10 @@ def _get(url: str, timeout: float = 5.0) -> tuple[int, str]:
 
 @contextlib.contextmanager
 def service(store: Path, models: list[str], batching: bool, log_path: Path,
-            ready_timeout_s: float = 180.0, extra_env: dict[str, str] | None = None
-            ) -> Iterator[str]:
-    """Run ``uvicorn app.main:app`` on a free loopback port; yields its base URL."""
+            ready_timeout_s: float = 180.0, extra_env: dict[str, str] | None = None,
+            workers: int = 1) -> Iterator[str]:
+    """Run ``uvicorn app.main:app`` on a free loopback port (``python -m app`` with
+    ``SSP_WORKERS`` = ``workers`` when > 1); yields its base URL."""
     port = free_port()
     env = dict(os.environ)
     env.update({"SSP_MODEL_STORE": str(store), "SSP_DEFAULT_MODEL": models[0],
@@ -315,6 +316,10 @@ def service(store: Path, models: list[str], batching: bool, log_path: Path,
     env.update(extra_env or {})
     cmd = [sys.executable, "-m", "uvicorn", "app.main:app", "--host", LOOPBACK, "--port",
            str(port), "--log-level", "warning"]
+    if workers > 1:  # the multi-worker launcher (make serve, the image)
+        env.update({"SSP_WORKERS": str(workers), "HOST": LOOPBACK, "PORT": str(port)})
+        env.pop("PROMETHEUS_MULTIPROC_DIR", None)  # a fresh one per service
+        cmd = [sys.executable, "-m", "app"]
     url = f"http://{LOOPBACK}:{port}"
     logf = open(log_path, "w")  # noqa: SIM115 - closed below
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=logf, stderr=subprocess.STDOUT)
@@ -429,6 +434,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refuse to start a sweep estimated longer than this")
     p.add_argument("--out", default=None, help="results directory (default "
                    "loadtest/results/<UTC date_time>)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="worker processes of the service (python -m app, SSP_WORKERS)")
     p.add_argument("--prometheus", action="store_true",
                    help="run a local Prometheus (OS package) scraping the service and report "
                         "its quantiles beside locust's")
@@ -471,7 +478,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     satr: dict[str, dict[str, dict[str, float]]] = {m: {} for m in models}
     promq: dict[str, dict[int, dict[str, Any]]] = {}
     scrape_s = args.prometheus_scrape_s
-    with (service(store, models, True, out / "service_batching-on.log") as url,
+    with (service(store, models, True, out / "service_batching-on.log",
+                  workers=args.workers) as url,
           promstats.prometheus_for(url, out / "prometheus_batching-on.log", args.prometheus,
                                    scrape_s) as prom):
         for m in models:
@@ -497,7 +505,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     satr[m]["on"]["prometheus_p50_ms"] = q.get(args.sat_agents, {}).get(
                         "p50", float("nan"))
     if sat:
-        with (service(store, models, False, out / "service_batching-off.log") as url,
+        with (service(store, models, False, out / "service_batching-off.log",
+                      workers=args.workers) as url,
               promstats.prometheus_for(url, out / "prometheus_batching-off.log",
                                        args.prometheus, scrape_s) as prom):
             for m in models:
@@ -518,7 +527,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                "machine": info, "missing_models": missing,
                "settings": {"points": args.points, "point_s": args.point_s,
                             "warmup_s": args.warmup_s, "sat_users": args.sat_users,
-                            "sat_agents": args.sat_agents, "sat_s": args.sat_s},
+                            "sat_agents": args.sat_agents, "sat_s": args.sat_s,
+                            "workers": args.workers},
                "models": {m: {"version": manifests[m].get("version"),
                               "kind": manifests[m].get("kind", "ssp"),
                               "variant": manifests[m].get("variant"),
