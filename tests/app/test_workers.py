@@ -142,6 +142,8 @@ def test_two_workers_add_up_and_dead_workers_are_marked(model_store: Path,
                         + metric_value(text, "ssp_predictions_total", source="fallback"))
             assert answered == N_REQUESTS * N_AGENTS
             assert metric_value(text, "ssp_queue_depth", model="ssp-all") == 0
+            # the pod's queue: SSP_QUEUE_SIZE per worker, summed over the live workers
+            assert metric_value(text, "ssp_queue_capacity", model="ssp-all") == 2 * 64
             assert metric_value(text, "ssp_ready") == 1
 
         # Kill one worker hard: it never reaches its own mark_process_dead. Pretend it died
@@ -155,6 +157,7 @@ def test_two_workers_add_up_and_dead_workers_are_marked(model_store: Path,
         text = _scrape(base)
         assert not list(mp_dir.glob(f"gauge_live*_{victim}.db"))
         assert metric_value(text, "ssp_queue_depth", model="ssp-all") == 0
+        assert metric_value(text, "ssp_queue_capacity", model="ssp-all") == 2 * 64
         assert (mp_dir / f"counter_{victim}.db").is_file()  # its counts stay
         assert metric_value(text, "ssp_requests_total", endpoint="/predict",
                             code="200") == N_REQUESTS
