@@ -69,7 +69,7 @@ spec:
             - name: SSP_REQUEST_TIMEOUT_S
               value: "20"
             - name: PROMETHEUS_MULTIPROC_DIR
-              value: /var/run/ssp-metrics
+              value: /run/ssp-metrics
             - name: SSP_ACCESS_LOG
               value: "false"
           resources:
@@ -116,7 +116,7 @@ spec:
             - name: tmp
               mountPath: /tmp
             - name: metrics
-              mountPath: /var/run/ssp-metrics
+              mountPath: /run/ssp-metrics
       volumes:
         - name: tmp
           emptyDir:
