@@ -446,6 +446,35 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def latency_sweep(args: argparse.Namespace, url: str, prom: Any, out: Path, m: str
+                  ) -> tuple[dict[int, PointStats], dict[int, float], dict[int, Any] | None]:
+    """One model's latency sweep: locust's table, the p50 of the service's histogram delta
+    per point, and Prometheus' quantiles per point (None without ``--prometheus``)."""
+    _, before = _get(url + "/metrics")
+    rows = run_locust(url, out / f"{m}_sweep", m, args.points, 1, args.point_s, args.warmup_s)
+    promq = (promstats.point_quantiles(prom, rows, NAME_RE, args.prometheus_scrape_s)
+             if prom is not None else None)
+    _, after = _get(url + "/metrics")
+    (out / f"{m}_metrics.txt").write_text(after)
+    table = latency_table(rows)
+    delta = histogram_delta(parse_histogram(before), parse_histogram(after))
+    server = {n: 1e3 * histogram_quantile(0.5, delta.get(band_of(n), {})) for n in table}
+    log.info("%s: p50 %s ms", m, {n: round(s.p50, 1) for n, s in table.items()})
+    return table, server, promq
+
+
+def saturation(args: argparse.Namespace, url: str, prom: Any, prefix: Path, m: str
+               ) -> dict[str, float]:
+    """One saturation run's throughput (and Prometheus' p50 with ``--prometheus``)."""
+    rows = run_locust(url, prefix, m, [args.sat_agents], args.sat_users, args.sat_s,
+                      args.warmup_s)
+    res = throughput(rows)
+    if prom is not None:
+        q = promstats.point_quantiles(prom, rows, NAME_RE, args.prometheus_scrape_s)
+        res["prometheus_p50_ms"] = q.get(args.sat_agents, {}).get("p50", float("nan"))
+    return res
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
@@ -483,40 +512,19 @@ def main(argv: Sequence[str] | None = None) -> int:
           promstats.prometheus_for(url, out / "prometheus_batching-on.log", args.prometheus,
                                    scrape_s) as prom):
         for m in models:
-            _, before = _get(url + "/metrics")
-            rows = run_locust(url, out / f"{m}_sweep", m, args.points, 1, args.point_s,
-                              args.warmup_s)
-            if prom is not None:
-                promq[m] = promstats.point_quantiles(prom, rows, NAME_RE, scrape_s)
-            _, after = _get(url + "/metrics")
-            (out / f"{m}_metrics.txt").write_text(after)
-            tables[m] = latency_table(rows)
-            delta = histogram_delta(parse_histogram(before), parse_histogram(after))
-            server[m] = {n: 1e3 * histogram_quantile(0.5, delta.get(band_of(n), {}))
-                         for n in tables[m]}
-            log.info("%s: p50 %s ms", m, {n: round(s.p50, 1) for n, s in tables[m].items()})
+            tables[m], server[m], q = latency_sweep(args, url, prom, out, m)
+            if q is not None:
+                promq[m] = q
         if sat:
             for m in models:
-                rows = run_locust(url, out / f"{m}_sat_batching-on", m, [args.sat_agents],
-                                  args.sat_users, args.sat_s, args.warmup_s)
-                satr[m]["on"] = throughput(rows)
-                if prom is not None:
-                    q = promstats.point_quantiles(prom, rows, NAME_RE, scrape_s)
-                    satr[m]["on"]["prometheus_p50_ms"] = q.get(args.sat_agents, {}).get(
-                        "p50", float("nan"))
+                satr[m]["on"] = saturation(args, url, prom, out / f"{m}_sat_batching-on", m)
     if sat:
         with (service(store, models, False, out / "service_batching-off.log",
                       workers=args.workers) as url,
               promstats.prometheus_for(url, out / "prometheus_batching-off.log",
                                        args.prometheus, scrape_s) as prom):
             for m in models:
-                rows = run_locust(url, out / f"{m}_sat_batching-off", m, [args.sat_agents],
-                                  args.sat_users, args.sat_s, args.warmup_s)
-                satr[m]["off"] = throughput(rows)
-                if prom is not None:
-                    q = promstats.point_quantiles(prom, rows, NAME_RE, scrape_s)
-                    satr[m]["off"]["prometheus_p50_ms"] = q.get(args.sat_agents, {}).get(
-                        "p50", float("nan"))
+                satr[m]["off"] = saturation(args, url, prom, out / f"{m}_sat_batching-off", m)
     elapsed = time.time() - t_start
     info = machine_info()
     plot_latency(tables, out / "latency.png",
