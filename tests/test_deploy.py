@@ -84,8 +84,10 @@ def test_the_validation_catches_mistakes() -> None:
 
 
 def test_kustomization_lists_every_manifest() -> None:
+    """All but the adapter rule, which belongs in prometheus-adapter's own config."""
     k = load("kustomization.yaml")
-    assert sorted(k["resources"]) == sorted(n for n, _ in manifests())
+    assert sorted(k["resources"]) == sorted(n for n, _ in manifests()
+                                            if n != "prometheus-adapter-rules.yaml")
 
 
 SERVICE_MONITOR_SCHEMA = {

@@ -1,5 +1,7 @@
-# kubectl apply -k deploy/k8s   (ServiceMonitor and PrometheusRule need prometheus-operator;
-# the adapter ConfigMap is for prometheus-adapter's namespace: see docs/operations.md)
+# kubectl apply -k deploy/k8s   (ServiceMonitor and PrometheusRule need prometheus-operator,
+# whose Prometheus must select them: add its selector labels, e.g. `release: <name>`; the HPA's
+# CPU metric needs metrics-server). Not listed: prometheus-adapter-rules.yaml, whose rule goes
+# into prometheus-adapter's own config (docs/operations.md, "Autoscaling").
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 resources:
@@ -9,4 +11,3 @@ resources:
   - hpa.yaml
   - servicemonitor.yaml
   - prometheusrule.yaml
-  - prometheus-adapter-rules.yaml
