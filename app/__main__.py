@@ -6,8 +6,8 @@ the Docker image).
 ``*.db`` files a previous run left there, before any worker starts; with ``SSP_WORKERS`` > 1 and
 no directory set one is created under the system temp dir. The workers inherit it through the
 environment (prometheus-client reads it when it is imported), so ``/metrics`` on any worker adds
-up all of them. This process imports neither the app nor prometheus-client: a metric created
-here would be a live process of its own in the directory.
+up all of them. This process imports neither ``app.main`` nor prometheus-client: a metric
+created here would be a live process of its own in the directory.
 """
 
 from __future__ import annotations
