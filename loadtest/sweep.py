@@ -144,12 +144,12 @@ def throughput(rows: Sequence[dict[str, Any]]) -> dict[str, float]:
     ok = [r for r in rows if r["ok"] and (m := NAME_RE.match(r["name"])) and not m.group(2)]
     if not ok:
         return {"scenes_per_s": float("nan"), "requests": 0, "failures": n_fail,
-                "p50_ms": float("nan")}
+                "p50_ms": float("nan"), "p95_ms": float("nan")}
     t0 = min(r["start_s"] for r in ok)
     t1 = max(r["start_s"] + r["ms"] / 1e3 for r in ok)
-    p50 = float(np.percentile([r["ms"] for r in ok], 50))
+    p50, p95 = (float(v) for v in np.percentile([r["ms"] for r in ok], [50, 95]))
     return {"scenes_per_s": n_ok / (t1 - t0) if t1 > t0 else float("nan"), "requests": n_ok,
-            "failures": n_fail, "p50_ms": p50}
+            "failures": n_fail, "p50_ms": p50, "p95_ms": p95}
 
 
 def parse_histogram(text: str, name: str = "ssp_request_duration_seconds"
@@ -235,17 +235,21 @@ def markdown_throughput(sat: dict[str, dict[str, dict[str, float]]], users: int,
                         ) -> str:
     lines = [f"Saturation: {users} users back to back, {agents}-agent scenes, one scene per "
              "request.", "",
-             "| model | batching | scenes/s | requests | failures | p50 ms |",
-             "|---|---|---:|---:|---:|---:|"]
+             "| model | batching | scenes/s | requests | failures | p50 ms | p95 ms |",
+             "|---|---|---:|---:|---:|---:|---:|"]
     prom = any("prometheus_p50_ms" in r for modes in sat.values() for r in modes.values())
     if prom:
-        lines[-2] += " p50 ms (Prometheus) |"
-        lines[-1] += "---:|"
+        lines[-2] += " p50 ms (Prometheus) | p95 ms (Prometheus) |"
+        lines[-1] += "---:|---:|"
+    nan = float("nan")
     for model, modes in sat.items():
         for mode, r in modes.items():
-            lines.append(f"| {model} | {mode} | {_f(r['scenes_per_s'], 2)} | {r['requests']} | "
-                         f"{r['failures']} | {_f(r['p50_ms'])} |"
-                         + (f" {_f(r.get('prometheus_p50_ms', float('nan')))} |" if prom else ""))
+            row = (f"| {model} | {mode} | {_f(r['scenes_per_s'], 2)} | {r['requests']} | "
+                   f"{r['failures']} | {_f(r['p50_ms'])} | {_f(r.get('p95_ms', nan))} |")
+            if prom:
+                row += (f" {_f(r.get('prometheus_p50_ms', nan))} |"
+                        f" {_f(r.get('prometheus_p95_ms', nan))} |")
+            lines.append(row)
     return "\n".join(lines)
 
 
@@ -471,7 +475,8 @@ def saturation(args: argparse.Namespace, url: str, prom: Any, prefix: Path, m: s
     res = throughput(rows)
     if prom is not None:
         q = promstats.point_quantiles(prom, rows, NAME_RE, args.prometheus_scrape_s)
-        res["prometheus_p50_ms"] = q.get(args.sat_agents, {}).get("p50", float("nan"))
+        for k in ("p50", "p95"):
+            res[f"prometheus_{k}_ms"] = q.get(args.sat_agents, {}).get(k, float("nan"))
     return res
 
 

@@ -159,3 +159,15 @@ def test_point_names_match_the_sweep_parser() -> None:
     assert sweep.NAME_RE.match("/predict [agents=21]").groups() == ("21", None)
     assert sweep.NAME_RE.match("/predict [agents=21] warmup").group(2) == " warmup"
     assert sweep.NAME_RE.match("/predict") is None
+
+
+def test_throughput_p95_and_prometheus_columns(tmp_path: Path) -> None:
+    rows = [(1.0 + k, "/predict [agents=21]", 100.0 + 10 * k, 1) for k in range(21)]
+    _write_raw(tmp_path / "sat.csv", rows)
+    r = sweep.throughput(sweep.read_raw(tmp_path / "sat.csv"))
+    assert r["p50_ms"] == pytest.approx(200.0) and r["p95_ms"] == pytest.approx(290.0)
+    plain = sweep.markdown_throughput({"m": {"on": dict(r)}}, 8, 21)
+    assert "Prometheus" not in plain and plain.endswith("| 200.0 | 290.0 |")
+    r.update(prometheus_p50_ms=190.0, prometheus_p95_ms=300.0)
+    md = sweep.markdown_throughput({"m": {"on": r}}, 8, 21)
+    assert "p95 ms (Prometheus) |" in md and md.endswith("| 200.0 | 290.0 | 190.0 | 300.0 |")
