@@ -83,4 +83,4 @@ def uvicorn_options(s: Settings) -> dict[str, Any]:
     """Keyword arguments of ``uvicorn.run`` for the settings ``s``."""
     return {"host": s.host, "port": s.port, "workers": s.workers,
             "log_level": s.log_level.lower(), "http": HTTP_PROTOCOL,
-            "timeout_graceful_shutdown": s.shutdown_timeout_s}
+            "timeout_graceful_shutdown": s.shutdown_timeout_s, "access_log": s.access_log}
