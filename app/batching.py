@@ -117,6 +117,7 @@ class Batcher:
         self._pending: deque[tuple[_Job, int]] = deque()  # worker thread only
         self._thread: threading.Thread | None = None
         self._depth = metrics.QUEUE_DEPTH.labels(model=name)
+        metrics.QUEUE_CAPACITY.labels(model=name).set(self.queue_size)
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -158,6 +159,12 @@ class Batcher:
         """Jobs waiting in the queue."""
         with self._cv:
             return len(self._jobs)
+
+    @property
+    def full(self) -> bool:
+        """True when :meth:`submit` would raise :class:`QueueFull` now."""
+        with self._cv:
+            return len(self._jobs) >= self.queue_size
 
     # -- submission --------------------------------------------------------------------------
 

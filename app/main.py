@@ -1,8 +1,10 @@
 """The FastAPI application: ``create_app(settings)`` and the module-level ``app``.
 
-Entry points: ``uvicorn app.main:app`` (``make serve``), ``python -m app``, the Dockerfile.
+Entry points: ``python -m app`` (``make serve``; with the server options of :mod:`app.server`),
+``uvicorn app.main:app`` (the Dockerfile).
 Models are loaded and warmed up in the lifespan, by default in a background thread so that
-``/healthz`` answers at once and ``/readyz`` answers 503 until every model is ready.
+``/healthz`` answers at once and ``/readyz`` answers 503 until the default model is ready (the
+other models load after it).
 """
 
 from __future__ import annotations
@@ -14,9 +16,10 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from fastapi_offline import FastAPIOffline
 
 from app import errors, metrics
-from app.middleware import BodyLimitMiddleware, MetricsMiddleware
+from app.middleware import BodyLimitMiddleware, ConcurrencyLimitMiddleware, MetricsMiddleware
 from app.routers import demo, health, models, predict, scenes, v2
 from app.routers import metrics as metrics_router
 from app.schemas import PredictRequest
@@ -56,7 +59,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if loader is not None:
             await loader  # a thread cannot be interrupted; loading finishes first
         registry.close()
-        metrics.mark_process_dead(os.getpid())
+        metrics.mark_process_dead(os.getpid(), app.state.settings.prometheus_multiproc_dir)
 
 
 def _document_request_body(app: FastAPI) -> None:
@@ -80,8 +83,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the application (nothing is loaded until the lifespan starts)."""
     settings = settings or get_settings()
     _configure_logging(settings.log_level)
-    app = FastAPI(title="ssp-serve", version="0.1.0", description=DESCRIPTION,
-                  lifespan=lifespan)
+    # /docs (Swagger UI) and /redoc with their scripts and styles served by the app itself
+    # (fastapi-offline's bundle under /static-offline-docs): they work without internet.
+    app = FastAPIOffline(title="ssp-serve", version="0.1.0", description=DESCRIPTION,
+                         lifespan=lifespan)
     app.state.settings = settings
     app.state.registry = ModelRegistry(settings)
     app.state.scenes = SceneStore(app.state.registry.root)
@@ -90,8 +95,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
               metrics_router.router, v2.router, demo.router):
         app.include_router(r)
     _document_request_body(app)
-    # Added last = outermost: metrics see every response, including the 413s.
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    # Added last = outermost: metrics see every response, including the 413s, 408s and the
+    # 503s of the concurrency limit, which refuses before any body is read.
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes,
+                       timeout_s=settings.body_timeout_s)
+    app.add_middleware(ConcurrencyLimitMiddleware, limit=settings.max_concurrency,
+                       retry_after_s=settings.retry_after_s)
     app.add_middleware(MetricsMiddleware)
     return app
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import AliasChoices, Field
+from pydantic import AliasChoices, Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -26,16 +26,23 @@ class Settings(BaseSettings):
     default_model: str = Field("ssp-all", description="Model used when a request names none.")
     load_models: str = Field("*", description="Comma-separated models to load at start-up; "
                                               "'*' = every model in the store. The default "
-                                              "model is always loaded.")
+                                              "model is always loaded, and first.")
     warmup_passes: int = Field(2, ge=0, description="Forward passes run per model at start-up.")
     background_load: bool = Field(True, description="Load models after the server starts "
-                                                    "(/readyz answers 503 meanwhile).")
+                                                    "(/readyz answers 503 until the default "
+                                                    "model is warmed up; the others follow).")
+    allow_reload: bool = Field(True, description="Serve POST /v1/models/reload (pick up new "
+                                                 "or re-exported models and scene bundles "
+                                                 "without a restart).")
 
     # -- request limits ---------------------------------------------------------------------
     max_scenes: int = Field(64, ge=1, description="Scenes per request.")
     max_agents_per_scene: int = Field(2048, ge=1, description="Agents per scene.")
+    max_agents_per_request: int = Field(8192, ge=1, description="Agents of all scenes of one "
+                                                                "request together.")
     max_windows_per_request: int = Field(64, ge=1, description="Raster windows one request "
-                                                               "may need (area it covers).")
+                                                               "may need, all scenes together "
+                                                               "(the area it covers).")
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1, description="Request body limit (413).")
     window_margin_m: float = Field(3.0, ge=0, lt=12.8,
                                    description="Distance kept between an agent's last position "
@@ -53,6 +60,9 @@ class Settings(BaseSettings):
     request_timeout_s: float = Field(60.0, gt=0, description="Time a request may wait for its "
                                                              "prediction (504 after).")
     torch_threads: int = Field(0, ge=0, description="torch.set_num_threads (0 = torch default).")
+    max_concurrency: int = Field(128, ge=1, description="HTTP requests in progress at once "
+                                                        "(health, readiness and metrics not "
+                                                        "counted); 503 beyond.")
 
     # -- server -----------------------------------------------------------------------------
     host: str = Field("127.0.0.1", validation_alias=AliasChoices("SSP_HOST", "HOST", "host"),
@@ -60,7 +70,27 @@ class Settings(BaseSettings):
     port: int = Field(8000, validation_alias=AliasChoices("SSP_PORT", "PORT", "port"),
                       description="Bind port (python -m app).")
     workers: int = Field(1, ge=1, description="uvicorn worker processes (python -m app).")
+    prometheus_multiproc_dir: Path | None = Field(
+        None, validation_alias=AliasChoices("PROMETHEUS_MULTIPROC_DIR", "prometheus_multiproc_dir"),
+        description="prometheus-client's multiprocess directory (also read by prometheus-client "
+                    "itself at import); python -m app empties it at start, or creates one "
+                    "when unset and workers > 1.")
     log_level: str = Field("info", description="Logging level.")
+    header_timeout_s: float = Field(10.0, gt=0, description="Time a connection may take to send "
+                                                           "a request's headers (closed after; "
+                                                           "python -m app).")
+    body_timeout_s: float = Field(30.0, gt=0, description="Time a request may take to send its "
+                                                         "body (408 after).")
+    shutdown_timeout_s: int = Field(30, ge=1, description="Graceful shutdown: how long requests "
+                                                          "in progress may finish after SIGTERM "
+                                                          "(python -m app).")
+    access_log: bool = Field(True, description="uvicorn's per-request access log "
+                                               "(python -m app).")
+
+    @field_validator("prometheus_multiproc_dir", mode="before")
+    @classmethod
+    def _empty_is_unset(cls, v: object) -> object:
+        return None if v == "" else v
 
     def model_names_to_load(self, available: list[str]) -> list[str]:
         """The models to load, default first, restricted to ``available``."""

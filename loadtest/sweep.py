@@ -3,6 +3,7 @@
     python loadtest/sweep.py                    # full sweep (about 7 minutes, bounded by 15)
     python loadtest/sweep.py --quick            # about 2 minutes, for a smoke check
     python loadtest/sweep.py --models ssp-all --points 1,21,1024 --point-s 30
+    python loadtest/sweep.py --prometheus       # + the quantiles a real Prometheus computes
 
 Steps (all on loopback, a free port picked at start):
 
@@ -19,6 +20,11 @@ Steps (all on loopback, a free port picked at start):
    per-request CSV per run (``*_raw.csv``), ``summary.md`` (machine, models, p50/p95/p99 per
    agent count and model, the ratio p50(largest)/p50(smallest) per model, throughput with
    batching on/off), ``summary.json`` and ``latency.png`` (latency against agent count, log x).
+
+With ``--prometheus`` a local Prometheus (the OS package, ``deploy/prometheus/`` config and rules)
+scrapes each service every ``--prometheus-scrape-s`` seconds, and the p50/p95/p99 that its
+``histogram_quantile`` gives for each point's span are written beside locust's
+(``summary.json`` ``prometheus_ms``, a table in ``summary.md``; ``loadtest/promstats.py``).
 
 Percentiles are exact order statistics of the raw per-request times (locust's own CSVs round
 them), excluding the warm-up requests of each point. ``--update-docs docs/performance.md``
@@ -52,6 +58,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import promstats
 
 log = logging.getLogger("loadtest.sweep")
 
@@ -137,12 +144,12 @@ def throughput(rows: Sequence[dict[str, Any]]) -> dict[str, float]:
     ok = [r for r in rows if r["ok"] and (m := NAME_RE.match(r["name"])) and not m.group(2)]
     if not ok:
         return {"scenes_per_s": float("nan"), "requests": 0, "failures": n_fail,
-                "p50_ms": float("nan")}
+                "p50_ms": float("nan"), "p95_ms": float("nan")}
     t0 = min(r["start_s"] for r in ok)
     t1 = max(r["start_s"] + r["ms"] / 1e3 for r in ok)
-    p50 = float(np.percentile([r["ms"] for r in ok], 50))
+    p50, p95 = (float(v) for v in np.percentile([r["ms"] for r in ok], [50, 95]))
     return {"scenes_per_s": n_ok / (t1 - t0) if t1 > t0 else float("nan"), "requests": n_ok,
-            "failures": n_fail, "p50_ms": p50}
+            "failures": n_fail, "p50_ms": p50, "p95_ms": p95}
 
 
 def parse_histogram(text: str, name: str = "ssp_request_duration_seconds"
@@ -228,12 +235,21 @@ def markdown_throughput(sat: dict[str, dict[str, dict[str, float]]], users: int,
                         ) -> str:
     lines = [f"Saturation: {users} users back to back, {agents}-agent scenes, one scene per "
              "request.", "",
-             "| model | batching | scenes/s | requests | failures | p50 ms |",
-             "|---|---|---:|---:|---:|---:|"]
+             "| model | batching | scenes/s | requests | failures | p50 ms | p95 ms |",
+             "|---|---|---:|---:|---:|---:|---:|"]
+    prom = any("prometheus_p50_ms" in r for modes in sat.values() for r in modes.values())
+    if prom:
+        lines[-2] += " p50 ms (Prometheus) | p95 ms (Prometheus) |"
+        lines[-1] += "---:|---:|"
+    nan = float("nan")
     for model, modes in sat.items():
         for mode, r in modes.items():
-            lines.append(f"| {model} | {mode} | {_f(r['scenes_per_s'], 2)} | {r['requests']} | "
-                         f"{r['failures']} | {_f(r['p50_ms'])} |")
+            row = (f"| {model} | {mode} | {_f(r['scenes_per_s'], 2)} | {r['requests']} | "
+                   f"{r['failures']} | {_f(r['p50_ms'])} | {_f(r.get('p95_ms', nan))} |")
+            if prom:
+                row += (f" {_f(r.get('prometheus_p50_ms', nan))} |"
+                        f" {_f(r.get('prometheus_p95_ms', nan))} |")
+            lines.append(row)
     return "\n".join(lines)
 
 
@@ -292,9 +308,10 @@ def _get(url: str, timeout: float = 5.0) -> tuple[int, str]:
 
 @contextlib.contextmanager
 def service(store: Path, models: list[str], batching: bool, log_path: Path,
-            ready_timeout_s: float = 180.0, extra_env: dict[str, str] | None = None
-            ) -> Iterator[str]:
-    """Run ``uvicorn app.main:app`` on a free loopback port; yields its base URL."""
+            ready_timeout_s: float = 180.0, extra_env: dict[str, str] | None = None,
+            workers: int = 1) -> Iterator[str]:
+    """Run ``uvicorn app.main:app`` on a free loopback port (``python -m app`` with
+    ``SSP_WORKERS`` = ``workers`` when > 1); yields its base URL."""
     port = free_port()
     env = dict(os.environ)
     env.update({"SSP_MODEL_STORE": str(store), "SSP_DEFAULT_MODEL": models[0],
@@ -303,6 +320,10 @@ def service(store: Path, models: list[str], batching: bool, log_path: Path,
     env.update(extra_env or {})
     cmd = [sys.executable, "-m", "uvicorn", "app.main:app", "--host", LOOPBACK, "--port",
            str(port), "--log-level", "warning"]
+    if workers > 1:  # the multi-worker launcher (make serve, the image)
+        env.update({"SSP_WORKERS": str(workers), "HOST": LOOPBACK, "PORT": str(port)})
+        env.pop("PROMETHEUS_MULTIPROC_DIR", None)  # a fresh one per service
+        cmd = [sys.executable, "-m", "app"]
     url = f"http://{LOOPBACK}:{port}"
     logf = open(log_path, "w")  # noqa: SIM115 - closed below
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=logf, stderr=subprocess.STDOUT)
@@ -313,7 +334,7 @@ def service(store: Path, models: list[str], batching: bool, log_path: Path,
             if proc.poll() is not None:
                 raise RuntimeError(f"service exited with {proc.returncode}; see {log_path}")
             try:
-                code, body = _get(url + "/readyz", 2.0)
+                code, body = _get(url + "/readyz?all=true", 2.0)  # every model
             except OSError:
                 code, body = 0, ""
             if code == 200:
@@ -417,9 +438,46 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refuse to start a sweep estimated longer than this")
     p.add_argument("--out", default=None, help="results directory (default "
                    "loadtest/results/<UTC date_time>)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="worker processes of the service (python -m app, SSP_WORKERS)")
+    p.add_argument("--prometheus", action="store_true",
+                   help="run a local Prometheus (OS package) scraping the service and report "
+                        "its quantiles beside locust's")
+    p.add_argument("--prometheus-scrape-s", type=float, default=1.0,
+                   help="scrape interval of that Prometheus (s)")
     p.add_argument("--update-docs", default=None, metavar="MD",
                    help=f"replace the {BEGIN}...{END} block of this file with summary.md")
     return p
+
+
+def latency_sweep(args: argparse.Namespace, url: str, prom: Any, out: Path, m: str
+                  ) -> tuple[dict[int, PointStats], dict[int, float], dict[int, Any] | None]:
+    """One model's latency sweep: locust's table, the p50 of the service's histogram delta
+    per point, and Prometheus' quantiles per point (None without ``--prometheus``)."""
+    _, before = _get(url + "/metrics")
+    rows = run_locust(url, out / f"{m}_sweep", m, args.points, 1, args.point_s, args.warmup_s)
+    promq = (promstats.point_quantiles(prom, rows, NAME_RE, args.prometheus_scrape_s)
+             if prom is not None else None)
+    _, after = _get(url + "/metrics")
+    (out / f"{m}_metrics.txt").write_text(after)
+    table = latency_table(rows)
+    delta = histogram_delta(parse_histogram(before), parse_histogram(after))
+    server = {n: 1e3 * histogram_quantile(0.5, delta.get(band_of(n), {})) for n in table}
+    log.info("%s: p50 %s ms", m, {n: round(s.p50, 1) for n, s in table.items()})
+    return table, server, promq
+
+
+def saturation(args: argparse.Namespace, url: str, prom: Any, prefix: Path, m: str
+               ) -> dict[str, float]:
+    """One saturation run's throughput (and Prometheus' p50 with ``--prometheus``)."""
+    rows = run_locust(url, prefix, m, [args.sat_agents], args.sat_users, args.sat_s,
+                      args.warmup_s)
+    res = throughput(rows)
+    if prom is not None:
+        q = promstats.point_quantiles(prom, rows, NAME_RE, args.prometheus_scrape_s)
+        for k in ("p50", "p95"):
+            res[f"prometheus_{k}_ms"] = q.get(args.sat_agents, {}).get(k, float("nan"))
+    return res
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -452,29 +510,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     tables: dict[str, dict[int, PointStats]] = {}
     server: dict[str, dict[int, float]] = {}
     satr: dict[str, dict[str, dict[str, float]]] = {m: {} for m in models}
-    with service(store, models, True, out / "service_batching-on.log") as url:
+    promq: dict[str, dict[int, dict[str, Any]]] = {}
+    scrape_s = args.prometheus_scrape_s
+    with (service(store, models, True, out / "service_batching-on.log",
+                  workers=args.workers) as url,
+          promstats.prometheus_for(url, out / "prometheus_batching-on.log", args.prometheus,
+                                   scrape_s) as prom):
         for m in models:
-            _, before = _get(url + "/metrics")
-            rows = run_locust(url, out / f"{m}_sweep", m, args.points, 1, args.point_s,
-                              args.warmup_s)
-            _, after = _get(url + "/metrics")
-            (out / f"{m}_metrics.txt").write_text(after)
-            tables[m] = latency_table(rows)
-            delta = histogram_delta(parse_histogram(before), parse_histogram(after))
-            server[m] = {n: 1e3 * histogram_quantile(0.5, delta.get(band_of(n), {}))
-                         for n in tables[m]}
-            log.info("%s: p50 %s ms", m, {n: round(s.p50, 1) for n, s in tables[m].items()})
+            tables[m], server[m], q = latency_sweep(args, url, prom, out, m)
+            if q is not None:
+                promq[m] = q
         if sat:
             for m in models:
-                rows = run_locust(url, out / f"{m}_sat_batching-on", m, [args.sat_agents],
-                                  args.sat_users, args.sat_s, args.warmup_s)
-                satr[m]["on"] = throughput(rows)
+                satr[m]["on"] = saturation(args, url, prom, out / f"{m}_sat_batching-on", m)
     if sat:
-        with service(store, models, False, out / "service_batching-off.log") as url:
+        with (service(store, models, False, out / "service_batching-off.log",
+                      workers=args.workers) as url,
+              promstats.prometheus_for(url, out / "prometheus_batching-off.log",
+                                       args.prometheus, scrape_s) as prom):
             for m in models:
-                rows = run_locust(url, out / f"{m}_sat_batching-off", m, [args.sat_agents],
-                                  args.sat_users, args.sat_s, args.warmup_s)
-                satr[m]["off"] = throughput(rows)
+                satr[m]["off"] = saturation(args, url, prom, out / f"{m}_sat_batching-off", m)
     elapsed = time.time() - t_start
     info = machine_info()
     plot_latency(tables, out / "latency.png",
@@ -485,7 +540,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                "machine": info, "missing_models": missing,
                "settings": {"points": args.points, "point_s": args.point_s,
                             "warmup_s": args.warmup_s, "sat_users": args.sat_users,
-                            "sat_agents": args.sat_agents, "sat_s": args.sat_s},
+                            "sat_agents": args.sat_agents, "sat_s": args.sat_s,
+                            "workers": args.workers},
                "models": {m: {"version": manifests[m].get("version"),
                               "kind": manifests[m].get("kind", "ssp"),
                               "variant": manifests[m].get("variant"),
@@ -496,15 +552,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                               for m, t in tables.items()},
                "server_p50_ms": {m: {str(n): v for n, v in s.items()} for m, s in server.items()},
                "p50_ratio": {m: p50_ratio(t) for m, t in tables.items()},
-               "throughput": satr if sat else {}}
+               "throughput": satr if sat else {},
+               "prometheus_ms": {m: {str(n): v for n, v in q.items()} for m, q in promq.items()}}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    md = render_summary(summary, tables, server, satr if sat else {}, out, "latency.png")
+    md = render_summary(summary, tables, server, satr if sat else {}, out, "latency.png", promq)
     (out / "summary.md").write_text(md)
     if args.update_docs:
         docs = Path(args.update_docs)
         img = os.path.relpath(out / "latency.png", docs.resolve().parent)
         update_docs(docs, render_summary(summary, tables, server, satr if sat else {}, out,
-                                         img))
+                                         img, promq))
     sys.stdout.write(md + "\n")
     log.info("done in %.1f min: %s", elapsed / 60, out)
     return 0
@@ -512,8 +569,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def render_summary(summary: dict[str, Any], tables: dict[str, dict[int, PointStats]],
                    server: dict[str, dict[int, float]],
-                   sat: dict[str, dict[str, dict[str, float]]], out: Path, image: str
-                   ) -> str:
+                   sat: dict[str, dict[str, dict[str, float]]], out: Path, image: str,
+                   prom: dict[str, dict[int, dict[str, Any]]] | None = None) -> str:
     """The markdown report of a sweep (``image``: path of latency.png from the document)."""
     mi = summary["machine"]
     st = summary["settings"]
@@ -539,6 +596,11 @@ def render_summary(summary: dict[str, Any], tables: dict[str, dict[int, PointSta
               "included).", "", markdown_latency(tables, server), "",
               "Ratio p50(most agents) / p50(fewest agents):", "", markdown_ratios(tables), "",
               f"![latency against agent count]({image})", ""]
+    if prom:
+        lines += ["Server side as a real Prometheus computes it (`--prometheus`: "
+                  "`histogram_quantile` of `ssp_request_duration_seconds` over each point's "
+                  "span, warm-up left out to one scrape interval), beside locust's client-side "
+                  "numbers, ms:", "", promstats.markdown_prometheus(tables, prom), ""]
     if sat:
         lines += ["Throughput at saturation, dynamic batching on (`SSP_BATCHING=true`) and off "
                   "(`SSP_BATCHING=false`, service restarted):", "",
