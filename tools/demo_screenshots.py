@@ -6,7 +6,9 @@ Usage (a running service, e.g. ``make serve``; headless Chromium from ``make bro
     .venv/bin/python tools/demo_screenshots.py --url http://127.0.0.1:9000 --scenes eth
 
 Each picture shows the page paused at the step of the scene's replay where the most walkers
-have a full 3.2 s history and 4.8 s of ground truth, with the ground truth drawn.
+have a full 3.2 s history and 4.8 s of ground truth, with the ground truth drawn. With
+``--crowd``, ``docs/demo/crowd.png`` too: students played while the crowd slider goes from the
+recording alone to 1024 agents, so the timing chart shows the cost per stage as the crowd grows.
 """
 
 from __future__ import annotations
@@ -35,6 +37,22 @@ def best_step(replay: dict, obs: int = 8, pred: int = 12) -> int:
     return max(range(n), key=lambda s: (counts[s], -s))
 
 
+def crowd_shot(page, url: str, path: Path) -> None:
+    """Students at 0, 256, 512 and 1024 agents, 8 answers each, then paused."""
+    page.goto(f"{url}/demo?scene=students&speed=4")
+    for n in (0, 256, 512, 1024):
+        page.locator("#crowd").fill(str(n))
+        done = page.evaluate("window.demoState.answered") + 8
+        page.wait_for_function(f"window.demoState.answered >= {done}"
+                               f" && window.demoState.last.sent >= {n}")
+    page.click("#play")
+    page.wait_for_function("!window.demoState.playing && !window.demoState.inFlight")
+    page.mouse.move(0, 0)
+    page.screenshot(path=str(path))
+    t = page.evaluate("window.demoState.last.timing")
+    print(f"{path}: 1024 agents, total {t['total']:.1f} ms")
+
+
 def main(argv: list[str] | None = None) -> int:
     from playwright.sync_api import sync_playwright
 
@@ -43,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--store", type=Path, default=REPO / "model_store")
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "demo")
     ap.add_argument("--scenes", nargs="*", default=["eth", "hotel", "students", "zara"])
+    ap.add_argument("--crowd", action="store_true", help="also docs/demo/crowd.png")
     ap.add_argument("--chromium", default=os.environ.get("SSP_CHROMIUM", "/usr/bin/chromium"))
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -67,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
             last = st["last"]
             print(f"{path}: step {last['step']}, {last['predicted']} agents predicted "
                   f"({last['fallbacks']} fallbacks), model {last['model']}")
+        if args.crowd:
+            crowd_shot(page, args.url, args.out / "crowd.png")
         browser.close()
     return 0
 
