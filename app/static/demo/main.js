@@ -104,7 +104,14 @@ async function tick() {
   state.retrying = false;
   state.answered++;
   clearError();
-  render(step, agents, answer, performance.now() - t0);
+  try {
+    render(step, agents, answer, performance.now() - t0);
+  } catch (e) { // an answer this page cannot read: say so rather than stop silently
+    state.playing = false;
+    updatePlay();
+    showError({ title: "Unexpected answer", message: `POST predict: ${e.message}` });
+    return;
+  }
   if (recovered) refreshModels();
   if (state.playing) kick(Math.max(0, STEP_MS / state.speed - (performance.now() - t0)), true);
 }
@@ -292,6 +299,7 @@ async function loadScene(id, attempt = 0) {
   params.delete("step"); // only for the first scene
   $("seek").max = String(replay.length - 1);
   chart.clear();
+  state.timings = [];
   showObserved();
   state.ready = true;
   kick(0);
