@@ -1,4 +1,7 @@
-"""Network: shapes for every variant, the exact O(N log N) non-local attention, I4 semantics."""
+"""Network: shapes for every variant, the exact O(N log N) non-local attention, I4 semantics,
+the constant-velocity prior and the motion head against independent references."""
+
+import math
 
 import numpy as np
 import pytest
@@ -8,10 +11,13 @@ from ssp.decoder import decode
 from ssp.fields import encode_localization, encode_observation
 from ssp.inference import observed_fields
 from ssp.network import (
+    MOTION_SCALE,
+    RESIDUALS,
     VARIANTS,
     ConvLSTMCell,
     NetConfig,
     SSPNet,
+    at_base_cell,
     concat_attention,
     concat_attention_dense,
     count_macs,
@@ -124,10 +130,13 @@ def test_cv_prior_moves_whole_diamonds_at_constant_velocity(vel: tuple[float, fl
         assert bool(near.all())
 
 
-def test_untrained_network_decodes_to_constant_velocity() -> None:
-    """With the head at its initialisation the network is the CV prior, decoded for real."""
+@pytest.mark.parametrize("residual", RESIDUALS)
+def test_untrained_network_decodes_to_constant_velocity(residual: str) -> None:
+    """With the head at its initialisation the network is the CV prior, decoded for real, for
+    both heads (``field``: residuals of all 8 channels over the prior, the association vectors
+    ``prev + flow``)."""
     torch.manual_seed(0)
-    net = SSPNet(NetConfig(variant="i3", **TINY)).eval()
+    net = SSPNet(NetConfig(variant="i3", residual=residual, **TINY)).eval()
     last_px = np.array([[100.0, 120.0], [160.0, 90.0], [60.0, 200.0]])
     vel_px = np.array([[5.0, 1.5], [-3.0, 4.0], [0.8, -0.4]])
     lobs = torch.from_numpy(observed_fields(last_px, last_px - vel_px, 4, 64))[None]
@@ -186,3 +195,109 @@ def test_cv_prior_passes_gradients_to_confidences_and_velocity_changes() -> None
     (prior[:, 2].sum() + prior[:, 0:2].pow(2).sum()).backward()
     assert prev.grad is not None and delta.grad is not None
     assert prev.grad[:, 2].abs().sum() > 0 and delta.grad.abs().sum() > 0
+
+
+def _at_base_cell_loop(x: torch.Tensor, field: torch.Tensor) -> torch.Tensor:
+    """Brute-force reference for :func:`at_base_cell`: per batch item and cell, the base cell
+    of the position the cell points at (cell centre + (dx, dy)), clamped to the grid."""
+    b, _, h, w = x.shape
+    out = torch.empty_like(x)
+    for i in range(b):
+        for r in range(h):
+            for c in range(w):
+                col = math.floor(c + 0.5 + float(field[i, 0, r, c]))
+                row = math.floor(r + 0.5 + float(field[i, 1, r, c]))
+                col, row = min(max(col, 0), w - 1), min(max(row, 0), h - 1)
+                out[i, :, r, c] = x[i, :, row, col]
+    return out
+
+
+def test_at_base_cell_matches_a_brute_force_loop() -> None:
+    """A non-square grid, vectors of different sizes in x and y (reading dy for the column, or
+    the width for the row stride, gives other cells) and vectors pointing off the grid
+    (clamped)."""
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(2, 3, 7, 11, generator=g, dtype=torch.float64)
+    field = torch.stack([torch.empty(2, 7, 11, dtype=torch.float64).uniform_(-4, 4, generator=g),
+                         torch.empty(2, 7, 11, dtype=torch.float64).uniform_(-2, 2, generator=g)],
+                        dim=1)
+    field[0, 0, 0, 0], field[0, 1, 6, 10] = -3.0, 3.0  # off the grid: clamped
+    want = _at_base_cell_loop(x, field)
+    assert torch.equal(at_base_cell(x, field), want)
+    from ssp.network import cell_centres
+
+    assert torch.equal(at_base_cell(x, field, cell_centres(field)), want)
+
+
+def test_at_base_cell_gives_every_cell_of_a_diamond_its_agents_value() -> None:
+    """On a real l_obs field each agent's cells all read the value at the agent's own cell."""
+    last = np.array([[30.3, 20.7], [12.9, 40.1]])  # cells
+    lobs = torch.from_numpy(encode_observation(last, np.zeros((2, 2)), 64))[None]
+    x = torch.arange(64 * 64, dtype=torch.float32).reshape(1, 1, 64, 64)
+    got = at_base_cell(x, lobs[:, 0:3])[0, 0]
+    for (cx, cy) in last:
+        own = lobs[0, 2] > 0.5
+        pts_x = torch.arange(64).view(1, 64) + 0.5 + lobs[0, 0]
+        pts_y = torch.arange(64).view(64, 1) + 0.5 + lobs[0, 1]
+        mine = own & ((pts_x - cx).abs() < 1e-4) & ((pts_y - cy).abs() < 1e-4)
+        assert int(mine.sum()) > 1
+        assert (got[mine] == int(cy) * 64 + int(cx)).all()
+
+
+@pytest.mark.parametrize("delta_xy", [(0.3, -0.2), (-0.7, 0.45)])
+def test_cv_prior_with_a_uniform_delta_equals_the_prior_with_flow_plus_delta(
+        delta_xy: tuple[float, float]) -> None:
+    """``cv_prior(prev, flow, delta)`` moves the diamonds by ``flow + delta`` (not ``flow -
+    delta``) and carries ``flow`` on: the same prior as ``cv_prior(prev, flow + delta)``, whose
+    carried flow is ``delta`` more; the agents land at ``last + v + delta``."""
+    last = np.array([[30.3, 20.7], [12.9, 40.1], [50.2, 50.6]])
+    v = np.array([[1.3, -0.6], [0.2, 0.1], [-0.9, 0.8]])
+    lobs = torch.from_numpy(encode_observation(last, v, 64))[None].double()
+    prev, flow = lobs[:, 0:3], lobs[:, 3:5]
+    delta = torch.tensor(delta_xy, dtype=torch.float64).view(1, 2, 1, 1).expand(1, 2, 64, 64)
+    prior_d, flow_d = cv_prior(prev, flow, delta)
+    prior_s, flow_s = cv_prior(prev, flow + delta)
+    torch.testing.assert_close(prior_d, prior_s, rtol=0, atol=1e-12)
+    on = prior_d[0, 2] > 0.5
+    torch.testing.assert_close(flow_s[0][:, on] - flow_d[0][:, on],
+                               delta[0][:, on], rtol=0, atol=1e-12)
+    expected = last + v + np.array(delta_xy)
+    assert np.allclose(sorted(map(tuple, expected.round(4))), _agents_in(prior_d[0]), atol=1e-4)
+    # the carried flow is the observed velocity: a second step without delta moves by v only
+    prior2, _ = cv_prior(prior_d, flow_d)
+    assert np.allclose(sorted(map(tuple, (expected + v).round(4))), _agents_in(prior2[0]),
+                       atol=1e-4)
+
+
+def test_motion_head_velocity_change_moves_agents_by_flow_plus_delta() -> None:
+    """A motion head that outputs a constant velocity change ``b`` (its last layer's bias, zero
+    weights): every step moves each agent by ``v + MOTION_SCALE * b`` cells (the change does not
+    accumulate), and the decoded tracks follow, from the network's own association vectors."""
+    torch.manual_seed(0)
+    net = SSPNet(NetConfig(variant="i3", **TINY)).eval()
+    b = (0.4, -0.3)  # dvx, dvy in head units
+    with torch.no_grad():
+        net.head[2].weight.zero_()
+        net.head[2].bias.zero_()
+        net.head[2].bias[8:12] = b[0]  # out channel 2 (dvx), its 4 sub-pixels
+        net.head[2].bias[12:16] = b[1]  # out channel 3 (dvy)
+    last_px = np.array([[100.0, 120.0], [160.0, 90.0], [60.0, 200.0]])
+    vel_px = np.array([[5.0, 1.5], [-3.0, 4.0], [0.8, -0.4]])
+    lobs = torch.from_numpy(observed_fields(last_px, last_px - vel_px, 4, 64))[None]
+    with torch.no_grad():
+        loc, assoc = net(torch.zeros(1, 8, 256, 256), torch.zeros(1, 5, 256, 256), lobs)
+    step_px = vel_px + 4.0 * MOTION_SCALE * np.array(b)  # 4 px per cell
+    want = last_px[:, None] + step_px[:, None] * np.arange(1, 13)[None, :, None]
+    for t in range(12):  # the fields themselves: agents at last + (t + 1) * step, in cells
+        got = _agents_in(loc[0, t])
+        assert np.allclose(sorted(map(tuple, (want[:, t] / 4).round(4))), got, atol=1e-3)
+    # association vectors of step 1 in L_obs's cells: t-1 vector to the agent, t vector to
+    # where it moves (the step's velocity v + delta, per cell of every agent)
+    on = lobs[0, 2] > 0.5
+    d = torch.tensor(b).view(2, 1) * MOTION_SCALE
+    torch.testing.assert_close(assoc[0, 0, 0:2][:, on], lobs[0, 0:2][:, on])
+    torch.testing.assert_close(assoc[0, 0, 2:4][:, on] - assoc[0, 0, 0:2][:, on],
+                               lobs[0, 3:5][:, on] + d, rtol=0, atol=1e-5)
+    res = decode(loc[0].numpy(), assoc[0].numpy(), last_px, last_px - vel_px)
+    assert (res.status == 0).all()
+    assert np.abs(res.positions_px - want).max() < 0.5
