@@ -138,3 +138,39 @@ def test_window_members_puts_assigned_agents_first_and_adds_touching_neighbours(
     assigned = np.array([False, True, False, False])
     # Agent 2 is 0.4 m outside the window but within a diamond radius (1 m): drawn partly.
     np.testing.assert_array_equal(window_members(win, tracks, assigned), [1, 0, 2])
+
+
+# Literal known values (not derived from app.tiling's own constants): 8 samples at 2.5 Hz span
+# exactly the 2.8 s of the 8-point grid, so every sample is a grid point and all 8 are usable.
+# In floating point 2.8 - 0.0 and 7 * 0.4 differ in the last bit: a grid time a hair before the
+# first timestamp must still count as observed.
+@pytest.mark.parametrize("stamps", [
+    [0.0, 0.4, 0.8, 1.2, 1.6, 2.0, 2.4, 2.8],
+    [0.8, 1.2, 1.6, 2.0, 2.4, 2.8, 3.2, 3.6],
+    [1.2, 1.6, 2.0, 2.4, 2.8, 3.2, 3.6, 4.0],
+])
+def test_8_samples_at_2p5_hz_give_8_usable_points(stamps: list[float]) -> None:
+    pos = [[1.0 * k, -0.5 * k] for k in range(8)]
+    h = resample_histories([pos], [stamps], STEP, OBS)
+    assert h.usable[0] == 8
+    np.testing.assert_allclose(h.tracks_m[0], pos, atol=1e-9)
+
+
+def test_eth_style_2p5_hz_windows_keep_their_oldest_point() -> None:
+    """2000 windows as an ETH/UCY client sends them: frame numbers 10 apart per 0.4 s,
+    timestamps frame * 0.04 s rounded to the millisecond; each window of 8 frames has 8 usable
+    points, the oldest one exactly the first sample."""
+    rng = np.random.default_rng(0)
+    f0 = rng.integers(0, 20000, 2000)
+    stamps = [[round(float(f + 10 * k) * 0.04, 3) for k in range(8)] for f in f0]
+    pos = [[[0.3 * k, 0.1 * k] for k in range(8)] for _ in f0]
+    h = resample_histories(pos, stamps, STEP, OBS)
+    np.testing.assert_array_equal(h.usable, np.full(2000, 8))
+    np.testing.assert_allclose(h.tracks_m[:, 0], np.zeros((2000, 2)), atol=1e-9)
+
+
+def test_a_grid_point_clearly_before_the_first_sample_is_missing() -> None:
+    """The other side of the tolerance: 1 ms before the first timestamp is not observed."""
+    h = resample_histories([[[0.0, 0.0], [1.0, 0.0]]], [[10.001, 12.8]], STEP, OBS)
+    assert h.usable[0] == 7
+    assert np.isnan(h.tracks_m[0, 0]).all()
