@@ -64,16 +64,17 @@ class SyntheticSSP(torch.nn.Module):
         return loc, assoc
 
 
-def write_model(store: Path, name: str, module: torch.nn.Module, uses_semantics: bool = False
-                ) -> Path:
-    """Script ``module`` and write ``<store>/<name>/{model.pt, manifest.json}``."""
+def write_model(store: Path, name: str, module: torch.nn.Module, uses_semantics: bool = False,
+                spec: RasterSpec | None = None) -> Path:
+    """Script ``module`` and write ``<store>/<name>/{model.pt, manifest.json}`` (raster
+    ``spec``, default :class:`RasterSpec`)."""
     d = store / name
     d.mkdir(parents=True, exist_ok=True)
     torch.jit.script(module.eval()).save(str(d / "model.pt"))
     manifest = {
         "name": name, "version": "0.0.1-test", "variant": "synthetic",
         "obs_steps": 8, "pred_steps": 12, "step_s": 0.4,
-        "raster": RasterSpec().to_dict(), "decoder": DecoderConfig().to_dict(),
+        "raster": (spec or RasterSpec()).to_dict(), "decoder": DecoderConfig().to_dict(),
         "fields": {"localization": LOCALIZATION.to_dict(), "association": ASSOCIATION.to_dict()},
         "uses_semantics": uses_semantics,
     }

@@ -3,9 +3,26 @@
 from __future__ import annotations
 
 import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
-from app_testlib import CELL_M, DRIFT_CELLS, PLAZA_WINDOW, agent, metric_value
+from app_testlib import (
+    CELL_M,
+    DRIFT_CELLS,
+    PLAZA_WINDOW,
+    SyntheticSSP,
+    agent,
+    make_settings,
+    metric_value,
+    write_model,
+)
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.pipeline import REASON_NON_FINITE
+from ssp.geometry import RasterSpec
 
 STEP_M = DRIFT_CELLS * CELL_M  # the default synthetic model moves every agent 0.1 m per step
 TOL_M = 0.02  # the decoder's sub-pixel peak fit is good to a few mm; a step of drift is 0.1 m
@@ -189,3 +206,78 @@ def test_not_ready_without_the_default_model(make_client) -> None:
     r = c.post("/predict", json={"scenes": [{"agents": [agent("a", (1.0, 1.0))]}]})
     assert r.status_code == 503 and "retry-after" in r.headers
     assert c.get("/healthz").status_code == 200
+
+
+class _Broken:
+    """Wraps the served predictor: ``forward`` raises (``mode="raise"``), or the decoded
+    positions are NaN for every agent (``mode="nan"``, a model emitting non-finite values)."""
+
+    def __init__(self, inner, mode: str) -> None:
+        self.inner, self.mode = inner, mode
+
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)
+
+    def forward(self, *a):
+        if self.mode == "raise":
+            raise RuntimeError("synthetic model failure")
+        return self.inner.forward(*a)
+
+    def decode(self, items, *a):
+        outs = self.inner.decode(items, *a)
+        if self.mode == "nan":
+            outs = [replace(o, positions_m=np.full_like(o.positions_m, np.nan)) for o in outs]
+        return outs
+
+
+def test_a_model_whose_forward_raises_answers_500_at_once_not_504(make_client) -> None:
+    """The batch's exception reaches the request as a 500 (not a 504 after the timeout: the
+    timeout here is 30 s, far beyond the test's run), and the service keeps serving."""
+    c = make_client(request_timeout_s=30.0)
+    batcher = c.app.state.registry.get(None).batcher
+    inner = batcher.predictor
+    batcher.predictor = _Broken(inner, "raise")
+    body = {"scenes": [{"agents": [agent("a", (1.0, 1.0))]}]}
+    r = c.post("/predict", json=body)
+    assert r.status_code == 500, r.text
+    assert r.json() == {"detail": "internal server error"}  # no internals leaked
+    batcher.predictor = inner
+    assert c.post("/predict", json=body).status_code == 200
+
+
+def test_non_finite_model_output_falls_back_to_constant_velocity_forwards(make_client) -> None:
+    """NaN positions from the model: each agent continues at its own last observed velocity,
+    forwards from its last position (known values), with confidence 0 and the reason."""
+    c = make_client()
+    batcher = c.app.state.registry.get(None).batcher
+    batcher.predictor = _Broken(batcher.predictor, "nan")
+    a = agent("a", (5.0, 5.0), vel=(0.3, -0.1))
+    b = agent("b", (9.0, 2.0), vel=(-0.2, 0.25), n=3)
+    r = c.post("/predict", json={"scenes": [{"agents": [a, b]}]})
+    assert r.status_code == 200, r.text
+    got = r.json()["scenes"][0]["agents"]
+    k = np.arange(1, 13)[:, None]
+    for g, last, vel in zip(got, [(5.0, 5.0), (9.0, 2.0)], [(0.3, -0.1), (-0.2, 0.25)],
+                            strict=True):
+        assert g["source"] == "fallback" and g["reason"] == REASON_NON_FINITE
+        np.testing.assert_allclose(g["positions"], np.add(last, k * np.array(vel)), atol=1e-3)
+        assert g["confidence"] == [0.0] * 12
+
+
+def test_a_scene_bundle_on_another_raster_than_the_models_answers_422(
+        model_store: Path, tmp_path: Path) -> None:
+    """A model drawn at 0.05 m per pixel cannot use the 0.1 m plaza bundle's window and map."""
+    store = tmp_path / "store"
+    shutil.copytree(model_store / "scenes", store / "scenes")
+    write_model(store, "ssp-fine", SyntheticSSP(DRIFT_CELLS), spec=RasterSpec(resolution=0.05))
+    settings = make_settings(store, default_model="ssp-fine", load_models="ssp-fine")
+    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
+        inside = agent("in", (PLAZA_WINDOW.x0 + 10.0, PLAZA_WINDOW.y0 + 10.0))
+        r = c.post("/predict", json={"scenes": [{"scene_id": "plaza", "agents": [inside]}]})
+        assert r.status_code == 422, r.text
+        err = r.json()["detail"][0]
+        assert err["loc"] == ["body", "scenes", 0, "scene_id"]
+        assert err["type"] == "scene_incompatible" and "plaza" in err["msg"]
+        # without the bundle the same agent is served on the model's own raster
+        r = c.post("/predict", json={"scenes": [{"agents": [inside]}]})
+        assert r.status_code == 200, r.text

@@ -6,6 +6,7 @@ import pytest
 from app_testlib import agent
 from pydantic import ValidationError
 
+from app.errors import validation_detail
 from app.schemas import PredictRequest
 
 OK_AGENT = {"id": "a", "positions": [[1.0, 2.0], [1.3, 2.0]]}
@@ -118,3 +119,51 @@ def test_an_invalid_body_is_not_echoed_back(client) -> None:
     err = r.json()["detail"][0]
     assert err["type"] == "json_invalid" and err["loc"] == ["body"]
     assert len(r.content) < 1000
+
+
+def test_a_nan_coordinate_is_named_as_the_string_nan_in_the_422(client) -> None:
+    """JSON cannot carry NaN: the 422 names the offending value as the string "nan" (not null,
+    and not a 500 from serialising the error itself)."""
+    body = '{"scenes": [{"agents": [{"id": "a", "positions": [[1, 2], [3, NaN]]}]}]}'
+    r = client.post("/predict", content=body, headers={"content-type": "application/json"})
+    assert r.status_code == 422, r.text
+    (err,) = r.json()["detail"]
+    assert err["loc"] == ["body", "scenes", 0, "agents", 0, "positions", 1, 1]
+    assert err["type"] == "finite_number" and err["input"] == "nan"
+    body = body.replace("NaN", "-Infinity")
+    (err,) = client.post("/predict", content=body,
+                         headers={"content-type": "application/json"}).json()["detail"]
+    assert err["input"] == "-inf"
+
+
+def test_a_long_id_is_not_echoed_in_the_422(client) -> None:
+    """A 5000-character agent id (over the 200-character limit) answers a short 422 that names
+    the field without carrying the string back; a short bad value is still echoed."""
+    long_id = "q" * 5000
+    r = client.post("/predict", json=_body({"id": long_id, "positions": [[0.0, 0.0]]}))
+    assert r.status_code == 422, r.text
+    (err,) = r.json()["detail"]
+    assert err["loc"] == ["body", "scenes", 0, "agents", 0, "id"]
+    assert err["type"] == "string_too_long" and err["input"] is None
+    assert "q" * 201 not in r.text and len(r.content) < 1000
+    r = client.post("/predict", json=_body({"id": "a", "positions": [["abc", 0.0]]}))
+    assert r.json()["detail"][0]["input"] == "abc"
+
+
+def test_validation_detail_echoes_scalars_and_strings_up_to_200_characters() -> None:
+    """The echo rules at their boundaries, on pydantic-style error dicts."""
+    def echo(value: object) -> object:
+        (d,) = validation_detail([{"type": "t", "loc": ("body", "x"), "msg": "m",
+                                   "input": value, "url": "https://errors.example"}])
+        assert "url" not in d and d["loc"] == ["body", "x"] and d["msg"] == "m"
+        return d.get("input", "<left out>")
+
+    assert echo("y" * 200) == "y" * 200
+    assert echo("y" * 201) is None
+    assert echo(b"raw body bytes") == "<left out>"  # a json_invalid's input: the body itself
+    assert echo([1.0, 2.0]) == "<left out>" and echo({"id": "a"}) == "<left out>"
+    assert echo(3) == 3 and echo(2.5) == 2.5 and echo(True) is True and echo(None) is None
+    assert echo(float("nan")) == "nan" and echo(float("inf")) == "inf"
+    (d,) = validation_detail([{"type": "t", "loc": ("body",), "msg": "m",
+                               "ctx": {"limit": float("inf"), "seen": [float("nan"), 1.0]}}])
+    assert d["ctx"] == {"limit": "inf", "seen": ["nan", 1.0]} and d["input"] is None
