@@ -1,4 +1,5 @@
-"""Export: TorchScript + manifest; parity of exported and eager fields and decoded tracks."""
+"""Export: TorchScript + manifest; parity of exported and eager fields and decoded tracks, and
+the exported model's predictions in metres against an independent constant-motion reference."""
 
 import json
 from pathlib import Path
@@ -10,19 +11,29 @@ from ssp.data import windows_for_split
 from ssp.decoder import decode
 from ssp.ethucy import view_window
 from ssp.export import choose_decoder, export, load_checkpoint
+from ssp.geometry import Window
 from ssp.inference import FieldPredictor, WindowInput, last_two
-from ssp.network import NetConfig, SSPNet
+from ssp.network import MOTION_SCALE, NetConfig, SSPNet
 
 
-def _checkpoint(tmp_path: Path, variant: str = "i3") -> Path:
+def _checkpoint(tmp_path: Path, variant: str = "i3",
+                motion_bias: tuple[float, float] | None = None) -> Path:
+    """A tiny checkpoint; with ``motion_bias`` the head's last layer has zero weights and the
+    bias ``(dvx, dvy)`` on the velocity-change channels: a known constant velocity change."""
     torch.manual_seed(0)
     cfg = NetConfig(variant=variant, enc_channels=8, dec_channels=8, nl_channels=4,
                     head_channels=8)
     net = SSPNet(cfg)
     with torch.no_grad():  # non-trivial confidences and velocity changes (motion head:
         # channels p_loc, p_assoc, dvx, dvy, 4 sub-pixels each) so parity covers every path
-        net.head[2].bias[0:8] = 0.5
-        net.head[2].weight[8:16].normal_(0.0, 0.05)
+        if motion_bias is None:
+            net.head[2].bias[0:8] = 0.5
+            net.head[2].weight[8:16].normal_(0.0, 0.05)
+        else:
+            net.head[2].weight.zero_()
+            net.head[2].bias.zero_()
+            net.head[2].bias[8:12] = motion_bias[0]
+            net.head[2].bias[12:16] = motion_bias[1]
     meta = {"split": "eth", "variant": variant, "net": cfg.to_dict(), "seed": 0,
             "command": "ssp train --split eth", "train_files": ["a"], "val_files": ["b"],
             "git_commit": "test", "lr": 1e-3, "batch_size": 20}
@@ -73,3 +84,25 @@ def test_choose_decoder_prefers_gate_zero_only_within_the_tie() -> None:
     assert choose_decoder(rows, tie_m=0.0025) == {"gate_px": 0.0, "ade": 0.4712}
     assert choose_decoder(rows, tie_m=0.001) == {"gate_px": 1.5, "ade": 0.4690}
     assert choose_decoder(rows[:1]) == rows[0]
+
+
+def test_exported_model_predicts_a_known_motion_in_metres(tmp_path: Path) -> None:
+    """Logic, not parity: an exported model whose head outputs a constant velocity change ``b``
+    moves every agent by ``v + MOTION_SCALE * b`` cells (0.4 m) per step, so through
+    rasterise -> TorchScript forward -> decode -> metres each prediction is
+    ``last + k (v + 0.04 b)`` m, in a window placed off the origin."""
+    b = (0.5, -0.25)
+    ckpt = _checkpoint(tmp_path, motion_bias=b)
+    out = tmp_path / "model"
+    export(ckpt, out, evaluate_metrics=False)
+    pred = FieldPredictor.load(out)
+    win = Window(-31.0, 7.5)
+    last = np.array([[10.0, 12.0], [16.0, 9.0], [6.0, 20.0]]) + win.origin
+    vel = np.array([[0.5, 0.15], [-0.3, 0.4], [0.08, -0.04]])  # m per step
+    tracks = last[:, None] - vel[:, None] * np.arange(7, -1, -1)[None, :, None]
+    res = pred.predict([WindowInput(win, tracks)]).windows[0]
+    step = vel + MOTION_SCALE * np.array(b) * 0.4
+    want = last[:, None] + step[:, None] * np.arange(1, 13)[None, :, None]
+    assert not res.lost.any()
+    np.testing.assert_allclose(res.positions_m, want, atol=0.05)  # half a pixel
+    assert (res.confidence > 0.5).all()
