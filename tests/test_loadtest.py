@@ -4,6 +4,9 @@
 from __future__ import annotations
 
 import csv
+import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -152,10 +155,24 @@ def test_update_docs_replaces_only_the_marked_block(tmp_path: Path) -> None:
 
 
 def test_point_names_match_the_sweep_parser() -> None:
-    """The locustfile names requests ``/predict [agents=N]`` (+ `` warmup``); the locustfile
-    itself is not imported here (locust monkey-patches the standard library)."""
-    src = (REPO / "loadtest" / "locustfile.py").read_text()
-    assert 'f"/predict [agents={n}]" + (" warmup" if warmup else "")' in src
+    """The names the locustfile gives its requests are the ones the sweep's parser splits by
+    point and leaves out as warm-up. The locustfile runs in a child process (importing locust
+    monkey-patches the standard library of the process that imports it)."""
+    code = ("import json, sys; sys.path.insert(0, 'loadtest'); import locustfile as lf; "
+            "print(json.dumps([[n, w, lf.point_name(n, w)] for n in (1, 21, 1024) "
+            "for w in (False, True)]))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                         timeout=120, env={**os.environ, "LOADTEST_POINTS": ""}, check=True)
+    names = json.loads(out.stdout.strip().splitlines()[-1])
+    assert len(names) == 6
+    for n, warm, name in names:
+        m = sweep.NAME_RE.match(name)
+        assert m is not None, name
+        assert int(m.group(1)) == n and bool(m.group(2)) == warm
+    # the tables keep only the measured requests of each point
+    rows = [{"name": name, "ms": 1.0, "ok": 1, "start_s": 0.0, "bytes": 1} for *_, name in names]
+    tab = sweep.latency_table(rows)
+    assert sorted(tab) == [1, 21, 1024] and all(t.requests == 1 for t in tab.values())
     assert sweep.NAME_RE.match("/predict [agents=21]").groups() == ("21", None)
     assert sweep.NAME_RE.match("/predict [agents=21] warmup").group(2) == " warmup"
     assert sweep.NAME_RE.match("/predict") is None
