@@ -38,23 +38,30 @@ def eth_window(min_agents: int = 5) -> dict:
     raise AssertionError("no window found")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+def _listening_socket() -> socket.socket:
+    """A loopback socket bound to a port the OS picks (port 0), listening, inheritable: it is
+    handed to uvicorn (``--fd``) as it is, so no other process can take the port between
+    choosing it and serving on it."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.bind(("127.0.0.1", 0))
+    s.listen(64)
+    s.set_inheritable(True)
+    return s
 
 
 def test_uvicorn_answers_a_real_eth_window(model_store: Path, tmp_path: Path) -> None:
-    port = _free_port()
+    sock = _listening_socket()
+    port = int(sock.getsockname()[1])
     prom = tmp_path / "prom"
     prom.mkdir()
     env = {**os.environ, "SSP_MODEL_STORE": str(model_store), "SSP_BACKGROUND_LOAD": "false",
            "SSP_WARMUP_PASSES": "1", "SSP_LOAD_MODELS": "ssp-all",
            "PROMETHEUS_MULTIPROC_DIR": str(prom), "SSP_LOG_LEVEL": "warning"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "app.main:app", "--host", "127.0.0.1",
-         "--port", str(port), "--workers", "2", "--log-level", "warning"],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        [sys.executable, "-m", "uvicorn", "app.main:app", "--fd", str(sock.fileno()),
+         "--workers", "2", "--log-level", "warning"],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        pass_fds=(sock.fileno(),))
     base = f"http://127.0.0.1:{port}"
     try:
         with httpx.Client(base_url=base, timeout=30) as http:
@@ -97,6 +104,7 @@ def test_uvicorn_answers_a_real_eth_window(model_store: Path, tmp_path: Path) ->
                         + value("ssp_predictions_total", source="fallback"))
             assert answered == n_req * len(sent)
     finally:
+        sock.close()  # the server holds its own copy
         proc.terminate()
         try:
             proc.wait(timeout=20)
