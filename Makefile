@@ -40,5 +40,17 @@ loadtest: install
 loadtest-quick: install
 	$(BIN)/python loadtest/sweep.py --quick $(LOADTEST_ARGS)
 
+# Mutation testing (docs/testing.md; not part of `test` or CI): mutmut over the core modules,
+# bounded to MUTATION_BUDGET_MIN minutes, report in build/mutation/report.md.
+# MUTATION_ARGS for more options (e.g. --modules ssp/geometry.py --jobs 1).
+MUTATION_BUDGET_MIN ?= 28
+.PHONY: mutation
+mutation: $(VENV)/.mutation-installed
+	$(BIN)/python tools/mutation.py --budget-min $(MUTATION_BUDGET_MIN) $(MUTATION_ARGS)
+
+$(VENV)/.mutation-installed: $(VENV)/.installed
+	$(BIN)/pip install -q -c constraints.txt -e '.[test,loadtest,mutation]'
+	touch $@
+
 clean:
-	rm -rf $(VENV) *.egg-info .pytest_cache .ruff_cache
+	rm -rf $(VENV) *.egg-info .pytest_cache .ruff_cache build/mutation
