@@ -99,10 +99,12 @@ def test_covering_centres_on_the_bounding_box_per_axis() -> None:
     assert Window.covering(big).center[0] == 2.0 ** 24 + 1.0
 
 
-def test_pixel_to_world_is_float64_for_float32_input() -> None:
-    w = Window(-3.0, 2.0)
+def test_pixel_and_cell_to_world_are_float64_for_float32_input() -> None:
+    w = Window(-3.0, 2.0, RasterSpec(size=63, resolution=0.1, field_stride=3))
     uv = np.array([[123.456, 7.89]], dtype=np.float32)
     np.testing.assert_array_equal(w.pixel_to_world(uv), uv.astype(np.float64) * 0.1 + [-3.0, 2.0])
+    np.testing.assert_array_equal(w.cell_to_world(uv),
+                                  uv.astype(np.float64) * 3 * 0.1 + [-3.0, 2.0])
 
 
 def test_contains_edges_margins_and_shapes() -> None:
@@ -112,9 +114,9 @@ def test_contains_edges_margins_and_shapes() -> None:
     np.testing.assert_array_equal(w.contains(pts, margin_m=1.0), [False] * 5)
     np.testing.assert_array_equal(w.contains(np.array([[1.0, 1.0], [24.5, 24.5]]), 1.0),
                                   [True, True])
-    grid = np.stack(np.meshgrid([-1.0, 3.0, 30.0], [2.0, 40.0], indexing="ij"), -1)  # [3, 2, 2]
-    np.testing.assert_array_equal(w.contains(grid), [[False, False], [True, False],
-                                                     [False, False]])
+    tracks = np.array([[[1.0, 1.0], [2.0, 2.0], [30.0, 1.0]],
+                       [[1.0, 1.0], [1.0, 1.0], [1.0, 1.0]]])  # [2 agents, 3 steps, 2]
+    np.testing.assert_array_equal(w.contains(tracks), [[True, True, False], [True, True, True]])
 
 
 @pytest.mark.parametrize("k,same_as", [(4, 0), (5, 1), (6, 2), (-1, 3), (7, 3)])
@@ -139,3 +141,6 @@ def test_dihedral_transforms_leave_their_input_alone_and_work_in_float() -> None
     # integer pixels, fractional window size: the mirror is not truncated to an integer
     np.testing.assert_array_equal(dihedral_pixels(np.array([3, 4]), 0, True, 7.5), [4.5, 4.0])
     np.testing.assert_array_equal(dihedral_pixels(np.array([3, 4]), 1, False, 7.5), [4.0, 4.5])
+    for k in range(4):
+        assert dihedral_pixels(np.array([3, 4]), k, False, 8).dtype == np.float64
+        assert dihedral_vectors(np.array([3, 4]), k, True).dtype == np.float64
