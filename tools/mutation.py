@@ -1,20 +1,25 @@
-"""`make mutation`: mutmut over the core modules, bounded in time, with a per-module report.
+"""`make mutation`: mutmut over the core modules, one module at a time, bounded in time.
 
     python tools/mutation.py [--modules ssp/geometry.py app/tiling.py] [--jobs 2]
                              [--budget-min 28] [--report build/mutation/report.md]
 
-Runs ``mutmut run`` (its settings: ``[tool.mutmut]`` in pyproject.toml) on the mutants of the
-chosen modules (default: every module of ``only_mutate``; in ``ssp/network.py`` only the
-constant-velocity prior and the heads, :data:`FOCUS`), stops it when the budget is spent (the
-mutants tried so far keep their verdicts), and writes the report: per module the mutants tried,
-killed (a test failed or the run timed out), survived, not reached by any selected test,
-judged equivalent (the table in docs/testing.md) and the score
+For each module (default: ``only_mutate`` of ``[tool.mutmut]`` in pyproject.toml, smallest
+first) it prepares ``build/mutation/<module>/``: the repository's ``ssp/``, ``app/`` and
+``tests/`` linked in, and a pyproject.toml whose ``[tool.mutmut]`` is the repository's with only
+that module mutated and only its fast tests selected (``[tool.ssp-mutation.tests]``; in
+``ssp/network.py`` only the functions of ``[tool.ssp-mutation.functions]``), then runs
+``mutmut run`` there on the mutants without a verdict yet. Verdicts are kept in that folder,
+so a run stopped at the budget goes on where it stopped the next time (a changed function's
+mutants are tried again; ``rm -rf build/mutation`` starts afresh).
+
+The report (default ``build/mutation/report.md``) gives per module the mutants, how many were
+tried, killed (a test failed or timed out), survived (no selected test failed, or none reached
+the function), judged equivalent (the table in docs/testing.md) and the score
 
     killed / (tried - equivalent)
 
-then the diff of every surviving mutant that is not in the equivalent table. Not part of
-``make test`` or CI (docs/testing.md). Needs the ``mutation`` extra (``make mutation``
-installs it).
+then the diff of every surviving mutant not judged equivalent. Not part of ``make test`` or CI
+(docs/testing.md).
 """
 
 from __future__ import annotations
@@ -32,93 +37,142 @@ import tomllib
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-# Modules where only some functions are mutated (glob patterns of mutmut's function names:
-# ``x_<function>`` and ``xǁ<Class>ǁ<method>``).
-FOCUS = {
-    "ssp/network.py": ["x_cv_prior", "x_at_base_cell", "x_cell_centres", "x_space_to_depth",
-                       "xǁSSPNetǁforward"],
-}
+WORK = REPO / "build" / "mutation"
+LINKED = ("ssp", "app", "tests")
 EQUIVALENT_RE = re.compile(r"^\|\s*`([^`]+__mutmut_\d+)`\s*\|")
 KILLED = {"killed", "timeout", "caught by type check"}  # mutmut's verdicts
 SURVIVED = {"survived", "no tests"}
 
 
-def _config() -> dict:
-    return tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["mutmut"]
+def _pyproject() -> tuple[str, dict]:
+    text = (REPO / "pyproject.toml").read_text()
+    return text, tomllib.loads(text)
 
 
 def module_name(path: str) -> str:
     return path.removesuffix(".py").replace("/", ".")
 
 
-def patterns_for(path: str) -> list[str]:
-    """mutmut mutant-name globs of a module's mutants to run."""
+def workdir(path: str) -> Path:
+    return WORK / module_name(path).replace(".", "_")
+
+
+def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return json.dumps(v)  # strings and numbers: JSON's forms are valid TOML here
+
+
+def prepare(path: str, text: str, cfg: dict) -> Path:
+    """``build/mutation/<module>/`` with the sources linked and a one-module mutmut config."""
+    d = workdir(path)
+    d.mkdir(parents=True, exist_ok=True)
+    for name in LINKED:
+        link = d / name
+        if not link.is_symlink():
+            link.symlink_to(REPO / name, target_is_directory=True)
+    mm = dict(cfg["tool"]["mutmut"])
+    mm["only_mutate"] = [path]
+    mm["mutants_dir"] = "mutants"
+    mm["pytest_add_cli_args_test_selection"] = cfg["tool"]["ssp-mutation"]["tests"][path]
+    head = text[:text.index("[tool.mutmut]")]  # project, pytest and ruff settings as they are
+    body = "\n".join(f"{k} = {_toml_value(v)}" for k, v in mm.items())
+    new = f"{head}[tool.mutmut]\n{body}\n"
+    target = d / "pyproject.toml"
+    if not target.exists() or target.read_text() != new:
+        target.write_text(new)
+    return d
+
+
+def selected(path: str, codes: dict[str, int | None], cfg: dict) -> dict[str, int | None]:
+    funcs = cfg["tool"]["ssp-mutation"].get("functions", {}).get(path)
+    if not funcs:
+        return codes
     mod = module_name(path)
-    if path in FOCUS:
-        return [f"{mod}.{f}__mutmut_*" for f in FOCUS[path]]
-    return [f"{mod}.*"]
+    pats = [f"{mod}.{f}__mutmut_*" for f in funcs]
+    return {k: v for k, v in codes.items() if any(fnmatch.fnmatchcase(k, p) for p in pats)}
 
 
-def equivalent_mutants(doc: Path) -> dict[str, str]:
-    """``{mutant name: reason}`` from the equivalent-mutant table of docs/testing.md."""
-    out: dict[str, str] = {}
-    if not doc.exists():
-        return out
-    for line in doc.read_text().splitlines():
-        m = EQUIVALENT_RE.match(line)
-        if m:
-            out[m.group(1)] = line.split("|")[2].strip()
-    return out
+def _codes(path: str) -> dict[str, int | None] | None:
+    meta = workdir(path) / "mutants" / (path + ".meta")
+    if not meta.exists():
+        return None
+    return json.loads(meta.read_text())["exit_code_by_key"]
 
 
-def run_mutmut(patterns: list[str], jobs: int, budget_s: float) -> bool:
-    """``mutmut run`` on ``patterns``; stops it (SIGINT: it saves what it has) at the budget.
-    Returns True when it finished by itself."""
+def run_module(path: str, cfg: dict, jobs: int, budget_s: float) -> str:
+    """``mutmut run`` in the module's folder on its mutants without a verdict; stopped (SIGINT:
+    it keeps the verdicts it has) when ``budget_s`` is spent. Returns how it ended."""
+    codes = _codes(path)
+    if codes is None:  # first run: mutmut generates the mutants
+        funcs = cfg["tool"]["ssp-mutation"].get("functions", {}).get(path)
+        names = [f"{module_name(path)}.{f}__mutmut_*" for f in funcs] if funcs else []
+    else:
+        names = [k for k, v in selected(path, codes, cfg).items() if v is None]
+        if not names:
+            return "nothing left to try"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(jobs), *patterns]
-    print("+", " ".join(cmd), flush=True)
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, start_new_session=True)
+    cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(jobs), *names]
+    print(f"+ (cd {workdir(path).relative_to(REPO)} && mutmut run --max-children {jobs} "
+          f"[{len(names) or 'all'} mutants])", flush=True)
+    log = open(workdir(path) / "mutmut.log", "w")  # noqa: SIM115 - closed below
+    proc = subprocess.Popen(cmd, cwd=workdir(path), env=env, stdout=log,
+                            stderr=subprocess.STDOUT, start_new_session=True)
     try:
-        proc.wait(timeout=budget_s)
-        return proc.returncode == 0
+        proc.wait(timeout=max(budget_s, 1.0))
+        return "finished" if proc.returncode == 0 else f"mutmut exited {proc.returncode}"
     except subprocess.TimeoutExpired:
-        print(f"budget of {budget_s / 60:.0f} min spent: stopping mutmut", flush=True)
         os.killpg(proc.pid, signal.SIGINT)
         try:
             proc.wait(timeout=60)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-        return False
+        return "stopped at the budget"
+    finally:
+        log.close()
 
 
-def verdicts(mutants_dir: Path, path: str) -> dict[str, str | None]:
-    """``{mutant name: mutmut's verdict, None if not tried}`` of a module's selected mutants."""
-    from mutmut.stats import status_by_exit_code  # reads [tool.mutmut] from the cwd
+def equivalent_mutants(doc: Path) -> dict[str, str]:
+    """``{mutant name: reason}`` from the equivalent-mutant table of docs/testing.md."""
+    out: dict[str, str] = {}
+    if doc.exists():
+        for line in doc.read_text().splitlines():
+            m = EQUIVALENT_RE.match(line)
+            if m:
+                out[m.group(1)] = line.split("|")[2].strip()
+    return out
 
-    meta = mutants_dir / (path + ".meta")
-    if not meta.exists():
+
+def _diffs(path: str, names: list[str]) -> dict[str, str]:
+    """Diffs of mutants, computed by mutmut in the module's folder."""
+    if not names:
         return {}
-    pats = patterns_for(path)
-    codes = json.loads(meta.read_text())["exit_code_by_key"]
-    return {k: (None if c is None else status_by_exit_code[c]) for k, c in codes.items()
-            if any(fnmatch.fnmatchcase(k, p) for p in pats)}
-
-
-def survivor_diff(name: str, path: str) -> str:
+    code = ("import json, sys; from pathlib import Path; "
+            "from mutmut.mutation.diff_apply import get_diff_for_mutant as d; "
+            "print(json.dumps({n: d(n, path=Path(sys.argv[1])) for n in sys.argv[2:]}))")
+    r = subprocess.run([sys.executable, "-c", code, path, *names], cwd=workdir(path),
+                       capture_output=True, text=True)
     try:
-        from mutmut.mutation.diff_apply import get_diff_for_mutant
-
-        return get_diff_for_mutant(name, path=Path(path))
-    except Exception as e:  # the report still lists the name
-        return f"(no diff: {e})"
+        return json.loads(r.stdout)
+    except json.JSONDecodeError:
+        return {n: f"(no diff: {r.stderr.strip()[-200:]})" for n in names}
 
 
-def report(modules: list[str], mutants_dir: Path, finished: bool, minutes: float,
+def report(modules: list[str], cfg: dict, ended: dict[str, str], minutes: float,
            equivalent: dict[str, str]) -> str:
+    from mutmut.stats import status_by_exit_code
+
     rows, survivors = [], []
     for path in modules:
-        v = verdicts(mutants_dir, path)
+        codes = _codes(path)
+        if codes is None:
+            rows.append(f"| {path} | - | 0 | - | - | - | - | not yet run |")
+            continue
+        v = {k: (None if c is None else status_by_exit_code[c])
+             for k, c in selected(path, codes, cfg).items()}
         tried = {k: c for k, c in v.items() if c is not None}
         killed = sum(c in KILLED for c in tried.values())
         surv = [k for k, c in tried.items() if c in SURVIVED]
@@ -127,51 +181,62 @@ def report(modules: list[str], mutants_dir: Path, finished: bool, minutes: float
         eq = [k for k in surv if k in equivalent]
         denom = len(tried) - len(eq) - other
         score = f"{100.0 * killed / denom:.1f} %" if denom > 0 else "-"
+        state = ended.get(path, "not run this time")
         rows.append(f"| {path} | {len(v)} | {len(tried)} | {killed} | {len(surv) - len(eq)} "
-                    f"| {no_tests} | {len(eq)} | {other} | {score} |")
-        survivors += [(k, path) for k in surv if k not in equivalent]
+                    f"({no_tests}) | {len(eq)} | {other} | {score} ({state}) |")
+        survivors.append((path, [k for k in surv if k not in equivalent]))
     out = [
         "# Mutation report", "",
-        f"mutmut run {'finished' if finished else 'stopped at the budget'} after "
-        f"{minutes:.1f} min ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}).", "",
-        "score = killed / (tried - equivalent - other); survived counts the mutants no selected "
-        "test reached (no tests) too; other = suspicious / segfault / skipped verdicts.", "",
-        "| module | mutants | tried | killed | survived | of them no tests | equivalent "
-        "| other | score |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |", *rows, "",
-        f"## Surviving mutants ({len(survivors)}, not judged equivalent)", "",
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {minutes:.1f} min.", "",
+        "score = killed / (tried - equivalent - other). survived (no tests): no selected test "
+        "failed (in brackets: none reached the function). other: suspicious, segfault or "
+        "skipped verdicts.", "",
+        "| module | mutants | tried | killed | survived (no tests) | equivalent | other "
+        "| score |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |", *rows, "",
+        f"## Surviving mutants ({sum(len(s) for _, s in survivors)}, not judged equivalent)", "",
     ]
-    for name, path in survivors:
-        out += [f"### {name}", "", "```diff", survivor_diff(name, path).rstrip(), "```", ""]
+    for path, names in survivors:
+        diffs = _diffs(path, names)
+        for n in names:
+            out += [f"### {n}", "", "```diff", diffs.get(n, "").rstrip(), "```", ""]
     return "\n".join(out) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = _config()
+    text, cfg = _pyproject()
+    core = cfg["tool"]["mutmut"]["only_mutate"]
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--modules", nargs="+", default=cfg["only_mutate"],
-                   help="module paths (default: only_mutate of [tool.mutmut])")
+    p.add_argument("--modules", nargs="+", default=None,
+                   help="module paths (default: all of [tool.mutmut] only_mutate)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 2)
     p.add_argument("--budget-min", type=float, default=28.0,
-                   help="stop mutmut after this many minutes (default 28)")
-    p.add_argument("--report", type=Path, default=REPO / "build" / "mutation" / "report.md")
+                   help="stop after this many minutes in all (default 28)")
+    p.add_argument("--report", type=Path, default=WORK / "report.md")
     p.add_argument("--report-only", action="store_true", help="rewrite the report, run nothing")
     args = p.parse_args(argv)
-    unknown = [m for m in args.modules if m not in cfg["only_mutate"]]
+    modules = args.modules or core
+    unknown = [m for m in modules if m not in core]
     if unknown:
         p.error(f"not in [tool.mutmut] only_mutate: {unknown}")
-    mutants_dir = REPO / cfg.get("mutants_dir", "mutants")
     t0 = time.monotonic()
-    finished = True
+    deadline = t0 + args.budget_min * 60
+    ended: dict[str, str] = {}
     if not args.report_only:
-        patterns = [pat for m in args.modules for pat in patterns_for(m)]
-        finished = run_mutmut(patterns, args.jobs, args.budget_min * 60)
+        for path in modules:
+            left = deadline - time.monotonic()
+            if left < 30:
+                ended[path] = "budget spent before it"
+                continue
+            prepare(path, text, cfg)
+            ended[path] = run_module(path, cfg, args.jobs, left)
+            print(f"  {path}: {ended[path]}", flush=True)
     os.chdir(REPO)
-    text = report(args.modules, mutants_dir, finished, (time.monotonic() - t0) / 60,
-                  equivalent_mutants(REPO / "docs" / "testing.md"))
+    text_out = report(modules, cfg, ended, (time.monotonic() - t0) / 60,
+                      equivalent_mutants(REPO / "docs" / "testing.md"))
     args.report.parent.mkdir(parents=True, exist_ok=True)
-    args.report.write_text(text)
-    print(text.split("## Surviving")[0])
+    args.report.write_text(text_out)
+    print(text_out.split("## Surviving")[0])
     print(f"report: {args.report}")
     return 0
 
