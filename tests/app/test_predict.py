@@ -151,6 +151,8 @@ def test_unknown_model_and_scene_answer_404(client) -> None:
 
 def test_bodies_over_the_limit_answer_413(make_client) -> None:
     c = make_client(max_body_bytes=2000)
+    before = metric_value(c.get("/metrics").text, "ssp_requests_total", endpoint="/predict",
+                          code="413")  # the registry is the process's: other tests count too
     big = {"scenes": [{"agents": [agent(str(i), (float(i), 0.0)) for i in range(40)]}]}
     r = c.post("/predict", json=big)
     assert r.status_code == 413 and "2000 bytes" in r.json()["detail"]
@@ -163,7 +165,7 @@ def test_bodies_over_the_limit_answer_413(make_client) -> None:
     r = c.post("/predict", content=chunks(), headers={"content-type": "application/json"})
     assert r.status_code == 413
     assert metric_value(c.get("/metrics").text, "ssp_requests_total", endpoint="/predict",
-                        code="413") >= 2
+                        code="413") - before == 2
     ok = c.post("/predict", json={"scenes": [{"agents": [agent("a", (1.0, 1.0))]}]})
     assert ok.status_code == 200
 
