@@ -1,4 +1,8 @@
-"""Exception handlers: every client mistake gets a 4xx JSON body, never a 500."""
+"""Exception handlers: every client mistake gets a 4xx JSON body, never a 500.
+
+Bodies are ``{"detail": ...}`` (FastAPI's format) except under ``/v2``, where the Open Inference
+Protocol's ``{"error": "..."}`` is used (tritonclient reads the message from there).
+"""
 
 from __future__ import annotations
 
@@ -8,15 +12,25 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.batching import QueueFull
+from app.limits import MAX_ECHO_CHARS, MAX_ERRORS
+from app.oip import OIPError
 from app.store import ModelNotFound, NotReady, SceneNotFound
 
 log = logging.getLogger(__name__)
 
-MAX_ECHO_CHARS = 200  # longest string input a 422 echoes back
+MAX_LOC_CHARS = 100  # longest field name a ``loc`` echoes back (an unknown key may be 1 MB)
+MAX_MSG_CHARS = 500
+
+
+def clip(s: str, n: int = MAX_ECHO_CHARS) -> str:
+    """``s`` cut to ``n`` characters, saying how long it was."""
+    return s if len(s) <= n else f"{s[:n]}...({len(s)} characters)"
 
 
 def _json_safe(v: Any) -> Any:
@@ -30,14 +44,59 @@ def _json_safe(v: Any) -> Any:
     return v
 
 
+def _clip_ctx(v: Any) -> Any:
+    if isinstance(v, str):
+        return clip(v)
+    if isinstance(v, dict):
+        return {k: _clip_ctx(x) for k, x in list(v.items())[:MAX_ERRORS]}
+    if isinstance(v, list | tuple):
+        return [_clip_ctx(x) for x in v[:MAX_ERRORS]]
+    return v
+
+
+def capped(errors: Any, total: int | None = None) -> list[Any]:
+    """The first :data:`MAX_ERRORS` of ``errors``, then one ``too_many_errors`` item with the
+    number of the others (``total``: how many there are, when ``errors`` holds only some)."""
+    total = len(errors) if total is None else total
+    out = list(errors[:MAX_ERRORS])
+    if total > MAX_ERRORS:
+        out.append(too_many_errors(total, MAX_ERRORS))
+    return out
+
+
+def too_many_errors(total: int, listed: int) -> dict[str, Any]:
+    """The item that stands for the ``total - listed`` problems a 422 does not list."""
+    more = total - listed
+    msg = (f"{more} more problems not listed (the first {listed} are)" if listed else
+           f"{total} problems, too many to list (each unknown field is one)")
+    return {"type": "too_many_errors", "loc": ("body",), "input": None, "msg": msg,
+            "ctx": {"not_listed": more}}
+
+
+def _is_capped(errors: list[Any]) -> bool:
+    n = len(errors)
+    return n <= MAX_ERRORS or (n <= MAX_ERRORS + 1 and hasattr(errors[-1], "get")
+                               and errors[-1].get("type") == "too_many_errors")
+
+
 def validation_detail(errors: Any) -> list[dict[str, Any]]:
-    """FastAPI's 422 ``detail`` list, made JSON-safe: the offending ``input`` is kept only when
-    it is a scalar, and a string only up to :data:`MAX_ECHO_CHARS` (a NaN coordinate would
-    otherwise make the error itself unserialisable, and echoing whole agent lists, or the whole
-    body of a ``json_invalid``, back bloats the answer)."""
+    """FastAPI's 422 ``detail`` list, JSON-safe and bounded in size: at most
+    :data:`MAX_ERRORS` problems (:func:`capped`); the offending ``input`` kept only when it is
+    a scalar, and a string only up to :data:`MAX_ECHO_CHARS` (a NaN coordinate would otherwise
+    make the error itself unserialisable, and echoing whole agent lists, or the whole body of a
+    ``json_invalid``, back bloats the answer); field names in ``loc`` and strings in ``msg``
+    and ``ctx`` cut."""
+    errors = list(errors)
+    if not _is_capped(errors):
+        errors = capped(errors)
     out = []
     for e in errors:
         d = {k: v for k, v in dict(e).items() if k not in ("input", "url")}
+        d["loc"] = [clip(x, MAX_LOC_CHARS) if isinstance(x, str) else x
+                    for x in d.get("loc", ())][:16]
+        d["msg"] = clip(str(d.get("msg", "")), MAX_MSG_CHARS)
+        if "ctx" in d:
+            d["ctx"] = _clip_ctx(d["ctx"])
         inp = e.get("input") if hasattr(e, "get") else None
         if isinstance(inp, str) and len(inp) > MAX_ECHO_CHARS:
             inp = None
@@ -47,37 +106,63 @@ def validation_detail(errors: Any) -> list[dict[str, Any]]:
     return out
 
 
+V2_PREFIX = "/v2"
+
+
+def is_v2(path: str) -> bool:
+    """Whether ``path`` belongs to the Open Inference Protocol routes."""
+    return path == V2_PREFIX or path.startswith(V2_PREFIX + "/")
+
+
+def _error(request: Request, status: int, message: str,
+           headers: dict[str, str] | None = None) -> JSONResponse:
+    key = "error" if is_v2(request.url.path) else "detail"
+    return JSONResponse(status_code=status, content={key: message}, headers=headers)
+
+
 def install(app: FastAPI, retry_after_s: int) -> None:
     """Register the handlers on ``app``."""
     retry = {"Retry-After": str(retry_after_s)}
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        if is_v2(request.url.path):
+            msg = "; ".join(f"{'.'.join(map(str, e.get('loc', ())))}: {e.get('msg')}"
+                            for e in exc.errors())
+            return _error(request, 400, msg)
         return JSONResponse(status_code=422, content={"detail": validation_detail(exc.errors())})
+
+    @app.exception_handler(OIPError)
+    async def _oip(request: Request, exc: OIPError) -> JSONResponse:
+        return _error(request, exc.status, exc.message)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> Any:
+        if is_v2(request.url.path):
+            return _error(request, exc.status_code, str(exc.detail), exc.headers)
+        return await http_exception_handler(request, exc)
 
     @app.exception_handler(ModelNotFound)
     async def _model_not_found(request: Request, exc: ModelNotFound) -> JSONResponse:
         registry = request.app.state.registry
-        return JSONResponse(status_code=404, content={
-            "detail": f"unknown model {exc.args[0]!r}; served: {sorted(registry.models)}"})
+        return _error(request, 404, f"unknown model {clip(str(exc.args[0]))!r}; "
+                                    f"served: {sorted(registry.models)}")
 
     @app.exception_handler(SceneNotFound)
     async def _scene_not_found(request: Request, exc: SceneNotFound) -> JSONResponse:
         scenes = request.app.state.scenes
-        return JSONResponse(status_code=404, content={
-            "detail": f"unknown scene {exc.args[0]!r}; known: {sorted(scenes.scenes)}"})
+        return _error(request, 404, f"unknown scene {clip(str(exc.args[0]))!r}; "
+                                    f"known: {sorted(scenes.scenes)}")
 
     @app.exception_handler(NotReady)
     async def _not_ready(request: Request, exc: NotReady) -> JSONResponse:
-        return JSONResponse(status_code=503, headers=retry,
-                            content={"detail": f"not ready: {exc}"})
+        return _error(request, 503, f"not ready: {exc}", retry)
 
     @app.exception_handler(QueueFull)
     async def _queue_full(request: Request, exc: QueueFull) -> JSONResponse:
-        return JSONResponse(status_code=503, headers=retry,
-                            content={"detail": f"overloaded, retry later: {exc}"})
+        return _error(request, 503, f"overloaded, retry later: {exc}", retry)
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return JSONResponse(status_code=500, content={"detail": "internal server error"})
+        return _error(request, 500, "internal server error")

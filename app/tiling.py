@@ -51,11 +51,14 @@ class Histories:
         raw_velocity: ``[N, 2]`` metres per model step from the agent's last two *raw* points
             (NaN when it has only one); used to extrapolate agents whose history is shorter than
             one model step.
+        max_speed_m_s: ``[N]`` highest speed between two consecutive raw points (m/s; 0 with
+            one point, inf where two points have the same time).
     """
 
     tracks_m: np.ndarray
     usable: np.ndarray
     raw_velocity: np.ndarray
+    max_speed_m_s: np.ndarray
 
     @property
     def last_m(self) -> np.ndarray:
@@ -85,15 +88,42 @@ def resample_histories(positions: Sequence[Sequence[Sequence[float]]],
     Returns:
         :class:`Histories` for the N agents, in order.
     """
-    n, k = len(positions), obs_steps
+    n = len(positions)
     flat, lengths = _flatten(positions)
+    has_t = np.fromiter((t is not None for t in timestamps), dtype=bool, count=n)
+    times = np.full(len(flat), np.nan)
+    if has_t.any():
+        times[np.repeat(has_t, lengths)] = np.concatenate(
+            [np.asarray(timestamps[i], dtype=np.float64) for i in np.nonzero(has_t)[0]])
+    return resample_flat(flat, lengths, has_t, times, step_s, obs_steps)
+
+
+def resample_flat(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, times: np.ndarray,
+                  step_s: float, obs_steps: int) -> Histories:
+    """:func:`resample_histories` on the points of all agents in one array (no Python loop
+    over points: what ``POST /v2/models/{name}/infer`` sends as tensors).
+
+    Args:
+        flat: ``[P, 2]`` metres, the agents' points one agent after the other, oldest first.
+        lengths: ``[N]`` points per agent (``>= 1``, summing to ``P``).
+        has_t: ``[N]`` bool, agents whose points carry timestamps.
+        times: ``[P]`` seconds, strictly increasing within each agent; only read for the
+            points of agents with ``has_t``.
+        step_s: model step (0.4 s).
+        obs_steps: grid length (8).
+    """
+    n, k = len(lengths), obs_steps
+    flat = np.asarray(flat, dtype=np.float64).reshape(-1, 2)
+    lengths = np.asarray(lengths, dtype=np.int64)
+    has_t = np.asarray(has_t, dtype=bool)
     ends = np.cumsum(lengths)
     starts = ends - lengths
     tracks = np.full((n, k, 2), np.nan)
     raw_vel = np.full((n, 2), np.nan)
     if n == 0:
-        return Histories(tracks, np.zeros(0, np.int64), raw_vel)
-    has_t = np.fromiter((t is not None for t in timestamps), dtype=bool, count=n)
+        return Histories(tracks, np.zeros(0, np.int64), raw_vel, np.zeros(0))
+    # each point's time (s): its timestamp, or its place one model step apart
+    t_all = (np.arange(len(flat)) - np.repeat(starts, lengths)) * float(step_s)
 
     # Raw per-step velocity from the last two points.
     two = lengths >= 2
@@ -114,11 +144,13 @@ def resample_histories(positions: Sequence[Sequence[Sequence[float]]],
     # -- with timestamps: linear interpolation onto the grid ending at the last time --------
     if has_t.any():
         idx = np.nonzero(has_t)[0]
-        t_flat = np.concatenate([np.asarray(timestamps[i], dtype=np.float64) for i in idx])
+        sel = np.repeat(has_t, lengths)
+        t_flat = np.asarray(times, dtype=np.float64)[sel]
+        t_all[sel] = t_flat
         sub_len = lengths[idx]
         sub_ends = np.cumsum(sub_len)
         sub_starts = sub_ends - sub_len
-        xy = np.concatenate([flat[starts[i]:ends[i]] for i in idx])
+        xy = flat[sel]
         owner = np.repeat(np.arange(len(idx)), sub_len)
         tau = t_flat - t_flat[sub_ends - 1][owner]  # <= 0, 0 at "now"
         grid = -(k - 1 - np.arange(k)) * step_s  # [k], relative to now
@@ -150,7 +182,21 @@ def resample_histories(positions: Sequence[Sequence[Sequence[float]]],
         raw_vel[idx] = v
 
     usable = np.isfinite(tracks).all(-1).sum(1)
-    return Histories(tracks, usable, raw_vel)
+    return Histories(tracks, usable, raw_vel, _max_speeds(flat, t_all, lengths))
+
+
+def _max_speeds(flat: np.ndarray, t: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """``[N]`` highest speed between consecutive points of each agent (m/s)."""
+    n = len(lengths)
+    owner = np.repeat(np.arange(n), lengths)
+    same = owner[1:] == owner[:-1]
+    dist = np.hypot(*(flat[1:] - flat[:-1]).T)[same]
+    dt = (t[1:] - t[:-1])[same]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.where(dt > 0, dist / np.where(dt > 0, dt, 1.0), np.inf)
+    out = np.zeros(n)
+    np.maximum.at(out, owner[1:][same], v)
+    return out
 
 
 def resample_reference(positions: np.ndarray, timestamps: np.ndarray | None, step_s: float,

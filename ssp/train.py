@@ -50,6 +50,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ssp.budget import TimeBudget
 from ssp.data import SceneWindow, windows_for_split
 from ssp.ethucy import SPLITS, data_dir, view_window
 from ssp.fields import encode_targets
@@ -375,6 +376,75 @@ def save_epoch(out: Path, state_path: Path, model: torch.nn.Module,
     return best
 
 
+def train_step(model: SSPNet, opt: torch.optim.Optimizer, samples: list[Sample],
+               args: argparse.Namespace, vector_weight: float, autocast: bool
+               ) -> tuple[torch.Tensor, dict[str, float]]:
+    """One optimiser step on a batch of samples; returns the loss and its parts."""
+    occ, sem, lobs, loc_t, assoc_t = collate(samples)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        loc, assoc = model(occ, sem, lobs)
+    loss, parts = loss_fn(loc.float(), assoc.float(), loc_t, assoc_t, collate_tracks(samples),
+                          args.traj_weight, vector_weight, args.conf_weight)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+    opt.step()
+    return loss, parts
+
+
+def run_meta(args: argparse.Namespace, cfg: NetConfig, root: Path, vector_weight: float
+             ) -> dict[str, Any]:
+    """The ``meta`` block of every checkpoint: how to rebuild and reproduce the run."""
+    return {
+        "split": args.split, "variant": args.variant, "net": cfg.to_dict(), "seed": args.seed,
+        "command": "ssp " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
+        "train_files": split_files(args.split, "train", root),
+        "val_files": split_files(args.split, "val", root),
+        "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
+        "traj_weight": args.traj_weight, "vector_weight": vector_weight,
+        "conf_weight": args.conf_weight, "residual": args.residual,
+    }
+
+
+def run_epoch(model: SSPNet, opt: torch.optim.Optimizer, train_w: list[SceneWindow],
+              masks: dict[str, np.ndarray], rng: np.random.Generator, args: argparse.Namespace,
+              vector_weight: float, budget: TimeBudget, epoch: int, step: int
+              ) -> tuple[dict[str, float], int, int]:
+    """One epoch of training steps (``args.epoch_windows`` windows, all if 0), stopped early
+    when the time budget would not hold another step and the validation after it.
+
+    Returns ``(sums of the loss parts, steps done, steps the full epoch has)``; ``step`` is the
+    run's step count before the epoch (for the log).
+    """
+    model.train()
+    order = rng.permutation(len(train_w))
+    if args.epoch_windows:
+        order = order[: args.epoch_windows]
+    n_batches = len(order) // args.batch_size
+    bar = tqdm(range(n_batches), desc=f"epoch {epoch + 1}/{args.epochs}", file=sys.stderr,
+               mininterval=10, disable=args.no_progress)
+    sums: dict[str, float] = {}
+    done = 0
+    for bi in bar:
+        if budget.must_stop():  # within the epoch too: the budget includes validation
+            break
+        t_step = time.time()
+        idx = order[bi * args.batch_size:(bi + 1) * args.batch_size]
+        samples = [make_sample(train_w[i], masks, k=int(rng.integers(4)),
+                               flip=bool(rng.integers(2))) for i in idx]
+        loss, parts = train_step(model, opt, samples, args, vector_weight, args.bf16)
+        done += 1
+        budget.note_step(time.time() - t_step)
+        for k_, v in parts.items():
+            sums[k_] = sums.get(k_, 0.0) + v
+        bar.set_postfix(loss=f"{loss.item():.4f}")
+        if (step + done) % 25 == 0:
+            log.info("epoch %d step %d loss %.4f %s", epoch + 1, step + done, loss.item(),
+                     " ".join(f"{k_}={v:.4f}" for k_, v in parts.items()))
+    bar.close()
+    return sums, done, n_batches
+
+
 def train(args: argparse.Namespace) -> Path:
     """Run (or resume) a training run; returns the path of the best checkpoint."""
     out = Path(args.out or f"runs/{args.variant}-{args.split}")
@@ -404,21 +474,18 @@ def train(args: argparse.Namespace) -> Path:
     state_path = out / "last.pt"
     epoch0, step, best, history, elapsed0 = resume_state(
         state_path if args.resume else None, model, opt, sched)
-    meta = {
-        "split": args.split, "variant": args.variant, "net": cfg.to_dict(), "seed": args.seed,
-        "command": "ssp " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
-        "train_files": split_files(args.split, "train", root),
-        "val_files": split_files(args.split, "val", root),
-        "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
-        "traj_weight": args.traj_weight, "vector_weight": vector_weight,
-        "conf_weight": args.conf_weight, "residual": args.residual,
-    }
+    meta = run_meta(args, cfg, root, vector_weight)
     t_start = time.time() - elapsed0
-    def end_epoch(epoch: int, train_parts: dict[str, float]) -> float:
+    budget = TimeBudget(args.max_minutes * 60, t_start)
+
+    def end_epoch(epoch: int, train_parts: dict[str, float], partial: bool = False) -> float:
         """Validate, record, log and checkpoint; returns the best validation ADE so far."""
+        t_val = time.time()
         val = evaluate_checkpoint_model(model, val_w, masks)
+        budget.note_validation(time.time() - t_val)
         rec = {"epoch": epoch, "step": step, "elapsed_min": (time.time() - t_start) / 60,
-               "lr": opt.param_groups[0]["lr"], "train": train_parts, "val": val}
+               "lr": opt.param_groups[0]["lr"], "train": train_parts, "val": val,
+               "partial": partial}
         history.append(rec)
         log.info("epoch %d%s done: %s", epoch, " (untrained)" if epoch == 0 else "",
                  json.dumps(rec))
@@ -430,42 +497,25 @@ def train(args: argparse.Namespace) -> Path:
         # takes part in model selection, so training only replaces it when val improves.
         best = end_epoch(0, {})
     rng = np.random.default_rng(args.seed + epoch0)
-    autocast = args.bf16
     for epoch in range(epoch0, args.epochs):
-        if args.max_minutes and (time.time() - t_start) / 60 > args.max_minutes:
-            log.info("time budget of %.0f min reached", args.max_minutes)
+        if budget.must_stop():
+            log.info("time budget of %.2f min reached", args.max_minutes)
             break
-        model.train()
-        order = rng.permutation(len(train_w))
-        if args.epoch_windows:
-            order = order[: args.epoch_windows]
-        n_batches = len(order) // args.batch_size
-        bar = tqdm(range(n_batches), desc=f"epoch {epoch + 1}/{args.epochs}", file=sys.stderr,
-                   mininterval=10, disable=args.no_progress)
-        sums: dict[str, float] = {}
-        for bi in bar:
-            idx = order[bi * args.batch_size:(bi + 1) * args.batch_size]
-            samples = [make_sample(train_w[i], masks, k=int(rng.integers(4)),
-                                   flip=bool(rng.integers(2))) for i in idx]
-            occ, sem, lobs, loc_t, assoc_t = collate(samples)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
-                loc, assoc = model(occ, sem, lobs)
-            loss, parts = loss_fn(loc.float(), assoc.float(), loc_t, assoc_t,
-                                  collate_tracks(samples), args.traj_weight, vector_weight,
-                                  args.conf_weight)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-            opt.step()
-            step += 1
-            for k_, v in parts.items():
-                sums[k_] = sums.get(k_, 0.0) + v
-            bar.set_postfix(loss=f"{loss.item():.4f}")
-            if step % 25 == 0:
-                log.info("epoch %d step %d loss %.4f %s", epoch + 1, step, loss.item(),
-                         " ".join(f"{k_}={v:.4f}" for k_, v in parts.items()))
+        sums, done, n_batches = run_epoch(model, opt, train_w, masks, rng, args, vector_weight,
+                                          budget, epoch, step)
+        step += done
+        partial = done < n_batches
+        if partial and done == 0:
+            log.info("time budget of %.2f min reached before epoch %d", args.max_minutes,
+                     epoch + 1)
+            break
         sched.step()
-        best = end_epoch(epoch + 1, {k_: v / max(n_batches, 1) for k_, v in sums.items()})
+        best = end_epoch(epoch + 1, {k_: v / max(done, 1) for k_, v in sums.items()}, partial)
+        if partial:
+            log.info("time budget of %.2f min reached after %d of %d steps of epoch %d "
+                     "(validated and checkpointed as epoch %d)", args.max_minutes, done,
+                     n_batches, epoch + 1, epoch + 1)
+            break
         rng = np.random.default_rng(args.seed + epoch + 1)
     log.info("done: best val ADE %.4f m", best)
     return out / "best.pt"
@@ -498,7 +548,10 @@ def add_parser(sub: Any) -> None:
                    help="windows drawn per epoch (0 = all train windows)")
     p.add_argument("--val-windows", type=int, default=300,
                    help="validation windows used for model selection (0 = all)")
-    p.add_argument("--max-minutes", type=float, default=0.0, help="stop after this time budget")
+    p.add_argument("--max-minutes", type=float, default=0.0,
+                   help="wall-clock budget of the whole run, validations included (0 = none): "
+                        "checked before every step, a partial last epoch is validated and "
+                        "checkpointed")
     p.add_argument("--batch-size", type=int, default=20)
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--lr-step", type=int, default=4, help="epochs between lr decays")
@@ -512,7 +565,8 @@ def add_parser(sub: Any) -> None:
                         "whose vectors follow from the positions, 1 with --residual field)")
     p.add_argument("--conf-weight", type=float, default=1.0,
                    help="weight of the confidences' MSE; 0 keeps them at the prior's (the "
-                        "motion head then learns velocity changes from the trajectory loss only)")
+                        "motion head then learns velocity changes from the trajectory loss "
+                        "only; every shipped I3 model used 0)")
     p.add_argument("--residual", default="motion", choices=("motion", "field"),
                    help="what the head predicts over the constant-velocity prior: each agent's "
                         "velocity change + confidences (motion), or all field channels (field)")

@@ -2,31 +2,35 @@
 
 from __future__ import annotations
 
-import asyncio
 import time
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 
-from app import metrics
-from app.batching import Batcher, JobResult
+from app.batching import JobResult
 from app.dependencies import PredictBodyDep, RegistryDep, ScenesDep, SettingsDep
 from app.middleware import AGENTS_KEY, T0_KEY
 from app.pipeline import PlanError, RequestPlan, build_response, plan_request, serialise_response
-from app.schemas import ErrorBody, PredictResponse, ValidationErrorBody, limit_errors
+from app.schemas import ErrorBody, PredictResponse, ValidationErrorBody
+from app.serving import run_plan
 from app.store import ServedModel
 
 router = APIRouter(tags=["predict"])
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
     404: {"model": ErrorBody, "description": "Unknown model or scene"},
+    408: {"model": ErrorBody, "description": "Body not received within the body timeout"},
     413: {"model": ErrorBody, "description": "Body over the size limit"},
+    415: {"model": ErrorBody,
+          "description": "Content-Type not application/json, or a Content-Encoding"},
     422: {"model": ValidationErrorBody,
-          "description": "Invalid body: each problem's field (loc) and reason"},
-    503: {"model": ErrorBody, "description": "Not ready, or queue full (see Retry-After)"},
+          "description": "Invalid body: each problem's field (loc) and reason (at most 20)"},
+    503: {"model": ErrorBody,
+          "description": "Not ready, queue full or too many requests in progress (see "
+                         "Retry-After)"},
     504: {"model": ErrorBody, "description": "Prediction took longer than the timeout"},
 }
 
@@ -43,10 +47,7 @@ async def predict(body: PredictBodyDep, request: Request, registry: RegistryDep,
                   scenes: ScenesDep, settings: SettingsDep) -> Response:
     """Every agent sent comes back, in the same order (see docs/service.md)."""
     t0 = request.scope.get(T0_KEY) or time.perf_counter()
-    errs = limit_errors(body, settings.max_scenes, settings.max_agents_per_scene)
-    if errs:
-        raise RequestValidationError(errs)
-    model = registry.get(body.model)
+    model = registry.get(body.model)  # limits and queue already checked by PredictBodyDep
     bundles = []
     for s in body.scenes:
         if s.scene_id is None:
@@ -57,19 +58,9 @@ async def predict(body: PredictBodyDep, request: Request, registry: RegistryDep,
         plan = await run_in_threadpool(plan_request, body, model, bundles, settings)
     except PlanError as e:
         raise RequestValidationError(e.errors) from None
-    fut = model.batcher.submit(plan.items, plan.groups)
-    try:
-        result = await asyncio.wait_for(asyncio.wrap_future(fut), settings.request_timeout_s)
-    except TimeoutError:
-        Batcher.cancel(fut)
-        raise HTTPException(504, f"prediction took longer than {settings.request_timeout_s} s"
-                            ) from None
+    result = await run_plan(model, plan, settings.request_timeout_s)
     # Merge and serialise off the event loop (a 1024-agent answer is ~0.4 MB of JSON).
     payload = await run_in_threadpool(_respond, plan, result, model, t0)
-    band = metrics.agents_band(plan.agent_count)
-    for stage in metrics.STAGES:
-        metrics.STAGE_DURATION.labels(stage=stage, agents=band).observe(
-            result.timing_ms.get(stage, 0.0) / 1e3)
     request.scope[AGENTS_KEY] = plan.agent_count
     return Response(payload, media_type="application/json")
 
