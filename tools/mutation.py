@@ -65,6 +65,29 @@ def _toml_value(v: object) -> str:
     return json.dumps(v)  # strings and numbers: JSON's forms are valid TOML here
 
 
+def without_mutation_tables(text: str) -> str:
+    """pyproject.toml's text without its ``[tool.mutmut]`` and ``[tool.ssp-mutation...]``
+    tables (project, pytest and ruff settings stay as they are)."""
+    out, skip = [], False
+    for line in text.splitlines():
+        if line.startswith("["):
+            name = line.strip().strip("[]").strip()
+            skip = name == "tool.mutmut" or name.startswith("tool.ssp-mutation")
+        if not skip:
+            out.append(line)
+    return "\n".join(out).rstrip() + "\n"
+
+
+def module_config(path: str, cfg: dict) -> dict:
+    """``[tool.mutmut]`` of the module's folder: the repository's, with only ``path`` mutated
+    and only its tests selected."""
+    mm = dict(cfg["tool"]["mutmut"])
+    mm["only_mutate"] = [path]
+    mm["mutants_dir"] = "mutants"
+    mm["pytest_add_cli_args_test_selection"] = cfg["tool"]["ssp-mutation"]["tests"][path]
+    return mm
+
+
 def prepare(path: str, text: str, cfg: dict) -> Path:
     """``build/mutation/<module>/`` with the sources linked and a one-module mutmut config."""
     d = workdir(path)
@@ -73,13 +96,9 @@ def prepare(path: str, text: str, cfg: dict) -> Path:
         link = d / name
         if not link.is_symlink():
             link.symlink_to(REPO / name, target_is_directory=True)
-    mm = dict(cfg["tool"]["mutmut"])
-    mm["only_mutate"] = [path]
-    mm["mutants_dir"] = "mutants"
-    mm["pytest_add_cli_args_test_selection"] = cfg["tool"]["ssp-mutation"]["tests"][path]
-    head = text[:text.index("[tool.mutmut]")]  # project, pytest and ruff settings as they are
+    mm = module_config(path, cfg)
     body = "\n".join(f"{k} = {_toml_value(v)}" for k, v in mm.items())
-    new = f"{head}[tool.mutmut]\n{body}\n"
+    new = f"{without_mutation_tables(text)}\n[tool.mutmut]\n{body}\n"
     target = d / "pyproject.toml"
     if not target.exists() or target.read_text() != new:
         target.write_text(new)
