@@ -22,6 +22,9 @@ from ssp_client import Agent, Scene, SSPClient, SSPError
 
 
 def _free_port() -> int:
+    """A port that was free a moment ago, for scripts/serve_bg.py, which (as `make up`) takes a
+    port number and binds it itself: another process could take it in between (the servers
+    of the other tests here get a socket bound to port 0 instead)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -29,16 +32,21 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def server(model_store: Path) -> Iterator[str]:
-    port = _free_port()
+    """uvicorn in a thread, serving on a socket bound to port 0 here (no port picked, released
+    and bound again)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
     app = create_app(make_settings(model_store, load_models="*"))
     srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    t = threading.Thread(target=srv.run, daemon=True)
+    t = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)
     t.start()
     url = f"http://127.0.0.1:{port}"
     SSPClient(url).wait_ready(30)
     yield url
     srv.should_exit = True
     t.join(10)
+    sock.close()
 
 
 def test_predict_typed(server: str) -> None:
@@ -78,8 +86,9 @@ def test_errors_raise_ssp_error(server: str) -> None:
     with pytest.raises(SSPError) as e:
         c.predict([Agent("a", [(1.0, 1.0)])], model="nope")
     assert e.value.status == 404 and "unknown model 'nope'" in str(e.value)
-    with pytest.raises(SSPError) as e:
-        SSPClient(f"http://127.0.0.1:{_free_port()}", timeout_s=2).models()
+    with socket.socket() as closed, pytest.raises(SSPError) as e:
+        closed.bind(("127.0.0.1", 0))  # bound, not listening: connections are refused
+        SSPClient(f"http://127.0.0.1:{closed.getsockname()[1]}", timeout_s=2).models()
     assert e.value.status == 0 and "cannot reach" in str(e.value)
 
 

@@ -23,20 +23,27 @@ from app_testlib import REPO, agent, metric_value
 TIMEOUT_S = 1  # the server's header and body timeouts in these tests
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+# ``python -m app`` (app.__main__.main: settings, server options, metrics directory) serving on
+# a socket this test bound to port 0 and hands over: only the bind is replaced (uvicorn's fd),
+# so no port is picked, released and bound again by the server (a race with other processes).
+_LAUNCH = ("import sys, uvicorn, app.__main__ as launch; fd = int(sys.argv[1]); run = uvicorn.run; "
+           "uvicorn.run = lambda target, **o: run(target, fd=fd, **{k: v for k, v in o.items() "
+           "if k not in ('host', 'port')}); launch.main()")
 
 
 def _start(model_store: Path, **env: str) -> tuple[subprocess.Popen, str, int]:
-    port = _free_port()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(64)
+    port = int(sock.getsockname()[1])
     full = {**os.environ, "SSP_MODEL_STORE": str(model_store), "SSP_BACKGROUND_LOAD": "false",
             "SSP_WARMUP_PASSES": "1", "SSP_LOAD_MODELS": "ssp-all", "SSP_LOG_LEVEL": "warning",
             "SSP_HOST": "127.0.0.1", "SSP_PORT": str(port), "SSP_WORKERS": "1", **env}
     full.pop("PROMETHEUS_MULTIPROC_DIR", None)
-    proc = subprocess.Popen([sys.executable, "-m", "app"], cwd=REPO, env=full,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen([sys.executable, "-c", _LAUNCH, str(sock.fileno())], cwd=REPO,
+                            env=full, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            pass_fds=(sock.fileno(),))
+    sock.close()  # the server holds its own copy
     base = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 90
     with httpx.Client(base_url=base, timeout=5) as http:
