@@ -2,9 +2,9 @@
 
 Usage (from the repository root, ``SSP_DATA`` pointing at the ETH/UCY directory)::
 
-    .venv/bin/python tools/build_replay.py                      # all bundles of model_store/scenes
-    .venv/bin/python tools/build_replay.py --scenes eth --frames 200
-    .venv/bin/python tools/build_replay.py --check              # fail if a shipped file differs
+    python tools/build_replay.py                      # all bundles of model_store/scenes
+    python tools/build_replay.py --scenes eth --frames 200
+    python tools/build_replay.py --check              # fail if a shipped file differs
 
 For each scene bundle ``model_store/scenes/<id>/`` it takes the recordings filmed from the
 bundle's view (the dataset's ``scenes.json``), picks the stretch of ``--frames`` consecutive

@@ -2,8 +2,8 @@
 
 Usage (a running service, e.g. ``make serve``; headless Chromium from ``make browser-deps``)::
 
-    .venv/bin/python tools/demo_screenshots.py                       # http://127.0.0.1:8000
-    .venv/bin/python tools/demo_screenshots.py --url http://127.0.0.1:9000 --scenes eth
+    python tools/demo_screenshots.py                       # http://127.0.0.1:8000
+    python tools/demo_screenshots.py --url http://127.0.0.1:9000 --scenes eth
 
 Each picture shows the page paused at the step of the scene's replay where the most walkers
 have a full 3.2 s history and 4.8 s of ground truth, with the ground truth drawn. With
