@@ -5,7 +5,7 @@
 # accuracy table. Usage: scripts/export_models.sh [what]
 #   what: loo (every runs/<v>-<split>; I3 from runs/c0-i3-<split> where present) |
 #   one VARIANT SPLIT | all | slstm | table |
-#   readout (the agent read-out runs of scripts/train_readout.sh: runs/agent-i3-<split> ->
+#   readout [SPLIT...] (the agent read-out runs of scripts/train_readout.sh: runs/agent-i3-<split> ->
 #   model_store/ssp-<split>, runs/agent-i3-all -> model_store/ssp-all; covariances calibrated on
 #   each split's val files)
 set -euo pipefail
@@ -61,7 +61,9 @@ PY
   echo "ssp-all <- $best"
 fi
 if [[ $WHAT == readout ]]; then
-  for s in eth hotel univ zara1 zara2 all; do
+  splits=("${@:2}")
+  [[ ${#splits[@]} -gt 0 ]] || splits=(eth hotel univ zara1 zara2 all)
+  for s in "${splits[@]}"; do
     [[ -f runs/agent-i3-$s/best.pt ]] || continue
     rm -rf "model_store/ssp-$s"
     ship "runs/agent-i3-$s" "model_store/ssp-$s" --name "ssp-$s"
