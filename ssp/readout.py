@@ -169,31 +169,47 @@ class AgentHead(nn.Module):
             b[:, 3] = torch.log(SIGMA0_M * steps)
 
     def sample_context(self, feats: Tensor, last: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-        """``[B, N, P*P*K]``: the context map sampled bilinearly around each agent (zeros
-        outside the raster)."""
+        """``[B, K * P*P, N]``: the context map sampled bilinearly around each agent (zeros
+        outside the raster), row ``k * P*P + p`` holding channel ``k`` at patch point ``p``
+        (the layout one matrix product with the first layer's weights needs, no copy)."""
         b, n = last.shape[0], last.shape[1]
         ctx = self.ctx(feats)  # [B, K, h, w]
-        off = self.offsets_px.view(1, 1, -1, 2).expand(b, n, -1, -1)
-        pts = last.unsqueeze(2) + from_heading(off, cos, sin)  # [B, N, P*P, 2] px
-        grid = (pts / self.raster_px * 2.0 - 1.0).reshape(b, -1, 1, 2)
-        s = F.grid_sample(ctx, grid, mode="bilinear", padding_mode="zeros",
-                          align_corners=False)  # [B, K, N*P*P, 1]
-        return s.squeeze(-1).reshape(b, ctx.shape[1], n, -1).permute(0, 2, 3, 1).reshape(b, n, -1)
+        ox = self.offsets_px[:, 0].view(1, -1, 1)  # [1, P*P, 1]
+        oy = self.offsets_px[:, 1].view(1, -1, 1)
+        c, s = cos.unsqueeze(1), sin.unsqueeze(1)  # [B, 1, N]
+        px = last[..., 0].unsqueeze(1) + c * ox - s * oy  # [B, P*P, N]
+        py = last[..., 1].unsqueeze(1) + s * ox + c * oy
+        grid = torch.stack([px, py], dim=-1).reshape(b, -1, 1, 2) / self.raster_px * 2.0 - 1.0
+        out = F.grid_sample(ctx, grid, mode="bilinear", padding_mode="zeros",
+                            align_corners=False)  # [B, K, P*P*N, 1]
+        return out.reshape(b, -1, n)
 
     def forward(self, feats: Tensor, tracks: Tensor) -> tuple[Tensor, Tensor]:
         """``feats [B, F, h, w]``, ``tracks [B, N, T, 2]`` px (NaN = missing) ->
         ``(positions [B, N, T_pred, 2] px, covariance [B, N, T_pred, 3] px^2 as (xx, xy, yy))``.
-        Rows whose last step is missing get finite numbers that mean nothing."""
+        Rows whose last step is missing get finite numbers that mean nothing.
+
+        The MLP's input is ``[track, mask, speed, context]`` with the context ordered (patch
+        point, channel); its first layer is applied in two parts (the agent's own inputs, and
+        the context as one matrix product over :meth:`sample_context`'s layout), the same
+        function as on the concatenation without building it."""
         ok, last, vel, cos, sin = heading_frame(tracks, self.px_m, self.min_heading_m)
         rel = torch.where(ok.unsqueeze(-1), tracks - last.unsqueeze(2), torch.zeros_like(tracks))
         unit = self.px_m / self.track_scale_m
         local = to_heading(rel, cos, sin) * unit  # [B, N, T, 2]
         speed = torch.linalg.vector_norm(vel, dim=-1, keepdim=True) * unit
         b, n = tracks.shape[0], tracks.shape[1]
-        parts = [local.reshape(b, n, -1), ok.to(tracks.dtype), speed]
+        own = torch.cat([local.reshape(b, n, -1), ok.to(tracks.dtype), speed], dim=-1)
+        first = self.mlp[0]
+        n_own = own.shape[-1]
+        h = F.linear(own, first.weight[:, :n_own], first.bias)  # [B, N, H]
         if self.use_context:
-            parts.append(self.sample_context(feats, last, cos, sin))
-        out = self.mlp(torch.cat(parts, dim=-1)).view(b, n, self.pred_steps, 5)
+            w = first.weight[:, n_own:]
+            k = self.ctx.out_channels
+            w = w.reshape(w.shape[0], -1, k).transpose(1, 2).reshape(w.shape[0], -1)
+            h = h + torch.matmul(w, self.sample_context(feats, last, cos, sin)).transpose(1, 2)
+        out = self.mlp[4](self.mlp[3](self.mlp[2](self.mlp[1](h))))
+        out = out.view(b, n, self.pred_steps, 5)
         steps = torch.arange(1, self.pred_steps + 1, dtype=tracks.dtype, device=tracks.device)
         cv_m = (speed * self.track_scale_m).unsqueeze(-1) * steps.view(1, 1, -1, 1)  # along x
         cv_local = torch.cat([cv_m, torch.zeros_like(cv_m)], dim=-1)

@@ -163,8 +163,9 @@ def test_context_samples_the_heading_frame_patch() -> None:
         for j, (a, b) in enumerate(offs):
             u = float(last[0, n, 0]) + c * a - s * b
             v = float(last[0, n, 1]) + s * a + c * b
-            np.testing.assert_allclose(got[0, n, j * 3:(j + 1) * 3],
-                                       _bilinear(feats[0].numpy(), u, v), atol=1e-5)
+            # row k * P*P + j: channel k at patch point j
+            np.testing.assert_allclose(got[0, j::9, n], _bilinear(feats[0].numpy(), u, v),
+                                       atol=1e-5)
 
 
 def test_gaussian_nll_matches_torch_distribution() -> None:
@@ -176,6 +177,39 @@ def test_gaussian_nll_matches_torch_distribution() -> None:
     ref = -torch.distributions.MultivariateNormal(torch.zeros(2), torch.from_numpy(m)
                                                   ).log_prob(err)
     torch.testing.assert_close(gaussian_nll(err, cov), ref)
+
+
+def test_head_equals_the_mlp_on_the_concatenated_inputs() -> None:
+    """The head applies its first layer in two parts (own inputs, context as one product over
+    sample_context's layout): the same function as the plain MLP on the concatenation
+    ``[track, mask, speed, context ordered (patch point, channel)]`` that checkpoints were
+    trained with."""
+    torch.manual_seed(2)
+    cfg = ReadoutConfig(context_channels=4, patch=3)
+    head = AgentHead(6, cfg, 8, 12, 256).eval()
+    for p in head.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    rng = np.random.default_rng(6)
+    feats = torch.from_numpy(rng.normal(size=(2, 6, 32, 32))).float()
+    tr = torch.from_numpy(np.stack([_tracks(rng, 5), _tracks(rng, 5)])).float()
+    with torch.no_grad():
+        pos, cov = head(feats, tr)
+        ok, last, vel, cos, sin = heading_frame(tr, PX_M)
+        rel = torch.where(ok.unsqueeze(-1), tr - last.unsqueeze(2), torch.zeros_like(tr))
+        local = to_heading(rel, cos, sin) * (PX_M / 2.0)
+        speed = torch.linalg.vector_norm(vel, dim=-1, keepdim=True) * (PX_M / 2.0)
+        ctx = head.sample_context(feats, last, cos, sin)  # [B, K * 9, N]
+        ctx = ctx.reshape(2, 4, 9, 5).permute(0, 3, 2, 1).reshape(2, 5, 36)  # (point, channel)
+        x = torch.cat([local.reshape(2, 5, -1), ok.float(), speed, ctx], dim=-1)
+        out = head.mlp(x).view(2, 5, 12, 5)
+    steps = torch.arange(1, 13, dtype=torch.float32).view(1, 1, -1, 1)
+    mean = torch.cat([speed.unsqueeze(-1) * 2.0 * steps, torch.zeros(2, 5, 12, 1)], -1) \
+        + out[..., 0:2]
+    torch.testing.assert_close(pos, last.unsqueeze(2) + from_heading(mean, cos, sin) / PX_M,
+                               atol=1e-3, rtol=0)
+    sa = torch.exp(out[..., 2]) / PX_M
+    torch.testing.assert_close(cov[..., 0] + cov[..., 2],
+                               sa * sa + (torch.exp(out[..., 3]) / PX_M) ** 2, rtol=1e-4, atol=1e-3)
 
 
 def test_scripted_network_matches_eager_on_padded_batches() -> None:
