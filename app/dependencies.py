@@ -11,6 +11,7 @@ from pydantic import ValidationError
 
 from app.batching import QueueFull
 from app.errors import capped, clip, too_many_errors
+from app.lean import LeanRequest, from_validated, parse_lean
 from app.limits import MAX_ERRORS, Limits, count_errors, json_model_name
 from app.schemas import REQUEST_SHAPE, PredictRequest, limit_errors, shape_counts
 from app.settings import Settings
@@ -111,31 +112,50 @@ def _parse_large(raw: bytes, registry: ModelRegistry, limits: Limits) -> Predict
     return _validate(raw)
 
 
-async def predict_body(request: Request, registry: RegistryDep, settings: SettingsDep
-                       ) -> PredictRequest:
-    """The ``POST /predict`` body, parsed and validated in one pass by pydantic's JSON mode
-    (FastAPI would ``json.loads`` it first and validate the Python objects: the ``parse_py`` and
-    ``parse`` columns of ``bench/bench_stages.py``, 7.4 and 3.8 ms for 1024 agents in one run).
-
-    Cheap refusals first: 415 for another content type or encoding; for a body over
-    :data:`PRECHECK_BYTES`, the model's queue (503) and the counts (scenes, agents per scene
-    and in all, windows at least: 422) from its outline (``app.schemas.REQUEST_SHAPE``), before
-    any per-agent validation, both in a worker thread. After validation the counts and the
-    queue are checked again (small bodies). Errors are FastAPI's 422 with ``loc`` starting at
-    ``body``, at most ``MAX_ERRORS`` of them (``app.errors.validation_detail`` decides what
-    input is echoed)."""
-    require_json(request)
-    raw = await request.body()
-    limits = Limits.from_settings(settings)
+def _parse_pydantic(raw: bytes, registry: ModelRegistry, limits: Limits) -> LeanRequest:
+    """The pydantic path: what answers every body the lean checks refused, with the 422s (or
+    the 404 / 503 of a large body's outline) as before :mod:`app.lean` existed."""
     if len(raw) > PRECHECK_BYTES:
-        req = await run_in_threadpool(_parse_large, raw, registry, limits)
+        req = _parse_large(raw, registry, limits)
     else:
         req = _validate(raw)
     errs = limit_errors(req, limits)
     if errs:
         raise RequestValidationError(errs)
+    return from_validated(req)
+
+
+def _parse(raw: bytes, registry: ModelRegistry, limits: Limits) -> LeanRequest:
+    lean = parse_lean(raw, limits)
+    return lean if lean is not None else _parse_pydantic(raw, registry, limits)
+
+
+async def predict_body(request: Request, registry: RegistryDep, settings: SettingsDep
+                       ) -> LeanRequest:
+    """The ``POST /predict`` body as flat arrays (:class:`app.lean.LeanRequest`).
+
+    A valid body within the limits is read by :func:`app.lean.parse_lean` (orjson, checks on
+    whole arrays: the ``parse`` column of ``bench/bench_stages.py``). Any other body goes the
+    pydantic way, which decides the answer exactly as before: validation of
+    :class:`app.schemas.PredictRequest` in JSON mode (``parse_pydantic`` in the bench), and for
+    a body over :data:`PRECHECK_BYTES` first the model's queue (503) and the counts (scenes,
+    agents per scene and in all, windows at least: 422) from its outline
+    (``app.schemas.REQUEST_SHAPE``) before any per-agent validation. Errors are FastAPI's 422
+    with ``loc`` starting at ``body``, at most ``MAX_ERRORS`` of them
+    (``app.errors.validation_detail`` decides what input is echoed).
+
+    Cheap refusals first: 415 for another content type or encoding. Bodies over
+    :data:`PRECHECK_BYTES` are read in a worker thread (the event loop runs meanwhile). The
+    model's queue is checked last (503), the model itself (404, 503 while loading) with it."""
+    require_json(request)
+    raw = await request.body()
+    limits = Limits.from_settings(settings)
+    if len(raw) > PRECHECK_BYTES:
+        req = await run_in_threadpool(_parse, raw, registry, limits)
+    else:
+        req = _parse(raw, registry, limits)
     check_queue(registry.get(req.model))
     return req
 
 
-PredictBodyDep = Annotated[PredictRequest, Depends(predict_body)]
+PredictBodyDep = Annotated[LeanRequest, Depends(predict_body)]

@@ -28,11 +28,12 @@ import orjson
 
 from app import metrics
 from app.batching import JobResult
+from app.lean import LeanRequest, from_validated
 from app.limits import MAX_ERRORS, bound_positions, speed_errors, window_error
 from app.schemas import PredictRequest
 from app.settings import Settings
 from app.store import Scene, ServedModel
-from app.tiling import Histories, TooManyWindows, plan_windows, resample_histories, window_members
+from app.tiling import Histories, TooManyWindows, plan_windows, resample_flat, window_members
 from ssp.calibration import within_radius
 from ssp.geometry import Window
 from ssp.inference import WindowInput, WindowOutput, last_two
@@ -143,10 +144,11 @@ def _scene_windows(sp: ScenePlan, spec: Any, scene: Scene | None, uses_semantics
     sp.assign, sp.slot = assign, slot
 
 
-def plan_request(req: PredictRequest, model: ServedModel, scenes: list[Scene | None],
-                 settings: Settings) -> RequestPlan:
-    """Resample every agent of a ``POST /predict`` body onto the model grid and cover each
-    scene with windows (:func:`plan_scenes`).
+def plan_request(req: LeanRequest | PredictRequest, model: ServedModel,
+                 scenes: list[Scene | None], settings: Settings) -> RequestPlan:
+    """Resample every agent of a ``POST /predict`` body onto the model grid (from its flat
+    arrays, :func:`app.tiling.resample_flat`) and cover each scene with windows
+    (:func:`plan_scenes`).
 
     Raises:
         PlanError: an agent moves faster than ``MAX_SPEED_M_S`` between two observed points
@@ -155,11 +157,11 @@ def plan_request(req: PredictRequest, model: ServedModel, scenes: list[Scene | N
             the model.
     """
     pred = model.predictor
-    plans = [ScenePlan(s.scene_id, [a.id for a in s.agents],
-                       resample_histories([a.positions for a in s.agents],
-                                          [a.timestamps for a in s.agents],
-                                          pred.step_s, pred.obs_steps))
-             for s in req.scenes]
+    lean = req if isinstance(req, LeanRequest) else from_validated(req)
+    plans = [ScenePlan(s.scene_id, s.ids,
+                       resample_flat(s.flat, s.lengths, s.has_t, s.times, pred.step_s,
+                                     pred.obs_steps))
+             for s in lean.scenes]
     return plan_scenes(plans, model, scenes, settings)
 
 

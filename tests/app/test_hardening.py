@@ -147,7 +147,7 @@ def test_a_large_body_is_outlined_before_validation(client, monkeypatch) -> None
     assert err["loc"] == ["body", "scenes", 0, "agents", 2000] and err["type"] == "dict_type"
     assert calls == []
     assert _post(client, {"scenes": [{"agents": agents[:2000]}]}).status_code == 200
-    assert calls == [1]
+    assert calls == []  # a valid body takes the lean path (app/lean.py): no pydantic at all
 
 
 def test_agents_per_request_are_limited_over_all_scenes(make_client) -> None:

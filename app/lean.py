@@ -1,0 +1,224 @@
+"""The lean JSON path of ``POST /predict``: the body parsed by orjson and put, scene by scene,
+into flat numpy arrays with every check of :mod:`app.schemas` done on whole arrays (no pydantic
+object per agent).
+
+:func:`parse_lean` only says yes or no: it returns the request when the body is valid and within
+the limits, and None at the first problem of any kind. The caller then runs the pydantic
+validation of :class:`app.schemas.PredictRequest` (``app.dependencies``), which builds the 422
+exactly as before, so an invalid body gets the same answer on both paths; were pydantic to accept
+a body the lean checks refused, its result is used (:func:`from_validated`) and the request is
+served all the same. ``tests/app/test_lean.py`` checks both directions.
+
+The checks, in the order they run (each a set of types, a length or a comparison over an array):
+
+* the body an object with only ``model`` (absent, null or a 1..200 character string) and
+  ``scenes`` (a non-empty list); the counts within the :class:`app.limits.Limits`;
+* each scene an object with only ``scene_id`` (as ``model``) and ``agents`` (a non-empty list);
+* each agent an object with ``id`` and ``positions``, optionally ``timestamps``; ids strings of
+  1..200 characters, unique within the scene;
+* ``positions`` non-empty lists of ``[x, y]`` pairs of JSON numbers (int or float, never a
+  string or a boolean), ``|x|, |y| <= MAX_ABS_COORD_M`` metres;
+* ``timestamps`` null or a list as long as ``positions`` of JSON numbers, ``|t| <=
+  MAX_ABS_TIME_S`` seconds, consecutive ones at least ``MIN_TIME_STEP_S`` apart (so strictly
+  increasing).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import chain, compress, repeat
+from operator import is_not, itemgetter
+from typing import Any
+
+import numpy as np
+import orjson
+
+from app.limits import (
+    MAX_ABS_COORD_M,
+    MAX_ABS_TIME_S,
+    MAX_NAME_CHARS,
+    MIN_TIME_STEP_S,
+    Limits,
+    count_errors,
+)
+from app.schemas import PredictRequest
+
+_TOP = frozenset({"model", "scenes"})
+_SCENE = frozenset({"scene_id", "agents"})
+_AGENT = frozenset({"id", "positions", "timestamps"})
+_AGENT_REQUIRED = frozenset({"id", "positions"})
+_NUMBER = frozenset({int, float})
+_LIST = {list}
+_get_id = itemgetter("id")
+_get_positions = itemgetter("positions")
+
+
+@dataclass
+class LeanScene:
+    """One scene's agents as flat arrays, what :func:`app.tiling.resample_flat` takes.
+
+    Attributes:
+        scene_id: the scene bundle's id, or None.
+        ids: ``N`` agent ids, in request order.
+        flat: ``[P, 2]`` float64 metres, every agent's points one agent after the other.
+        lengths: ``[N]`` int64 points per agent (``>= 1``, summing to ``P``).
+        has_t: ``[N]`` bool, agents sent with timestamps.
+        times: ``[P]`` float64 seconds; NaN at the points of agents without timestamps.
+    """
+
+    scene_id: str | None
+    ids: list[str]
+    flat: np.ndarray
+    lengths: np.ndarray
+    has_t: np.ndarray
+    times: np.ndarray
+
+
+@dataclass
+class LeanRequest:
+    """A valid ``POST /predict`` body: the same ``model`` and ``scenes[i].scene_id`` attributes
+    as :class:`app.schemas.PredictRequest`, the agents as :class:`LeanScene` arrays."""
+
+    model: str | None
+    scenes: list[LeanScene]
+
+    def counts(self) -> list[int]:
+        """Agents per scene."""
+        return [len(s.ids) for s in self.scenes]
+
+
+def _name_ok(v: Any) -> bool:
+    """None, or a string of 1..MAX_NAME_CHARS characters (model names, scene ids)."""
+    return v is None or (type(v) is str and 1 <= len(v) <= MAX_NAME_CHARS)
+
+
+def _numbers(values: list[Any], bound: float) -> np.ndarray | None:
+    """``values`` as float64 when all are JSON numbers (no bool, no string) with ``|v| <=
+    bound``; None otherwise."""
+    if not set(map(type, values)) <= _NUMBER:
+        return None
+    try:
+        arr = np.array(values, dtype=np.float64)
+    except OverflowError:  # an integer beyond float64
+        return None
+    if not (np.abs(arr) <= bound).all():  # NaN and inf fail too
+        return None
+    return arr
+
+
+def _agents(agents: list[Any]) -> tuple[list[str], list[Any], list[Any]] | None:
+    """``(ids, positions, timestamps)`` of a scene's agents when their objects, keys and ids
+    are valid (positions and timestamps not looked into yet)."""
+    if set(map(type, agents)) != {dict}:
+        return None
+    for keys in set(map(frozenset, agents)):
+        if not _AGENT_REQUIRED <= keys <= _AGENT:
+            return None
+    ids = list(map(_get_id, agents))
+    if set(map(type, ids)) != {str}:
+        return None
+    id_len = list(map(len, ids))
+    if min(id_len) < 1 or max(id_len) > MAX_NAME_CHARS or len(set(ids)) != len(ids):
+        return None
+    return ids, list(map(_get_positions, agents)), list(map(dict.get, agents,
+                                                            repeat("timestamps")))
+
+
+def _times(stamps: list[Any], lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(has_t [N], times [P])`` (NaN for agents without) when every list of timestamps is
+    valid."""
+    n, total = len(stamps), int(lengths.sum())
+    has_t = np.fromiter(map(is_not, stamps, repeat(None)), dtype=bool, count=n)
+    times = np.full(total, np.nan)
+    if not has_t.any():
+        return has_t, times
+    sent = list(compress(stamps, has_t))
+    if set(map(type, sent)) != _LIST:
+        return None
+    t_len = np.fromiter(map(len, sent), dtype=np.int64, count=len(sent))
+    if (t_len != lengths[has_t]).any():
+        return None
+    t = _numbers(list(chain.from_iterable(sent)), MAX_ABS_TIME_S)
+    if t is None:
+        return None
+    first = np.zeros(len(t), bool)
+    first[np.cumsum(t_len)[:-1]] = True  # the first timestamp of every agent but the first
+    step = np.diff(t)
+    if not (step[~first[1:]] >= MIN_TIME_STEP_S).all():
+        return None
+    times[np.repeat(has_t, lengths)] = t
+    return has_t, times
+
+
+def _scene(s: Any) -> LeanScene | None:
+    if type(s) is not dict or not s.keys() <= _SCENE:
+        return None
+    agents = s.get("agents")
+    scene_id = s.get("scene_id")
+    if type(agents) is not list or not agents or not _name_ok(scene_id):
+        return None
+    walked = _agents(agents)
+    if walked is None:
+        return None
+    ids, positions, stamps = walked
+    if set(map(type, positions)) != _LIST:
+        return None
+    lengths = np.fromiter(map(len, positions), dtype=np.int64, count=len(positions))
+    if lengths.min() < 1:
+        return None
+    points = list(chain.from_iterable(positions))
+    if set(map(type, points)) != _LIST or set(map(len, points)) != {2}:
+        return None
+    flat = _numbers(list(chain.from_iterable(points)), MAX_ABS_COORD_M)
+    if flat is None:
+        return None
+    timed = _times(stamps, lengths)
+    if timed is None:
+        return None
+    return LeanScene(scene_id, ids, flat.reshape(-1, 2), lengths, *timed)
+
+
+def parse_lean(raw: bytes, limits: Limits) -> LeanRequest | None:
+    """A ``POST /predict`` body (JSON bytes) as a :class:`LeanRequest`, or None when anything
+    is wrong with it (not JSON, a check of the module docstring, a count over ``limits``):
+    the caller then lets pydantic say what."""
+    try:
+        doc = orjson.loads(raw)
+    except orjson.JSONDecodeError:
+        return None
+    if type(doc) is not dict or not doc.keys() <= _TOP:
+        return None
+    model, scenes = doc.get("model"), doc.get("scenes")
+    if not _name_ok(model) or type(scenes) is not list or not scenes:
+        return None
+    if set(map(type, scenes)) != {dict}:
+        return None
+    agents = [s.get("agents") for s in scenes]
+    if set(map(type, agents)) != _LIST or count_errors(list(map(len, agents)), limits):
+        return None
+    out = []
+    for s in scenes:
+        lean = _scene(s)
+        if lean is None:
+            return None
+        out.append(lean)
+    return LeanRequest(model, out)
+
+
+def from_validated(req: PredictRequest) -> LeanRequest:
+    """A request pydantic validated, as flat arrays (the fallback path's plan input)."""
+    scenes = []
+    for s in req.scenes:
+        lengths = np.fromiter((len(a.positions) for a in s.agents), dtype=np.int64,
+                              count=len(s.agents))
+        flat = np.array([xy for a in s.agents for xy in a.positions],
+                        dtype=np.float64).reshape(-1, 2)
+        has_t = np.array([a.timestamps is not None for a in s.agents], dtype=bool)
+        times = np.full(len(flat), np.nan)
+        if has_t.any():
+            times[np.repeat(has_t, lengths)] = np.concatenate(
+                [np.asarray(a.timestamps, dtype=np.float64) for a in s.agents
+                 if a.timestamps is not None])
+        scenes.append(LeanScene(s.scene_id, [a.id for a in s.agents], flat, lengths, has_t,
+                                times))
+    return LeanRequest(req.model, scenes)
