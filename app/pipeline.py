@@ -320,6 +320,23 @@ def merge_request(plan: RequestPlan, result: JobResult, model: ServedModel
     return answers
 
 
+_SOURCE = {False: "model", True: "fallback"}
+
+
+def _agents_out(ids: list[str], ans: SceneAnswer) -> list[dict[str, Any]]:
+    """The ``agents`` list of one scene: per agent a dict of its id, its numpy rows
+    (``positions`` ``[T, 2]`` m, ``confidence`` ``[T]``, ``covariance`` ``[T, 3]`` m^2 or None)
+    and its source and reason. The rows are views made by one ``list()`` of each array (no
+    indexing per agent); orjson writes them straight from the arrays."""
+    n = len(ids)
+    cov: list[Any] = list(ans.covariance) if ans.covariance is not None else [None] * n
+    sources = [_SOURCE[r is not None] for r in ans.reasons]
+    return [{"id": i, "positions": p, "confidence": c, "covariance": v, "source": s,
+             "reason": r}
+            for i, p, c, v, s, r in zip(ids, list(ans.positions), list(ans.confidence), cov,
+                                        sources, ans.reasons, strict=True)]
+
+
 def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
                    t_start: float) -> dict[str, Any]:
     """Merge the windows' outputs into the response body (agents in request order; each
@@ -328,16 +345,10 @@ def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
     scenes_out = []
     for g, (sp, ans) in enumerate(zip(plan.scenes, merge_request(plan, result, model),
                                       strict=True)):
-        cov_l = ans.covariance
-        agents = [{"id": sp.ids[i], "positions": ans.positions[i],
-                   "confidence": ans.confidence[i],
-                   "covariance": cov_l[i] if cov_l is not None else None,
-                   "source": "fallback" if ans.reasons[i] else "model",
-                   "reason": ans.reasons[i]}
-                  for i in range(len(sp.ids))]
         gt = result.group_timing_ms.get(g, {"rasterise": 0.0, "forward": 0.0, "decode": 0.0})
         scenes_out.append({
-            "scene_id": sp.scene_id, "agents": agents, "windows": len(sp.windows),
+            "scene_id": sp.scene_id, "agents": _agents_out(sp.ids, ans),
+            "windows": len(sp.windows),
             "timing_ms": {"rasterise": _r(gt["rasterise"]), "forward": _r(gt["forward"]),
                           "decode": _r(gt["decode"]),
                           "total": _r(gt["rasterise"] + gt["forward"] + gt["decode"])}})
