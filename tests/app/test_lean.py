@@ -367,3 +367,30 @@ def test_from_validated_matches_parse_lean() -> None:
         assert x.ids == y.ids and x.scene_id == y.scene_id
         for f in ("flat", "lengths", "has_t", "times"):
             np.testing.assert_array_equal(getattr(x, f), getattr(y, f))
+
+
+def test_covariances_answer_the_same_bytes_as_before(model_store, tmp_path, monkeypatch
+                                                     ) -> None:
+    """A calibrated read-out model: float32 covariances, model and fallback rows."""
+    import shutil
+
+    from app_testlib import make_settings, write_readout_model
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    store = tmp_path / "store"
+    shutil.copytree(model_store / "scenes", store / "scenes")
+    write_readout_model(store, "ssp-cov")
+    settings = make_settings(store, default_model="ssp-cov", load_models="ssp-cov")
+    body = VALID[2][1]  # the fallbacks, with a model-answered agent
+    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
+        with _mode(monkeypatch, "lean") as accepted:
+            now = _post(c, body)
+        with _mode(monkeypatch, "before"):
+            before = _post(c, body)
+    assert accepted == [1] and now.status_code == 200, now.text[:300]
+    agents = now.json()["scenes"][0]["agents"]
+    assert all(len(a["covariance"]) == 12 for a in agents)
+    assert {a["source"] for a in agents} == {"model", "fallback"}
+    assert TIMING.sub(b"", now.content) == TIMING.sub(b"", before.content)
