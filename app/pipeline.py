@@ -342,9 +342,15 @@ def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
     """Merge the windows' outputs into the response body (agents in request order; each
     agent's ``positions`` ``[T, 2]`` and ``confidence`` ``[T]`` are numpy rows, rounded to
     4 decimals: see :func:`serialise_response`)."""
+    return response_body(plan, merge_request(plan, result, model), result, model, t_start)
+
+
+def response_body(plan: RequestPlan, answers: list[SceneAnswer], result: JobResult,
+                  model: ServedModel, t_start: float) -> dict[str, Any]:
+    """The response body of merged ``answers`` (:func:`merge_request`); ``timing_ms`` from
+    ``result`` and, for ``total``, the milliseconds since ``t_start`` (``perf_counter``)."""
     scenes_out = []
-    for g, (sp, ans) in enumerate(zip(plan.scenes, merge_request(plan, result, model),
-                                      strict=True)):
+    for g, (sp, ans) in enumerate(zip(plan.scenes, answers, strict=True)):
         gt = result.group_timing_ms.get(g, {"rasterise": 0.0, "forward": 0.0, "decode": 0.0})
         scenes_out.append({
             "scene_id": sp.scene_id, "agents": _agents_out(sp.ids, ans),

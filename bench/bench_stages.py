@@ -4,17 +4,25 @@
         [--agents 1,4,21,64,256,1024] [--batches 1,2,4,8,16] [--batch-agents 21]
         [--repeats 10] [--threads 2]
 
-Stages, as the service runs them (app.routers.predict, app.batching):
+Stages, as the service runs them (app.routers.predict, app.routers.v2, app.batching), for each
+of the two request paths (column ``path``):
 
-* ``parse``: pydantic validation of the JSON request body (``PredictRequest``, JSON mode, as
-  the service does); ``parse_py`` (not in the total) is FastAPI's default path for comparison:
-  ``json.loads`` then validation of the Python objects;
-* ``plan``: resampling the histories onto the model grid and placing the raster window(s)
-  (``app.pipeline.plan_request``);
+* ``json`` (``POST /predict``): ``parse`` is the lean JSON parser (``app.lean.parse_lean``:
+  orjson, checks over whole arrays); ``parse_pydantic`` (not in the total) is the pydantic
+  validation of ``PredictRequest`` in JSON mode, what bodies the lean checks refuse go through
+  (the service's parse before the lean path); ``plan``: resampling the flat arrays onto the
+  model grid and placing the raster window(s) (``app.pipeline.plan_request``);
+* ``binary`` (``POST /v2/models/{name}/infer``, binary tensor data): ``parse`` decodes the
+  inference header and the tensors (``app.oip.parse_infer_request``); ``plan`` turns the
+  tensors into histories (``app.oip_tracks.histories``) and places the window(s)
+  (``app.pipeline.plan_scenes``);
 * ``rasterise``, ``forward``, ``decode``: the predictor's stages (for Social-LSTM: packing the
-  tracks, the network, unpacking);
-* ``serialise``: merging the windows' outputs into the response and writing its JSON
-  (``app.pipeline.serialise_response``).
+  tracks, the network, unpacking); the same code on the same windows for both paths, measured
+  once and shown on both rows;
+* ``merge``: the windows' outputs back in request order with the fallbacks
+  (``app.pipeline.merge_request``);
+* ``serialise``: the response body and its bytes (``app.pipeline.response_body`` and
+  ``serialise_response``; for ``binary``, ``app.oip.encode_infer_response``).
 
 Part 1: one request of N real ETH/UCY agents (loadtest/payloads.py, one scene inside a 19 m box,
 i.e. one window) for each N of ``--agents``. Part 2: forward batches of B windows of
@@ -46,13 +54,23 @@ from typing import Any
 import torch
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "loadtest"))
+sys.path[:0] = [str(REPO), str(REPO / "loadtest")]  # this checkout first
 
 from common import median_ms  # noqa: E402
-from payloads import encode, request_body  # noqa: E402
+from payloads import binary_infer_body, encode, request_body  # noqa: E402
 
+from app import oip, oip_tracks  # noqa: E402
 from app.batching import JobResult  # noqa: E402
-from app.pipeline import build_response, plan_request, serialise_response  # noqa: E402
+from app.lean import parse_lean  # noqa: E402
+from app.limits import Limits  # noqa: E402
+from app.pipeline import (  # noqa: E402
+    ScenePlan,
+    merge_request,
+    plan_request,
+    plan_scenes,
+    response_body,
+    serialise_response,
+)
 from app.schemas import PredictRequest  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.store import ServedModel  # noqa: E402
@@ -66,7 +84,7 @@ def _median_ms(fn, repeats: int, warmup: int = 2) -> float:
 
 log = logging.getLogger("bench_stages")
 
-STAGES = ("parse", "plan", "rasterise", "forward", "decode", "serialise")
+STAGES = ("parse", "plan", "rasterise", "forward", "decode", "merge", "serialise")
 
 
 def load_any(path: Path) -> Any:
@@ -112,12 +130,17 @@ def _autocast(bf16: bool) -> Iterator[None]:
         yield
 
 
-def bench_request(served: ServedModel, n: int, repeats: int, bf16: bool) -> dict[str, Any]:
-    """Medians of every stage for one request of ``n`` real agents."""
+def bench_request(served: ServedModel, n: int, repeats: int, bf16: bool
+                  ) -> list[dict[str, Any]]:
+    """Medians (ms) of every stage for one request of ``n`` real agents: one row for the JSON
+    path, one for the binary path (the model stages measured once, on the JSON plan)."""
     pred = served.predictor
     settings = Settings(background_load=False)
+    limits = Limits.from_settings(settings)
     body = encode(request_body(n, model=served.name))
-    req = PredictRequest.model_validate_json(body)
+    req = parse_lean(body, limits)
+    if req is None:
+        raise RuntimeError("the benchmark body does not pass the lean checks")
     plan = plan_request(req, served, [None], settings)
     tensors = pred.rasterise(plan.items)
     with _autocast(bf16):
@@ -125,27 +148,64 @@ def bench_request(served: ServedModel, n: int, repeats: int, bf16: bool) -> dict
     outs = pred.decode(plan.items, loc, assoc)
     zero = {"rasterise": 0.0, "forward": 0.0, "decode": 0.0}
     result = JobResult(outs, {"queue": 0.0, **zero}, {0: dict(zero)})
+    answers = merge_request(plan, result, served)
 
     def fwd() -> Any:
         with _autocast(bf16):
             return pred.forward(*tensors)
 
-    def serialise() -> bytes:
-        return serialise_response(build_response(plan, result, served, time.perf_counter()))
-
-    res: dict[str, Any] = {
-        "model": served.name, "agents": n, "windows": len(plan.items), "body_kb":
-        round(len(body) / 1024, 1),
-        "parse": _median_ms(lambda: PredictRequest.model_validate_json(body), repeats),
-        "parse_py": _median_ms(lambda: PredictRequest.model_validate(json.loads(body)), repeats),
-        "plan": _median_ms(lambda: plan_request(req, served, [None], settings), repeats),
+    model_stages = {
         "rasterise": _median_ms(lambda: pred.rasterise(plan.items), repeats),
         "forward": _median_ms(fwd, repeats),
         "decode": _median_ms(lambda: pred.decode(plan.items, loc, assoc), repeats),
-        "serialise": _median_ms(serialise, repeats),
     }
-    res["total"] = sum(res[s] for s in STAGES)
-    return res
+    head = {"model": served.name, "agents": n, "windows": len(plan.items)}
+    rows = [{**head, "path": "json", "body_kb": round(len(body) / 1024, 1),
+             "parse": _median_ms(lambda: parse_lean(body, limits), repeats),
+             "plan": _median_ms(lambda: plan_request(req, served, [None], settings), repeats),
+             **model_stages,
+             "merge": _median_ms(lambda: merge_request(plan, result, served), repeats),
+             "serialise": _median_ms(lambda: serialise_response(response_body(
+                 plan, answers, result, served, time.perf_counter())), repeats),
+             "parse_pydantic": _median_ms(lambda: PredictRequest.model_validate_json(body),
+                                          repeats)},
+            {**head, "path": "binary", **_binary_stages(served, n, repeats, settings),
+             **model_stages}]
+    for r in rows:
+        r["total"] = sum(r[s] for s in STAGES)
+    return rows
+
+
+def _binary_stages(served: ServedModel, n: int, repeats: int, settings: Settings
+                   ) -> dict[str, Any]:
+    """Medians (ms) of parse, plan, merge and serialise of ``POST /v2/models/{name}/infer``
+    with the same agents as binary tensors (the model stages: :func:`bench_request`)."""
+    pred = served.predictor
+    body, hlen = binary_infer_body(n)
+    req = oip.parse_infer_request(body, str(hlen))
+
+    def plan_v2() -> Any:
+        hist = oip_tracks.histories(req.inputs, pred.obs_steps, pred.step_s,
+                                    settings.max_agents_per_scene)
+        sp = ScenePlan(None, [str(i) for i in range(len(hist.tracks_m))], hist)
+        return plan_scenes([sp], served, [None], settings)
+
+    plan = plan_v2()
+    tensors = pred.rasterise(plan.items)
+    outs = pred.decode(plan.items, *pred.forward(*tensors))
+    zero = {"rasterise": 0.0, "forward": 0.0, "decode": 0.0}
+    result = JobResult(outs, {"queue": 0.0, **zero}, {0: dict(zero)})
+    (ans,) = merge_request(plan, result, served)
+
+    def serialise() -> Any:
+        outputs = oip_tracks.output_tensors(served, ans, req.outputs, req.binary_output)
+        return oip.encode_infer_response(served.name, pred.version, req.id, outputs)
+
+    return {"body_kb": round(len(body) / 1024, 1),
+            "parse": _median_ms(lambda: oip.parse_infer_request(body, str(hlen)), repeats),
+            "plan": _median_ms(plan_v2, repeats),
+            "merge": _median_ms(lambda: merge_request(plan, result, served), repeats),
+            "serialise": _median_ms(serialise, repeats), "parse_pydantic": None}
 
 
 def bench_batch(served: ServedModel, b: int, n: int, repeats: int, bf16: bool
@@ -179,7 +239,8 @@ def bench_batch(served: ServedModel, b: int, n: int, repeats: int, bf16: bool
 def _table(rows: list[dict[str, Any]], cols: list[str]) -> str:
     out = ["| " + " | ".join(cols) + " |", "|" + "---:|" * len(cols)]
     for r in rows:
-        cells = [f"{r[c]:.2f}" if isinstance(r[c], float) else str(r[c]) for c in cols]
+        cells = [f"{r[c]:.2f}" if isinstance(r[c], float) else "-" if r[c] is None
+                 else str(r[c]) for c in cols]
         out.append("| " + " | ".join(cells) + " |")
     return "\n".join(out)
 
@@ -232,10 +293,10 @@ def main(argv: list[str] | None = None) -> int:
         served = ServedModel(pred.name, path, pred, None,  # type: ignore[arg-type]
                              bool(pred.manifest.get("uses_semantics", False)), 0.0)
         for n in args.agents:
-            r = bench_request(served, n, args.repeats, args.bf16)
-            r["origin"] = origin
-            req_rows.append(r)
-            sys.stdout.write(json.dumps(r) + "\n")
+            for r in bench_request(served, n, args.repeats, args.bf16):
+                r["origin"] = origin
+                req_rows.append(r)
+                sys.stdout.write(json.dumps(r) + "\n")
         for b in args.batches:
             r = bench_batch(served, b, args.batch_agents, max(3, args.repeats // 2), args.bf16)
             r["origin"] = origin
@@ -244,8 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     sys.stdout.write("\nOne request, median ms per stage (" +
                      ("bf16 forward" if args.bf16 else "fp32") +
                      f", {info['threads']} threads):\n\n")
-    sys.stdout.write(_table(req_rows, ["model", "origin", "agents", "windows", "body_kb",
-                                       *STAGES, "total", "parse_py"]) + "\n")
+    sys.stdout.write(_table(req_rows, ["model", "origin", "path", "agents", "windows",
+                                       "body_kb", *STAGES, "total", "parse_pydantic"]) + "\n")
     sys.stdout.write(f"\nForward batches of B windows x {args.batch_agents} agents, median ms:"
                      "\n\n")
     sys.stdout.write(_table(batch_rows, ["model", "origin", "batch_windows", "rasterise",

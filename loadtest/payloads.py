@@ -113,3 +113,18 @@ def request_body(n: int, model: str | None = None, seed: int = 0, box_m: float =
 def encode(body: dict[str, Any]) -> bytes:
     """Compact JSON bytes of a body."""
     return json.dumps(body, separators=(",", ":")).encode()
+
+
+def binary_infer_body(n: int, seed: int = 0, box_m: float = BOX_M,
+                      windows: tuple[np.ndarray, ...] | None = None) -> tuple[bytes, int]:
+    """A ``POST /v2/models/{name}/infer`` body with the same ``n`` agents as
+    :func:`request_body` (positions FP32 ``[n, 8, 2]`` metres, rounded to the millimetre) as
+    binary tensor data, every output asked for as binary: ``(body, header_length)``, the
+    length to send as ``Inference-Header-Content-Length``."""
+    tracks = np.round(build_agents(n, seed=seed, box_m=box_m, windows=windows), 3)
+    blob = np.ascontiguousarray(tracks, dtype="<f4").tobytes()
+    head = {"inputs": [{"name": "positions", "datatype": "FP32", "shape": list(tracks.shape),
+                        "parameters": {"binary_data_size": len(blob)}}],
+            "parameters": {"binary_data_output": True}}
+    raw = json.dumps(head, separators=(",", ":")).encode()
+    return raw + blob, len(raw)
