@@ -7,7 +7,7 @@ HOST ?= 127.0.0.1
 PORT ?= 8000
 export SSP_DATA ?= $(abspath ../shared/datasets/ethucy)
 
-.PHONY: install test lint serve up down bench bench-stages loadtest loadtest-quick clean \
+.PHONY: install test lint serve up down bench bench-stages loadtest loadtest-quick latency clean \
 	monitor prometheus-tools
 
 install: $(VENV)/.installed
@@ -69,7 +69,7 @@ bench-stages: install
 	$(BIN)/python bench/bench_stages.py --slstm
 
 # Load test (loadtest/README.md): starts the service on a free loopback port, runs locust for
-# ssp-all and slstm-all, writes loadtest/results/<UTC date_time>/ and docs/performance.md's
+# ssp-all and slstm-all, then loadtest/added_latency.py (as `make latency`), writes loadtest/results/<UTC date_time>/ and docs/performance.md's
 # block (with --prometheus: the server-side quantiles Prometheus computes beside
 # locust's); <= 15 min. LOADTEST_ARGS for more options (e.g. --models ssp-all).
 loadtest: install prometheus-tools
@@ -77,6 +77,11 @@ loadtest: install prometheus-tools
 
 loadtest-quick: install
 	$(BIN)/python loadtest/sweep.py --quick $(LOADTEST_ARGS)
+
+# Added latency alone (loadtest/added_latency.py): JSON /predict, binary /v2 and Social-LSTM at
+# 1..1024 agents, interleaved, our own client; ~2 min. LATENCY_ARGS e.g. --calls 3.
+latency: install
+	$(BIN)/python loadtest/added_latency.py $(LATENCY_ARGS)
 
 # Mutation testing (docs/testing.md; not part of `test` or CI): mutmut over the core modules,
 # bounded to MUTATION_BUDGET_MIN minutes, report in build/mutation/report.md.

@@ -16,7 +16,10 @@ Steps (all on loopback, a free port picked at start):
 3. per model, throughput at saturation: ``--sat-users`` users sending ``--sat-agents``-agent
    scenes for ``--sat-s`` seconds, with dynamic batching on, then again after restarting the
    service with ``SSP_BATCHING=false``;
-4. stop the service and write ``loadtest/results/<UTC date_time>/``: locust's CSVs and one raw
+4. the added latency of 1023 more agents, JSON ``/predict``, the binary ``/v2`` path and
+   Social-LSTM, interleaved (``loadtest/added_latency.py``, ``--latency-calls`` per point, its
+   own service; ``added_latency.json``);
+5. stop the service and write ``loadtest/results/<UTC date_time>/``: locust's CSVs and one raw
    per-request CSV per run (``*_raw.csv``), ``summary.md`` (machine, models, p50/p95/p99 per
    agent count and model, the ratio p50(largest)/p50(smallest) per model, throughput with
    batching on/off), ``summary.json`` and ``latency.png`` (latency against agent count, log x).
@@ -57,6 +60,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import added_latency
 import numpy as np
 import promstats
 
@@ -445,6 +449,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "its quantiles beside locust's")
     p.add_argument("--prometheus-scrape-s", type=float, default=1.0,
                    help="scrape interval of that Prometheus (s)")
+    p.add_argument("--latency-calls", type=int, default=40,
+                   help="calls per point of loadtest/added_latency.py (0: not run; --quick: 8)")
     p.add_argument("--update-docs", default=None, metavar="MD",
                    help=f"replace the {BEGIN}...{END} block of this file with summary.md")
     return p
@@ -485,6 +491,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.quick:
         args.point_s, args.warmup_s, args.sat_s = 5.0, 1.5, 6.0
+        args.latency_calls = min(args.latency_calls, 8)
     from app.store import resolve_store
 
     store = resolve_store(Path(args.store))
@@ -498,6 +505,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     sat = not args.no_saturation
     est = estimate_s(len(models), len(args.points), args.point_s, args.sat_s, sat)
+    est += added_latency.estimate_s(args.latency_calls)
     if est > args.max_minutes * 60:
         log.error("estimated %.1f min > --max-minutes %.1f", est / 60, args.max_minutes)
         return 2
@@ -530,6 +538,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                        args.prometheus, scrape_s) as prom):
             for m in models:
                 satr[m]["off"] = saturation(args, url, prom, out / f"{m}_sat_batching-off", m)
+    added = added_latency.for_sweep(store, manifests, args.latency_calls, out)
     elapsed = time.time() - t_start
     info = machine_info()
     plot_latency(tables, out / "latency.png",
@@ -541,7 +550,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                "settings": {"points": args.points, "point_s": args.point_s,
                             "warmup_s": args.warmup_s, "sat_users": args.sat_users,
                             "sat_agents": args.sat_agents, "sat_s": args.sat_s,
-                            "workers": args.workers},
+                            "workers": args.workers, "latency_calls": args.latency_calls},
                "models": {m: {"version": manifests[m].get("version"),
                               "kind": manifests[m].get("kind", "ssp"),
                               "variant": manifests[m].get("variant"),
@@ -553,7 +562,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                "server_p50_ms": {m: {str(n): v for n, v in s.items()} for m, s in server.items()},
                "p50_ratio": {m: p50_ratio(t) for m, t in tables.items()},
                "throughput": satr if sat else {},
-               "prometheus_ms": {m: {str(n): v for n, v in q.items()} for m, q in promq.items()}}
+               "prometheus_ms": {m: {str(n): v for n, v in q.items()} for m, q in promq.items()},
+               "added_latency": added}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     md = render_summary(summary, tables, server, satr if sat else {}, out, "latency.png", promq)
     (out / "summary.md").write_text(md)
@@ -596,6 +606,8 @@ def render_summary(summary: dict[str, Any], tables: dict[str, dict[int, PointSta
               "included).", "", markdown_latency(tables, server), "",
               "Ratio p50(most agents) / p50(fewest agents):", "", markdown_ratios(tables), "",
               f"![latency against agent count]({image})", ""]
+    if summary.get("added_latency"):
+        lines += added_latency.markdown_section(summary["added_latency"])
     if prom:
         lines += ["Server side as a real Prometheus computes it (`--prometheus`: "
                   "`histogram_quantile` of `ssp_request_duration_seconds` over each point's "
