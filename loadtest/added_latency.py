@@ -241,12 +241,14 @@ def _wait_ready(proc: subprocess.Popen, port: int, timeout_s: float, log_path: P
 
 
 def run(store: Path, ssp: str, slstm: str | None, points: Sequence[int], calls: int,
-        warmup: int, log_path: Path) -> dict[str, Any]:
-    """Start the service, measure, stop it: :func:`summarise`'s dict plus the settings."""
+        warmup: int, log_path: Path, windows: tuple[np.ndarray, ...] | None = None
+        ) -> dict[str, Any]:
+    """Start the service, measure, stop it: :func:`summarise`'s dict plus the settings
+    (``windows``: the real windows the bodies come from, default ``payloads.real_windows()``)."""
     if slstm and not (store / slstm / "manifest.json").is_file():
         log.warning("%s not in %s: Social-LSTM skipped", slstm, store)
         slstm = None
-    requests = build_requests(ssp, slstm, points)
+    requests = build_requests(ssp, slstm, points, windows)
     with service(store, [m for m in (ssp, slstm) if m], log_path) as port:
         times = measure(LOOPBACK, port, requests, calls, warmup)
     return {**summarise(times), "settings": {"calls": calls, "warmup": warmup,

@@ -35,7 +35,8 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 }
 
 
-# the body is parsed by PredictBodyDep (pydantic's JSON mode); its schema is documented here
+# the body is parsed by PredictBodyDep (app.lean's arrays; pydantic's PredictRequest for the
+# bodies those checks refuse); PredictRequest is its documented schema
 _BODY_DOC = {"requestBody": {"required": True, "content": {"application/json": {
     "schema": {"$ref": "#/components/schemas/PredictRequest"}}}}}
 
