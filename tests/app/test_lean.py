@@ -394,3 +394,13 @@ def test_covariances_answer_the_same_bytes_as_before(model_store, tmp_path, monk
     assert all(len(a["covariance"]) == 12 for a in agents)
     assert {a["source"] for a in agents} == {"model", "fallback"}
     assert TIMING.sub(b"", now.content) == TIMING.sub(b"", before.content)
+
+
+def test_openapi_still_documents_the_pydantic_schema(client) -> None:
+    spec = client.get("/openapi.json").json()
+    body = spec["paths"]["/predict"]["post"]["requestBody"]["content"]["application/json"]
+    assert body["schema"] == {"$ref": "#/components/schemas/PredictRequest"}
+    agent = spec["components"]["schemas"]["AgentIn"]
+    assert set(agent["properties"]) == {"id", "positions", "timestamps"}
+    assert agent["additionalProperties"] is False
+    assert "LeanRequest" not in spec["components"]["schemas"]
