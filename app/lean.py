@@ -198,7 +198,10 @@ def parse_lean(raw: bytes, limits: Limits) -> LeanRequest | None:
         return None
     out = []
     for s in scenes:
-        lean = _scene(s)
+        try:
+            lean = _scene(s)
+        except (TypeError, ValueError, OverflowError):  # a shape the checks did not foresee
+            return None
         if lean is None:
             return None
         out.append(lean)

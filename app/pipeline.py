@@ -27,6 +27,7 @@ import numpy as np
 import orjson
 
 from app import metrics
+from app.answer_json import agents_json
 from app.batching import JobResult
 from app.lean import LeanRequest, from_validated
 from app.limits import MAX_ERRORS, bound_positions, speed_errors, window_error
@@ -320,28 +321,11 @@ def merge_request(plan: RequestPlan, result: JobResult, model: ServedModel
     return answers
 
 
-_SOURCE = {False: "model", True: "fallback"}
-
-
-def _agents_out(ids: list[str], ans: SceneAnswer) -> list[dict[str, Any]]:
-    """The ``agents`` list of one scene: per agent a dict of its id, its numpy rows
-    (``positions`` ``[T, 2]`` m, ``confidence`` ``[T]``, ``covariance`` ``[T, 3]`` m^2 or None)
-    and its source and reason. The rows are views made by one ``list()`` of each array (no
-    indexing per agent); orjson writes them straight from the arrays."""
-    n = len(ids)
-    cov: list[Any] = list(ans.covariance) if ans.covariance is not None else [None] * n
-    sources = [_SOURCE[r is not None] for r in ans.reasons]
-    return [{"id": i, "positions": p, "confidence": c, "covariance": v, "source": s,
-             "reason": r}
-            for i, p, c, v, s, r in zip(ids, list(ans.positions), list(ans.confidence), cov,
-                                        sources, ans.reasons, strict=True)]
-
-
 def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
                    t_start: float) -> dict[str, Any]:
-    """Merge the windows' outputs into the response body (agents in request order; each
-    agent's ``positions`` ``[T, 2]`` and ``confidence`` ``[T]`` are numpy rows, rounded to
-    4 decimals: see :func:`serialise_response`)."""
+    """Merge the windows' outputs into the response body (agents in request order, each
+    scene's ``agents`` already JSON: :func:`app.answer_json.agents_json`, positions and
+    confidence rounded to 4 decimals; see :func:`serialise_response`)."""
     return response_body(plan, merge_request(plan, result, model), result, model, t_start)
 
 
@@ -353,7 +337,9 @@ def response_body(plan: RequestPlan, answers: list[SceneAnswer], result: JobResu
     for g, (sp, ans) in enumerate(zip(plan.scenes, answers, strict=True)):
         gt = result.group_timing_ms.get(g, {"rasterise": 0.0, "forward": 0.0, "decode": 0.0})
         scenes_out.append({
-            "scene_id": sp.scene_id, "agents": _agents_out(sp.ids, ans),
+            "scene_id": sp.scene_id,
+            "agents": orjson.Fragment(agents_json(sp.ids, ans.positions, ans.confidence,
+                                                  ans.covariance, ans.reasons)),
             "windows": len(sp.windows),
             "timing_ms": {"rasterise": _r(gt["rasterise"]), "forward": _r(gt["forward"]),
                           "decode": _r(gt["decode"]),
