@@ -110,3 +110,16 @@ def test_a_missing_peer_is_skipped(model_store: Path, pool, tmp_path: Path) -> N
     s = al.run(model_store, "ssp-all", "slstm-nowhere", [1, 4], 1, 0, tmp_path / "svc.log",
                pool)
     assert set(s["paths"]) == {al.SSP_JSON, al.SSP_BINARY} and s["settings"]["slstm"] is None
+
+
+def test_the_sweep_run_picks_the_models_by_kind_and_writes_its_json(
+        model_store: Path, data_root: Path, tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setenv("SSP_DATA", str(data_root))
+    monkeypatch.setattr(al, "POINTS", (1, 4))
+    manifests = {"ssp-lost": {"kind": "social-lstm"}, "ssp-all": {}}
+    s = al.for_sweep(model_store, manifests, 1, tmp_path)
+    assert s is not None and s["settings"]["ssp"] == "ssp-all"
+    assert s["settings"]["slstm"] == "ssp-lost"
+    assert orjson.loads((tmp_path / "added_latency.json").read_bytes())["settings"]["calls"] == 1
+    assert al.for_sweep(model_store, manifests, 0, tmp_path) is None
+    assert al.estimate_s(0) == 0 and al.estimate_s(40) > al.estimate_s(8) > 0

@@ -404,3 +404,20 @@ def test_openapi_still_documents_the_pydantic_schema(client) -> None:
     assert set(agent["properties"]) == {"id", "positions", "timestamps"}
     assert agent["additionalProperties"] is False
     assert "LeanRequest" not in spec["components"]["schemas"]
+
+
+def test_the_load_test_bodies_take_the_lean_path(data_root) -> None:
+    import sys
+
+    from app_testlib import REPO
+
+    sys.path.insert(0, str(REPO / "loadtest"))
+    import payloads
+
+    raw = payloads.encode(payloads.request_body(1024, "ssp-all",
+                                                windows=payloads.real_windows(str(data_root))))
+    a = lean.parse_lean(raw, LIMITS)
+    b = lean.from_validated(lean.PredictRequest.model_validate_json(raw))
+    assert a is not None and a.counts() == [1024]
+    np.testing.assert_array_equal(a.scenes[0].flat, b.scenes[0].flat)
+    assert a.scenes[0].ids == b.scenes[0].ids and not a.scenes[0].has_t.any()
