@@ -339,3 +339,24 @@ def test_covariances_answer_the_same_bytes_as_before(model_store, tmp_path, monk
     assert all(len(a["covariance"]) == 12 for a in agents)
     assert {a["source"] for a in agents} == {"model", "fallback"}
     assert TIMING.sub(b"", now.content) == TIMING.sub(b"", before.content)
+
+
+def test_a_scene_bundle_on_another_raster_gets_the_same_422(model_store, tmp_path,
+                                                            monkeypatch) -> None:
+    """test_predict.py's planning refusal (a 0.05 m model, the 0.1 m plaza bundle)."""
+    import shutil
+
+    from app_testlib import DRIFT_CELLS, SyntheticSSP, make_settings, write_model
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from ssp.geometry import RasterSpec
+
+    store = tmp_path / "store"
+    shutil.copytree(model_store / "scenes", store / "scenes")
+    write_model(store, "ssp-fine", SyntheticSSP(DRIFT_CELLS), spec=RasterSpec(resolution=0.05))
+    settings = make_settings(store, default_model="ssp-fine", load_models="ssp-fine")
+    inside = agent("in", (PLAZA_WINDOW.x0 + 10.0, PLAZA_WINDOW.y0 + 10.0))
+    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
+        status, content = _same_answer(c, monkeypatch, _scene(inside, scene_id="plaza"))
+    assert status == 422 and b"scene_incompatible" in content
