@@ -2,7 +2,7 @@
 
     python bench/bench_stages.py [--model model_store/ssp-all] [--slstm [DIR]] [--bf16]
         [--agents 1,4,21,64,256,1024] [--batches 1,2,4,8,16] [--batch-agents 21]
-        [--repeats 10] [--threads 2]
+        [--repeats 10] [--threads 2] [--markdown PATH]
 
 Stages, as the service runs them (app.routers.predict, app.routers.v2, app.batching), for each
 of the two request paths (column ``path``):
@@ -262,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
     p.add_argument("--bf16", action="store_true", help="bf16 autocast on the forward pass")
+    p.add_argument("--markdown", default=None, help="also write the tables to this file")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.threads:
@@ -302,16 +303,23 @@ def main(argv: list[str] | None = None) -> int:
             r["origin"] = origin
             batch_rows.append(r)
             sys.stdout.write(json.dumps(r) + "\n")
-    sys.stdout.write("\nOne request, median ms per stage (" +
-                     ("bf16 forward" if args.bf16 else "fp32") +
-                     f", {info['threads']} threads):\n\n")
-    sys.stdout.write(_table(req_rows, ["model", "origin", "path", "agents", "windows",
-                                       "body_kb", *STAGES, "total", "parse_pydantic"]) + "\n")
-    sys.stdout.write(f"\nForward batches of B windows x {args.batch_agents} agents, median ms:"
-                     "\n\n")
-    sys.stdout.write(_table(batch_rows, ["model", "origin", "batch_windows", "rasterise",
-                                         "forward", "decode", "total", "per_window"]) + "\n")
+    md = markdown(req_rows, batch_rows, args.bf16, info["threads"], args.batch_agents)
+    sys.stdout.write("\n" + md)
+    if args.markdown:
+        Path(args.markdown).write_text(md)
     return 0
+
+
+def markdown(req_rows: list[dict[str, Any]], batch_rows: list[dict[str, Any]], bf16: bool,
+             threads: int, batch_agents: int) -> str:
+    """The two tables: one request per stage and path, then the forward batches (ms)."""
+    return ("One request, median ms per stage (" + ("bf16 forward" if bf16 else "fp32") +
+            f", {threads} threads):\n\n" +
+            _table(req_rows, ["model", "origin", "path", "agents", "windows", "body_kb",
+                              *STAGES, "total", "parse_pydantic"]) +
+            f"\n\nForward batches of B windows x {batch_agents} agents, median ms:\n\n" +
+            _table(batch_rows, ["model", "origin", "batch_windows", "rasterise", "forward",
+                                "decode", "total", "per_window"]) + "\n")
 
 
 if __name__ == "__main__":

@@ -266,13 +266,20 @@ def estimate_s(calls: int, warmup: int = 3, n_points: int = len(POINTS), n_paths
     return STARTUP_S + (calls + warmup) * n_points * n_paths * CALL_S if calls > 0 else 0.0
 
 
+def pick_models(manifests: dict[str, dict[str, Any]]) -> tuple[str | None, str | None]:
+    """The first SSP model and the first Social-LSTM (``kind: social-lstm``) of ``manifests``
+    (name -> manifest), None where there is none."""
+    ssp = next((m for m, d in manifests.items() if d.get("kind", "ssp") != "social-lstm"), None)
+    slstm = next((m for m, d in manifests.items() if d.get("kind") == "social-lstm"), None)
+    return ssp, slstm
+
+
 def for_sweep(store: Path, manifests: dict[str, dict[str, Any]], calls: int, out: Path
               ) -> dict[str, Any] | None:
     """The run of ``loadtest/sweep.py``: the first SSP model and the first Social-LSTM of the
     sweep's models (``kind`` in their manifests), :data:`POINTS`, the summary also written to
     ``out/added_latency.json``; None when ``calls`` is 0 or no SSP model is measured."""
-    ssp = next((m for m, d in manifests.items() if d.get("kind", "ssp") != "social-lstm"), None)
-    slstm = next((m for m, d in manifests.items() if d.get("kind") == "social-lstm"), None)
+    ssp, slstm = pick_models(manifests)
     if calls <= 0 or ssp is None:
         return None
     summary = run(store, ssp, slstm, POINTS, calls, 3, out / "service_added_latency.log")

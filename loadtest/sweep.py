@@ -19,7 +19,9 @@ Steps (all on loopback, a free port picked at start):
 4. the added latency of 1023 more agents, JSON ``/predict``, the binary ``/v2`` path and
    Social-LSTM, interleaved (``loadtest/added_latency.py``, ``--latency-calls`` per point, its
    own service; ``added_latency.json``);
-5. stop the service and write ``loadtest/results/<UTC date_time>/``: locust's CSVs and one raw
+5. the stage benchmark, ``bench/bench_stages.py`` at 1 and 1024 agents for both request paths
+   (``--stage-repeats``; ``loadtest/stages.py``; ``stages.md``);
+6. stop the service and write ``loadtest/results/<UTC date_time>/``: locust's CSVs and one raw
    per-request CSV per run (``*_raw.csv``), ``summary.md`` (machine, models, p50/p95/p99 per
    agent count and model, the ratio p50(largest)/p50(smallest) per model, throughput with
    batching on/off), ``summary.json`` and ``latency.png`` (latency against agent count, log x).
@@ -63,6 +65,7 @@ from typing import Any
 import added_latency
 import numpy as np
 import promstats
+import stages
 
 log = logging.getLogger("loadtest.sweep")
 
@@ -451,6 +454,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scrape interval of that Prometheus (s)")
     p.add_argument("--latency-calls", type=int, default=40,
                    help="calls per point of loadtest/added_latency.py (0: not run; --quick: 8)")
+    p.add_argument("--stage-repeats", type=int, default=5,
+                   help="repeats of bench/bench_stages.py at 1 and 1024 agents, after the "
+                        "service is stopped (0: not run; --quick: 2)")
     p.add_argument("--update-docs", default=None, metavar="MD",
                    help=f"replace the {BEGIN}...{END} block of this file with summary.md")
     return p
@@ -492,6 +498,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.quick:
         args.point_s, args.warmup_s, args.sat_s = 5.0, 1.5, 6.0
         args.latency_calls = min(args.latency_calls, 8)
+        args.stage_repeats = min(args.stage_repeats, 2)
     from app.store import resolve_store
 
     store = resolve_store(Path(args.store))
@@ -506,6 +513,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     sat = not args.no_saturation
     est = estimate_s(len(models), len(args.points), args.point_s, args.sat_s, sat)
     est += added_latency.estimate_s(args.latency_calls)
+    est += stages.ESTIMATE_S if args.stage_repeats > 0 else 0.0
     if est > args.max_minutes * 60:
         log.error("estimated %.1f min > --max-minutes %.1f", est / 60, args.max_minutes)
         return 2
@@ -539,6 +547,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             for m in models:
                 satr[m]["off"] = saturation(args, url, prom, out / f"{m}_sat_batching-off", m)
     added = added_latency.for_sweep(store, manifests, args.latency_calls, out)
+    stage_md = stages.stage_tables(store, manifests, args.stage_repeats, out)
     elapsed = time.time() - t_start
     info = machine_info()
     plot_latency(tables, out / "latency.png",
@@ -550,7 +559,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                "settings": {"points": args.points, "point_s": args.point_s,
                             "warmup_s": args.warmup_s, "sat_users": args.sat_users,
                             "sat_agents": args.sat_agents, "sat_s": args.sat_s,
-                            "workers": args.workers, "latency_calls": args.latency_calls},
+                            "workers": args.workers, "latency_calls": args.latency_calls,
+                            "stage_repeats": args.stage_repeats},
                "models": {m: {"version": manifests[m].get("version"),
                               "kind": manifests[m].get("kind", "ssp"),
                               "variant": manifests[m].get("variant"),
@@ -563,7 +573,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                "p50_ratio": {m: p50_ratio(t) for m, t in tables.items()},
                "throughput": satr if sat else {},
                "prometheus_ms": {m: {str(n): v for n, v in q.items()} for m, q in promq.items()},
-               "added_latency": added}
+               "added_latency": added, "stages_md": stage_md}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     md = render_summary(summary, tables, server, satr if sat else {}, out, "latency.png", promq)
     (out / "summary.md").write_text(md)
@@ -608,6 +618,11 @@ def render_summary(summary: dict[str, Any], tables: dict[str, dict[int, PointSta
               f"![latency against agent count]({image})", ""]
     if summary.get("added_latency"):
         lines += added_latency.markdown_section(summary["added_latency"])
+    if summary.get("stages_md"):
+        lines += ["Where the time goes, in process (`bench/bench_stages.py --agents 1,1024 "
+                  f"--batches 1,16 --repeats {st.get('stage_repeats')}`, the service stopped; "
+                  "`path` json is `POST /predict`, binary `POST /v2/models/{name}/infer`):", "",
+                  summary["stages_md"].rstrip(), ""]
     if prom:
         lines += ["Server side as a real Prometheus computes it (`--prometheus`: "
                   "`histogram_quantile` of `ssp_request_duration_seconds` over each point's "

@@ -123,3 +123,18 @@ def test_the_sweep_run_picks_the_models_by_kind_and_writes_its_json(
     assert orjson.loads((tmp_path / "added_latency.json").read_bytes())["settings"]["calls"] == 1
     assert al.for_sweep(model_store, manifests, 0, tmp_path) is None
     assert al.estimate_s(0) == 0 and al.estimate_s(40) > al.estimate_s(8) > 0
+
+
+def test_the_sweep_stage_step_writes_both_paths_tables(model_store: Path, data_root: Path,
+                                                      tmp_path: Path, monkeypatch) -> None:
+    import stages
+
+    monkeypatch.setenv("SSP_DATA", str(data_root))
+    manifests = {"ssp-all": {"kind": "ssp"}}
+    md = stages.stage_tables(model_store, manifests, 1, tmp_path)
+    assert md is not None and md == (tmp_path / "stages.md").read_text()
+    assert "| ssp-all | trained | json | 1024 |" in md
+    assert "| ssp-all | trained | binary | 1024 |" in md
+    assert "Forward batches of B windows" in md
+    assert stages.stage_tables(model_store, manifests, 0, tmp_path) is None
+    assert al.pick_models({"a": {"kind": "social-lstm"}, "b": {}}) == ("b", "a")
