@@ -198,9 +198,9 @@ def plan_scenes(plans: list[ScenePlan], model: ServedModel, scenes: list[Scene |
 
 
 def serialise_response(out: dict[str, Any]) -> bytes:
-    """:func:`build_response`'s body as compact JSON bytes (orjson; numpy rows as lists, the
-    same text ``json.dumps(..., separators=(",", ":"))`` writes for the rounded floats, about 7x
-    faster for 1024 agents, ``bench/bench_stages.py``)."""
+    """:func:`build_response`'s body as compact JSON bytes (orjson; the scenes' ``agents``
+    are already JSON, ``orjson.Fragment`` of :func:`app.answer_json.agents_json`: the same
+    text ``json.dumps(..., separators=(",", ":"))`` writes for the rounded floats)."""
     return orjson.dumps(out, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
