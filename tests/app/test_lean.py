@@ -113,14 +113,17 @@ def _mode(monkeypatch: pytest.MonkeyPatch, mode: str) -> Iterator[list[int]]:
 
 
 def _same_answer(client, monkeypatch, body: Any) -> tuple[int, bytes]:
-    """Status and body of ``lean``, asserted equal to those of ``pydantic``."""
-    with _mode(monkeypatch, "lean"):
+    """Status and body of ``lean``, asserted equal to those of ``pydantic``; a body answered
+    200 must have been read by the lean parser (no valid body left to pydantic)."""
+    with _mode(monkeypatch, "lean") as accepted:
         a = _post(client, body)
     with _mode(monkeypatch, "pydantic"):
         b = _post(client, body)
     assert a.status_code == b.status_code, (a.text[:300], b.text[:300])
     assert TIMING.sub(b"", a.content) == TIMING.sub(b"", b.content), (a.text[:300],
                                                                       b.text[:300])
+    if a.status_code == 200:
+        assert accepted == [1], "a valid body went the pydantic way"
     return a.status_code, a.content
 
 
