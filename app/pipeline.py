@@ -27,12 +27,14 @@ import numpy as np
 import orjson
 
 from app import metrics
+from app.answer_json import agents_json
 from app.batching import JobResult
+from app.lean import LeanRequest, from_validated
 from app.limits import MAX_ERRORS, bound_positions, speed_errors, window_error
 from app.schemas import PredictRequest
 from app.settings import Settings
 from app.store import Scene, ServedModel
-from app.tiling import Histories, TooManyWindows, plan_windows, resample_histories, window_members
+from app.tiling import Histories, TooManyWindows, plan_windows, resample_flat, window_members
 from ssp.calibration import within_radius
 from ssp.geometry import Window
 from ssp.inference import WindowInput, WindowOutput, last_two
@@ -143,10 +145,11 @@ def _scene_windows(sp: ScenePlan, spec: Any, scene: Scene | None, uses_semantics
     sp.assign, sp.slot = assign, slot
 
 
-def plan_request(req: PredictRequest, model: ServedModel, scenes: list[Scene | None],
-                 settings: Settings) -> RequestPlan:
-    """Resample every agent of a ``POST /predict`` body onto the model grid and cover each
-    scene with windows (:func:`plan_scenes`).
+def plan_request(req: LeanRequest | PredictRequest, model: ServedModel,
+                 scenes: list[Scene | None], settings: Settings) -> RequestPlan:
+    """Resample every agent of a ``POST /predict`` body onto the model grid (from its flat
+    arrays, :func:`app.tiling.resample_flat`) and cover each scene with windows
+    (:func:`plan_scenes`).
 
     Raises:
         PlanError: an agent moves faster than ``MAX_SPEED_M_S`` between two observed points
@@ -155,11 +158,11 @@ def plan_request(req: PredictRequest, model: ServedModel, scenes: list[Scene | N
             the model.
     """
     pred = model.predictor
-    plans = [ScenePlan(s.scene_id, [a.id for a in s.agents],
-                       resample_histories([a.positions for a in s.agents],
-                                          [a.timestamps for a in s.agents],
-                                          pred.step_s, pred.obs_steps))
-             for s in req.scenes]
+    lean = req if isinstance(req, LeanRequest) else from_validated(req)
+    plans = [ScenePlan(s.scene_id, s.ids,
+                       resample_flat(s.flat, s.lengths, s.has_t, s.times, pred.step_s,
+                                     pred.obs_steps))
+             for s in lean.scenes]
     return plan_scenes(plans, model, scenes, settings)
 
 
@@ -195,9 +198,9 @@ def plan_scenes(plans: list[ScenePlan], model: ServedModel, scenes: list[Scene |
 
 
 def serialise_response(out: dict[str, Any]) -> bytes:
-    """:func:`build_response`'s body as compact JSON bytes (orjson; numpy rows as lists, the
-    same text ``json.dumps(..., separators=(",", ":"))`` writes for the rounded floats, about 7x
-    faster for 1024 agents, ``bench/bench_stages.py``)."""
+    """:func:`build_response`'s body as compact JSON bytes (orjson; the scenes' ``agents``
+    are already JSON, ``orjson.Fragment`` of :func:`app.answer_json.agents_json`: the same
+    text ``json.dumps(..., separators=(",", ":"))`` writes for the rounded floats)."""
     return orjson.dumps(out, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
@@ -320,22 +323,24 @@ def merge_request(plan: RequestPlan, result: JobResult, model: ServedModel
 
 def build_response(plan: RequestPlan, result: JobResult, model: ServedModel,
                    t_start: float) -> dict[str, Any]:
-    """Merge the windows' outputs into the response body (agents in request order; each
-    agent's ``positions`` ``[T, 2]`` and ``confidence`` ``[T]`` are numpy rows, rounded to
-    4 decimals: see :func:`serialise_response`)."""
+    """Merge the windows' outputs into the response body (agents in request order, each
+    scene's ``agents`` already JSON: :func:`app.answer_json.agents_json`, positions and
+    confidence rounded to 4 decimals; see :func:`serialise_response`)."""
+    return response_body(plan, merge_request(plan, result, model), result, model, t_start)
+
+
+def response_body(plan: RequestPlan, answers: list[SceneAnswer], result: JobResult,
+                  model: ServedModel, t_start: float) -> dict[str, Any]:
+    """The response body of merged ``answers`` (:func:`merge_request`); ``timing_ms`` from
+    ``result`` and, for ``total``, the milliseconds since ``t_start`` (``perf_counter``)."""
     scenes_out = []
-    for g, (sp, ans) in enumerate(zip(plan.scenes, merge_request(plan, result, model),
-                                      strict=True)):
-        cov_l = ans.covariance
-        agents = [{"id": sp.ids[i], "positions": ans.positions[i],
-                   "confidence": ans.confidence[i],
-                   "covariance": cov_l[i] if cov_l is not None else None,
-                   "source": "fallback" if ans.reasons[i] else "model",
-                   "reason": ans.reasons[i]}
-                  for i in range(len(sp.ids))]
+    for g, (sp, ans) in enumerate(zip(plan.scenes, answers, strict=True)):
         gt = result.group_timing_ms.get(g, {"rasterise": 0.0, "forward": 0.0, "decode": 0.0})
         scenes_out.append({
-            "scene_id": sp.scene_id, "agents": agents, "windows": len(sp.windows),
+            "scene_id": sp.scene_id,
+            "agents": orjson.Fragment(agents_json(sp.ids, ans.positions, ans.confidence,
+                                                  ans.covariance, ans.reasons)),
+            "windows": len(sp.windows),
             "timing_ms": {"rasterise": _r(gt["rasterise"]), "forward": _r(gt["forward"]),
                           "decode": _r(gt["decode"]),
                           "total": _r(gt["rasterise"] + gt["forward"] + gt["decode"])}})
