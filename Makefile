@@ -69,7 +69,7 @@ loadtest-quick: install
 
 # Mutation testing (docs/testing.md; not part of `test` or CI): mutmut over the core modules,
 # bounded to MUTATION_BUDGET_MIN minutes, report in build/mutation/report.md.
-# MUTATION_ARGS for more options (e.g. --modules ssp/geometry.py --jobs 1).
+# MUTATION_ARGS for more options (e.g. --modules ssp/core/geometry.py --jobs 1).
 MUTATION_BUDGET_MIN ?= 28
 .PHONY: mutation
 mutation: $(VENV)/.mutation-installed

@@ -30,7 +30,7 @@ from typing import Any, TypeVar
 import torch
 
 from app import metrics
-from ssp.inference import FieldPredictor, WindowInput, WindowOutput
+from ssp.contracts.predictor import FieldPredictor, WindowInput, WindowOutput
 
 log = logging.getLogger(__name__)
 

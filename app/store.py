@@ -3,9 +3,9 @@
 Layout of ``SSP_MODEL_STORE`` (default ``model_store``; a relative path is taken from the working
 directory if it exists there, else from the repository root)::
 
-    <store>/<model name>/model.pt        TorchScript (see ssp.inference)
+    <store>/<model name>/model.pt        TorchScript (see ssp.contracts.predictor)
     <store>/<model name>/manifest.json   name, version, variant, obs/pred steps, raster, decoder...
-    <store>/scenes/<scene_id>/           scene bundles (ssp.semantics)
+    <store>/scenes/<scene_id>/           scene bundles (ssp.data.semantics)
 """
 
 from __future__ import annotations
@@ -25,10 +25,10 @@ import torch
 from app import metrics
 from app.batching import Batcher, on_torch_thread
 from app.settings import Settings
-from ssp.inference import FieldPredictor, load_predictor
+from ssp.contracts.predictor import FieldPredictor, load_predictor
 
-try:  # scene bundles are optional: without ssp.semantics the service lists no scenes
-    from ssp import semantics as _semantics
+try:  # scene bundles are optional: without ssp.data.semantics the service lists no scenes
+    from ssp.data.windows import semantics as _semantics
 except ImportError:  # pragma: no cover - depends on the checkout
     _semantics = None
 
@@ -301,7 +301,7 @@ def map_legend(classes: list[str]) -> dict[str, str]:
 class Scene:
     """A scene bundle prepared for serving."""
 
-    bundle: Any  # ssp.semantics.SceneBundle
+    bundle: Any  # ssp.data.semantics.SceneBundle
     semantics: np.ndarray  # float32 [5, S, S] in {0, 1}
 
     @property
@@ -310,7 +310,7 @@ class Scene:
 
 
 class SceneStore:
-    """Scene bundles of ``<store>/scenes`` (empty when ssp.semantics is unavailable)."""
+    """Scene bundles of ``<store>/scenes`` (empty when ssp.data.semantics is unavailable)."""
 
     def __init__(self, store_root: Path) -> None:
         self.root = store_root
@@ -355,7 +355,7 @@ class SceneStore:
         return d
 
     def map_png(self, scene: Scene) -> bytes:
-        """A PNG picture of the scene's classes (ssp.semantics.render_map_png)."""
+        """A PNG picture of the scene's classes (ssp.data.semantics.render_map_png)."""
         if _semantics is None:  # pragma: no cover
             raise SceneNotFound(scene.scene_id)
         return _semantics.render_map_png(scene.bundle)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ssp.geometry import RasterSpec, Window
+from ssp.core.geometry import RasterSpec, Window
 
 _T_EPS = 1e-5  # s: a grid time this close before the first timestamp still counts as observed
 

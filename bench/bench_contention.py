@@ -49,8 +49,8 @@ def child(args: argparse.Namespace) -> None:
     sys.path.insert(0, str(REPO))
     from payloads import build_agents
 
-    from ssp.geometry import Window
-    from ssp.inference import FieldPredictor, WindowInput
+    from ssp.contracts.predictor import FieldPredictor, WindowInput
+    from ssp.core.geometry import Window
 
     out: dict[str, Any] = {}
 

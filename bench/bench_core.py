@@ -14,9 +14,9 @@ import argparse
 from common import median_ms as _median_ms
 from common import walker_tracks as tracks
 
-from ssp.decoder import DecoderConfig, decode
-from ssp.fields import encode_targets
-from ssp.raster import rasterize
+from ssp.models.ssp.decoder import DecoderConfig, decode
+from ssp.models.ssp.fields import encode_targets
+from ssp.models.ssp.raster import rasterize
 
 
 def main() -> None:

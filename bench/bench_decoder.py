@@ -5,12 +5,12 @@
                                   [--stat min] [--model DIR [--split zara1] [--windows 40]]
 
 Agents as in ``bench_core.py`` (uniform starts in one 25.6 m window, straight walks at
-0.5-1.5 m/s); their true futures are encoded into fields (:func:`ssp.fields.encode_targets`)
+0.5-1.5 m/s); their true futures are encoded into fields (:func:`ssp.models.ssp.fields.encode_targets`)
 and, with ``--noise S``, the offsets get Gaussian noise of S cells and the confidences are
 scaled by U(0.6, 1), so that votes spread as a trained model's do. Prints the median decode
 time in ms as a markdown table, for the settings in :data:`CONFIGS`.
 
-``--compare REV`` also times ``ssp/decoder.py`` as of git revision REV (e.g. ``HEAD``), loaded
+``--compare REV`` also times ``ssp/models/ssp/decoder.py`` as of git revision REV (e.g. ``HEAD``), loaded
 as a separate module, interleaved with the current one call by call (so both see the same
 machine load), and adds a speed-up column. ``--cv-threads`` sets ``cv2.setNumThreads`` (the
 default leaves OpenCV's own choice). ``--clock cpu`` measures the calling thread's CPU time
@@ -40,8 +40,8 @@ import cv2
 import numpy as np
 from common import walker_tracks as tracks
 
-from ssp import decoder as current
-from ssp.fields import encode_targets
+from ssp.models.ssp import decoder as current
+from ssp.models.ssp.fields import encode_targets
 
 ROOT = Path(__file__).resolve().parents[1]
 # the decoder settings timed: field mode as by default (gate 4 px: snap to H-map peaks), field
@@ -64,8 +64,8 @@ def fields(px: np.ndarray, noise: float, seed: int = 1) -> tuple[np.ndarray, np.
 
 
 def load_revision(rev: str) -> ModuleType:
-    """``ssp/decoder.py`` as of git revision ``rev``, imported as module ``decoder_<rev>``."""
-    src = subprocess.run(["git", "show", f"{rev}:ssp/decoder.py"], cwd=ROOT, check=True,
+    """``ssp/models/ssp/decoder.py`` as of git revision ``rev``, imported as module ``decoder_<rev>``."""
+    src = subprocess.run(["git", "show", f"{rev}:ssp/models/ssp/decoder.py"], cwd=ROOT, check=True,
                          capture_output=True, text=True).stdout
     path = Path(tempfile.mkdtemp()) / "decoder_rev.py"
     path.write_text(src)
@@ -94,9 +94,9 @@ def time_calls(fns: list, repeats: int, clock=time.perf_counter, stat=statistics
 def model_fields(model: str, split: str, n_windows: int
                  ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """``(loc, assoc, last_px, prev_px)`` of a model's forward pass on protocol windows."""
-    from ssp.data import OBS_STEPS, windows_for_split
-    from ssp.ethucy import view_window
-    from ssp.inference import FieldPredictor, WindowInput, last_two
+    from ssp.contracts.predictor import FieldPredictor, WindowInput, last_two
+    from ssp.data.ethucy import view_window
+    from ssp.data.windows import OBS_STEPS, windows_for_split
 
     pred = FieldPredictor.load(model)
     out = []
@@ -131,7 +131,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--noise", type=float, default=0.0, help="offset noise (cells)")
     ap.add_argument("--compare", default=None, metavar="REV",
-                    help="also time ssp/decoder.py of this git revision")
+                    help="also time ssp/models/ssp/decoder.py of this git revision")
     ap.add_argument("--cv-threads", type=int, default=None)
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall")
     ap.add_argument("--stat", choices=("median", "min"), default="median")

@@ -4,7 +4,7 @@ batch 1, and one training step (forward + loss + backward + Adam) at batch 20, f
     python bench/bench_network.py [--variants ed,i1,i2,i3,i4] [--threads 2] [--repeats 20]
 
 Prints one JSON line per variant, then a markdown table, then the time of one step of the
-constant-velocity prior (``ssp.network.cv_prior``, TorchScript, batch 1; the decoder runs it 12
+constant-velocity prior (``ssp.models.ssp.network.cv_prior``, TorchScript, batch 1; the decoder runs it 12
 times per forward). Run it on an otherwise idle machine.
 """
 
@@ -18,9 +18,9 @@ import platform
 import torch
 from common import median_ms
 
-from ssp.fields import encode_observation
-from ssp.network import VARIANTS, NetConfig, SSPNet, count_macs, cv_prior
-from ssp.train import loss_fn
+from ssp.models.ssp.fields import encode_observation
+from ssp.models.ssp.network import VARIANTS, NetConfig, SSPNet, count_macs, cv_prior
+from ssp.models.ssp.train import loss_fn
 
 log = logging.getLogger("bench_network")
 

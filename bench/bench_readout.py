@@ -1,4 +1,4 @@
-"""Agent read-out benchmark (ssp.readout): the whole TorchScript forward at batch 1 and 16, and
+"""Agent read-out benchmark (ssp.models.ssp.readout): the whole TorchScript forward at batch 1 and 16, and
 the agent head alone at 1 and 1024 agents (the per-agent cost the dense trunk does not have).
 
     .venv/bin/python bench/bench_readout.py [--model model_store/ssp-all] [--threads 1]
@@ -20,8 +20,8 @@ from pathlib import Path
 import torch
 from common import median_ms
 
-from ssp.network import NetConfig
-from ssp.readout import ReadoutConfig, ReadoutNet
+from ssp.models.ssp.network import NetConfig
+from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet
 
 
 def _tracks(b: int, n: int) -> torch.Tensor:

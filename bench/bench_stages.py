@@ -56,8 +56,8 @@ from app.pipeline import build_response, plan_request, serialise_response  # noq
 from app.schemas import PredictRequest  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.store import ServedModel  # noqa: E402
-from ssp.inference import FieldPredictor  # noqa: E402
-from ssp.social_lstm import SLSTMConfig, SocialLSTM, TrackPredictor, build_manifest  # noqa: E402
+from ssp.contracts.predictor import FieldPredictor  # noqa: E402
+from ssp.models.social_lstm.model import SLSTMConfig, SocialLSTM, TrackPredictor, build_manifest  # noqa: E402
 
 
 def _median_ms(fn, repeats: int, warmup: int = 2) -> float:
@@ -76,9 +76,9 @@ def load_any(path: Path) -> Any:
 
 
 def fresh_ssp(out: Path) -> Path:
-    """Export a freshly initialised i3 network (training defaults) with :func:`ssp.export`."""
-    from ssp.export import export
-    from ssp.network import NetConfig, SSPNet
+    """Export a freshly initialised i3 network (training defaults) with :func:`ssp.models.ssp.export`."""
+    from ssp.models.ssp.export import export
+    from ssp.models.ssp.network import NetConfig, SSPNet
 
     torch.manual_seed(0)
     net = SSPNet(NetConfig(variant="i3"))

@@ -1,6 +1,6 @@
 """Request bodies for the load test and the stage benchmark: real ETH/UCY observation windows.
 
-Agents come from the protocol windows (:func:`ssp.data.windows_for_split`, ``protocol=True``) of
+Agents come from the protocol windows (:func:`ssp.data.windows.windows_for_split`, ``protocol=True``) of
 the test files of the five leave-one-out splits (every recording once), keeping the agents that
 are observed at all 8 steps. An agent count a single real window holds (up to 73, in univ) is
 served from one real window; bigger counts combine several real windows, each moved by a random
@@ -28,8 +28,8 @@ DEFAULT_CENTRE = (0.0, 0.0)
 def real_windows(root: str | None = None) -> tuple[np.ndarray, ...]:
     """Per protocol test window (all five splits, in split then frame order), the ``[M, 8, 2]``
     observed tracks (metres) of its agents with all 8 steps observed (M >= 1)."""
-    from ssp.data import windows_for_split
-    from ssp.ethucy import SPLITS
+    from ssp.data.ethucy import SPLITS
+    from ssp.data.windows import windows_for_split
 
     out: list[np.ndarray] = []
     for split in SPLITS:

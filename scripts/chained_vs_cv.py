@@ -20,9 +20,9 @@ import json
 import numpy as np
 import torch
 
-from ssp.decoder import DecoderConfig
-from ssp.export import load_checkpoint
-from ssp.train import decode_windows, load_windows, subsample, view_masks
+from ssp.models.ssp.decoder import DecoderConfig
+from ssp.models.ssp.export import load_checkpoint
+from ssp.models.ssp.train import decode_windows, load_windows, subsample, view_masks
 
 
 def main() -> None:

@@ -8,7 +8,7 @@ batching, the model, fallbacks and the response exactly as ``make serve``), one 
 protocol window with every agent observed at its last step (``scene_id`` = the recording's view,
 so the raster sits where ``ssp eval`` puts it), and scores the protocol agents' answers: ADE/FDE
 (metres), the share answered by a fallback, and, where the answer carries covariances, the
-calibration (:func:`ssp.calibration.report`). ``{split}`` in ``--model`` is replaced by each
+calibration (:func:`ssp.core.calibration.report`). ``{split}`` in ``--model`` is replaced by each
 split's name (``ssp-{split}``: each split's own model). ``--windows N`` takes a fixed random subset
 of N windows per split (0 = all).
 """
@@ -25,10 +25,10 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
-from ssp.calibration import report
-from ssp.data import OBS_STEPS, windows_for_split
-from ssp.ethucy import SPLITS
-from ssp.train import subsample
+from ssp.core.calibration import report
+from ssp.data.ethucy import SPLITS
+from ssp.data.windows import OBS_STEPS, windows_for_split
+from ssp.models.ssp.train import subsample
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -18,18 +18,18 @@ import json
 import numpy as np
 import torch
 
-from ssp.baselines import constant_velocity
-from ssp.decoder import DecoderConfig
-from ssp.evaluation import OracleMethod, evaluate_windows
-from ssp.network import NetConfig, SSPNet
-from ssp.train import evaluate_decoders, load_windows, subsample
+from ssp.core.baselines import constant_velocity
+from ssp.evaluation.benchmark import OracleMethod, evaluate_windows
+from ssp.models.ssp.decoder import DecoderConfig
+from ssp.models.ssp.network import NetConfig, SSPNet
+from ssp.models.ssp.train import evaluate_decoders, load_windows, subsample
 
 CFGS = {"gate4": DecoderConfig(), "gate0": DecoderConfig(gate_px=0.0)}
 
 
 def encoded_cv(windows: list) -> dict[str, dict[str, float]]:
     """Decode the target encoder's fields of every agent's constant-velocity future
-    (:class:`ssp.evaluation.OracleMethod` with ``future="cv"``)."""
+    (:class:`ssp.evaluation.benchmark.OracleMethod` with ``future="cv"``)."""
     return {name: evaluate_windows(OracleMethod(cfg=cfg, future="cv"), windows)
             for name, cfg in CFGS.items()}
 
@@ -48,7 +48,7 @@ def main() -> None:
     torch.manual_seed(0)
     nets = {"untrained_prior": SSPNet(NetConfig(variant="i3"))}
     if args.checkpoint:
-        from ssp.export import load_checkpoint
+        from ssp.models.ssp.export import load_checkpoint
 
         nets["checkpoint"] = load_checkpoint(args.checkpoint)[0]
     for name, net in nets.items():

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The agent read-out runs behind model_store/ssp-<split> and ssp-all (ssp.readout, issue
+# The agent read-out runs behind model_store/ssp-<split> and ssp-all (ssp.models.ssp.readout, issue
 # "predictions worth calling"): I3 trunk + agent head, two chains at a time on the 2-core
 # machine, one thread each, every run resumable (--resume continues runs/agent-i3-<split>/last.pt;
 # raise MINUTES to train on). Budgets are wall-clock minutes per run, checked every step.

@@ -16,22 +16,19 @@ import sys
 from collections.abc import Sequence
 from types import ModuleType
 
+from ssp.core.errors import UserError
+
 log = logging.getLogger("ssp.cli")
 
 SUBCOMMANDS: list[tuple[str, str]] = [
-    ("eval", "ssp.evaluation"),
-    ("train", "ssp.train"),
-    ("export", "ssp.export"),
-    ("scene", "ssp.scene_def"),
+    ("eval", "ssp.evaluation.benchmark"),
+    ("train", "ssp.models.ssp.train"),
+    ("export", "ssp.models.ssp.export"),
+    ("scene", "ssp.data.scene_def"),
 ]
 
 #: Exit code of a command that failed on its inputs (as argparse's own usage errors).
 EXIT_USAGE = 2
-
-
-class UserError(Exception):
-    """A mistake in what the user asked for (a refused overwrite, a malformed input file):
-    reported by :func:`main` as one ``ssp: error: ...`` line, exit code 2, no traceback."""
 
 
 def error_line(exc: BaseException) -> str:

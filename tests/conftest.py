@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from ssp.ethucy import data_dir
+from ssp.data.ethucy import data_dir
 
 
 @pytest.fixture(scope="session")

@@ -4,9 +4,9 @@ transform the maps and fields."""
 import numpy as np
 import pytest
 
-from ssp.fields import ASSOCIATION, LOCALIZATION, dihedral_field, encode_targets
-from ssp.geometry import dihedral_array, dihedral_pixels
-from ssp.raster import rasterize
+from ssp.core.geometry import dihedral_array, dihedral_pixels
+from ssp.models.ssp.fields import ASSOCIATION, LOCALIZATION, dihedral_field, encode_targets
+from ssp.models.ssp.raster import rasterize
 
 
 @pytest.mark.parametrize("k", range(4))
@@ -25,8 +25,8 @@ def test_maps_and_fields_commute_with_symmetries(k: int, flip: bool) -> None:
 
 
 def test_training_sample_semantics_rotate_with_maps() -> None:
-    from ssp.data import windows_for_split
-    from ssp.train import make_sample
+    from ssp.data.windows import windows_for_split
+    from ssp.models.ssp.train import make_sample
 
     w = windows_for_split("zara1", "val", protocol=True)[0]
     sem = np.zeros((5, 256, 256), np.uint8)

@@ -1,8 +1,8 @@
-"""ssp.budget.TimeBudget: the check `ssp train --max-minutes` makes before every step."""
+"""ssp.training.budget.TimeBudget: the check `ssp train --max-minutes` makes before every step."""
 
 from __future__ import annotations
 
-from ssp.budget import TimeBudget
+from ssp.training.budget import TimeBudget
 
 
 class Clock:

@@ -1,4 +1,4 @@
-"""Calibrated covariances (ssp.calibration): known values, the scale fit on samples drawn from
+"""Calibrated covariances (ssp.core.calibration): known values, the scale fit on samples drawn from
 known Gaussians, the constant-velocity covariance's frame."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import math
 import numpy as np
 import torch
 
-from ssp.calibration import (
+from ssp.core.calibration import (
     apply_power,
     chi2_2,
     coverage,

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ssp.baselines import constant_velocity, linear_fit
-from ssp.data import SEQ_LEN, windows_for_file, windows_for_split
-from ssp.ethucy import SPLITS, load_recording
+from ssp.core.baselines import constant_velocity, linear_fit
+from ssp.data.ethucy import SPLITS, load_recording
+from ssp.data.windows import SEQ_LEN, windows_for_file, windows_for_split
 
 # The README's reference table (windows, agents of the split's test files).
 README_COUNTS = {"eth": (70, 181), "hotel": (301, 1053), "univ": (947, 24334),

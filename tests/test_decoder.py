@@ -14,7 +14,8 @@ import cv2
 import numpy as np
 import pytest
 
-from ssp.decoder import (
+from ssp.core.geometry import DEFAULT_SPEC
+from ssp.models.ssp.decoder import (
     STATUS_LOST,
     STATUS_OK,
     DecoderConfig,
@@ -25,8 +26,7 @@ from ssp.decoder import (
     find_peaks,
     refine_offsets,
 )
-from ssp.fields import diamond_offsets, encode_targets
-from ssp.geometry import DEFAULT_SPEC
+from ssp.models.ssp.fields import diamond_offsets, encode_targets
 
 SIZE, STRIDE, G = DEFAULT_SPEC.size, DEFAULT_SPEC.field_stride, DEFAULT_SPEC.field_size
 
@@ -320,7 +320,7 @@ def test_peaks_match_full_image(cfg: DecoderConfig, n_crowd: int) -> None:
 def test_peaks_match_full_image_everywhere_votes(monkeypatch: pytest.MonkeyPatch) -> None:
     """Every cell votes: H is above the threshold on most of the canvas, so NMS runs on the
     whole canvas instead of at the pixels above the threshold; same peaks."""
-    import ssp.decoder as dec
+    import ssp.models.ssp.decoder as dec
 
     rng = np.random.default_rng(11)
     loc = np.empty((12, 3, G, G), np.float32)

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ssp.ethucy import data_dir
+from ssp.data.ethucy import data_dir
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md")), REPO / "loadtest" / "README.md"]

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from ssp.cli import main
-from ssp.data import windows_for_split
-from ssp.ethucy import SPLITS
-from ssp.evaluation import (
+from ssp.core.geometry import RasterSpec
+from ssp.data.ethucy import SPLITS
+from ssp.data.windows import windows_for_split
+from ssp.evaluation.benchmark import (
     MethodOutput,
     OracleMethod,
     cv_method,
@@ -19,7 +20,6 @@ from ssp.evaluation import (
     evaluate_windows,
     linear_method,
 )
-from ssp.geometry import RasterSpec
 
 # The README's reference table: (ADE, FDE) in metres.
 README_CV = {"eth": (0.995, 2.234), "hotel": (0.323, 0.617), "univ": (0.524, 1.165),
@@ -87,7 +87,7 @@ def test_oracle_on_real_windows(data_root: Path) -> None:
 def test_oracle_of_the_cv_future_chained_on_vectors_is_cv(data_root: Path) -> None:
     """``future="cv"`` encodes the constant-velocity extrapolation; chained on association
     vectors alone (gate 0) it decodes back to constant velocity where agents are apart."""
-    from ssp.decoder import DecoderConfig
+    from ssp.models.ssp.decoder import DecoderConfig
 
     hotel = windows_for_split("hotel", "test", data_root)[:5]
     oracle = OracleMethod(data_root, cfg=DecoderConfig(gate_px=0.0), future="cv")

@@ -7,13 +7,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ssp.data import windows_for_split
-from ssp.decoder import decode
-from ssp.ethucy import view_window
-from ssp.export import choose_decoder, export, load_checkpoint
-from ssp.geometry import Window
-from ssp.inference import FieldPredictor, WindowInput, last_two
-from ssp.network import MOTION_SCALE, NetConfig, SSPNet
+from ssp.contracts.predictor import FieldPredictor, WindowInput, last_two
+from ssp.core.geometry import Window
+from ssp.data.ethucy import view_window
+from ssp.data.windows import windows_for_split
+from ssp.models.ssp.decoder import decode
+from ssp.models.ssp.export import choose_decoder, export, load_checkpoint
+from ssp.models.ssp.network import MOTION_SCALE, NetConfig, SSPNet
 
 
 def _checkpoint(tmp_path: Path, variant: str = "i3",

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from ssp.data import windows_for_split
-from ssp.decoder import STATUS_LOST, DecoderConfig, accumulate_h, decode, find_peaks
-from ssp.ethucy import view_window
-from ssp.fields import (
+from ssp.data.ethucy import view_window
+from ssp.data.windows import windows_for_split
+from ssp.models.ssp.decoder import STATUS_LOST, DecoderConfig, accumulate_h, decode, find_peaks
+from ssp.models.ssp.fields import (
     ASSOCIATION,
     LOCALIZATION,
     FieldMeta,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ssp.geometry import (
+from ssp.core.geometry import (
     DEFAULT_SPEC,
     RasterSpec,
     Window,

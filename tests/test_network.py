@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from ssp.decoder import decode
-from ssp.fields import encode_localization, encode_observation
-from ssp.inference import observed_fields
-from ssp.network import (
+from ssp.contracts.predictor import observed_fields
+from ssp.models.ssp.decoder import decode
+from ssp.models.ssp.fields import encode_localization, encode_observation
+from ssp.models.ssp.network import (
     MOTION_SCALE,
     RESIDUALS,
     VARIANTS,
@@ -224,7 +224,7 @@ def test_at_base_cell_matches_a_brute_force_loop() -> None:
     field[0, 0, 0, 0], field[0, 1, 6, 10] = -3.0, 3.0  # off the grid: clamped
     want = _at_base_cell_loop(x, field)
     assert torch.equal(at_base_cell(x, field), want)
-    from ssp.network import cell_centres
+    from ssp.models.ssp.network import cell_centres
 
     assert torch.equal(at_base_cell(x, field, cell_centres(field)), want)
 

@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from ssp.geometry import RasterSpec
-from ssp.raster import diamond_kernel, rasterize, rasterize_reference
+from ssp.core.geometry import RasterSpec
+from ssp.models.ssp.raster import diamond_kernel, rasterize, rasterize_reference
 
 
 def test_diamond_has_manhattan_radius_10() -> None:

@@ -1,4 +1,4 @@
-"""The agent read-out network (ssp.readout): constant velocity at initialisation, the heading
+"""The agent read-out network (ssp.models.ssp.readout): constant velocity at initialisation, the heading
 frame, rotation equivariance, context sampling against a bilinear reference, the NLL."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from ssp.baselines import constant_velocity
-from ssp.network import NetConfig
-from ssp.readout import (
+from ssp.core.baselines import constant_velocity
+from ssp.models.ssp.network import NetConfig
+from ssp.models.ssp.readout import (
     SIGMA0_M,
     AgentHead,
     ReadoutConfig,

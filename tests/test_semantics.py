@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from ssp.ethucy import REPO_ROOT, VIEWS, load_scenes, view_window
-from ssp.geometry import Window, dihedral_array, dihedral_pixels
-from ssp.semantics import (
+from ssp.core.geometry import Window, dihedral_array, dihedral_pixels
+from ssp.data.ethucy import REPO_ROOT, VIEWS, load_scenes, view_window
+from ssp.data.semantics import (
     CLASSES,
     SceneBundle,
     labels_at,
@@ -193,7 +193,7 @@ def test_committed_bundles_are_listed_and_up_to_date() -> None:
 
 def test_committed_masks_hold_the_walkers() -> None:
     """Most ground-truth points of each view fall on walkable or sidewalk pixels."""
-    from ssp.ethucy import data_dir, load_recording
+    from ssp.data.ethucy import data_dir, load_recording
 
     scenes = load_scenes()
     root = data_dir()

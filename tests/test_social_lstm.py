@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 import torch
 
-from ssp.baselines import constant_velocity
-from ssp.data import windows_for_split
-from ssp.ethucy import view_window
-from ssp.geometry import Window
-from ssp.inference import WindowInput
-from ssp.social_lstm import (
+from ssp.contracts.predictor import WindowInput
+from ssp.core.baselines import constant_velocity
+from ssp.core.geometry import Window
+from ssp.data.ethucy import view_window
+from ssp.data.windows import windows_for_split
+from ssp.models.social_lstm.model import (
     KIND,
     SLSTMConfig,
     SocialLSTM,
@@ -240,11 +240,11 @@ def test_train_resume_and_export(tmp_path: Path, data_root: Path) -> None:
                                    eager.eval()(tr, torch.tensor([5])))
 
 
-# --- after the lead's patch: ssp.inference.load_predictor and the service ----------------------
+# --- after the lead's patch: ssp.contracts.predictor.load_predictor and the service ----------------------
 
 def test_load_predictor_dispatches_on_kind(tmp_path: Path) -> None:
-    from ssp.geometry import RasterSpec
-    from ssp.inference import FieldPredictor, load_predictor
+    from ssp.contracts.predictor import FieldPredictor, load_predictor
+    from ssp.core.geometry import RasterSpec
 
     assert isinstance(load_predictor(_save(_perturbed(), tmp_path / "s")), TrackPredictor)
     d = tmp_path / "f"

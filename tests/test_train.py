@@ -6,8 +6,8 @@ from pathlib import Path
 import torch
 
 from ssp.cli import main
-from ssp.export import load_checkpoint
-from ssp.train import field_loss
+from ssp.models.ssp.export import load_checkpoint
+from ssp.models.ssp.train import field_loss
 
 
 def test_train_then_resume(tmp_path: Path) -> None:
@@ -48,8 +48,8 @@ def test_chain_positions_reads_the_encoded_future_and_passes_gradients() -> None
     agents 1.2 m apart), and the trajectory loss is 0 there and has gradients elsewhere."""
     import numpy as np
 
-    from ssp.fields import encode_targets
-    from ssp.train import chain_positions, trajectory_loss
+    from ssp.models.ssp.fields import encode_targets
+    from ssp.models.ssp.train import chain_positions, trajectory_loss
 
     last = np.array([[20.3, 30.2], [23.1, 30.9]])
     v = np.array([[0.9, 0.3], [-0.2, 1.1]])
@@ -87,7 +87,7 @@ def test_resume_restores_weights_optimiser_scheduler_and_rng_state(tmp_path: Pat
 
     import numpy as np
 
-    from ssp.train import resume_state, save_epoch
+    from ssp.models.ssp.train import resume_state, save_epoch
 
     def setup() -> tuple[torch.nn.Module, torch.optim.Optimizer, torch.optim.lr_scheduler.StepLR]:
         m = torch.nn.Sequential(torch.nn.Linear(4, 3), torch.nn.Tanh(), torch.nn.Linear(3, 2))
@@ -139,7 +139,7 @@ def test_resume_restores_weights_optimiser_scheduler_and_rng_state(tmp_path: Pat
 
 
 def test_resume_without_a_state_file_starts_fresh(tmp_path: Path) -> None:
-    from ssp.train import resume_state
+    from ssp.models.ssp.train import resume_state
 
     m = torch.nn.Linear(2, 2)
     opt = torch.optim.Adam(m.parameters())

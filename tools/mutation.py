@@ -1,13 +1,13 @@
 """`make mutation`: mutmut over the core modules, one module at a time, bounded in time.
 
-    python tools/mutation.py [--modules ssp/geometry.py app/tiling.py] [--jobs 2]
+    python tools/mutation.py [--modules ssp/core/geometry.py app/tiling.py] [--jobs 2]
                              [--budget-min 28] [--report build/mutation/report.md]
 
 For each module (default: ``only_mutate`` of ``[tool.mutmut]`` in pyproject.toml, smallest
 first) it prepares ``build/mutation/<module>/``: the repository's ``ssp/``, ``app/`` and
 ``tests/`` linked in, and a pyproject.toml whose ``[tool.mutmut]`` is the repository's with only
 that module mutated and only its fast tests selected (``[tool.ssp-mutation.tests]``; in
-``ssp/network.py`` only the functions of ``[tool.ssp-mutation.functions]``), then runs
+``ssp/models/ssp/network.py`` only the functions of ``[tool.ssp-mutation.functions]``), then runs
 ``mutmut run`` there on the mutants without a verdict yet. Verdicts are kept in that folder,
 so a run stopped at the budget goes on where it stopped the next time (a changed function's
 mutants are tried again; ``rm -rf build/mutation`` starts afresh).

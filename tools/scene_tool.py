@@ -9,7 +9,7 @@ Usage (from the repository root; any of the three forms)::
     .venv/bin/python tools/scene_tool.py overlay zara --out /tmp/zara.png   # annotating aid
 
 ``render`` reads ``annotations/<view>.json``, rasterises it into the view's window
-(:func:`ssp.ethucy.view_window`), writes the bundle ``model_store/scenes/<view>/`` (scene.json +
+(:func:`ssp.data.ethucy.view_window`), writes the bundle ``model_store/scenes/<view>/`` (scene.json +
 mask.png) and the preview ``docs/scenes/<view>.png``: the reference frame warped to the top-down
 window, classes tinted, every recording of the view drawn (subsampled), +y up.
 
@@ -38,9 +38,9 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ssp.ethucy import REPO_ROOT, VIEWS, data_dir, load_recording, load_scenes, view_window  # noqa: E402
-from ssp.geometry import Window  # noqa: E402
-from ssp.semantics import (  # noqa: E402
+from ssp.core.geometry import Window  # noqa: E402
+from ssp.data.ethucy import REPO_ROOT, VIEWS, data_dir, load_recording, load_scenes, view_window  # noqa: E402
+from ssp.data.semantics import (  # noqa: E402
     CLASS_COLORS_RGB,
     CLASSES,
     SceneBundle,

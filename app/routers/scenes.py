@@ -11,7 +11,7 @@ from app.dependencies import ScenesDep
 from app.store import map_legend
 
 try:
-    from ssp.semantics import CLASSES
+    from ssp.data.semantics import CLASSES
 except ImportError:  # pragma: no cover - the service lists no scenes then
     CLASSES = ()
 

@@ -1,6 +1,6 @@
 """Helpers of the service tests: small synthetic TorchScript models and request builders.
 
-The synthetic models honour the real export's I/O contract (see ``ssp.inference``) and are run
+The synthetic models honour the real export's I/O contract (see ``ssp.contracts.predictor``) and are run
 through the real rasterise -> forward -> decode path. They copy the localization field of the
 last observation (``l_obs``) into every future step, shifted by a drift of ``drift`` cells per
 step along +x, so the decoder chains every isolated agent and its prediction is known exactly:
@@ -22,9 +22,9 @@ import numpy as np
 import torch
 
 from app.settings import Settings
-from ssp.decoder import DecoderConfig
-from ssp.fields import ASSOCIATION, LOCALIZATION
-from ssp.geometry import RasterSpec, Window
+from ssp.core.geometry import RasterSpec, Window
+from ssp.models.ssp.decoder import DecoderConfig
+from ssp.models.ssp.fields import ASSOCIATION, LOCALIZATION
 
 REPO = Path(__file__).resolve().parents[2]
 DRIFT_CELLS = 0.25
@@ -114,7 +114,7 @@ def metric_value(text: str, name: str, **labels: str) -> float:
 
 
 class SyntheticReadout(torch.nn.Module):
-    """A read-out model (``readout: agent``, :class:`ssp.inference.ReadoutPredictor`'s
+    """A read-out model (``readout: agent``, :class:`ssp.contracts.predictor.ReadoutPredictor`'s
     contract): every agent moves ``drift_px`` pixels per step along +x from its last observed
     pixel, with the covariance ``(k, 0, k) * var_px2`` px^2 at future step ``k``."""
 
@@ -136,7 +136,7 @@ class SyntheticReadout(torch.nn.Module):
         return pos, cov
 
 
-# A calibration block as ssp export writes it (ssp.calibration): model scales and the
+# A calibration block as ssp export writes it (ssp.core.calibration): model scales and the
 # constant-velocity covariance of the fallbacks, m^2 per step.
 CALIBRATION = {
     "model_scales": [1.5] * 12,

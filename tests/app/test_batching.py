@@ -11,8 +11,8 @@ import pytest
 from prometheus_client import REGISTRY
 
 from app.batching import Batcher, QueueFull, on_torch_thread
-from ssp.geometry import Window
-from ssp.inference import FieldPredictor, WindowInput
+from ssp.contracts.predictor import FieldPredictor, WindowInput
+from ssp.core.geometry import Window
 
 
 @pytest.fixture(scope="module")

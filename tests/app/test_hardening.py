@@ -255,8 +255,8 @@ def test_json_with_a_charset_and_identity_encoding_is_accepted(client) -> None:
 
 def test_a_full_queue_refuses_before_validation_and_planning(
         make_client, monkeypatch: pytest.MonkeyPatch) -> None:
-    from ssp.geometry import Window
-    from ssp.inference import WindowInput
+    from ssp.contracts.predictor import WindowInput
+    from ssp.core.geometry import Window
 
     c = make_client(queue_size=1)
     batcher = c.app.state.registry.get(None).batcher

@@ -350,8 +350,8 @@ def test_limits_and_availability_errors(make_oc) -> None:
                                    id="x" * 3000))
     assert r.status_code == 413 and "3000 bytes" in r.json()["error"]
     batcher = c.app.state.registry.get(None).batcher
-    from ssp.geometry import Window
-    from ssp.inference import WindowInput
+    from ssp.contracts.predictor import WindowInput
+    from ssp.core.geometry import Window
 
     with batcher.paused():
         held = batcher.submit([WindowInput(Window(0.0, 0.0), np.full((1, 8, 2), 5.0))])

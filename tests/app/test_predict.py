@@ -22,7 +22,7 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.pipeline import REASON_NON_FINITE
-from ssp.geometry import RasterSpec
+from ssp.core.geometry import RasterSpec
 
 STEP_M = DRIFT_CELLS * CELL_M  # the default synthetic model moves every agent 0.1 m per step
 TOL_M = 0.02  # the decoder's sub-pixel peak fit is good to a few mm; a step of drift is 0.1 m
@@ -173,8 +173,8 @@ def test_bodies_over_the_limit_answer_413(make_client) -> None:
 def test_full_queue_answers_503_with_retry_after(make_client) -> None:
     c = make_client(queue_size=1, retry_after_s=3)
     batcher = c.app.state.registry.get(None).batcher
-    from ssp.geometry import Window
-    from ssp.inference import WindowInput
+    from ssp.contracts.predictor import WindowInput
+    from ssp.core.geometry import Window
 
     item = WindowInput(Window(0.0, 0.0), np.full((1, 8, 2), 5.0))
     with batcher.paused():

@@ -14,10 +14,10 @@ from app_testlib import agent, make_settings, write_model
 from fastapi.testclient import TestClient
 
 from app.main import create_app
-from ssp.calibration import within_radius
-from ssp.geometry import RasterSpec
-from ssp.network import NetConfig
-from ssp.readout import SIGMA0_M, ReadoutConfig, ReadoutNet
+from ssp.core.calibration import within_radius
+from ssp.core.geometry import RasterSpec
+from ssp.models.ssp.network import NetConfig
+from ssp.models.ssp.readout import SIGMA0_M, ReadoutConfig, ReadoutNet
 
 SCALES = [1.0 + 0.25 * k for k in range(12)]  # per-step calibration factors of the test model
 CV_BLOCK = {"along": [0.04 * (k + 1) ** 2 for k in range(12)],

@@ -109,7 +109,7 @@ def test_reload_with_names_loads_models_outside_ssp_load_models(tmp_path: Path,
 
 def test_reload_reads_new_scene_bundles_with_a_map_legend(tmp_path: Path, model_store: Path
                                                           ) -> None:
-    from ssp.scene_def import build
+    from ssp.data.scene_def import build
 
     store = _store(tmp_path, model_store)
     with TestClient(create_app(make_settings(store)), raise_server_exceptions=False) as c:

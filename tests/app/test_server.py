@@ -13,7 +13,7 @@ import httpx
 import numpy as np
 from app_testlib import REPO, metric_value
 
-from ssp.ethucy import data_dir, load_recording
+from ssp.data.ethucy import data_dir, load_recording
 
 FRAME_S = 0.04  # ETH/UCY frame numbers step by 10 per 0.4 s
 

@@ -12,7 +12,7 @@ from app.tiling import (
     resample_reference,
     window_members,
 )
-from ssp.geometry import RasterSpec, Window
+from ssp.core.geometry import RasterSpec, Window
 
 SPEC = RasterSpec()
 STEP, OBS = 0.4, 8

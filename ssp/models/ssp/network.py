@@ -188,13 +188,13 @@ def cv_prior(prev: Tensor, flow: Tensor, delta: Tensor | None = None,
        agent carry the same ``P`` and flow, so the diamond moves as a whole around its base cell
        (where several cells land on one, the highest confidence wins, then the shortest vector).
     2. **Re-shape.** The moved diamond keeps the shape it had around ``P``; the field's rule
-       (:mod:`ssp.fields`: a cell belongs to the nearest agent within Manhattan distance
+       (:mod:`ssp.models.ssp.fields`: a cell belongs to the nearest agent within Manhattan distance
        ``d0 + 0.5``) is then restored exactly: each cell takes, among the agents pointed at by
        itself and its 8 neighbours, the one with the highest ``p - 0.01 |Q - centre|^2``
        within that distance (vectors stay under 4 cells, so the distance term never outweighs
        a confidence gap of 0.16). Cells with no such agent are empty.
 
-    With the head at zero this reproduces :func:`ssp.fields.encode_localization` of the
+    With the head at zero this reproduces :func:`ssp.models.ssp.fields.encode_localization` of the
     constant-velocity future (a backward warp with interpolated or spread flows lost 12-19 % of
     the agents and scored ADE 0.52-0.59 m against CV's 0.456; see the README).
 
@@ -360,7 +360,7 @@ class SSPNet(nn.Module):
         self.nonlocal_block = (NonLocalBlock(c, cfg.nl_channels, cfg.nl_pool)
                                if cfg.variant in ("i3", "i4") else None)
         self.semantic = SemanticNet(cfg.semantic_classes) if cfg.variant == "i4" else None
-        if not decoder:  # the trunk of ssp.readout.ReadoutNet: encoder + interaction only
+        if not decoder:  # the trunk of ssp.models.ssp.readout.ReadoutNet: encoder + interaction only
             _he_init(self)
             return
         d = cfg.dec_channels

@@ -14,7 +14,7 @@ Per future step t (paper III.B):
    neighbours do not bias it). A refined peak lies within 0.5 px of its pixel's centre, so
    always in ``[0, size]``. Peaks of one step closer than 1/1024 px (NMS plateaus) are one.
 4. **Association.** For each agent, known at ``P_{t-1}``, look at the association cells around
-   it (Manhattan radius d0 around its cell, in :func:`ssp.fields.diamond_offsets` order), keep
+   it (Manhattan radius d0 around its cell, in :func:`ssp.models.ssp.fields.diamond_offsets` order), keep
    the valid ones (``p > assoc_threshold`` and finite vectors) and take the one whose ``t-1``
    vector lands closest to ``P_{t-1}`` (first in that order on ties); its ``t`` vector gives
    the estimate ``E``. The agent takes the nearest peak to ``E`` (ties: the lowest index in
@@ -57,8 +57,8 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from ssp.fields import ASSOCIATION, FieldMeta, diamond_offsets
-from ssp.geometry import DEFAULT_SPEC, RasterSpec
+from ssp.core.geometry import DEFAULT_SPEC, RasterSpec
+from ssp.models.ssp.fields import ASSOCIATION, FieldMeta, diamond_offsets
 
 STATUS_OK = 0
 STATUS_LOST = 1

@@ -6,14 +6,14 @@ per window, ``[M, 12, 2]`` predicted positions in metres for all M agents of the
 adds per-agent boolean flags (``[M]`` per window); the evaluation reports the share of eval agents
 carrying each flag. Built-in methods (:func:`make_method`):
 
-* ``cv``, ``linear``: the baselines of :mod:`ssp.baselines`.
-* ``oracle``: ground-truth futures encoded into fields (:func:`ssp.fields.encode_targets`) and
+* ``cv``, ``linear``: the baselines of :mod:`ssp.core.baselines`.
+* ``oracle``: ground-truth futures encoded into fields (:func:`ssp.models.ssp.fields.encode_targets`) and
   decoded by the real decoder: the ceiling of the representation. Reports ``chained`` (all 12
   steps within :data:`CHAIN_TOL_M` of the agent's own ground truth and not lost), ``lost``
   (decoder status lost), ``swapped`` (the rest: drifted onto or swapped with a neighbour),
   ``crowded`` (share of eval agents with a neighbour within :data:`CROWD_M` at some step 7..19)
   and ``swapped_crowded`` (share of the swapped agents that are crowded).
-* ``model``: a trained model directory through :class:`ssp.inference.FieldPredictor`, as the
+* ``model``: a trained model directory through :class:`ssp.contracts.predictor.FieldPredictor`, as the
   service runs it: agents the decoder loses fall back to constant velocity (``fallback``).
 
 Metrics: ADE = mean L2 error over the 12 future steps, FDE = L2 error at the 12th step, both in
@@ -37,13 +37,13 @@ from typing import Any
 
 import numpy as np
 
-from ssp.baselines import constant_velocity, linear_fit
-from ssp.calibration import report as calibration_report
-from ssp.data import OBS_STEPS, PRED_STEPS, SceneWindow, windows_for_split
-from ssp.decoder import STATUS_LOST, DecoderConfig, decode
-from ssp.ethucy import SPLITS, data_dir, view_window
-from ssp.fields import encode_targets
-from ssp.geometry import DEFAULT_SPEC, RasterSpec
+from ssp.core.baselines import constant_velocity, linear_fit
+from ssp.core.calibration import report as calibration_report
+from ssp.core.geometry import DEFAULT_SPEC, RasterSpec
+from ssp.data.ethucy import SPLITS, data_dir, view_window
+from ssp.data.windows import OBS_STEPS, PRED_STEPS, SceneWindow, windows_for_split
+from ssp.models.ssp.decoder import STATUS_LOST, DecoderConfig, decode
+from ssp.models.ssp.fields import encode_targets
 
 log = logging.getLogger(__name__)
 
@@ -181,7 +181,7 @@ def _crowded(tracks: np.ndarray, radius_m: float) -> np.ndarray:
 
 def _load_semantics_fn() -> Callable[..., Any] | None:
     try:
-        from ssp import semantics  # optional: written by another work package
+        from ssp.data.windows import semantics  # optional: written by another work package
     except ImportError:
         return None
     return getattr(semantics, "load_view_mask", None)
@@ -196,7 +196,7 @@ class ModelMethod:
 
     def __init__(self, path: str | Path, root: str | Path | None = None, batch_size: int = 16,
                  decoder_overrides: dict[str, Any] | None = None) -> None:
-        from ssp.inference import load_predictor  # torch is imported only for this method
+        from ssp.contracts.predictor import load_predictor  # torch is imported only for this method
 
         self.root = data_dir(root)
         self.batch_size = int(batch_size)
@@ -209,7 +209,7 @@ class ModelMethod:
         self.uses_semantics = bool(self.predictor.manifest.get("uses_semantics", False))
         self._sem_fn = _load_semantics_fn() if self.uses_semantics else None
         if self.uses_semantics and self._sem_fn is None:
-            log.warning("model uses semantics but ssp.semantics.load_view_mask is missing: "
+            log.warning("model uses semantics but ssp.data.semantics.load_view_mask is missing: "
                         "running with empty scene masks")
         self._sem_cache: dict[str, np.ndarray | None] = {}
         self.timing_ms: dict[str, float] = {"rasterise": 0.0, "forward": 0.0, "decode": 0.0}
@@ -228,7 +228,7 @@ class ModelMethod:
         return self._sem_cache[view]
 
     def run(self, windows: list[SceneWindow]) -> MethodOutput:
-        from ssp.inference import WindowInput
+        from ssp.contracts.predictor import WindowInput
 
         preds = cv_method(windows)
         fallback = [~np.isfinite(w.tracks[:, OBS_STEPS - 1]).all(-1) for w in windows]

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ssp.geometry import DEFAULT_SPEC, RasterSpec, Window
+from ssp.core.geometry import DEFAULT_SPEC, RasterSpec, Window
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
+REPO_ROOT = Path(__file__).resolve().parents[2]
 SPLITS = ("eth", "hotel", "univ", "zara1", "zara2")
 VIEWS = ("eth", "hotel", "zara", "students")
 

@@ -142,8 +142,8 @@ def apply_power(cov: np.ndarray, params: list[dict[str, float]] | None) -> np.nd
 
 def heading(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(cos, sin, moving)`` ``[N]`` of each agent's last per-step displacement of
-    ``obs [N, T, 2]`` (metres, NaN gaps; :func:`ssp.baselines.constant_velocity`'s velocity)."""
-    from ssp.baselines import constant_velocity
+    ``obs [N, T, 2]`` (metres, NaN gaps; :func:`ssp.core.baselines.constant_velocity`'s velocity)."""
+    from ssp.core.baselines import constant_velocity
 
     last_v = constant_velocity(obs, 1)[:, 0]
     ok = np.isfinite(obs).all(-1)
@@ -169,7 +169,7 @@ def fit_cv_covariance(obs: np.ndarray, gt: np.ndarray, pred_steps: int) -> dict[
     across the heading (moving agents) and isotropic (standing agents), then per-step scales
     (:func:`fit_scales`). Returns the manifest block ``{"along", "across", "still", "scales"}``
     (m^2 per step, factors)."""
-    from ssp.baselines import constant_velocity
+    from ssp.core.baselines import constant_velocity
 
     err = gt - constant_velocity(obs, pred_steps)
     cos, sin, moving = heading(obs)

@@ -1,7 +1,7 @@
 """Training: `ssp train --split S --variant V ...`.
 
 Samples are scene windows of 20 listed frames with *every* agent visible in them (not only those
-present in all 20 frames, see :func:`ssp.data.windows_for_file` with ``protocol=False``), placed in
+present in all 20 frames, see :func:`ssp.data.windows.windows_for_file` with ``protocol=False``), placed in
 their view's fixed raster window. Inputs: the 8 observed occupancy maps of everyone visible, the
 view's semantic mask (zeros if none), and ``L_obs`` (localization field of the agents observed at
 the last step). Targets: ``L_t``/``A_t`` of the agents observed at the last step (the ones the
@@ -50,14 +50,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ssp.budget import TimeBudget
-from ssp.data import SceneWindow, windows_for_split
-from ssp.ethucy import SPLITS, data_dir, view_window
-from ssp.fields import encode_targets
-from ssp.geometry import DEFAULT_SPEC, dihedral_array, dihedral_pixels
-from ssp.inference import last_two, observed_fields
-from ssp.network import VARIANTS, NetConfig, SSPNet
-from ssp.raster import rasterize
+from ssp.contracts.predictor import last_two, observed_fields
+from ssp.core.geometry import DEFAULT_SPEC, dihedral_array, dihedral_pixels
+from ssp.data.ethucy import SPLITS, data_dir, view_window
+from ssp.data.windows import SceneWindow, windows_for_split
+from ssp.models.ssp.fields import encode_targets
+from ssp.models.ssp.network import VARIANTS, NetConfig, SSPNet
+from ssp.models.ssp.raster import rasterize
+from ssp.training.budget import TimeBudget
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +70,7 @@ def split_files(split: str, part: str, root: Path | None = None) -> list[str]:
     For ``all`` (the production model) every recording's ``_train`` files are used for training
     and its ``_val`` files for selection.
     """
-    from ssp.ethucy import load_splits
+    from ssp.data.ethucy import load_splits
 
     splits = load_splits(root)
     if split != "all":
@@ -84,7 +84,7 @@ def split_files(split: str, part: str, root: Path | None = None) -> list[str]:
 def load_windows(split: str, part: str, root: Path | None, protocol: bool) -> list[SceneWindow]:
     if split != "all":
         return windows_for_split(split, part, root=root, protocol=protocol)
-    from ssp.data import windows_for_file
+    from ssp.data.windows import windows_for_file
 
     out: list[SceneWindow] = []
     for f in split_files(split, part, root):
@@ -97,9 +97,9 @@ def view_masks(uses_semantics: bool) -> dict[str, np.ndarray]:
     if not uses_semantics:
         return {}
     try:
-        from ssp.semantics import load_view_mask
+        from ssp.data.semantics import load_view_mask
     except ImportError:
-        log.warning("ssp.semantics not available: training I4 with empty semantic maps")
+        log.warning("ssp.data.semantics not available: training I4 with empty semantic maps")
         return {}
     out = {}
     for v in ("eth", "hotel", "zara", "students"):
@@ -279,8 +279,8 @@ def decode_windows(model: SSPNet, windows: list[SceneWindow], masks: dict[str, n
     ``cfgs`` (None = defaults). Every agent observed at the last step is decoded, as the
     service and ``ssp eval --method model`` do (agents compete for peaks); the scored ones
     come back."""
-    from ssp.baselines import constant_velocity
-    from ssp.decoder import DecoderConfig, decode
+    from ssp.core.baselines import constant_velocity
+    from ssp.models.ssp.decoder import DecoderConfig, decode
 
     cfgs = [c or DecoderConfig() for c in cfgs]
     was_training = model.training
@@ -523,12 +523,12 @@ def train(args: argparse.Namespace) -> Path:
 
 def _run(args: argparse.Namespace) -> int:
     if getattr(args, "readout", "fields") == "agent":
-        from ssp.train_readout import train_readout  # imports this module: load lazily
+        from ssp.models.ssp.train_readout import train_readout  # imports this module: load lazily
 
         train_readout(args)
         return 0
     if args.variant == "slstm":
-        from ssp.social_lstm import train as train_slstm
+        from ssp.models.social_lstm.model import train as train_slstm
 
         train_slstm(args)
         return 0
@@ -540,7 +540,7 @@ def add_parser(sub: Any) -> None:
     p = sub.add_parser("train", help="train an SSP network on a leave-one-out split or 'all'")
     p.add_argument("--split", required=True, choices=TRAIN_SPLITS)
     p.add_argument("--variant", default="i3", choices=(*VARIANTS, "slstm"),
-                   help="SSP network variant, or slstm (the Social-LSTM peer, ssp.social_lstm)")
+                   help="SSP network variant, or slstm (the Social-LSTM peer, ssp.models.social_lstm.model)")
     p.add_argument("--out", default=None, help="run directory (default runs/<variant>-<split>)")
     p.add_argument("--data", default=None, help="ETH/UCY directory (default: SSP_DATA)")
     p.add_argument("--epochs", type=int, default=30)
@@ -572,7 +572,7 @@ def add_parser(sub: Any) -> None:
                         "velocity change + confidences (motion), or all field channels (field)")
     p.add_argument("--readout", default="fields", choices=("fields", "agent"),
                    help="fields: the paper's future-motion decoder (fields decoded into tracks); "
-                        "agent: per-agent read-out of the dense features (ssp.readout)")
+                        "agent: per-agent read-out of the dense features (ssp.models.ssp.readout)")
     p.add_argument("--nll-weight", type=float, default=0.1,
                    help="agent read-out: weight of the covariances' Gaussian NLL")
     p.add_argument("--scale-aug", type=float, default=0.0,
@@ -585,7 +585,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--bf16", action="store_true", help="bf16 autocast for the forward pass")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")
-    from ssp.social_lstm import add_slstm_arguments
+    from ssp.models.social_lstm.model import add_slstm_arguments
 
     add_slstm_arguments(p)
     p.set_defaults(func=_run)

@@ -24,7 +24,7 @@ convention: integer coordinates are pixel *centres* (OpenCV's; ``cv2.fillPoly`` 
 trajectories clearly continue on the same ground.
 
 A scene mask is ``uint8 [5, 256, 256]`` in {0, 1}, indexed ``[class, row=v, col=u]`` of the view's
-world window (:func:`ssp.ethucy.view_window`): rows along +y world, columns along +x world, like
+world window (:func:`ssp.data.ethucy.view_window`): rows along +y world, columns along +x world, like
 the occupancy rasters. Pixels whose centre projects outside every polygon (in particular outside
 the video frame) are 0 in every class: unknown, not "free".
 
@@ -47,7 +47,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ssp.geometry import Window
+from ssp.core.geometry import Window
 
 log = logging.getLogger(__name__)
 
@@ -145,7 +145,7 @@ def annotation_image_masks(annotation: dict[str, Any]) -> np.ndarray:
 
 
 def _view_transform(view: str, data_root: str | os.PathLike[str] | None) -> np.ndarray:
-    from ssp.ethucy import load_scenes  # local import: keeps this module importable alone
+    from ssp.data.ethucy import load_scenes  # local import: keeps this module importable alone
 
     root = Path(data_root) if data_root is not None else None
     return np.asarray(load_scenes(root)["views"][view]["world_to_image"], dtype=np.float64)
@@ -187,7 +187,7 @@ def rasterize_annotation(annotation: dict[str, Any], view: str | None, window: W
         view: camera view name; only used to fetch ``world_to_image`` when it is not given.
         window: the world window (usually ``view_window(view)``).
         world_to_image: optional 3x3 matrix, ``[x, y, 1]`` metres -> ``[u, v, w]``.
-        data_root: ETH/UCY directory for ``scenes.json`` (default: :func:`ssp.ethucy.data_dir`).
+        data_root: ETH/UCY directory for ``scenes.json`` (default: :func:`ssp.data.ethucy.data_dir`).
 
     Returns:
         ``uint8 [5, size, size]`` in {0, 1}, indexed ``[class, row=v, col=u]``.
@@ -360,7 +360,7 @@ def _resolve_store(store_dir: str | os.PathLike[str]) -> Path:
     """A relative store path is taken from the cwd if it exists there, else from the repo root."""
     p = Path(store_dir)
     if not p.is_absolute() and not p.exists():
-        from ssp.ethucy import REPO_ROOT
+        from ssp.data.ethucy import REPO_ROOT
 
         p = REPO_ROOT / p
     return p

@@ -213,7 +213,7 @@ def encode_targets(obs_last_cells: np.ndarray, fut_cells: np.ndarray, grid: int 
 
 def dihedral_field(field: np.ndarray, k: int, flip: bool, meta: FieldMeta) -> np.ndarray:
     """Apply a square symmetry to a field array ``[..., C, g, g]`` (values and positions)."""
-    from ssp.geometry import dihedral_array, dihedral_vectors
+    from ssp.core.geometry import dihedral_array, dihedral_vectors
 
     out = dihedral_array(field, k, flip).copy()
     for v in range(meta.n_vectors):

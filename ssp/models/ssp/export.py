@@ -1,7 +1,7 @@
 """Export: `ssp export CHECKPOINT OUT_DIR` -> ``model.pt`` (TorchScript) + ``manifest.json``.
 
 The TorchScript file loads with plain ``torch.jit.load`` (no project classes needed); its I/O
-contract is in :mod:`ssp.inference`. The manifest records everything needed to use and to
+contract is in :mod:`ssp.contracts.predictor`. The manifest records everything needed to use and to
 reproduce the model: variant, steps, raster and field descriptions, decoder thresholds, split,
 training command, seed, data files, git commit, and the metrics measured at export time (ADE/FDE on
 the split's test files for a leave-one-out model; on the val files for the ``all`` model, which
@@ -21,10 +21,10 @@ from typing import Any
 
 import torch
 
-from ssp.decoder import DecoderConfig
-from ssp.fields import ASSOCIATION, LOCALIZATION
-from ssp.geometry import DEFAULT_SPEC
-from ssp.network import NetConfig, SSPNet
+from ssp.core.geometry import DEFAULT_SPEC
+from ssp.models.ssp.decoder import DecoderConfig
+from ssp.models.ssp.fields import ASSOCIATION, LOCALIZATION
+from ssp.models.ssp.network import NetConfig, SSPNet
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +72,7 @@ def tune_decoder(model: SSPNet, split: str, n_windows: int = 150, seed: int = 0
     within :data:`TIE_M` going to the cheaper gate-0 decoder). Returns the config and the table of
     results (recorded in the manifest).
     """
-    from ssp.train import evaluate_decoders, load_windows, subsample, view_masks
+    from ssp.models.ssp.train import evaluate_decoders, load_windows, subsample, view_masks
 
     windows = subsample(load_windows(split, "val", None, protocol=True), n_windows, seed)
     masks = view_masks(model.cfg.variant == "i4")
@@ -166,12 +166,12 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
 def calibrate_readout(model: Any, split: str) -> dict[str, Any]:
     """The manifest's ``calibration`` block, fitted on every protocol window of the split's
     *val* files: the per-step re-mapping of the model's covariances
-    (:func:`ssp.calibration.fit_power`) and the constant-velocity covariance of the fallbacks."""
+    (:func:`ssp.core.calibration.fit_power`) and the constant-velocity covariance of the fallbacks."""
     import numpy as np
 
-    from ssp.calibration import apply_power, fit_cv_covariance, fit_power, report
-    from ssp.train import load_windows, view_masks
-    from ssp.train_readout import predict_windows
+    from ssp.core.calibration import apply_power, fit_cv_covariance, fit_power, report
+    from ssp.models.ssp.train import load_windows, view_masks
+    from ssp.models.ssp.train_readout import predict_windows
 
     windows = load_windows(split, "val", None, protocol=True)
     res = predict_windows(model, windows, view_masks(model.cfg.variant == "i4"))
@@ -193,9 +193,9 @@ def calibrate_readout(model: Any, split: str) -> dict[str, Any]:
 def export_readout(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
                    version: str | None = None, evaluate_metrics: bool = True
                    ) -> dict[str, Any]:
-    """Export an agent read-out checkpoint (:mod:`ssp.readout`): ``model.pt`` and a manifest
+    """Export an agent read-out checkpoint (:mod:`ssp.models.ssp.readout`): ``model.pt`` and a manifest
     with the covariance calibration fitted on the split's val files."""
-    from ssp.readout import ReadoutConfig, ReadoutNet
+    from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet
 
     ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
     meta = ckpt["meta"]
@@ -238,11 +238,11 @@ def export_readout(checkpoint: str | Path, out_dir: str | Path, name: str | None
 
 def measure_metrics(model_dir: Path, split: str) -> dict[str, Any]:
     """ADE/FDE of an exported model: split's test files, or val files for ``all``."""
-    from ssp.evaluation import ModelMethod, evaluate, evaluate_windows
+    from ssp.evaluation.benchmark import ModelMethod, evaluate, evaluate_windows
 
     method = ModelMethod(model_dir)
     if split == "all":
-        from ssp.train import load_windows
+        from ssp.models.ssp.train import load_windows
 
         windows = load_windows("all", "val", None, protocol=True)
         res = evaluate_windows(method, windows, label="all/val")
@@ -276,7 +276,7 @@ def export_target(out_dir: str | None, name: str | None, store: str, force: bool
     ``<store>/<name>``) and ``name`` (default the directory's name, the name the service serves
     it under). Refuses (:class:`ssp.cli.UserError`) to write over an existing model unless
     ``force``."""
-    from ssp.cli import UserError
+    from ssp.core.errors import UserError
 
     if out_dir is None and name is None:
         raise UserError("give OUT_DIR (e.g. model_store/my-model) or --name NAME")
@@ -309,7 +309,7 @@ def flag_untrained(out: Path, manifest: dict[str, Any]) -> dict[str, Any]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ssp import social_lstm
+    from ssp.models.social_lstm import model as social_lstm
 
     out, name = export_target(args.out_dir, args.name, args.store, args.force)
     meta = torch.load(args.checkpoint, map_location="cpu", weights_only=False).get("meta", {})

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ssp.ethucy import data_dir, load_recording, load_splits, recording_name, recording_view
+from ssp.data.ethucy import data_dir, load_recording, load_splits, recording_name, recording_view
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +112,7 @@ def windows_for_file(rel_path: str, root: str | Path | None = None, protocol: bo
 
     Args:
         rel_path: file relative to the data directory (e.g. ``trajectories/biwi_eth.txt``).
-        root: data directory (default: :func:`ssp.ethucy.data_dir`).
+        root: data directory (default: :func:`ssp.data.ethucy.data_dir`).
         protocol: True for the evaluation protocol, False for training windows (module doc).
 
     Returns:

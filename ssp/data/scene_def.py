@@ -39,9 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from ssp.cli import UserError
-from ssp.geometry import DEFAULT_SPEC, Window
-from ssp.semantics import (
+from ssp.core.errors import UserError
+from ssp.core.geometry import DEFAULT_SPEC, Window
+from ssp.data.semantics import (
     CLASSES,
     SCENE_FILE,
     SceneBundle,

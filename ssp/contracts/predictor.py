@@ -1,7 +1,7 @@
 """Inference core shared by `ssp eval --method model` and the HTTP service.
 
 A model directory holds ``model.pt`` (TorchScript) and ``manifest.json``. The TorchScript module's
-contract (what :mod:`ssp.network` exports):
+contract (what :mod:`ssp.models.ssp.network` exports):
 
     forward(occupancy [B, 8, 256, 256] float32 in {0, 1},
             semantics [B, 5, 256, 256] float32 in {0, 1} (zeros = no scene map),
@@ -27,11 +27,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from ssp.calibration import apply_power, cv_covariance, within_radius
-from ssp.decoder import STATUS_LOST, DecoderConfig, decode
-from ssp.fields import encode_observation
-from ssp.geometry import RasterSpec, Window
-from ssp.raster import rasterize
+from ssp.core.calibration import apply_power, cv_covariance, within_radius
+from ssp.core.geometry import RasterSpec, Window
+from ssp.models.ssp.decoder import STATUS_LOST, DecoderConfig, decode
+from ssp.models.ssp.fields import encode_observation
+from ssp.models.ssp.raster import rasterize
 
 log = logging.getLogger(__name__)
 
@@ -121,7 +121,7 @@ def observed_fields(last_px: np.ndarray, prev_px: np.ndarray, stride: int, grid:
                     ) -> np.ndarray:
     """``[5, g, g]`` ``l_obs`` input from :func:`last_two`'s ``last_px``, ``prev_px`` ``[N, 2]``:
     the localization field of the last observation and each agent's last displacement per step
-    in its cells (:func:`ssp.fields.encode_observation`; 0 for agents with one observation)."""
+    in its cells (:func:`ssp.models.ssp.fields.encode_observation`; 0 for agents with one observation)."""
     vel = np.where(np.isfinite(prev_px).all(-1, keepdims=True), last_px - prev_px, 0.0)
     return encode_observation(last_px / stride, vel / stride, grid)
 
@@ -129,10 +129,10 @@ def observed_fields(last_px: np.ndarray, prev_px: np.ndarray, stride: int, grid:
 class StagedPredictor:
     """What the service and ``ssp eval`` call: ``rasterise`` (inputs of the network),
     ``forward`` (one pass over the batch) and ``decode`` (back to metres), timed separately by
-    :meth:`predict`. :class:`FieldPredictor` and ``ssp.social_lstm.TrackPredictor`` fill in the
+    :meth:`predict`. :class:`FieldPredictor` and ``ssp.models.social_lstm.model.TrackPredictor`` fill in the
     three stages."""
 
-    # the manifest's ``calibration`` block (:mod:`ssp.calibration`), None without uncertainty
+    # the manifest's ``calibration`` block (:mod:`ssp.core.calibration`), None without uncertainty
     calibration: dict[str, Any] | None = None
 
     def fallback_covariance(self, tracks_m: np.ndarray) -> np.ndarray | None:
@@ -254,14 +254,14 @@ class FieldPredictor(TorchScriptPredictor):
 
 
 class ReadoutPredictor(TorchScriptPredictor):
-    """An SSP model with the agent read-out (:mod:`ssp.readout`): positions and calibrated
+    """An SSP model with the agent read-out (:mod:`ssp.models.ssp.readout`): positions and calibrated
     covariances per agent, no field decoding. TorchScript contract:
 
         forward(occupancy [B, 8, S, S], semantics [B, 5, S, S],
                 tracks [B, N, 8, 2] raster pixels, NaN = missing, padding rows all NaN)
             -> (positions [B, N, 12, 2] px, covariance [B, N, 12, 3] px^2 as (xx, xy, yy))
 
-    ``confidence`` is :func:`ssp.calibration.within_radius` of the calibrated covariance: the
+    ``confidence`` is :func:`ssp.core.calibration.within_radius` of the calibrated covariance: the
     probability that the agent is within 0.5 m of the returned position at that step.
     """
 
@@ -300,7 +300,7 @@ def load_predictor(path: str | Path) -> Any:
 
     ``manifest["kind"]``: absent or ``"ssp"`` -> :class:`FieldPredictor`, or
     :class:`ReadoutPredictor` when ``manifest["readout"]`` is ``"agent"``; ``"social-lstm"`` ->
-    :class:`ssp.social_lstm.TrackPredictor` (same ``load/predict/warmup`` interface and
+    :class:`ssp.models.social_lstm.model.TrackPredictor` (same ``load/predict/warmup`` interface and
     attributes).
 
     Raises:
@@ -322,7 +322,7 @@ def load_predictor(path: str | Path) -> Any:
     if kind == "ssp":
         return FieldPredictor.load(path)
     if kind == "social-lstm":
-        from ssp.social_lstm import TrackPredictor  # imports this module: load lazily
+        from ssp.models.social_lstm.model import TrackPredictor  # imports this module: load lazily
 
         return TrackPredictor.load(path)
     raise ValueError(f"{model_dir}: unknown model kind {kind!r} (expected 'ssp' or "

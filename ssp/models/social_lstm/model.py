@@ -29,7 +29,7 @@ of a training batch) never pool with each other. The TorchScript I/O contract::
     forward(tracks [N, 8, 2] float32 metres, NaN-free, agents grouped scene by scene,
             counts [S] int64 agents per scene, sum(counts) = N) -> positions [N, 12, 2] float32
 
-:class:`TrackPredictor` wraps the module with :class:`ssp.inference.FieldPredictor`'s interface
+:class:`TrackPredictor` wraps the module with :class:`ssp.contracts.predictor.FieldPredictor`'s interface
 (``load``, ``predict``, ``warmup``, the stages ``rasterise``/``forward``/``decode`` the service's
 batch worker calls, and the attributes ``name, version, step_s, obs_steps, pred_steps, spec,
 manifest``). Its "rasterise" packs the windows' tracks (gaps filled by :func:`fill_gaps`, each
@@ -38,7 +38,7 @@ window centred on its own centre) and "decode" unpacks and translates back; it h
 ``manifest["kind"] == "social-lstm"``.
 
 Training (``ssp train --variant slstm``, :func:`train`) uses the data and conventions of
-:mod:`ssp.train`: ``protocol=False`` windows of the split's train files, protocol windows of its
+:mod:`ssp.models.ssp.train`: ``protocol=False`` windows of the split's train files, protocol windows of its
 val files for model selection (ADE), ``runs/slstm-<split>/`` with ``train.log``, ``epochNNN.pt``,
 ``best.pt``, ``last.pt`` (resume) and ``history.json``. Augmentation: a random rotation about
 the window's centre and a random mirror. :func:`export` writes ``model.pt`` + ``manifest.json``
@@ -66,8 +66,8 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from ssp.geometry import DEFAULT_SPEC, RasterSpec, Window
-from ssp.inference import StagedPredictor, WindowInput, WindowOutput
+from ssp.contracts.predictor import StagedPredictor, WindowInput, WindowOutput
+from ssp.core.geometry import DEFAULT_SPEC, RasterSpec, Window
 
 log = logging.getLogger(__name__)
 
@@ -258,7 +258,7 @@ def fill_gaps(tracks: np.ndarray) -> np.ndarray:
 # --- the predictor the service and `ssp eval` use ---------------------------------------------
 
 class TrackPredictor(StagedPredictor):
-    """A loaded Social-LSTM model with :class:`ssp.inference.FieldPredictor`'s interface.
+    """A loaded Social-LSTM model with :class:`ssp.contracts.predictor.FieldPredictor`'s interface.
 
     The service's batch worker calls ``rasterise`` (per job segment; results concatenated along
     dim 0), ``forward`` once per batch, and ``decode`` on slices of what ``forward`` returned
@@ -369,7 +369,7 @@ class TrackSample:
 
 
 def make_track_sample(w: Any, obs_steps: int = OBS_STEPS) -> TrackSample | None:
-    """:class:`TrackSample` of a :class:`ssp.data.SceneWindow` (None if nobody is at step 7)."""
+    """:class:`TrackSample` of a :class:`ssp.data.windows.SceneWindow` (None if nobody is at step 7)."""
     chained = np.isfinite(w.tracks[:, obs_steps - 1]).all(-1)
     if not chained.any():
         return None
@@ -479,9 +479,16 @@ def train(args: argparse.Namespace) -> Path:
 
 
 def _train(args: argparse.Namespace, out: Path) -> Path:
-    from ssp.budget import TimeBudget
-    from ssp.ethucy import data_dir
-    from ssp.train import git_commit, load_windows, resume_state, save_epoch, split_files, subsample
+    from ssp.data.ethucy import data_dir
+    from ssp.models.ssp.train import (
+        git_commit,
+        load_windows,
+        resume_state,
+        save_epoch,
+        split_files,
+        subsample,
+    )
+    from ssp.training.budget import TimeBudget
 
     if getattr(args, "bf16", False):
         log.warning("--bf16 is ignored for Social-LSTM (fp32 training)")
@@ -591,8 +598,8 @@ def default_name(split: str) -> str:
 
 def build_manifest(model: SocialLSTM, meta: dict[str, Any], ckpt: dict[str, Any],
                    name: str, version: str, model_sha256: str) -> dict[str, Any]:
-    """The manifest of an exported Social-LSTM (same layout as :func:`ssp.export.export`'s)."""
-    from ssp.export import training_record
+    """The manifest of an exported Social-LSTM (same layout as :func:`ssp.models.ssp.export.export`'s)."""
+    from ssp.models.ssp.export import training_record
 
     cfg = model.cfg
     return {
@@ -626,9 +633,9 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
            version: str | None = None, evaluate_metrics: bool = True) -> dict[str, Any]:
     """Script the network, write ``model.pt`` and ``manifest.json``; returns the manifest.
 
-    Metrics (``evaluate_metrics``) are measured as for SSP by :func:`ssp.export.measure_metrics`
+    Metrics (``evaluate_metrics``) are measured as for SSP by :func:`ssp.models.ssp.export.measure_metrics`
     (``ssp eval --method model`` on the split's test files, val files for ``all``), which needs
-    :func:`ssp.inference.load_predictor`.
+    :func:`ssp.contracts.predictor.load_predictor`.
     """
     model, ckpt = load_checkpoint(checkpoint)
     meta = ckpt["meta"]
@@ -642,7 +649,7 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
                               hashlib.sha256(pt.read_bytes()).hexdigest())
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     if evaluate_metrics:
-        from ssp.export import measure_metrics
+        from ssp.models.ssp.export import measure_metrics
 
         manifest["metrics"] = measure_metrics(out, meta["split"])
         (out / "manifest.json").write_text(json.dumps(manifest, indent=1))

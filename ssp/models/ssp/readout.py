@@ -1,6 +1,6 @@
 """Per-agent read-out of the dense features: SSP's trunk + an agent head (``readout="agent"``).
 
-The trunk is the paper's past-motion encoder and interaction module (:class:`ssp.network.SSPNet`'s
+The trunk is the paper's past-motion encoder and interaction module (:class:`ssp.models.ssp.network.SSPNet`'s
 ``encode`` and ``interact``): one pass over the dense 256 x 256 occupancy maps (and, for I4, the
 semantic map), whose cost does not depend on the agent count. In place of the paper's
 future-motion decoder, which decodes fields into trajectories, each agent reads the dense
@@ -22,7 +22,7 @@ features around its own last position and combines them with its own observed tr
 The per-agent cost is one small MLP and ``P*P`` bilinear samples per agent
 (``bench/bench_network.py`` times it for 1024 agents).
 
-Units: tracks come in raster pixels (:class:`ssp.geometry.Window`), positions go out in pixels and
+Units: tracks come in raster pixels (:class:`ssp.core.geometry.Window`), positions go out in pixels and
 covariances in pixels squared; the head works in metres inside (``px_m`` per pixel).
 """
 
@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ssp.network import NetConfig, SSPNet
+from ssp.models.ssp.network import NetConfig, SSPNet
 
 # Standing agents: below this per-step displacement (metres) the heading frame is the world's.
 MIN_HEADING_M = 0.01
@@ -89,7 +89,7 @@ def heading_frame(tracks: Tensor, px_m: float, min_heading_m: float = MIN_HEADIN
     Returns:
         ``(ok [B, N, T] bool, last [B, N, 2] px, vel [B, N, 2] px per step, cos [B, N],
         sin [B, N])``: ``vel`` is the displacement to the previous observation divided by the
-        gap (0 with one observation), as :func:`ssp.baselines.constant_velocity`; the heading
+        gap (0 with one observation), as :func:`ssp.core.baselines.constant_velocity`; the heading
         is ``vel``'s direction, or +x when the agent moved less than ``MIN_HEADING_M``.
     """
     t_steps = tracks.shape[2]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ssp.geometry import DEFAULT_SPEC, RasterSpec
+from ssp.core.geometry import DEFAULT_SPEC, RasterSpec
 
 
 def diamond_kernel(radius: int) -> np.ndarray:

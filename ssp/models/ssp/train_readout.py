@@ -1,7 +1,7 @@
-"""Training of the agent read-out network (:mod:`ssp.readout`): ``ssp train --readout agent``.
+"""Training of the agent read-out network (:mod:`ssp.models.ssp.readout`): ``ssp train --readout agent``.
 
 Samples are the same scene windows as the field network's (every agent visible, the view's fixed
-raster window, a random square symmetry per sample; :func:`ssp.train.make_sample`'s conventions).
+raster window, a random square symmetry per sample; :func:`ssp.models.ssp.train.make_sample`'s conventions).
 The agents predicted are those observed at the last step with at least two observations (those
 with one are the service's "standing still" fallback); each is scored on the future steps it is
 listed at.
@@ -33,13 +33,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ssp.data import SceneWindow
-from ssp.ethucy import data_dir, view_window
-from ssp.geometry import DEFAULT_SPEC, dihedral_array, dihedral_pixels
-from ssp.network import NetConfig
-from ssp.raster import rasterize
-from ssp.readout import ReadoutConfig, ReadoutNet, gaussian_nll
-from ssp.train import (
+from ssp.core.geometry import DEFAULT_SPEC, dihedral_array, dihedral_pixels
+from ssp.data.ethucy import data_dir, view_window
+from ssp.data.windows import SceneWindow
+from ssp.models.ssp.network import NetConfig
+from ssp.models.ssp.raster import rasterize
+from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet, gaussian_nll
+from ssp.models.ssp.train import (
     git_commit,
     load_windows,
     resume_state,
