@@ -30,7 +30,7 @@ from typing import Any, TypeVar
 import torch
 
 from app import metrics
-from ssp.contracts.predictor import FieldPredictor, WindowInput, WindowOutput
+from ssp.contracts.predictor import StagedPredictor, WindowInput, WindowOutput
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +101,7 @@ class Batcher:
     torch thread (:func:`on_torch_thread`).
     """
 
-    def __init__(self, predictor: FieldPredictor, max_windows: int = 16,
+    def __init__(self, predictor: StagedPredictor, max_windows: int = 16,
                  max_wait_s: float = 0.002, queue_size: int = 64, coalesce: bool = True,
                  name: str = "model") -> None:
         self.predictor = predictor

@@ -33,9 +33,10 @@ from app.schemas import PredictRequest
 from app.settings import Settings
 from app.store import Scene, ServedModel
 from app.tiling import Histories, TooManyWindows, plan_windows, resample_histories, window_members
-from ssp.contracts.predictor import WindowInput, WindowOutput, last_two
+from ssp.contracts.predictor import WindowInput, WindowOutput
 from ssp.core.calibration import within_radius
 from ssp.core.geometry import Window
+from ssp.core.tracks import last_two
 
 REASON_SINGLE = "only one observed position: standing still"
 REASON_SHORT = ("history shorter than one model step: constant velocity from the last two "

@@ -3,7 +3,7 @@
 Layout of ``SSP_MODEL_STORE`` (default ``model_store``; a relative path is taken from the working
 directory if it exists there, else from the repository root)::
 
-    <store>/<model name>/model.pt        TorchScript (see ssp.contracts.predictor)
+    <store>/<model name>/model.pt        TorchScript (see ssp.models.*.predictor)
     <store>/<model name>/manifest.json   name, version, variant, obs/pred steps, raster, decoder...
     <store>/scenes/<scene_id>/           scene bundles (ssp.data.semantics)
 """
@@ -25,12 +25,9 @@ import torch
 from app import metrics
 from app.batching import Batcher, on_torch_thread
 from app.settings import Settings
-from ssp.contracts.predictor import FieldPredictor, load_predictor
-
-try:  # scene bundles are optional: without ssp.data.semantics the service lists no scenes
-    from ssp.data.windows import semantics as _semantics
-except ImportError:  # pragma: no cover - depends on the checkout
-    _semantics = None
+from ssp.contracts.predictor import StagedPredictor
+from ssp.data import semantics
+from ssp.registry import load_predictor
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +60,7 @@ class ServedModel:
 
     name: str
     path: Path
-    predictor: FieldPredictor
+    predictor: StagedPredictor
     batcher: Batcher
     uses_semantics: bool
     loaded_s: float
@@ -293,7 +290,7 @@ class ModelRegistry:
 
 def map_legend(classes: list[str]) -> dict[str, str]:
     """Colour (``#rrggbb``) of each class in ``map.png``; black is no class."""
-    colors = getattr(_semantics, "CLASS_COLORS_RGB", {})
+    colors = semantics.CLASS_COLORS_RGB
     return {c: "#{:02x}{:02x}{:02x}".format(*colors[c]) for c in classes if c in colors}
 
 
@@ -320,10 +317,10 @@ class SceneStore:
     def load(self) -> list[str]:
         """Read every bundle (again, on a reload: the new set replaces the old one at once);
         a broken store is logged and the scenes already served are kept. Returns the ids."""
-        if _semantics is None or not (self.root / SCENES_DIR).is_dir():
+        if not (self.root / SCENES_DIR).is_dir():
             return sorted(self.scenes)
         try:
-            bundles = _semantics.list_scene_bundles(self.root)
+            bundles = semantics.list_scene_bundles(self.root)
         except Exception as e:
             self.error = f"{type(e).__name__}: {e}"
             log.error("scene bundles could not be read: %s", self.error)
@@ -356,6 +353,4 @@ class SceneStore:
 
     def map_png(self, scene: Scene) -> bytes:
         """A PNG picture of the scene's classes (ssp.data.semantics.render_map_png)."""
-        if _semantics is None:  # pragma: no cover
-            raise SceneNotFound(scene.scene_id)
-        return _semantics.render_map_png(scene.bundle)
+        return semantics.render_map_png(scene.bundle)

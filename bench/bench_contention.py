@@ -49,8 +49,9 @@ def child(args: argparse.Namespace) -> None:
     sys.path.insert(0, str(REPO))
     from payloads import build_agents
 
-    from ssp.contracts.predictor import FieldPredictor, WindowInput
+    from ssp.contracts.predictor import WindowInput
     from ssp.core.geometry import Window
+    from ssp.models.ssp.predictor import FieldPredictor
 
     out: dict[str, Any] = {}
 

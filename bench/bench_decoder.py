@@ -94,9 +94,12 @@ def time_calls(fns: list, repeats: int, clock=time.perf_counter, stat=statistics
 def model_fields(model: str, split: str, n_windows: int
                  ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """``(loc, assoc, last_px, prev_px)`` of a model's forward pass on protocol windows."""
-    from ssp.contracts.predictor import FieldPredictor, WindowInput, last_two
+    from ssp.contracts.predictor import WindowInput
+    from ssp.core.constants import OBS_STEPS
+    from ssp.core.tracks import last_two
     from ssp.data.ethucy import view_window
-    from ssp.data.windows import OBS_STEPS, windows_for_split
+    from ssp.data.windows import windows_for_split
+    from ssp.models.ssp.predictor import FieldPredictor
 
     pred = FieldPredictor.load(model)
     out = []

@@ -56,8 +56,10 @@ from app.pipeline import build_response, plan_request, serialise_response  # noq
 from app.schemas import PredictRequest  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.store import ServedModel  # noqa: E402
-from ssp.contracts.predictor import FieldPredictor  # noqa: E402
-from ssp.models.social_lstm.model import SLSTMConfig, SocialLSTM, TrackPredictor, build_manifest  # noqa: E402
+from ssp.models.social_lstm.export import build_manifest
+from ssp.models.social_lstm.model import SLSTMConfig, SocialLSTM
+from ssp.models.social_lstm.predictor import TrackPredictor
+from ssp.models.ssp.predictor import FieldPredictor
 
 
 def _median_ms(fn, repeats: int, warmup: int = 2) -> float:

@@ -26,8 +26,9 @@ from common import median_ms
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "loadtest"))
 from payloads import build_agents  # noqa: E402
 
-from ssp.contracts.predictor import FieldPredictor, WindowInput  # noqa: E402
+from ssp.contracts.predictor import WindowInput
 from ssp.core.geometry import Window  # noqa: E402
+from ssp.models.ssp.predictor import FieldPredictor
 
 
 def in_thread(fn: Callable[[], float]) -> float:

@@ -22,11 +22,12 @@ from typing import Any
 
 import numpy as np
 
+from ssp.commands.eval import make_method
 from ssp.core.baselines import constant_velocity
 from ssp.core.calibration import cv_covariance, report
 from ssp.data.ethucy import SPLITS
 from ssp.data.windows import windows_for_split
-from ssp.evaluation.benchmark import average, evaluate, make_method
+from ssp.evaluation.benchmark import average, evaluate
 
 ROOT = Path(__file__).resolve().parent.parent
 MODELS = (("agent", "SSP agent read-out (I3)", "ssp-{}"),

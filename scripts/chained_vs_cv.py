@@ -20,9 +20,11 @@ import json
 import numpy as np
 import torch
 
+from ssp.data.windows import load_windows
 from ssp.models.ssp.decoder import DecoderConfig
 from ssp.models.ssp.export import load_checkpoint
-from ssp.models.ssp.train import decode_windows, load_windows, subsample, view_masks
+from ssp.models.ssp.train import decode_windows, view_masks
+from ssp.training.loop import subsample
 
 
 def main() -> None:

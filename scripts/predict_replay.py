@@ -26,9 +26,10 @@ from fastapi.testclient import TestClient
 from app.main import create_app
 from app.settings import Settings
 from ssp.core.calibration import report
+from ssp.core.constants import OBS_STEPS
 from ssp.data.ethucy import SPLITS
-from ssp.data.windows import OBS_STEPS, windows_for_split
-from ssp.models.ssp.train import subsample
+from ssp.data.windows import windows_for_split
+from ssp.training.loop import subsample
 
 ROOT = Path(__file__).resolve().parent.parent
 

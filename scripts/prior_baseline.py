@@ -19,10 +19,13 @@ import numpy as np
 import torch
 
 from ssp.core.baselines import constant_velocity
-from ssp.evaluation.benchmark import OracleMethod, evaluate_windows
+from ssp.data.windows import load_windows
+from ssp.evaluation.benchmark import evaluate_windows
 from ssp.models.ssp.decoder import DecoderConfig
 from ssp.models.ssp.network import NetConfig, SSPNet
-from ssp.models.ssp.train import evaluate_decoders, load_windows, subsample
+from ssp.models.ssp.oracle import OracleMethod
+from ssp.models.ssp.train import evaluate_decoders
+from ssp.training.loop import subsample
 
 CFGS = {"gate4": DecoderConfig(), "gate0": DecoderConfig(gate_px=0.0)}
 

@@ -21,9 +21,9 @@ from ssp.core.errors import UserError
 log = logging.getLogger("ssp.cli")
 
 SUBCOMMANDS: list[tuple[str, str]] = [
-    ("eval", "ssp.evaluation.benchmark"),
-    ("train", "ssp.models.ssp.train"),
-    ("export", "ssp.models.ssp.export"),
+    ("eval", "ssp.commands.eval"),
+    ("train", "ssp.commands.train"),
+    ("export", "ssp.commands.export"),
     ("scene", "ssp.data.scene_def"),
 ]
 

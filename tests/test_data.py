@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from ssp.core.baselines import constant_velocity, linear_fit
+from ssp.core.constants import SEQ_LEN
 from ssp.data.ethucy import SPLITS, load_recording
-from ssp.data.windows import SEQ_LEN, windows_for_file, windows_for_split
+from ssp.data.windows import windows_for_file, windows_for_split
 
 # The README's reference table (windows, agents of the split's test files).
 README_COUNTS = {"eth": (70, 181), "hotel": (301, 1053), "univ": (947, 24334),

@@ -14,12 +14,12 @@ from ssp.data.ethucy import SPLITS
 from ssp.data.windows import windows_for_split
 from ssp.evaluation.benchmark import (
     MethodOutput,
-    OracleMethod,
     cv_method,
     evaluate,
     evaluate_windows,
     linear_method,
 )
+from ssp.models.ssp.oracle import OracleMethod
 
 # The README's reference table: (ADE, FDE) in metres.
 README_CV = {"eth": (0.995, 2.234), "hotel": (0.323, 0.617), "univ": (0.524, 1.165),

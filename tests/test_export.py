@@ -7,13 +7,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ssp.contracts.predictor import FieldPredictor, WindowInput, last_two
+from ssp.contracts.predictor import WindowInput
 from ssp.core.geometry import Window
+from ssp.core.tracks import last_two
 from ssp.data.ethucy import view_window
 from ssp.data.windows import windows_for_split
 from ssp.models.ssp.decoder import decode
 from ssp.models.ssp.export import choose_decoder, export, load_checkpoint
 from ssp.models.ssp.network import MOTION_SCALE, NetConfig, SSPNet
+from ssp.models.ssp.predictor import FieldPredictor
 
 
 def _checkpoint(tmp_path: Path, variant: str = "i3",

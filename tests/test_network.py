@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import torch
 
-from ssp.contracts.predictor import observed_fields
 from ssp.models.ssp.decoder import decode
 from ssp.models.ssp.fields import encode_localization, encode_observation
 from ssp.models.ssp.network import (
@@ -24,6 +23,7 @@ from ssp.models.ssp.network import (
     cv_prior,
     space_to_depth,
 )
+from ssp.models.ssp.predictor import observed_fields
 
 TINY = {"enc_channels": 8, "dec_channels": 8, "nl_channels": 4, "head_channels": 8}
 

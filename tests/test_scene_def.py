@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from ssp.cli import EXIT_USAGE, UserError, main
+from ssp.core.constants import CLASSES
 from ssp.data.scene_def import build, build_bundle, load_definition, world_to_image_of
-from ssp.data.semantics import CLASSES, labels_at, list_scene_bundles
+from ssp.data.semantics import labels_at, list_scene_bundles
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "my_scene.json"

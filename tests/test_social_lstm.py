@@ -16,17 +16,10 @@ from ssp.core.baselines import constant_velocity
 from ssp.core.geometry import Window
 from ssp.data.ethucy import view_window
 from ssp.data.windows import windows_for_split
-from ssp.models.social_lstm.model import (
-    KIND,
-    SLSTMConfig,
-    SocialLSTM,
-    TrackPredictor,
-    build_manifest,
-    export,
-    fill_gaps,
-    is_slstm_checkpoint,
-    train,
-)
+from ssp.models.social_lstm.export import build_manifest, export, is_slstm_checkpoint
+from ssp.models.social_lstm.model import KIND, SLSTMConfig, SocialLSTM, fill_gaps
+from ssp.models.social_lstm.predictor import TrackPredictor
+from ssp.models.social_lstm.train import train
 
 
 def _perturbed(cfg: SLSTMConfig | None = None, seed: int = 0) -> SocialLSTM:
@@ -243,8 +236,9 @@ def test_train_resume_and_export(tmp_path: Path, data_root: Path) -> None:
 # --- after the lead's patch: ssp.contracts.predictor.load_predictor and the service ----------------------
 
 def test_load_predictor_dispatches_on_kind(tmp_path: Path) -> None:
-    from ssp.contracts.predictor import FieldPredictor, load_predictor
     from ssp.core.geometry import RasterSpec
+    from ssp.models.ssp.predictor import FieldPredictor
+    from ssp.registry import load_predictor
 
     assert isinstance(load_predictor(_save(_perturbed(), tmp_path / "s")), TrackPredictor)
     d = tmp_path / "f"

@@ -87,7 +87,7 @@ def test_resume_restores_weights_optimiser_scheduler_and_rng_state(tmp_path: Pat
 
     import numpy as np
 
-    from ssp.models.ssp.train import resume_state, save_epoch
+    from ssp.training.loop import resume_state, save_epoch
 
     def setup() -> tuple[torch.nn.Module, torch.optim.Optimizer, torch.optim.lr_scheduler.StepLR]:
         m = torch.nn.Sequential(torch.nn.Linear(4, 3), torch.nn.Tanh(), torch.nn.Linear(3, 2))
@@ -139,7 +139,7 @@ def test_resume_restores_weights_optimiser_scheduler_and_rng_state(tmp_path: Pat
 
 
 def test_resume_without_a_state_file_starts_fresh(tmp_path: Path) -> None:
-    from ssp.models.ssp.train import resume_state
+    from ssp.training.loop import resume_state
 
     m = torch.nn.Linear(2, 2)
     opt = torch.optim.Adam(m.parameters())

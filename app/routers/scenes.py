@@ -9,11 +9,7 @@ from fastapi.responses import Response
 
 from app.dependencies import ScenesDep
 from app.store import map_legend
-
-try:
-    from ssp.data.semantics import CLASSES
-except ImportError:  # pragma: no cover - the service lists no scenes then
-    CLASSES = ()
+from ssp.core.constants import CLASSES
 
 router = APIRouter(prefix="/v1/scenes", tags=["scenes"])
 

@@ -47,12 +47,11 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ssp.core.constants import CLASSES, N_CLASSES
 from ssp.core.geometry import Window
 
 log = logging.getLogger(__name__)
 
-CLASSES: tuple[str, ...] = ("walkable", "vegetation", "drivable", "non_drivable", "sidewalk")
-N_CLASSES = len(CLASSES)
 SCENE_FORMAT = 1
 MASK_FILE = "mask.png"
 SCENE_FILE = "scene.json"

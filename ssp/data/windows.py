@@ -24,13 +24,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ssp.data.ethucy import data_dir, load_recording, load_splits, recording_name, recording_view
+from ssp.core.constants import OBS_STEPS, SEQ_LEN
+from ssp.data.ethucy import (
+    SPLITS,
+    data_dir,
+    load_recording,
+    load_splits,
+    recording_name,
+    recording_view,
+)
 
 log = logging.getLogger(__name__)
 
-OBS_STEPS = 8
-PRED_STEPS = 12
-SEQ_LEN = OBS_STEPS + PRED_STEPS
 PARTS = ("train", "val", "test")
 
 
@@ -168,4 +173,31 @@ def windows_for_split(split: str, part: str = "test", root: str | Path | None = 
     for rel in splits[split][part]:
         out.extend(windows_for_file(rel, root_p, protocol))
     log.debug("%s/%s: %d windows (protocol=%s)", split, part, len(out), protocol)
+    return out
+
+
+TRAIN_SPLITS = (*SPLITS, "all")
+
+
+def split_files(split: str, part: str, root: Path | None = None) -> list[str]:
+    """Files of a split part; ``all`` = union over the five splits' own recordings' train/val.
+
+    For ``all`` (the production model) every recording's ``_train`` files are used for training
+    and its ``_val`` files for selection.
+    """
+    splits = load_splits(root)
+    if split != "all":
+        return list(splits[split][part])
+    files: set[str] = set()
+    for s in SPLITS:
+        files.update(splits[s][part])
+    return sorted(files)
+
+
+def load_windows(split: str, part: str, root: Path | None, protocol: bool) -> list[SceneWindow]:
+    if split != "all":
+        return windows_for_split(split, part, root=root, protocol=protocol)
+    out: list[SceneWindow] = []
+    for f in split_files(split, part, root):
+        out.extend(windows_for_file(f, root=root, protocol=protocol))
     return out

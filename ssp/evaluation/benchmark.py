@@ -24,11 +24,7 @@ unweighted mean over splits (as in the README table); its ``windows``/``agents``
 
 from __future__ import annotations
 
-import argparse
-import inspect
-import json
 import logging
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -37,22 +33,20 @@ from typing import Any
 
 import numpy as np
 
+from ssp.contracts.predictor import StagedPredictor, WindowInput
 from ssp.core.baselines import constant_velocity, linear_fit
 from ssp.core.calibration import report as calibration_report
+from ssp.core.constants import OBS_STEPS, PRED_STEPS
 from ssp.core.geometry import DEFAULT_SPEC, RasterSpec
 from ssp.data.ethucy import SPLITS, data_dir, view_window
-from ssp.data.windows import OBS_STEPS, PRED_STEPS, SceneWindow, windows_for_split
-from ssp.models.ssp.decoder import STATUS_LOST, DecoderConfig, decode
-from ssp.models.ssp.fields import encode_targets
+from ssp.data.semantics import load_view_mask
+from ssp.data.windows import SceneWindow, load_windows, windows_for_split
 
 log = logging.getLogger(__name__)
 
-METHODS = ("cv", "linear", "oracle", "model")
 CHAIN_TOL_M = 0.3
 CROWD_M = 0.3  # "crowded": a neighbour this close (metres) at some step 7..19
 INTERACT_M = 1.5  # the interaction subset: a neighbour this close at the last observed step
-ORACLE_AGENTS = ("all", "eval")
-ORACLE_FUTURES = ("truth", "cv")
 CHUNK_WINDOWS = 128  # windows per method call (progress logging granularity)
 PROGRESS_EVERY_S = 5.0
 
@@ -107,68 +101,8 @@ def linear_method(windows: list[SceneWindow]) -> list[np.ndarray]:
 
 # --- oracle ---------------------------------------------------------------------------------
 
-class OracleMethod:
-    """Encode the ground-truth future into fields and decode them with the real decoder.
 
-    Per window: the view's fixed raster window; targets from all agents of the window (last
-    observation = step 7, NaN for agents not listed then). ``agents="all"`` (default) decodes
-    every agent with a step-7 observation, as the service and ``--method model`` do, so agents
-    compete for peaks as they would in production; ``"eval"`` decodes only the eval agents (an
-    eval agent may then take the free peak of an undecoded neighbour: a pessimistic ceiling).
-    Chains start at step 7, step 6 gives the continuation velocity of lost agents. Rows not
-    decoded are constant velocity (not scored).
-
-    ``future="cv"`` encodes each agent's constant-velocity extrapolation (of agents observed at
-    step 7) instead of the ground truth: how well the representation carries constant velocity.
-
-    Flags: ``lost`` (decoder status) and ``crowded`` (another agent of the window is within
-    :data:`CROWD_M` of the agent at some step 7..19 in the ground truth).
-    """
-
-    def __init__(self, root: str | Path | None = None, cfg: DecoderConfig | None = None,
-                 spec: RasterSpec = DEFAULT_SPEC, agents: str = "all", future: str = "truth"
-                 ) -> None:
-        if agents not in ORACLE_AGENTS:
-            raise ValueError(f"agents must be one of {ORACLE_AGENTS}, got {agents!r}")
-        if future not in ORACLE_FUTURES:
-            raise ValueError(f"future must be one of {ORACLE_FUTURES}, got {future!r}")
-        self.future = future
-        self.root = data_dir(root)
-        self.cfg = cfg if cfg is not None else DecoderConfig()
-        self.spec = spec
-        self.agents = agents
-
-    def run(self, windows: list[SceneWindow]) -> MethodOutput:
-        preds = cv_method(windows)
-        lost_flags: list[np.ndarray] = []
-        crowded_flags: list[np.ndarray] = []
-        for w, pred in zip(windows, preds, strict=True):
-            win = view_window(w.view, self.root, self.spec)
-            cells = win.world_to_cell(w.tracks)  # [M, 20, 2]
-            fut = cells[:, OBS_STEPS:]
-            if self.future == "cv":
-                fut = win.world_to_cell(constant_velocity(w.tracks[:, :OBS_STEPS], PRED_STEPS))
-                fut[~np.isfinite(cells[:, OBS_STEPS - 1]).all(-1)] = np.nan
-            loc, assoc = encode_targets(cells[:, OBS_STEPS - 1], fut, self.spec.field_size)
-            if self.agents == "all":
-                sel = np.isfinite(w.tracks[:, OBS_STEPS - 1]).all(-1)
-            else:
-                sel = w.eval_mask
-            px = win.world_to_pixel(w.tracks[sel])
-            res = decode(loc, assoc, px[:, OBS_STEPS - 1], px[:, OBS_STEPS - 2], self.spec,
-                         self.cfg)
-            pred[sel] = win.pixel_to_world(res.positions_px)
-            lost = np.zeros(w.n_agents, dtype=bool)
-            lost[sel] = res.status == STATUS_LOST
-            lost_flags.append(lost)
-            crowded_flags.append(_crowded(w.tracks[:, OBS_STEPS - 1:], CROWD_M))
-        return MethodOutput(preds, {"lost": lost_flags, "crowded": crowded_flags})
-
-    def __call__(self, windows: list[SceneWindow]) -> list[np.ndarray]:
-        return self.run(windows).predictions
-
-
-def _crowded(tracks: np.ndarray, radius_m: float) -> np.ndarray:
+def crowded(tracks: np.ndarray, radius_m: float) -> np.ndarray:
     """``[M, T, 2]`` -> ``[M]`` bool: another agent within ``radius_m`` at some common step."""
     d = np.linalg.norm(tracks[:, None] - tracks[None], axis=-1)  # [M, M, T], NaN if absent
     d = np.where(np.isnan(d), np.inf, d)
@@ -179,57 +113,38 @@ def _crowded(tracks: np.ndarray, radius_m: float) -> np.ndarray:
 
 # --- trained model --------------------------------------------------------------------------
 
-def _load_semantics_fn() -> Callable[..., Any] | None:
-    try:
-        from ssp.data.windows import semantics  # optional: written by another work package
-    except ImportError:
-        return None
-    return getattr(semantics, "load_view_mask", None)
-
-
 class ModelMethod:
     """A trained model, run as the service runs it (see module docstring).
 
-    Agents with a finite step-7 observation are predicted by the model; the others, and those
-    the decoder reports lost, get constant velocity (flag ``fallback``).
+    Agents with a finite step-7 observation are predicted by ``predictor`` (any
+    :class:`ssp.contracts.predictor.StagedPredictor`, e.g. from
+    :func:`ssp.registry.load_predictor`); the others, and those the decoder reports lost, get
+    constant velocity (flag ``fallback``). ``decoder_overrides`` replace fields of the
+    predictor's ``decoder`` (SSP field models).
     """
 
-    def __init__(self, path: str | Path, root: str | Path | None = None, batch_size: int = 16,
-                 decoder_overrides: dict[str, Any] | None = None) -> None:
-        from ssp.contracts.predictor import load_predictor  # torch is imported only for this method
-
+    def __init__(self, predictor: StagedPredictor, root: str | Path | None = None,
+                 batch_size: int = 16, decoder_overrides: dict[str, Any] | None = None) -> None:
         self.root = data_dir(root)
         self.batch_size = int(batch_size)
-        self.predictor = load_predictor(path)
+        self.predictor = predictor
         if decoder_overrides:
             self.predictor.decoder = replace(self.predictor.decoder, **decoder_overrides)
         if (self.predictor.obs_steps, self.predictor.pred_steps) != (OBS_STEPS, PRED_STEPS):
             raise ValueError(f"model predicts {self.predictor.obs_steps} -> "
                              f"{self.predictor.pred_steps} steps; the benchmark is 8 -> 12")
         self.uses_semantics = bool(self.predictor.manifest.get("uses_semantics", False))
-        self._sem_fn = _load_semantics_fn() if self.uses_semantics else None
-        if self.uses_semantics and self._sem_fn is None:
-            log.warning("model uses semantics but ssp.data.semantics.load_view_mask is missing: "
-                        "running with empty scene masks")
         self._sem_cache: dict[str, np.ndarray | None] = {}
         self.timing_ms: dict[str, float] = {"rasterise": 0.0, "forward": 0.0, "decode": 0.0}
 
     def _semantics(self, view: str) -> np.ndarray | None:
-        if self._sem_fn is None:
+        if not self.uses_semantics:
             return None
         if view not in self._sem_cache:
-            params = inspect.signature(self._sem_fn).parameters
-            kwargs: dict[str, Any] = {}
-            if "root" in params:
-                kwargs["root"] = self.root
-            if "spec" in params:
-                kwargs["spec"] = self.predictor.spec
-            self._sem_cache[view] = self._sem_fn(view, **kwargs)
+            self._sem_cache[view] = load_view_mask(view)
         return self._sem_cache[view]
 
     def run(self, windows: list[SceneWindow]) -> MethodOutput:
-        from ssp.contracts.predictor import WindowInput
-
         preds = cv_method(windows)
         fallback = [~np.isfinite(w.tracks[:, OBS_STEPS - 1]).all(-1) for w in windows]
         covs: list[np.ndarray] | None = None
@@ -262,24 +177,6 @@ class ModelMethod:
 
     def __call__(self, windows: list[SceneWindow]) -> list[np.ndarray]:
         return self.run(windows).predictions
-
-
-def make_method(name: str, model: str | Path | None = None, root: str | Path | None = None,
-                decoder_overrides: dict[str, Any] | None = None, batch_size: int = 16,
-                oracle_agents: str = "all") -> Method:
-    """Build a built-in method by name (``cv``, ``linear``, ``oracle``, ``model``)."""
-    if name == "cv":
-        return cv_method
-    if name == "linear":
-        return linear_method
-    if name == "oracle":
-        return OracleMethod(root, DecoderConfig.from_dict(
-            {**DecoderConfig().to_dict(), **(decoder_overrides or {})}), agents=oracle_agents)
-    if name == "model":
-        if model is None:
-            raise ValueError("--method model needs --model PATH")
-        return ModelMethod(model, root, batch_size, decoder_overrides)
-    raise ValueError(f"unknown method {name!r}; choose from {METHODS}")
 
 
 # --- metrics --------------------------------------------------------------------------------
@@ -407,64 +304,14 @@ def format_table(results: dict[str, dict[str, Any]]) -> str:
 
 # --- CLI: `ssp eval` ------------------------------------------------------------------------
 
-def _parse_overrides(items: list[str]) -> dict[str, Any]:
-    names = DecoderConfig.__dataclass_fields__
-    out: dict[str, Any] = {}
-    for it in items:
-        key, sep, val = it.partition("=")
-        if not sep or key not in names:
-            raise argparse.ArgumentTypeError(f"--decoder expects KEY=VALUE with KEY in "
-                                             f"{sorted(names)}, got {it!r}")
-        default = getattr(DecoderConfig(), key)
-        out[key] = type(default)(val) if not isinstance(default, str) else val
-    return out
 
-
-def _parse_splits(text: str) -> list[str]:
-    splits = [s.strip() for s in text.split(",") if s.strip()]
-    bad = [s for s in splits if s not in SPLITS]
-    if bad or not splits:
-        raise argparse.ArgumentTypeError(f"unknown split(s) {bad}; choose from {list(SPLITS)}")
-    return splits
-
-
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Register the ``eval`` subcommand."""
-    p = subparsers.add_parser("eval", help="ADE/FDE on the ETH/UCY leave-one-out splits",
-                              description=__doc__.split("\n\n")[0])
-    p.add_argument("--method", choices=METHODS, required=True)
-    p.add_argument("--model", default=None, help="model directory (for --method model)")
-    p.add_argument("--splits", "--split", dest="splits", type=_parse_splits,
-                   default=list(SPLITS), help="comma-separated splits (default: all five)")
-    p.add_argument("--data", default=None, help="ETH/UCY directory (default: $SSP_DATA or "
-                   "../shared/datasets/ethucy)")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--batch-size", type=int, default=16, help="windows per forward (model)")
-    p.add_argument("--decoder", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a DecoderConfig field (oracle, model); repeatable")
-    p.add_argument("--oracle-agents", choices=ORACLE_AGENTS, default="all",
-                   help="oracle: decode every agent seen at step 7 (as the service does) or "
-                   "only the eval agents")
-    p.set_defaults(func=run_eval)
-    return p
-
-
-def run_eval(args: argparse.Namespace) -> int:
-    """Entry point of ``ssp eval``."""
-    if args.method == "model" and not args.model:
-        raise SystemExit("ssp eval: --method model needs --model PATH")
-    try:
-        overrides = _parse_overrides(args.decoder)
-    except argparse.ArgumentTypeError as e:
-        raise SystemExit(f"ssp eval: {e}") from e
-    root = data_dir(args.data)
-    method = make_method(args.method, args.model, root, overrides, args.batch_size,
-                         args.oracle_agents)
-    t0 = time.perf_counter()
-    results = evaluate(method, args.splits, root)
-    log.info("eval %s done in %.1f s", args.method, time.perf_counter() - t0)
-    if args.json:
-        sys.stdout.write(json.dumps(results) + "\n")
-    else:
-        sys.stdout.write(format_table(results) + "\n")
-    return 0
+def measure_metrics(predictor: StagedPredictor, split: str, root: str | Path | None = None
+                    ) -> dict[str, Any]:
+    """ADE/FDE of an exported model (``predictor``, loaded from its directory): the split's
+    test files, or the val files for ``all`` (recorded as the manifest's ``metrics``)."""
+    method = ModelMethod(predictor, root)
+    if split == "all":
+        windows = load_windows("all", "val", data_dir(root), protocol=True)
+        res = evaluate_windows(method, windows, label="all/val")
+        return {"val_files": res}
+    return {"test": evaluate(method, [split], root)[split]}

@@ -16,7 +16,8 @@ from app.main import create_app
 @pytest.fixture(scope="session")
 def model_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A store with the three synthetic models and one scene bundle ``plaza``."""
-    from ssp.data.semantics import CLASSES, SceneBundle, save_scene_bundle
+    from ssp.core.constants import CLASSES
+    from ssp.data.semantics import SceneBundle, save_scene_bundle
 
     store = tmp_path_factory.mktemp("model_store")
     write_model(store, "ssp-all", SyntheticSSP(DRIFT_CELLS))

@@ -11,8 +11,9 @@ import pytest
 from prometheus_client import REGISTRY
 
 from app.batching import Batcher, QueueFull, on_torch_thread
-from ssp.contracts.predictor import FieldPredictor, WindowInput
+from ssp.contracts.predictor import WindowInput
 from ssp.core.geometry import Window
+from ssp.models.ssp.predictor import FieldPredictor
 
 
 @pytest.fixture(scope="module")

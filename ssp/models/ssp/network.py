@@ -43,6 +43,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ssp.core.constants import OBS_STEPS, PRED_STEPS
+
 VARIANTS = ("ed", "i1", "i2", "i3", "i4")
 RESIDUALS = ("motion", "field")
 # The motion head's unit: cells per step per unit of output. Velocity changes of pedestrians
@@ -56,8 +58,8 @@ class NetConfig:
     """Network hyper-parameters (recorded in checkpoints and manifests)."""
 
     variant: str = "i3"
-    obs_steps: int = 8
-    pred_steps: int = 12
+    obs_steps: int = OBS_STEPS
+    pred_steps: int = PRED_STEPS
     enc_channels: int = 16
     dec_channels: int = 16
     nl_channels: int = 8
@@ -176,6 +178,12 @@ def cell_centres(field: Tensor) -> tuple[Tensor, Tensor]:
     ys = torch.arange(h, dtype=field.dtype, device=field.device).view(1, h, 1) + 0.5
     xs = torch.arange(w, dtype=field.dtype, device=field.device).view(1, 1, w) + 0.5
     return xs, ys
+
+
+def prior_logit(p: Tensor) -> Tensor:
+    """The logit the heads' confidence residuals are added to: ``4 (2 p - 1)`` of the prior's
+    confidence ``p`` in [0, 1] (-4 where the prior has no agent, +4 where it is certain)."""
+    return 4.0 * (2.0 * p - 1.0)
 
 
 def cv_prior(prev: Tensor, flow: Tensor, delta: Tensor | None = None,
@@ -452,17 +460,17 @@ class SSPNet(nn.Module):
                 delta = self.motion_scale * at_base_cell(out[:, 2:4], prev, centres)
                 prior, next_flow = cv_prior(prev, flow, delta, centres)
                 loc = torch.cat([prior[:, 0:2], torch.sigmoid(
-                    out[:, 0:1] + 4.0 * (2.0 * prior[:, 2:3] - 1.0))], dim=1)
+                    out[:, 0:1] + prior_logit(prior[:, 2:3]))], dim=1)
                 assoc = torch.cat([prev[:, 0:2], prev[:, 0:2] + flow + delta, torch.sigmoid(
-                    out[:, 1:2] + 4.0 * (2.0 * prev[:, 2:3] - 1.0))], dim=1)
+                    out[:, 1:2] + prior_logit(prev[:, 2:3]))], dim=1)
             else:
                 # residuals of every channel over the prior
                 prior, next_flow = cv_prior(prev, flow, None, centres)
                 loc = torch.cat([out[:, 0:2] + prior[:, 0:2], torch.sigmoid(
-                    out[:, 2:3] + 4.0 * (2.0 * prior[:, 2:3] - 1.0))], dim=1)
+                    out[:, 2:3] + prior_logit(prior[:, 2:3]))], dim=1)
                 assoc = torch.cat([out[:, 3:5] + prev[:, 0:2], out[:, 5:7] + prev[:, 0:2] + flow,
                                    torch.sigmoid(out[:, 7:8]
-                                                 + 4.0 * (2.0 * prev[:, 2:3] - 1.0))], dim=1)
+                                                 + prior_logit(prev[:, 2:3]))], dim=1)
             locs.append(loc)
             assocs.append(assoc)
             prev2 = prev

@@ -32,13 +32,7 @@ untrained network) and after every epoch.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import math
-import os
-import random
-import shlex
-import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -50,46 +44,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ssp.contracts.predictor import last_two, observed_fields
 from ssp.core.geometry import DEFAULT_SPEC, dihedral_array, dihedral_pixels
-from ssp.data.ethucy import SPLITS, data_dir, view_window
-from ssp.data.windows import SceneWindow, windows_for_split
+from ssp.core.tracks import last_two
+from ssp.data.ethucy import data_dir, view_window
+from ssp.data.windows import SceneWindow, load_windows
 from ssp.models.ssp.fields import encode_targets
-from ssp.models.ssp.network import VARIANTS, NetConfig, SSPNet
+from ssp.models.ssp.network import NetConfig, SSPNet
+from ssp.models.ssp.predictor import observed_fields
 from ssp.models.ssp.raster import rasterize
 from ssp.training.budget import TimeBudget
+from ssp.training.loop import Run, base_meta, fit, run_log, seed_everything, subsample
 
 log = logging.getLogger(__name__)
-
-TRAIN_SPLITS = (*SPLITS, "all")
-
-
-def split_files(split: str, part: str, root: Path | None = None) -> list[str]:
-    """Files of a split part; ``all`` = union over the five splits' own recordings' train/val.
-
-    For ``all`` (the production model) every recording's ``_train`` files are used for training
-    and its ``_val`` files for selection.
-    """
-    from ssp.data.ethucy import load_splits
-
-    splits = load_splits(root)
-    if split != "all":
-        return list(splits[split][part])
-    files: set[str] = set()
-    for s in SPLITS:
-        files.update(splits[s][part])
-    return sorted(files)
-
-
-def load_windows(split: str, part: str, root: Path | None, protocol: bool) -> list[SceneWindow]:
-    if split != "all":
-        return windows_for_split(split, part, root=root, protocol=protocol)
-    from ssp.data.windows import windows_for_file
-
-    out: list[SceneWindow] = []
-    for f in split_files(split, part, root):
-        out.extend(windows_for_file(f, root=root, protocol=protocol))
-    return out
 
 
 def view_masks(uses_semantics: bool) -> dict[str, np.ndarray]:
@@ -235,15 +201,6 @@ def loss_fn(loc: torch.Tensor, assoc: torch.Tensor, loc_t: torch.Tensor, assoc_t
     return total, parts
 
 
-def git_commit() -> str:
-    try:
-        return subprocess.check_output(["git", "rev-parse", "HEAD"], text=True,
-                                       cwd=Path(__file__).parent, stderr=subprocess.DEVNULL
-                                       ).strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def evaluate_checkpoint_model(model: SSPNet, windows: list[SceneWindow],
                               masks: dict[str, np.ndarray], batch: int = 20,
                               cfg: Any = None) -> dict[str, float]:
@@ -327,55 +284,6 @@ def evaluate_decoders(model: SSPNet, windows: list[SceneWindow], masks: dict[str
             for a, f, lo in sums]
 
 
-def subsample(windows: list[Any], n: int, seed: int = 0) -> list[Any]:
-    """A fixed random subset of ``n`` windows in their original order (all if ``n`` is 0)."""
-    if not n or len(windows) <= n:
-        return windows
-    rng = np.random.default_rng(seed)
-    return [windows[i] for i in sorted(rng.choice(len(windows), n, replace=False))]
-
-
-def resume_state(state_path: Path | None, model: torch.nn.Module, opt: torch.optim.Optimizer,
-                 sched: Any) -> tuple[int, int, float, list[dict[str, Any]], float]:
-    """Restore ``last.pt`` (model, optimiser, scheduler, RNG states) written by
-    :func:`save_epoch`; returns ``(epoch, step, best, history, elapsed_s)``, or a fresh start
-    when ``state_path`` is None or missing."""
-    if state_path is None or not state_path.exists():
-        return 0, 0, math.inf, [], 0.0
-    st = torch.load(state_path, map_location="cpu", weights_only=False)
-    model.load_state_dict(st["model"])
-    opt.load_state_dict(st["opt"])
-    sched.load_state_dict(st["sched"])
-    random.setstate(st["py_rng"])
-    np.random.set_state(st["np_rng"])
-    torch.set_rng_state(st["torch_rng"])
-    log.info("resumed from %s at epoch %d step %d (best val ADE %.4f)", state_path, st["epoch"],
-             st["step"], st["best"])
-    return st["epoch"], st["step"], st["best"], st["history"], st.get("elapsed_s", 0.0)
-
-
-def save_epoch(out: Path, state_path: Path, model: torch.nn.Module,
-               opt: torch.optim.Optimizer, sched: Any, meta: dict[str, Any], epoch: int,
-               step: int, val: dict[str, float], best: float, history: list[dict[str, Any]],
-               t_start: float) -> float:
-    """End-of-epoch bookkeeping shared by every trainer: ``epochNNN.pt``, ``best.pt`` when the
-    validation ADE improved, ``last.pt`` with optimiser / scheduler / RNG state for
-    ``--resume``, and ``history.json``. Returns the best validation ADE so far."""
-    ckpt = {"model": model.state_dict(), "meta": meta, "epoch": epoch, "val": val}
-    torch.save(ckpt, out / f"epoch{epoch:03d}.pt")
-    if val["ade"] < best:
-        best = val["ade"]
-        torch.save(ckpt, out / "best.pt")
-        log.info("new best val ADE %.4f m", best)
-    torch.save({"model": model.state_dict(), "opt": opt.state_dict(),
-                "sched": sched.state_dict(), "epoch": epoch, "step": step, "best": best,
-                "history": history, "elapsed_s": time.time() - t_start,
-                "py_rng": random.getstate(), "np_rng": np.random.get_state(),
-                "torch_rng": torch.get_rng_state()}, state_path)
-    (out / "history.json").write_text(json.dumps(history, indent=1))
-    return best
-
-
 def train_step(model: SSPNet, opt: torch.optim.Optimizer, samples: list[Sample],
                args: argparse.Namespace, vector_weight: float, autocast: bool
                ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -395,15 +303,10 @@ def train_step(model: SSPNet, opt: torch.optim.Optimizer, samples: list[Sample],
 def run_meta(args: argparse.Namespace, cfg: NetConfig, root: Path, vector_weight: float
              ) -> dict[str, Any]:
     """The ``meta`` block of every checkpoint: how to rebuild and reproduce the run."""
-    return {
-        "split": args.split, "variant": args.variant, "net": cfg.to_dict(), "seed": args.seed,
-        "command": "ssp " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
-        "train_files": split_files(args.split, "train", root),
-        "val_files": split_files(args.split, "val", root),
-        "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
-        "traj_weight": args.traj_weight, "vector_weight": vector_weight,
-        "conf_weight": args.conf_weight, "residual": args.residual,
-    }
+    return {"split": args.split, "variant": args.variant, "net": cfg.to_dict(),
+            **base_meta(args, root), "traj_weight": args.traj_weight,
+            "vector_weight": vector_weight, "conf_weight": args.conf_weight,
+            "residual": args.residual}
 
 
 def run_epoch(model: SSPNet, opt: torch.optim.Optimizer, train_w: list[SceneWindow],
@@ -449,14 +352,12 @@ def train(args: argparse.Namespace) -> Path:
     """Run (or resume) a training run; returns the path of the best checkpoint."""
     out = Path(args.out or f"runs/{args.variant}-{args.split}")
     out.mkdir(parents=True, exist_ok=True)
-    handler = logging.FileHandler(out / "train.log")
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
-    logging.getLogger().addHandler(handler)
-    logging.getLogger().setLevel(logging.INFO)
-    torch.set_num_threads(args.threads)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    with run_log(out):
+        return _train(args, out)
+
+
+def _train(args: argparse.Namespace, out: Path) -> Path:
+    seed_everything(args.seed, args.threads)
     root = data_dir(args.data)
     cfg = NetConfig(variant=args.variant, enc_channels=args.channels, dec_channels=args.channels,
                     residual=args.residual)
@@ -471,121 +372,17 @@ def train(args: argparse.Namespace) -> Path:
     val_w = subsample(val_w, args.val_windows)
     log.info("split %s: %d train windows, %d val windows; variant %s; %d params", args.split,
              len(train_w), len(val_w), args.variant, sum(p.numel() for p in model.parameters()))
-    state_path = out / "last.pt"
-    epoch0, step, best, history, elapsed0 = resume_state(
-        state_path if args.resume else None, model, opt, sched)
-    meta = run_meta(args, cfg, root, vector_weight)
-    t_start = time.time() - elapsed0
-    budget = TimeBudget(args.max_minutes * 60, t_start)
+    run = Run(out, model, opt, sched, run_meta(args, cfg, root, vector_weight), args.seed,
+              args.epochs, args.max_minutes).start(args.resume)
 
-    def end_epoch(epoch: int, train_parts: dict[str, float], partial: bool = False) -> float:
-        """Validate, record, log and checkpoint; returns the best validation ADE so far."""
-        t_val = time.time()
-        val = evaluate_checkpoint_model(model, val_w, masks)
-        budget.note_validation(time.time() - t_val)
-        rec = {"epoch": epoch, "step": step, "elapsed_min": (time.time() - t_start) / 60,
-               "lr": opt.param_groups[0]["lr"], "train": train_parts, "val": val,
-               "partial": partial}
-        history.append(rec)
-        log.info("epoch %d%s done: %s", epoch, " (untrained)" if epoch == 0 else "",
-                 json.dumps(rec))
-        return save_epoch(out, state_path, model, opt, sched, meta, epoch, step, val, best,
-                          history, t_start)
+    def epoch_fn(epoch: int, rng: np.random.Generator, step: int
+                 ) -> tuple[dict[str, float], int, int]:
+        return run_epoch(model, opt, train_w, masks, rng, args, vector_weight, run.budget,
+                         epoch, step)
 
-    if not history:
-        # Epoch 0: the untrained network is the constant-velocity prior in field space; it
-        # takes part in model selection, so training only replaces it when val improves.
-        best = end_epoch(0, {})
-    rng = np.random.default_rng(args.seed + epoch0)
-    for epoch in range(epoch0, args.epochs):
-        if budget.must_stop():
-            log.info("time budget of %.2f min reached", args.max_minutes)
-            break
-        sums, done, n_batches = run_epoch(model, opt, train_w, masks, rng, args, vector_weight,
-                                          budget, epoch, step)
-        step += done
-        partial = done < n_batches
-        if partial and done == 0:
-            log.info("time budget of %.2f min reached before epoch %d", args.max_minutes,
-                     epoch + 1)
-            break
-        sched.step()
-        best = end_epoch(epoch + 1, {k_: v / max(done, 1) for k_, v in sums.items()}, partial)
-        if partial:
-            log.info("time budget of %.2f min reached after %d of %d steps of epoch %d "
-                     "(validated and checkpointed as epoch %d)", args.max_minutes, done,
-                     n_batches, epoch + 1, epoch + 1)
-            break
-        rng = np.random.default_rng(args.seed + epoch + 1)
-    log.info("done: best val ADE %.4f m", best)
-    return out / "best.pt"
+    # Epoch 0: the untrained network is the constant-velocity prior in field space; it takes
+    # part in model selection, so training only replaces it when val improves.
+    return fit(run, epoch_fn, lambda: evaluate_checkpoint_model(model, val_w, masks),
+               validate_untrained=True)
 
 
-def _run(args: argparse.Namespace) -> int:
-    if getattr(args, "readout", "fields") == "agent":
-        from ssp.models.ssp.train_readout import train_readout  # imports this module: load lazily
-
-        train_readout(args)
-        return 0
-    if args.variant == "slstm":
-        from ssp.models.social_lstm.model import train as train_slstm
-
-        train_slstm(args)
-        return 0
-    train(args)
-    return 0
-
-
-def add_parser(sub: Any) -> None:
-    p = sub.add_parser("train", help="train an SSP network on a leave-one-out split or 'all'")
-    p.add_argument("--split", required=True, choices=TRAIN_SPLITS)
-    p.add_argument("--variant", default="i3", choices=(*VARIANTS, "slstm"),
-                   help="SSP network variant, or slstm (the Social-LSTM peer, ssp.models.social_lstm.model)")
-    p.add_argument("--out", default=None, help="run directory (default runs/<variant>-<split>)")
-    p.add_argument("--data", default=None, help="ETH/UCY directory (default: SSP_DATA)")
-    p.add_argument("--epochs", type=int, default=30)
-    p.add_argument("--epoch-windows", type=int, default=0,
-                   help="windows drawn per epoch (0 = all train windows)")
-    p.add_argument("--val-windows", type=int, default=300,
-                   help="validation windows used for model selection (0 = all)")
-    p.add_argument("--max-minutes", type=float, default=0.0,
-                   help="wall-clock budget of the whole run, validations included (0 = none): "
-                        "checked before every step, a partial last epoch is validated and "
-                        "checkpointed")
-    p.add_argument("--batch-size", type=int, default=20)
-    p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--lr-step", type=int, default=4, help="epochs between lr decays")
-    p.add_argument("--lr-gamma", type=float, default=0.5)
-    p.add_argument("--channels", type=int, default=16)
-    p.add_argument("--traj-weight", type=float, default=2.0,
-                   help="weight of the trajectory loss (ADE of the differentiable association "
-                        "read-out, cells) added to the field MSE; 0 = fields only")
-    p.add_argument("--vector-weight", type=float, default=None,
-                   help="weight of the field vectors' MSE (default: 0 with the motion head, "
-                        "whose vectors follow from the positions, 1 with --residual field)")
-    p.add_argument("--conf-weight", type=float, default=1.0,
-                   help="weight of the confidences' MSE; 0 keeps them at the prior's (the "
-                        "motion head then learns velocity changes from the trajectory loss "
-                        "only; every shipped I3 model used 0)")
-    p.add_argument("--residual", default="motion", choices=("motion", "field"),
-                   help="what the head predicts over the constant-velocity prior: each agent's "
-                        "velocity change + confidences (motion), or all field channels (field)")
-    p.add_argument("--readout", default="fields", choices=("fields", "agent"),
-                   help="fields: the paper's future-motion decoder (fields decoded into tracks); "
-                        "agent: per-agent read-out of the dense features (ssp.models.ssp.readout)")
-    p.add_argument("--nll-weight", type=float, default=0.1,
-                   help="agent read-out: weight of the covariances' Gaussian NLL")
-    p.add_argument("--scale-aug", type=float, default=0.0,
-                   help="agent read-out: scale each training window about its centre by a "
-                        "random factor in [1 - x, 1 + x] (speeds and distances alike)")
-    p.add_argument("--no-context", action="store_true",
-                   help="agent read-out without dense features (the agent-only ablation)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=int(os.environ.get("SSP_THREADS", "2")))
-    p.add_argument("--bf16", action="store_true", help="bf16 autocast for the forward pass")
-    p.add_argument("--resume", action="store_true")
-    p.add_argument("--no-progress", action="store_true")
-    from ssp.models.social_lstm.model import add_slstm_arguments
-
-    add_slstm_arguments(p)
-    p.set_defaults(func=_run)

@@ -33,25 +33,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ssp.core.constants import OBS_STEPS, PRED_STEPS
 from ssp.core.geometry import DEFAULT_SPEC, dihedral_array, dihedral_pixels
 from ssp.data.ethucy import data_dir, view_window
-from ssp.data.windows import SceneWindow
+from ssp.data.windows import SceneWindow, load_windows, split_files
 from ssp.models.ssp.network import NetConfig
 from ssp.models.ssp.raster import rasterize
 from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet, gaussian_nll
-from ssp.models.ssp.train import (
-    git_commit,
-    load_windows,
-    resume_state,
-    save_epoch,
-    split_files,
-    subsample,
-    view_masks,
-)
+from ssp.models.ssp.train import view_masks
+from ssp.training.loop import git_commit, resume_state, save_epoch, subsample
 
 log = logging.getLogger(__name__)
 
-OBS, PRED = 8, 12
+OBS, PRED = OBS_STEPS, PRED_STEPS
 
 
 @dataclass

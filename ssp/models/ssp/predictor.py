@@ -1,0 +1,187 @@
+"""The SSP TorchScript models behind the service and ``ssp eval --method model``.
+
+A model directory holds ``model.pt`` (TorchScript) and ``manifest.json``. The TorchScript module's
+contract (what :mod:`ssp.models.ssp.network` exports):
+
+    forward(occupancy [B, 8, 256, 256] float32 in {0, 1},
+            semantics [B, 5, 256, 256] float32 in {0, 1} (zeros = no scene map),
+            l_obs     [B, 5, 64, 64]  float32: the localization field of the last observation
+                                      (dx, dy, p) and the owning agent's last displacement per
+                                      step (vx, vy, cells) in the same cells)
+        -> (loc [B, 12, 3, 64, 64], assoc [B, 12, 5, 64, 64]) float32
+
+:class:`FieldPredictor` runs rasterise -> forward -> decode for a batch of windows and reports the
+time of each stage separately (network time and decode time, as openpifpaf does);
+:class:`ReadoutPredictor` is the agent read-out (positions and covariances per agent).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ssp.contracts.predictor import StagedPredictor, WindowInput, WindowOutput
+from ssp.core.calibration import apply_power, within_radius
+from ssp.core.constants import N_CLASSES, STEP_S
+from ssp.core.geometry import RasterSpec, Window
+from ssp.models.ssp.decoder import STATUS_LOST, DecoderConfig, decode
+from ssp.models.ssp.fields import encode_observation
+from ssp.models.ssp.raster import rasterize
+
+log = logging.getLogger(__name__)
+
+
+def observed_fields(last_px: np.ndarray, prev_px: np.ndarray, stride: int, grid: int
+                    ) -> np.ndarray:
+    """``[5, g, g]`` ``l_obs`` input from :func:`last_two`'s ``last_px``, ``prev_px`` ``[N, 2]``:
+    the localization field of the last observation and each agent's last displacement per step
+    in its cells (:func:`ssp.models.ssp.fields.encode_observation`; 0 for agents with one observation)."""
+    vel = np.where(np.isfinite(prev_px).all(-1, keepdims=True), last_px - prev_px, 0.0)
+    return encode_observation(last_px / stride, vel / stride, grid)
+
+
+class TorchScriptPredictor(StagedPredictor):
+    """A loaded TorchScript model with its manifest: raster spec, steps, name, calibration."""
+
+    def __init__(self, module: torch.jit.ScriptModule, manifest: dict[str, Any]) -> None:
+        self.module = module
+        self.manifest = manifest
+        self.spec = RasterSpec.from_dict(manifest["raster"])
+        self.obs_steps = int(manifest.get("obs_steps", 8))
+        self.pred_steps = int(manifest.get("pred_steps", 12))
+        self.step_s = float(manifest.get("step_s", STEP_S))
+        self.name = str(manifest.get("name", "ssp"))
+        self.version = str(manifest.get("version", "0"))
+        self.calibration = manifest.get("calibration")
+
+    @classmethod
+    def load(cls, path: str | Path) -> TorchScriptPredictor:
+        """Load ``model.pt`` + ``manifest.json`` from a model directory (or a model.pt path)."""
+        p = Path(path)
+        model_dir = p if p.is_dir() else p.parent
+        pt = model_dir / "model.pt" if p.is_dir() else p
+        manifest = json.loads((model_dir / "manifest.json").read_text())
+        module = torch.jit.load(str(pt), map_location="cpu")
+        module.eval()
+        return cls(module, manifest)
+
+    def warmup(self, n: int = 2) -> None:
+        """Run a few forward passes on an empty window (TorchScript profiles on first calls)."""
+        w = Window(0.0, 0.0, self.spec)
+        item = WindowInput(w, np.full((1, self.obs_steps, 2), self.spec.extent_m / 2))
+        for _ in range(n):
+            self.predict([item])
+
+    def occupancy(self, items: list[WindowInput]) -> tuple[np.ndarray, np.ndarray]:
+        """``occupancy [B, T, S, S]`` and ``semantics [B, 5, S, S]`` float32 of a batch."""
+        b, s = len(items), self.spec.size
+        occ = np.zeros((b, self.obs_steps, s, s), dtype=np.float32)
+        sem = np.zeros((b, N_CLASSES, s, s), dtype=np.float32)
+        for i, it in enumerate(items):
+            occ[i] = rasterize(it.pixels[0], self.spec)
+            if it.semantics is not None:
+                sem[i] = it.semantics
+        return occ, sem
+
+
+class FieldPredictor(TorchScriptPredictor):
+    """An SSP model with the paper's field read-out: decoder thresholds from the manifest."""
+
+    def __init__(self, module: torch.jit.ScriptModule, manifest: dict[str, Any]) -> None:
+        super().__init__(module, manifest)
+        self.decoder = DecoderConfig.from_dict(manifest.get("decoder", {}))
+
+    # -- stages ---------------------------------------------------------------------------
+
+    def rasterise(self, items: list[WindowInput]
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Inputs of the network: ``occupancy [B,8,S,S]``, ``semantics [B,5,S,S]``,
+        ``l_obs [B,5,g,g]`` (float32 tensors)."""
+        b, g = len(items), self.spec.field_size
+        occ, sem = self.occupancy(items)
+        lobs = np.zeros((b, 5, g, g), dtype=np.float32)
+        for i, it in enumerate(items):
+            _, last, prev = it.pixels
+            lobs[i] = observed_fields(last, prev, self.spec.field_stride, g)
+        return torch.from_numpy(occ), torch.from_numpy(sem), torch.from_numpy(lobs)
+
+    def forward(self, occ: torch.Tensor, sem: torch.Tensor, lobs: torch.Tensor
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Network pass: ``(loc [B,12,3,g,g], assoc [B,12,5,g,g])`` as numpy float32."""
+        with torch.inference_mode():
+            loc, assoc = self.module(occ, sem, lobs)
+        return loc.float().numpy(), assoc.float().numpy()
+
+    def decode(self, items: list[WindowInput], loc: np.ndarray, assoc: np.ndarray
+               ) -> list[WindowOutput]:
+        outs: list[WindowOutput] = []
+        for i, it in enumerate(items):
+            _, last, prev = it.pixels
+            res = decode(loc[i], assoc[i], last, prev, self.spec, self.decoder)
+            outs.append(WindowOutput(
+                positions_m=it.window.pixel_to_world(res.positions_px),
+                confidence=res.confidence,
+                lost=res.status == STATUS_LOST,
+                lost_step=res.lost_step,
+            ))
+        return outs
+
+
+class ReadoutPredictor(TorchScriptPredictor):
+    """An SSP model with the agent read-out (:mod:`ssp.models.ssp.readout`): positions and calibrated
+    covariances per agent, no field decoding. TorchScript contract:
+
+        forward(occupancy [B, 8, S, S], semantics [B, 5, S, S],
+                tracks [B, N, 8, 2] raster pixels, NaN = missing, padding rows all NaN)
+            -> (positions [B, N, 12, 2] px, covariance [B, N, 12, 3] px^2 as (xx, xy, yy))
+
+    ``confidence`` is :func:`ssp.core.calibration.within_radius` of the calibrated covariance: the
+    probability that the agent is within 0.5 m of the returned position at that step.
+    """
+
+    def rasterise(self, items: list[WindowInput]
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        occ, sem = self.occupancy(items)
+        n = max(1, max(len(it.tracks_m) for it in items))
+        tracks = np.full((len(items), n, self.obs_steps, 2), np.nan, dtype=np.float32)
+        for i, it in enumerate(items):
+            tracks[i, :len(it.tracks_m)] = it.pixels[0]
+        return torch.from_numpy(occ), torch.from_numpy(sem), torch.from_numpy(tracks)
+
+    def forward(self, occ: torch.Tensor, sem: torch.Tensor, tracks: torch.Tensor
+                ) -> tuple[np.ndarray, np.ndarray]:
+        with torch.inference_mode():
+            pos, cov = self.module(occ, sem, tracks)
+        return pos.double().numpy(), cov.double().numpy()
+
+    def decode(self, items: list[WindowInput], pos: np.ndarray, cov: np.ndarray
+               ) -> list[WindowOutput]:
+        params = (self.calibration or {}).get("model_power")
+        res2 = self.spec.resolution ** 2
+        outs: list[WindowOutput] = []
+        for i, it in enumerate(items):
+            n = len(it.tracks_m)
+            c = apply_power(cov[i, :n] * res2, params)
+            outs.append(WindowOutput(
+                positions_m=it.window.pixel_to_world(pos[i, :n]),
+                confidence=within_radius(c),
+                lost=np.zeros(n, bool), lost_step=np.full(n, -1, np.int64), covariance_m2=c))
+        return outs
+
+
+def load_ssp_model(path: str | Path, manifest: dict[str, Any] | None = None
+                   ) -> FieldPredictor | ReadoutPredictor:
+    """An SSP model directory (or its model.pt) as the predictor its manifest asks for:
+    :class:`ReadoutPredictor` with ``readout: agent``, else :class:`FieldPredictor`."""
+    if manifest is None:
+        p = Path(path)
+        model_dir = p if p.is_dir() else p.parent
+        manifest = json.loads((model_dir / "manifest.json").read_text())
+    if manifest.get("readout") == "agent":
+        return ReadoutPredictor.load(path)
+    return FieldPredictor.load(path)
