@@ -9,25 +9,31 @@
 
 from __future__ import annotations
 
-import json
+from collections.abc import Callable
 from pathlib import Path
 
+from ssp.contracts.manifest import Manifest
 from ssp.contracts.predictor import StagedPredictor
 from ssp.models.social_lstm.predictor import TrackPredictor
 from ssp.models.ssp.predictor import load_ssp_model
+
+#: ``manifest.kind`` -> the loader of that model package (one entry per kind of
+#: :data:`ssp.contracts.manifest.KINDS`).
+LOADERS: dict[str, Callable[[str | Path], StagedPredictor]] = {
+    "ssp": load_ssp_model,
+    "social-lstm": TrackPredictor.load,
+}
 
 
 def load_predictor(path: str | Path) -> StagedPredictor:
     """Load a model directory (or its model.pt) with the predictor its manifest asks for.
 
-    ``manifest["kind"]``: absent or ``"ssp"`` -> :func:`ssp.models.ssp.predictor.load_ssp_model`
-    (a ``FieldPredictor``, or a ``ReadoutPredictor`` when ``manifest["readout"]`` is ``"agent"``); ``"social-lstm"`` ->
-    :class:`ssp.models.social_lstm.predictor.TrackPredictor` (same ``load/predict/warmup`` interface and
-    attributes).
+    ``manifest["kind"]`` picks the loader of :data:`LOADERS` (module docstring).
 
     Raises:
         FileNotFoundError: no manifest.json or model.pt at ``path``.
-        ValueError: unknown kind.
+        ssp.contracts.manifest.ManifestError: a malformed manifest or an unknown kind (a
+            ValueError naming the file and the field).
     """
     p = Path(path)
     model_dir = p if p.is_dir() or not p.exists() else p.parent
@@ -37,11 +43,4 @@ def load_predictor(path: str | Path) -> StagedPredictor:
     pt = model_dir / "model.pt" if p.is_dir() else p
     if not pt.is_file():
         raise FileNotFoundError(f"{model_dir} has a manifest.json but no {pt.name}")
-    manifest = json.loads((model_dir / "manifest.json").read_text())
-    kind = manifest.get("kind") or "ssp"
-    if kind == "ssp":
-        return load_ssp_model(path, manifest)
-    if kind == "social-lstm":
-        return TrackPredictor.load(path)
-    raise ValueError(f"{model_dir}: unknown model kind {kind!r} (expected 'ssp' or "
-                     "'social-lstm')")
+    return LOADERS[Manifest.read(model_dir).kind](path)  # kind is validated: one of KINDS

@@ -16,6 +16,7 @@ from typing import Any
 
 import torch
 
+from ssp.contracts.manifest import write_manifest
 from ssp.core.errors import UserError
 from ssp.models.social_lstm import export as social_lstm
 from ssp.models.ssp.export import export, export_readout
@@ -69,7 +70,7 @@ def flag_untrained(out: Path, manifest: dict[str, Any]) -> dict[str, Any]:
     warn about it; returns the manifest."""
     untrained = (manifest.get("training") or {}).get("epoch") == 0
     manifest["untrained"] = untrained
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    write_manifest(out, manifest)
     if untrained:
         msg = (f"WARNING: {manifest['name']} is the UNTRAINED network (epoch 0 was kept: no "
                "epoch beat it on validation); train longer (--max-minutes, --epoch-windows) "

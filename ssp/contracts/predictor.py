@@ -1,17 +1,13 @@
-"""Inference core shared by `ssp eval --method model` and the HTTP service.
+"""What every served model is: the contract between the models, ``ssp eval`` and the service.
 
-A model directory holds ``model.pt`` (TorchScript) and ``manifest.json``. The TorchScript module's
-contract (what :mod:`ssp.models.ssp.network` exports):
-
-    forward(occupancy [B, 8, 256, 256] float32 in {0, 1},
-            semantics [B, 5, 256, 256] float32 in {0, 1} (zeros = no scene map),
-            l_obs     [B, 5, 64, 64]  float32: the localization field of the last observation
-                                      (dx, dy, p) and the owning agent's last displacement per
-                                      step (vx, vy, cells) in the same cells)
-        -> (loc [B, 12, 3, 64, 64], assoc [B, 12, 5, 64, 64]) float32
-
-:class:`FieldPredictor` runs rasterise -> forward -> decode for a batch of windows and reports the
-time of each stage separately (network time and decode time, as openpifpaf does).
+A model answers a batch of raster windows (:class:`WindowInput`: observed tracks in metres, an
+optional scene mask) with one :class:`WindowOutput` per window (positions in metres, a
+confidence per step, lost flags, optionally covariances in m^2). :class:`Predictor` is that
+contract as a protocol; :class:`StagedPredictor` implements ``predict`` as three stages timed
+separately (``rasterise`` -> ``forward`` -> ``decode``: network time and decode time apart, as
+openpifpaf does), which the service's batch worker also calls one by one. The models' own
+predictors (:mod:`ssp.models.ssp.predictor`, :mod:`ssp.models.social_lstm.predictor`) fill in
+the stages; :mod:`ssp.registry` picks one by the manifest's ``kind``.
 """
 
 from __future__ import annotations
@@ -20,12 +16,15 @@ import functools
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+import torch
 
+from ssp.contracts.manifest import Manifest
 from ssp.core.calibration import cv_covariance
-from ssp.core.geometry import Window
+from ssp.core.geometry import RasterSpec, Window
 from ssp.core.tracks import last_two
 
 log = logging.getLogger(__name__)
@@ -86,6 +85,26 @@ class BatchOutput:
     timing_ms: dict[str, float] = field(default_factory=dict)
 
 
+@runtime_checkable
+class Predictor(Protocol):
+    """A loaded model as ``ssp eval`` and the service use it (units: metres, seconds)."""
+
+    name: str
+    version: str
+    obs_steps: int
+    pred_steps: int
+    step_s: float
+    spec: RasterSpec
+    manifest: dict[str, Any]
+    calibration: dict[str, Any] | None
+
+    def predict(self, items: list[WindowInput]) -> BatchOutput: ...
+
+    def warmup(self, n: int = 2) -> None: ...
+
+    def fallback_covariance(self, tracks_m: np.ndarray) -> np.ndarray | None: ...
+
+
 class StagedPredictor:
     """What the service and ``ssp eval`` call: ``rasterise`` (inputs of the network),
     ``forward`` (one pass over the batch) and ``decode`` (back to metres), timed separately by
@@ -94,6 +113,20 @@ class StagedPredictor:
 
     # the manifest's ``calibration`` block (:mod:`ssp.core.calibration`), None without uncertainty
     calibration: dict[str, Any] | None = None
+
+    def describe(self, manifest: Manifest | dict[str, Any]) -> None:
+        """Take name, version, steps, raster spec and calibration from the (validated)
+        manifest; ``self.manifest`` is its whole JSON object, ``self.meta`` the typed view."""
+        meta = manifest if isinstance(manifest, Manifest) else Manifest.from_dict(manifest)
+        self.meta = meta
+        self.manifest = meta.raw
+        self.spec = meta.raster
+        self.obs_steps = meta.obs_steps
+        self.pred_steps = meta.pred_steps
+        self.step_s = meta.step_s
+        self.name = meta.name
+        self.version = meta.version
+        self.calibration = meta.calibration
 
     def fallback_covariance(self, tracks_m: np.ndarray) -> np.ndarray | None:
         """``[N, pred_steps, 3]`` m^2: the calibrated constant-velocity covariance for agents
@@ -126,3 +159,25 @@ class StagedPredictor:
                                   "decode": (t3 - t2) * 1e3})
 
 
+def load_torchscript(path: str | Path, kind: str | None = None
+                     ) -> tuple[torch.jit.ScriptModule, Manifest]:
+    """``model.pt`` (eval mode, on the CPU) and the validated manifest of a model directory,
+    or of a ``model.pt`` path with its ``manifest.json`` beside it; ``kind``: the manifest
+    must say this kind (:meth:`Manifest.read`).
+
+    Raises:
+        FileNotFoundError: no manifest.json or model.pt there.
+        ManifestError: the manifest is malformed (names the file and the field).
+        ValueError: ``model.pt`` is not a TorchScript archive (names the file).
+    """
+    p = Path(path)
+    model_dir = p if p.is_dir() else p.parent
+    pt = model_dir / "model.pt" if p.is_dir() else p
+    manifest = Manifest.read(model_dir, kind)
+    try:
+        module = torch.jit.load(str(pt), map_location="cpu")
+    except RuntimeError as e:  # torch names neither the file nor the cause in one line
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ValueError(f"{pt}: not a TorchScript model: {first}") from e
+    module.eval()
+    return module, manifest

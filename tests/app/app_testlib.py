@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from app.settings import Settings
+from ssp.contracts.manifest import write_manifest
 from ssp.core.geometry import RasterSpec, Window
 from ssp.models.ssp.decoder import DecoderConfig
 from ssp.models.ssp.fields import ASSOCIATION, LOCALIZATION
@@ -78,7 +79,7 @@ def write_model(store: Path, name: str, module: torch.nn.Module, uses_semantics:
         "fields": {"localization": LOCALIZATION.to_dict(), "association": ASSOCIATION.to_dict()},
         "uses_semantics": uses_semantics,
     }
-    (d / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    write_manifest(d, manifest)
     return d
 
 
@@ -151,5 +152,5 @@ def write_readout_model(store: Path, name: str) -> Path:
     d = write_model(store, name, SyntheticReadout())
     manifest = json.loads((d / "manifest.json").read_text())
     manifest.update({"readout": "agent", "calibration": CALIBRATION})
-    (d / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    write_manifest(d, manifest)
     return d

@@ -5,19 +5,18 @@ from __future__ import annotations
 
 import datetime as dt
 import hashlib
-import json
 import logging
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from ssp.contracts.manifest import MANIFEST_VERSION, write_manifest
 from ssp.core.constants import STEP_S
 from ssp.core.geometry import DEFAULT_SPEC
 from ssp.evaluation.benchmark import measure_metrics
 from ssp.models.social_lstm.model import (
     KIND,
-    MANIFEST_VERSION,
     VARIANT,
     SLSTMConfig,
     SocialLSTM,
@@ -95,9 +94,9 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
     manifest = build_manifest(model, meta, ckpt, name or default_name(meta["split"]),
                               version or dt.date.today().strftime("%Y.%m.%d"),
                               hashlib.sha256(pt.read_bytes()).hexdigest())
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    write_manifest(out, manifest)
     if evaluate_metrics:
         manifest["metrics"] = measure_metrics(TrackPredictor.load(out), meta["split"])
-        (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+        write_manifest(out, manifest)
     log.info("exported %s to %s", manifest["name"], out)
     return manifest

@@ -61,7 +61,6 @@ log = logging.getLogger(__name__)
 
 KIND = "social-lstm"
 VARIANT = "slstm"
-MANIFEST_VERSION = 1
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,6 @@ over the TorchScript module of :mod:`ssp.models.social_lstm.model` (I/O contract
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -12,9 +11,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from ssp.contracts.predictor import StagedPredictor, WindowInput, WindowOutput
-from ssp.core.constants import OBS_STEPS, PRED_STEPS, STEP_S
-from ssp.core.geometry import DEFAULT_SPEC, RasterSpec, Window
+from ssp.contracts.manifest import Manifest
+from ssp.contracts.predictor import StagedPredictor, WindowInput, WindowOutput, load_torchscript
+from ssp.core.geometry import Window
 from ssp.models.social_lstm.model import KIND, fill_gaps
 
 log = logging.getLogger(__name__)
@@ -32,29 +31,16 @@ class TrackPredictor(StagedPredictor):
 
     kind = KIND
 
-    def __init__(self, module: torch.jit.ScriptModule, manifest: dict[str, Any]) -> None:
+    def __init__(self, module: torch.jit.ScriptModule, manifest: Manifest | dict[str, Any]
+                 ) -> None:
         self.module = module
-        self.manifest = manifest
-        self.spec = RasterSpec.from_dict(manifest.get("raster", DEFAULT_SPEC.to_dict()))
+        self.describe(manifest)
         self.decoder = None
-        self.obs_steps = int(manifest.get("obs_steps", OBS_STEPS))
-        self.pred_steps = int(manifest.get("pred_steps", PRED_STEPS))
-        self.step_s = float(manifest.get("step_s", STEP_S))
-        self.name = str(manifest.get("name", "slstm"))
-        self.version = str(manifest.get("version", "0"))
 
     @classmethod
     def load(cls, path: str | Path) -> TrackPredictor:
         """Load ``model.pt`` + ``manifest.json`` from a model directory (or a model.pt path)."""
-        p = Path(path)
-        model_dir = p if p.is_dir() else p.parent
-        pt = model_dir / "model.pt" if p.is_dir() else p
-        manifest = json.loads((model_dir / "manifest.json").read_text())
-        if manifest.get("kind") != KIND:
-            raise ValueError(f"{model_dir} is not a {KIND} model (kind={manifest.get('kind')!r})")
-        module = torch.jit.load(str(pt), map_location="cpu")
-        module.eval()
-        return cls(module, manifest)
+        return cls(*load_torchscript(path, KIND))
 
     # -- stages ---------------------------------------------------------------------------
 

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ssp.contracts.manifest import MANIFEST_VERSION, write_manifest
 from ssp.core.calibration import apply_power, fit_cv_covariance, fit_power, report
 from ssp.core.constants import STEP_S
 from ssp.core.geometry import DEFAULT_SPEC
@@ -36,7 +37,6 @@ from ssp.training.loop import subsample, training_record
 
 log = logging.getLogger(__name__)
 
-MANIFEST_VERSION = 1
 
 
 def load_checkpoint(path: str | Path) -> tuple[SSPNet, dict[str, Any]]:
@@ -150,10 +150,10 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
                                   DEFAULT_SPEC.field_size]},
         },
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    write_manifest(out, manifest)
     if evaluate_metrics:
         manifest["metrics"] = measure_metrics(load_ssp_model(out), meta["split"])
-        (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+        write_manifest(out, manifest)
     log.info("exported %s to %s", manifest["name"], out)
     return manifest
 
@@ -215,10 +215,10 @@ def export_readout(checkpoint: str | Path, out_dir: str | Path, name: str | None
                         "covariance": [None, None, cfg.pred_steps, 3]},
         },
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    write_manifest(out, manifest)
     if evaluate_metrics:
         manifest["metrics"] = measure_metrics(load_ssp_model(out), meta["split"])
-        (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+        write_manifest(out, manifest)
     log.info("exported %s to %s", manifest["name"], out)
     return manifest
 

@@ -17,7 +17,6 @@ time of each stage separately (network time and decode time, as openpifpaf does)
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -25,10 +24,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from ssp.contracts.predictor import StagedPredictor, WindowInput, WindowOutput
+from ssp.contracts.manifest import Manifest
+from ssp.contracts.predictor import StagedPredictor, WindowInput, WindowOutput, load_torchscript
 from ssp.core.calibration import apply_power, within_radius
-from ssp.core.constants import N_CLASSES, STEP_S
-from ssp.core.geometry import RasterSpec, Window
+from ssp.core.constants import N_CLASSES
+from ssp.core.geometry import Window
 from ssp.models.ssp.decoder import STATUS_LOST, DecoderConfig, decode
 from ssp.models.ssp.fields import encode_observation
 from ssp.models.ssp.raster import rasterize
@@ -48,27 +48,15 @@ def observed_fields(last_px: np.ndarray, prev_px: np.ndarray, stride: int, grid:
 class TorchScriptPredictor(StagedPredictor):
     """A loaded TorchScript model with its manifest: raster spec, steps, name, calibration."""
 
-    def __init__(self, module: torch.jit.ScriptModule, manifest: dict[str, Any]) -> None:
+    def __init__(self, module: torch.jit.ScriptModule, manifest: Manifest | dict[str, Any]
+                 ) -> None:
         self.module = module
-        self.manifest = manifest
-        self.spec = RasterSpec.from_dict(manifest["raster"])
-        self.obs_steps = int(manifest.get("obs_steps", 8))
-        self.pred_steps = int(manifest.get("pred_steps", 12))
-        self.step_s = float(manifest.get("step_s", STEP_S))
-        self.name = str(manifest.get("name", "ssp"))
-        self.version = str(manifest.get("version", "0"))
-        self.calibration = manifest.get("calibration")
+        self.describe(manifest)
 
     @classmethod
     def load(cls, path: str | Path) -> TorchScriptPredictor:
         """Load ``model.pt`` + ``manifest.json`` from a model directory (or a model.pt path)."""
-        p = Path(path)
-        model_dir = p if p.is_dir() else p.parent
-        pt = model_dir / "model.pt" if p.is_dir() else p
-        manifest = json.loads((model_dir / "manifest.json").read_text())
-        module = torch.jit.load(str(pt), map_location="cpu")
-        module.eval()
-        return cls(module, manifest)
+        return cls(*load_torchscript(path))
 
     def warmup(self, n: int = 2) -> None:
         """Run a few forward passes on an empty window (TorchScript profiles on first calls)."""
@@ -92,9 +80,10 @@ class TorchScriptPredictor(StagedPredictor):
 class FieldPredictor(TorchScriptPredictor):
     """An SSP model with the paper's field read-out: decoder thresholds from the manifest."""
 
-    def __init__(self, module: torch.jit.ScriptModule, manifest: dict[str, Any]) -> None:
+    def __init__(self, module: torch.jit.ScriptModule, manifest: Manifest | dict[str, Any]
+                 ) -> None:
         super().__init__(module, manifest)
-        self.decoder = DecoderConfig.from_dict(manifest.get("decoder", {}))
+        self.decoder = DecoderConfig.from_dict(self.meta.decoder or {})
 
     # -- stages ---------------------------------------------------------------------------
 
@@ -174,14 +163,10 @@ class ReadoutPredictor(TorchScriptPredictor):
         return outs
 
 
-def load_ssp_model(path: str | Path, manifest: dict[str, Any] | None = None
-                   ) -> FieldPredictor | ReadoutPredictor:
+def load_ssp_model(path: str | Path) -> FieldPredictor | ReadoutPredictor:
     """An SSP model directory (or its model.pt) as the predictor its manifest asks for:
     :class:`ReadoutPredictor` with ``readout: agent``, else :class:`FieldPredictor`."""
-    if manifest is None:
-        p = Path(path)
-        model_dir = p if p.is_dir() else p.parent
-        manifest = json.loads((model_dir / "manifest.json").read_text())
-    if manifest.get("readout") == "agent":
-        return ReadoutPredictor.load(path)
-    return FieldPredictor.load(path)
+    module, meta = load_torchscript(path)
+    if meta.readout == "agent":
+        return ReadoutPredictor(module, meta)
+    return FieldPredictor(module, meta)
