@@ -5,12 +5,14 @@
                                   [--stat min] [--model DIR [--split zara1] [--windows 40]]
 
 Agents as in ``bench_core.py`` (uniform starts in one 25.6 m window, straight walks at
-0.5-1.5 m/s); their true futures are encoded into fields (:func:`ssp.models.ssp.fields.encode_targets`)
+0.5-1.5 m/s); their true futures are encoded into fields
+(:func:`ssp.models.ssp.fields.encode_targets`)
 and, with ``--noise S``, the offsets get Gaussian noise of S cells and the confidences are
 scaled by U(0.6, 1), so that votes spread as a trained model's do. Prints the median decode
 time in ms as a markdown table, for the settings in :data:`CONFIGS`.
 
-``--compare REV`` also times ``ssp/models/ssp/decoder.py`` as of git revision REV (e.g. ``HEAD``), loaded
+``--compare REV`` also times ``ssp/models/ssp/decoder.py`` as of git revision REV (e.g. ``HEAD``),
+loaded
 as a separate module, interleaved with the current one call by call (so both see the same
 machine load), and adds a speed-up column. ``--cv-threads`` sets ``cv2.setNumThreads`` (the
 default leaves OpenCV's own choice). ``--clock cpu`` measures the calling thread's CPU time
@@ -63,13 +65,31 @@ def fields(px: np.ndarray, noise: float, seed: int = 1) -> tuple[np.ndarray, np.
     return loc, assoc
 
 
+#: Where the decoder lived: the package (relative imports inside), then the earlier modules.
+DECODER_PATHS = ("ssp/models/ssp/decoder", "ssp/models/ssp/decoder.py", "ssp/decoder.py")
+
+
 def load_revision(rev: str) -> ModuleType:
-    """``ssp/models/ssp/decoder.py`` as of git revision ``rev``, imported as module ``decoder_<rev>``."""
-    src = subprocess.run(["git", "show", f"{rev}:ssp/models/ssp/decoder.py"], cwd=ROOT, check=True,
-                         capture_output=True, text=True).stdout
-    path = Path(tempfile.mkdtemp()) / "decoder_rev.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location(f"decoder_{rev}", path)
+    """The decoder (package ``ssp/models/ssp/decoder/``, or the single module it was before)
+    as of git revision ``rev``, imported as module ``decoder_<rev>``."""
+    tmp = Path(tempfile.mkdtemp())
+    for src in DECODER_PATHS:
+        listing = subprocess.run(["git", "ls-tree", "-r", "--name-only", rev, "--", src],
+                                 cwd=ROOT, check=True, capture_output=True, text=True).stdout
+        files = [f for f in listing.split() if f.endswith(".py")]
+        if files:
+            break
+    else:
+        raise SystemExit(f"no decoder at revision {rev}")
+    for f in files:
+        dst = tmp / Path(f).relative_to(Path(src).parent)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_text(subprocess.run(["git", "show", f"{rev}:{f}"], cwd=ROOT, check=True,
+                                      capture_output=True, text=True).stdout)
+    path = tmp / Path(src).name
+    spec = (importlib.util.spec_from_file_location(
+        f"decoder_{rev}", path / "__init__.py", submodule_search_locations=[str(path)])
+        if path.is_dir() else importlib.util.spec_from_file_location(f"decoder_{rev}", path))
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod

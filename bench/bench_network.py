@@ -4,7 +4,8 @@ batch 1, and one training step (forward + loss + backward + Adam) at batch 20, f
     python bench/bench_network.py [--variants ed,i1,i2,i3,i4] [--threads 2] [--repeats 20]
 
 Prints one JSON line per variant, then a markdown table, then the time of one step of the
-constant-velocity prior (``ssp.models.ssp.network.cv_prior``, TorchScript, batch 1; the decoder runs it 12
+constant-velocity prior (``ssp.models.ssp.network.cv_prior``, TorchScript, batch 1; the decoder
+runs it 12
 times per forward). Run it on an otherwise idle machine.
 """
 

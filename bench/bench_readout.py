@@ -1,4 +1,5 @@
-"""Agent read-out benchmark (ssp.models.ssp.readout): the whole TorchScript forward at batch 1 and 16, and
+"""Agent read-out benchmark (ssp.models.ssp.readout): the whole TorchScript forward at batch 1 and
+16, and
 the agent head alone at 1 and 1024 agents (the per-agent cost the dense trunk does not have).
 
     .venv/bin/python bench/bench_readout.py [--model model_store/ssp-all] [--threads 1]

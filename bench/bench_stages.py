@@ -56,10 +56,10 @@ from app.pipeline import build_response, plan_request, serialise_response  # noq
 from app.schemas import PredictRequest  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.store import ServedModel  # noqa: E402
-from ssp.models.social_lstm.export import build_manifest
-from ssp.models.social_lstm.model import SLSTMConfig, SocialLSTM
-from ssp.models.social_lstm.predictor import TrackPredictor
-from ssp.models.ssp.predictor import FieldPredictor
+from ssp.models.social_lstm.export import build_manifest  # noqa: E402
+from ssp.models.social_lstm.model import SLSTMConfig, SocialLSTM  # noqa: E402
+from ssp.models.social_lstm.predictor import TrackPredictor  # noqa: E402
+from ssp.models.ssp.predictor import FieldPredictor  # noqa: E402
 
 
 def _median_ms(fn, repeats: int, warmup: int = 2) -> float:
@@ -78,7 +78,8 @@ def load_any(path: Path) -> Any:
 
 
 def fresh_ssp(out: Path) -> Path:
-    """Export a freshly initialised i3 network (training defaults) with :func:`ssp.models.ssp.export`."""
+    """Export a freshly initialised i3 network (training defaults) with
+    :func:`ssp.models.ssp.export`."""
     from ssp.models.ssp.export import export
     from ssp.models.ssp.network import NetConfig, SSPNet
 

@@ -1,6 +1,7 @@
 """Request bodies for the load test and the stage benchmark: real ETH/UCY observation windows.
 
-Agents come from the protocol windows (:func:`ssp.data.windows.windows_for_split`, ``protocol=True``) of
+Agents come from the protocol windows (:func:`ssp.data.windows.windows_for_split`,
+``protocol=True``) of
 the test files of the five leave-one-out splits (every recording once), keeping the agents that
 are observed at all 8 steps. An agent count a single real window holds (up to 73, in univ) is
 served from one real window; bigger counts combine several real windows, each moved by a random

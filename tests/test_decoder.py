@@ -320,20 +320,20 @@ def test_peaks_match_full_image(cfg: DecoderConfig, n_crowd: int) -> None:
 def test_peaks_match_full_image_everywhere_votes(monkeypatch: pytest.MonkeyPatch) -> None:
     """Every cell votes: H is above the threshold on most of the canvas, so NMS runs on the
     whole canvas instead of at the pixels above the threshold; same peaks."""
-    import ssp.models.ssp.decoder as dec
+    import cv2
 
     rng = np.random.default_rng(11)
     loc = np.empty((12, 3, G, G), np.float32)
     loc[:, :2] = rng.uniform(-1.5, 1.5, (12, 2, G, G))
     loc[:, 2] = rng.uniform(0.2, 1.0, (12, G, G))
     whole = []
-    real_dilate = dec.cv2.dilate
+    real_dilate = cv2.dilate
 
     def dilate(src, *args, **kwargs):
         whole.append(src.dtype == np.float32)
         return real_dilate(src, *args, **kwargs)
 
-    monkeypatch.setattr(dec.cv2, "dilate", dilate)
+    monkeypatch.setattr(cv2, "dilate", dilate)
     cfg = DecoderConfig(peak_threshold=0.05)
     peaks = find_all_peaks(loc, cfg=cfg)
     assert any(whole)

@@ -1,4 +1,5 @@
-"""The agent read-out network (ssp.models.ssp.readout): constant velocity at initialisation, the heading
+"""The agent read-out network (ssp.models.ssp.readout): constant velocity at initialisation, the
+heading
 frame, rotation equivariance, context sampling against a bilinear reference, the NLL."""
 
 from __future__ import annotations

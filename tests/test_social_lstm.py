@@ -233,7 +233,7 @@ def test_train_resume_and_export(tmp_path: Path, data_root: Path) -> None:
                                    eager.eval()(tr, torch.tensor([5])))
 
 
-# --- after the lead's patch: ssp.contracts.predictor.load_predictor and the service ----------------------
+# --- after the lead's patch: ssp.registry.load_predictor and the service ----------------------
 
 def test_load_predictor_dispatches_on_kind(tmp_path: Path) -> None:
     from ssp.core.geometry import RasterSpec

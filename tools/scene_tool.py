@@ -9,7 +9,8 @@ Usage (from the repository root; any of the three forms)::
     .venv/bin/python tools/scene_tool.py overlay zara --out /tmp/zara.png   # annotating aid
 
 ``render`` reads ``annotations/<view>.json``, rasterises it into the view's window
-(:func:`ssp.data.ethucy.view_window`), writes the bundle ``model_store/scenes/<view>/`` (scene.json +
+(:func:`ssp.data.ethucy.view_window`), writes the bundle ``model_store/scenes/<view>/`` (scene.json
++
 mask.png) and the preview ``docs/scenes/<view>.png``: the reference frame warped to the top-down
 window, classes tinted, every recording of the view drawn (subsampled), +y up.
 

@@ -38,7 +38,8 @@ def add_parser(sub: Any) -> None:
     p = sub.add_parser("train", help="train an SSP network on a leave-one-out split or 'all'")
     p.add_argument("--split", required=True, choices=TRAIN_SPLITS)
     p.add_argument("--variant", default="i3", choices=(*VARIANTS, "slstm"),
-                   help="SSP network variant, or slstm (the Social-LSTM peer, ssp.models.social_lstm.model)")
+                   help="SSP network variant, or slstm (the Social-LSTM peer, "
+                        "ssp.models.social_lstm)")
     p.add_argument("--out", default=None, help="run directory (default runs/<variant>-<split>)")
     p.add_argument("--data", default=None, help="ETH/UCY directory (default: SSP_DATA)")
     p.add_argument("--epochs", type=int, default=30)

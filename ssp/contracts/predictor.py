@@ -108,7 +108,8 @@ class Predictor(Protocol):
 class StagedPredictor:
     """What the service and ``ssp eval`` call: ``rasterise`` (inputs of the network),
     ``forward`` (one pass over the batch) and ``decode`` (back to metres), timed separately by
-    :meth:`predict`. :class:`FieldPredictor` and ``ssp.models.social_lstm.model.TrackPredictor`` fill in the
+    :meth:`predict`. :class:`FieldPredictor` and
+    ``ssp.models.social_lstm.predictor.TrackPredictor`` fill in the
     three stages."""
 
     # the manifest's ``calibration`` block (:mod:`ssp.core.calibration`), None without uncertainty

@@ -142,7 +142,8 @@ def apply_power(cov: np.ndarray, params: list[dict[str, float]] | None) -> np.nd
 
 def heading(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(cos, sin, moving)`` ``[N]`` of each agent's last per-step displacement of
-    ``obs [N, T, 2]`` (metres, NaN gaps; :func:`ssp.core.baselines.constant_velocity`'s velocity)."""
+    ``obs [N, T, 2]`` (metres, NaN gaps; :func:`ssp.core.baselines.constant_velocity`'s
+    velocity)."""
     from ssp.core.baselines import constant_velocity
 
     last_v = constant_velocity(obs, 1)[:, 0]

@@ -24,7 +24,8 @@ convention: integer coordinates are pixel *centres* (OpenCV's; ``cv2.fillPoly`` 
 trajectories clearly continue on the same ground.
 
 A scene mask is ``uint8 [5, 256, 256]`` in {0, 1}, indexed ``[class, row=v, col=u]`` of the view's
-world window (:func:`ssp.data.ethucy.view_window`): rows along +y world, columns along +x world, like
+world window (:func:`ssp.data.ethucy.view_window`): rows along +y world, columns along +x world,
+like
 the occupancy rasters. Pixels whose centre projects outside every polygon (in particular outside
 the video frame) are 0 in every class: unknown, not "free".
 
@@ -186,7 +187,8 @@ def rasterize_annotation(annotation: dict[str, Any], view: str | None, window: W
         view: camera view name; only used to fetch ``world_to_image`` when it is not given.
         window: the world window (usually ``view_window(view)``).
         world_to_image: optional 3x3 matrix, ``[x, y, 1]`` metres -> ``[u, v, w]``.
-        data_root: ETH/UCY directory for ``scenes.json`` (default: :func:`ssp.data.ethucy.data_dir`).
+        data_root: ETH/UCY directory for ``scenes.json`` (default:
+        :func:`ssp.data.ethucy.data_dir`).
 
     Returns:
         ``uint8 [5, size, size]`` in {0, 1}, indexed ``[class, row=v, col=u]``.

@@ -7,13 +7,15 @@ adds per-agent boolean flags (``[M]`` per window); the evaluation reports the sh
 carrying each flag. Built-in methods (:func:`make_method`):
 
 * ``cv``, ``linear``: the baselines of :mod:`ssp.core.baselines`.
-* ``oracle``: ground-truth futures encoded into fields (:func:`ssp.models.ssp.fields.encode_targets`) and
+* ``oracle``: ground-truth futures encoded into fields
+(:func:`ssp.models.ssp.fields.encode_targets`) and
   decoded by the real decoder: the ceiling of the representation. Reports ``chained`` (all 12
   steps within :data:`CHAIN_TOL_M` of the agent's own ground truth and not lost), ``lost``
   (decoder status lost), ``swapped`` (the rest: drifted onto or swapped with a neighbour),
   ``crowded`` (share of eval agents with a neighbour within :data:`CROWD_M` at some step 7..19)
   and ``swapped_crowded`` (share of the swapped agents that are crowded).
-* ``model``: a trained model directory through :class:`ssp.contracts.predictor.FieldPredictor`, as the
+* ``model``: a trained model directory through :class:`ssp.models.ssp.predictor.FieldPredictor`, as
+the
   service runs it: agents the decoder loses fall back to constant velocity (``fallback``).
 
 Metrics: ADE = mean L2 error over the 12 future steps, FDE = L2 error at the 12th step, both in

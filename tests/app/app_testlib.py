@@ -1,6 +1,7 @@
 """Helpers of the service tests: small synthetic TorchScript models and request builders.
 
-The synthetic models honour the real export's I/O contract (see ``ssp.contracts.predictor``) and are run
+The synthetic models honour the real export's I/O contract (see ``ssp.contracts.predictor``) and
+are run
 through the real rasterise -> forward -> decode path. They copy the localization field of the
 last observation (``l_obs``) into every future step, shifted by a drift of ``drift`` cells per
 step along +x, so the decoder chains every isolated agent and its prediction is known exactly:
@@ -115,7 +116,7 @@ def metric_value(text: str, name: str, **labels: str) -> float:
 
 
 class SyntheticReadout(torch.nn.Module):
-    """A read-out model (``readout: agent``, :class:`ssp.contracts.predictor.ReadoutPredictor`'s
+    """A read-out model (``readout: agent``, :class:`ssp.models.ssp.predictor.ReadoutPredictor`'s
     contract): every agent moves ``drift_px`` pixels per step along +x from its last observed
     pixel, with the covariance ``(k, 0, k) * var_px2`` px^2 at future step ``k``."""
 

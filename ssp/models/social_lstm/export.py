@@ -47,7 +47,8 @@ def default_name(split: str) -> str:
 
 def build_manifest(model: SocialLSTM, meta: dict[str, Any], ckpt: dict[str, Any],
                    name: str, version: str, model_sha256: str) -> dict[str, Any]:
-    """The manifest of an exported Social-LSTM (same layout as :func:`ssp.models.ssp.export.export`'s)."""
+    """The manifest of an exported Social-LSTM (same layout as
+    :func:`ssp.models.ssp.export.export`'s)."""
     cfg = model.cfg
     return {
         "manifest_version": MANIFEST_VERSION,
@@ -80,9 +81,10 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
            version: str | None = None, evaluate_metrics: bool = True) -> dict[str, Any]:
     """Script the network, write ``model.pt`` and ``manifest.json``; returns the manifest.
 
-    Metrics (``evaluate_metrics``) are measured as for SSP by :func:`ssp.models.ssp.export.measure_metrics`
+    Metrics (``evaluate_metrics``) are measured as for SSP by
+    :func:`ssp.evaluation.benchmark.measure_metrics`
     (``ssp eval --method model`` on the split's test files, val files for ``all``), which needs
-    :func:`ssp.contracts.predictor.load_predictor`.
+    :func:`ssp.registry.load_predictor`.
     """
     model, ckpt = load_checkpoint(checkpoint)
     meta = ckpt["meta"]

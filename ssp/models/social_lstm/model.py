@@ -29,7 +29,8 @@ of a training batch) never pool with each other. The TorchScript I/O contract::
     forward(tracks [N, 8, 2] float32 metres, NaN-free, agents grouped scene by scene,
             counts [S] int64 agents per scene, sum(counts) = N) -> positions [N, 12, 2] float32
 
-:class:`TrackPredictor` wraps the module with :class:`ssp.contracts.predictor.FieldPredictor`'s interface
+:class:`TrackPredictor` wraps the module with :class:`ssp.models.ssp.predictor.FieldPredictor`'s
+interface
 (``load``, ``predict``, ``warmup``, the stages ``rasterise``/``forward``/``decode`` the service's
 batch worker calls, and the attributes ``name, version, step_s, obs_steps, pred_steps, spec,
 manifest``). Its "rasterise" packs the windows' tracks (gaps filled by :func:`fill_gaps`, each
@@ -38,7 +39,8 @@ window centred on its own centre) and "decode" unpacks and translates back; it h
 ``manifest["kind"] == "social-lstm"``.
 
 Training (``ssp train --variant slstm``, :func:`train`) uses the data and conventions of
-:mod:`ssp.models.ssp.train`: ``protocol=False`` windows of the split's train files, protocol windows of its
+:mod:`ssp.models.ssp.train`: ``protocol=False`` windows of the split's train files, protocol
+windows of its
 val files for model selection (ADE), ``runs/slstm-<split>/`` with ``train.log``, ``epochNNN.pt``,
 ``best.pt``, ``last.pt`` (resume) and ``history.json``. Augmentation: a random rotation about
 the window's centre and a random mirror. :func:`export` writes ``model.pt`` + ``manifest.json``

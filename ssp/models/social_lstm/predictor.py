@@ -1,4 +1,5 @@
-"""The served Social-LSTM: :class:`TrackPredictor`, a :class:`ssp.contracts.predictor.StagedPredictor`
+"""The served Social-LSTM: :class:`TrackPredictor`, a
+:class:`ssp.contracts.predictor.StagedPredictor`
 over the TorchScript module of :mod:`ssp.models.social_lstm.model` (I/O contract there).
 """
 
@@ -19,7 +20,7 @@ from ssp.models.social_lstm.model import KIND, fill_gaps
 log = logging.getLogger(__name__)
 
 class TrackPredictor(StagedPredictor):
-    """A loaded Social-LSTM model with :class:`ssp.contracts.predictor.FieldPredictor`'s interface.
+    """A loaded Social-LSTM model with :class:`ssp.models.ssp.predictor.FieldPredictor`'s interface.
 
     The service's batch worker calls ``rasterise`` (per job segment; results concatenated along
     dim 0), ``forward`` once per batch, and ``decode`` on slices of what ``forward`` returned

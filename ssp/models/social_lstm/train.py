@@ -48,7 +48,8 @@ class TrackSample:
 
 
 def make_track_sample(w: Any, obs_steps: int = OBS_STEPS) -> TrackSample | None:
-    """:class:`TrackSample` of a :class:`ssp.data.windows.SceneWindow` (None if nobody is at step 7)."""
+    """:class:`TrackSample` of a :class:`ssp.data.windows.SceneWindow` (None if nobody is at step
+    7)."""
     chained = np.isfinite(w.tracks[:, obs_steps - 1]).all(-1)
     if not chained.any():
         return None

@@ -161,7 +161,8 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
 def calibrate_readout(model: Any, split: str) -> dict[str, Any]:
     """The manifest's ``calibration`` block, fitted on every protocol window of the split's
     *val* files: the per-step re-mapping of the model's covariances
-    (:func:`ssp.core.calibration.fit_power`) and the constant-velocity covariance of the fallbacks."""
+    (:func:`ssp.core.calibration.fit_power`) and the constant-velocity covariance of the
+    fallbacks."""
     windows = load_windows(split, "val", None, protocol=True)
     res = predict_windows(model, windows, view_masks(model.cfg.variant == "i4"))
     mod = np.concatenate([r[3] for r in res])
@@ -182,7 +183,8 @@ def calibrate_readout(model: Any, split: str) -> dict[str, Any]:
 def export_readout(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
                    version: str | None = None, evaluate_metrics: bool = True
                    ) -> dict[str, Any]:
-    """Export an agent read-out checkpoint (:mod:`ssp.models.ssp.readout`): ``model.pt`` and a manifest
+    """Export an agent read-out checkpoint (:mod:`ssp.models.ssp.readout`): ``model.pt`` and a
+    manifest
     with the covariance calibration fitted on the split's val files."""
     ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
     meta = ckpt["meta"]

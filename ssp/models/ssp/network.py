@@ -368,7 +368,7 @@ class SSPNet(nn.Module):
         self.nonlocal_block = (NonLocalBlock(c, cfg.nl_channels, cfg.nl_pool)
                                if cfg.variant in ("i3", "i4") else None)
         self.semantic = SemanticNet(cfg.semantic_classes) if cfg.variant == "i4" else None
-        if not decoder:  # the trunk of ssp.models.ssp.readout.ReadoutNet: encoder + interaction only
+        if not decoder:  # the trunk of readout.ReadoutNet: encoder + interaction only
             _he_init(self)
             return
         d = cfg.dec_channels

@@ -40,7 +40,8 @@ def observed_fields(last_px: np.ndarray, prev_px: np.ndarray, stride: int, grid:
                     ) -> np.ndarray:
     """``[5, g, g]`` ``l_obs`` input from :func:`last_two`'s ``last_px``, ``prev_px`` ``[N, 2]``:
     the localization field of the last observation and each agent's last displacement per step
-    in its cells (:func:`ssp.models.ssp.fields.encode_observation`; 0 for agents with one observation)."""
+    in its cells (:func:`ssp.models.ssp.fields.encode_observation`; 0 for agents with one
+    observation)."""
     vel = np.where(np.isfinite(prev_px).all(-1, keepdims=True), last_px - prev_px, 0.0)
     return encode_observation(last_px / stride, vel / stride, grid)
 
@@ -122,7 +123,8 @@ class FieldPredictor(TorchScriptPredictor):
 
 
 class ReadoutPredictor(TorchScriptPredictor):
-    """An SSP model with the agent read-out (:mod:`ssp.models.ssp.readout`): positions and calibrated
+    """An SSP model with the agent read-out (:mod:`ssp.models.ssp.readout`): positions and
+    calibrated
     covariances per agent, no field decoding. TorchScript contract:
 
         forward(occupancy [B, 8, S, S], semantics [B, 5, S, S],

@@ -1,7 +1,8 @@
 """Training: `ssp train --split S --variant V ...`.
 
 Samples are scene windows of 20 listed frames with *every* agent visible in them (not only those
-present in all 20 frames, see :func:`ssp.data.windows.windows_for_file` with ``protocol=False``), placed in
+present in all 20 frames, see :func:`ssp.data.windows.windows_for_file` with ``protocol=False``),
+placed in
 their view's fixed raster window. Inputs: the 8 observed occupancy maps of everyone visible, the
 view's semantic mask (zeros if none), and ``L_obs`` (localization field of the agents observed at
 the last step). Targets: ``L_t``/``A_t`` of the agents observed at the last step (the ones the

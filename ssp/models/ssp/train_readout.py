@@ -1,7 +1,9 @@
-"""Training of the agent read-out network (:mod:`ssp.models.ssp.readout`): ``ssp train --readout agent``.
+"""Training of the agent read-out network (:mod:`ssp.models.ssp.readout`):
+``ssp train --readout agent``.
 
 Samples are the same scene windows as the field network's (every agent visible, the view's fixed
-raster window, a random square symmetry per sample; :func:`ssp.models.ssp.train.make_sample`'s conventions).
+raster window, a random square symmetry per sample; :func:`ssp.models.ssp.train.make_sample`'s
+conventions).
 The agents predicted are those observed at the last step with at least two observations (those
 with one are the service's "standing still" fallback); each is scored on the future steps it is
 listed at.
