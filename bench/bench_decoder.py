@@ -11,8 +11,7 @@ and, with ``--noise S``, the offsets get Gaussian noise of S cells and the confi
 scaled by U(0.6, 1), so that votes spread as a trained model's do. Prints the median decode
 time in ms as a markdown table, for the settings in :data:`CONFIGS`.
 
-``--compare REV`` also times ``ssp/models/ssp/decoder.py`` as of git revision REV (e.g. ``HEAD``),
-loaded
+``--compare REV`` also times the decoder as of git revision REV (e.g. ``HEAD``), loaded
 as a separate module, interleaved with the current one call by call (so both see the same
 machine load), and adds a speed-up column. ``--cv-threads`` sets ``cv2.setNumThreads`` (the
 default leaves OpenCV's own choice). ``--clock cpu`` measures the calling thread's CPU time
