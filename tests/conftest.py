@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -12,4 +13,4 @@ from ssp.data.ethucy import data_dir
 @pytest.fixture(scope="session")
 def data_root() -> Path:
     """The ETH/UCY directory (``SSP_DATA`` or ``../shared/datasets/ethucy``); fails if absent."""
-    return data_dir()
+    return data_dir(os.environ.get("SSP_DATA"))

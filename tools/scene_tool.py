@@ -39,6 +39,7 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ssp.commands.options import add_data_argument  # noqa: E402
 from ssp.core.geometry import Window  # noqa: E402
 from ssp.data.ethucy import REPO_ROOT, VIEWS, data_dir, load_recording, load_scenes, view_window  # noqa: E402
 from ssp.data.semantics import (  # noqa: E402
@@ -382,8 +383,7 @@ def cmd_overlay(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="scene_tool", description=__doc__.split("\n")[0])
-    p.add_argument("--data", default=None, help="ETH/UCY directory (default: SSP_DATA or "
-                   "../shared/datasets/ethucy)")
+    add_data_argument(p)
     p.add_argument("--store", default=str(REPO_ROOT / "model_store"), help="model store dir")
     p.add_argument("--docs", default=str(REPO_ROOT / "docs"), help="docs dir")
     sub = p.add_subparsers(dest="cmd", required=True)

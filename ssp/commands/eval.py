@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ssp.commands.options import add_data_argument
 from ssp.data.ethucy import SPLITS, data_dir
 from ssp.evaluation.benchmark import (
     Method,
@@ -82,8 +83,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--model", default=None, help="model directory (for --method model)")
     p.add_argument("--splits", "--split", dest="splits", type=_parse_splits,
                    default=list(SPLITS), help="comma-separated splits (default: all five)")
-    p.add_argument("--data", default=None, help="ETH/UCY directory (default: $SSP_DATA or "
-                   "../shared/datasets/ethucy)")
+    add_data_argument(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--batch-size", type=int, default=16, help="windows per forward (model)")
     p.add_argument("--decoder", action="append", default=[], metavar="KEY=VALUE",

@@ -16,6 +16,7 @@ from typing import Any
 
 import torch
 
+from ssp.commands.options import add_data_argument
 from ssp.contracts.manifest import write_manifest
 from ssp.core.errors import UserError
 from ssp.models.social_lstm import export as social_lstm
@@ -37,6 +38,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--force", action="store_true",
                    help="overwrite an existing model directory (refused without it)")
     p.add_argument("--version", default=None)
+    add_data_argument(p, "the files the metrics, the tuning and the calibration read")
     p.add_argument("--no-metrics", action="store_true", help="skip the test-set evaluation")
     p.add_argument("--tune-decoder", action="store_true",
                    help="choose decoder thresholds on the split's val files first")
@@ -85,13 +87,14 @@ def _run(args: argparse.Namespace) -> int:
     meta = torch.load(args.checkpoint, map_location="cpu", weights_only=False).get("meta", {})
     if social_lstm.is_slstm_checkpoint(args.checkpoint):
         m = social_lstm.export(args.checkpoint, out, name, args.version,
-                               evaluate_metrics=not args.no_metrics)
+                               evaluate_metrics=not args.no_metrics, root=args.data)
     elif meta.get("readout") == "agent":
         m = export_readout(args.checkpoint, out, name, args.version,
-                           evaluate_metrics=not args.no_metrics)
+                           evaluate_metrics=not args.no_metrics, root=args.data)
     else:
         m = export(args.checkpoint, out, name, args.version,
-                   evaluate_metrics=not args.no_metrics, tune=args.tune_decoder)
+                   evaluate_metrics=not args.no_metrics, tune=args.tune_decoder,
+                   root=args.data)
     m = flag_untrained(out, m)
     print(json.dumps({"name": m["name"], "path": str(out), "untrained": m["untrained"],
                       "metrics": m.get("metrics")}, indent=1))

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 from typing import Any
 
+from ssp.commands.options import add_data_argument, add_threads_argument
 from ssp.data.windows import TRAIN_SPLITS
 from ssp.models.social_lstm.train import add_slstm_arguments
 from ssp.models.social_lstm.train import train as train_slstm
@@ -41,7 +41,7 @@ def add_parser(sub: Any) -> None:
                    help="SSP network variant, or slstm (the Social-LSTM peer, "
                         "ssp.models.social_lstm)")
     p.add_argument("--out", default=None, help="run directory (default runs/<variant>-<split>)")
-    p.add_argument("--data", default=None, help="ETH/UCY directory (default: SSP_DATA)")
+    add_data_argument(p)
     p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--epoch-windows", type=int, default=0,
                    help="windows drawn per epoch (0 = all train windows)")
@@ -80,7 +80,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--no-context", action="store_true",
                    help="agent read-out without dense features (the agent-only ablation)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=int(os.environ.get("SSP_THREADS", "2")))
+    add_threads_argument(p)
     p.add_argument("--bf16", action="store_true", help="bf16 autocast for the forward pass")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")

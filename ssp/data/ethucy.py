@@ -1,7 +1,8 @@
 """ETH/UCY dataset files: locating the data, reading recordings, splits, views and scene windows.
 
-The data directory is, in order: an explicit argument, the ``SSP_DATA`` environment variable,
-or ``../shared/datasets/ethucy`` relative to the repository root.
+The data directory is an explicit argument, or :data:`DEFAULT_DATA_DIR`
+(``../shared/datasets/ethucy`` relative to the repository root). The library reads no
+environment variable: ``ssp``'s ``--data`` defaults to ``SSP_DATA`` (:mod:`ssp.commands.options`).
 """
 
 from __future__ import annotations
@@ -18,12 +19,15 @@ from ssp.core.geometry import DEFAULT_SPEC, RasterSpec, Window
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SPLITS = ("eth", "hotel", "univ", "zara1", "zara2")
 VIEWS = ("eth", "hotel", "zara", "students")
+#: The ETH/UCY directory when none is given.
+DEFAULT_DATA_DIR = REPO_ROOT.parent / "shared" / "datasets" / "ethucy"
 
 
 def data_dir(path: str | os.PathLike[str] | None = None) -> Path:
-    """Resolve the ETH/UCY directory (see module docstring); raises if it does not exist."""
+    """Resolve the ETH/UCY directory (``path``, or :data:`DEFAULT_DATA_DIR` when None); raises
+    if it holds no ``splits.json``."""
     if path is None:
-        path = os.environ.get("SSP_DATA") or (REPO_ROOT.parent / "shared" / "datasets" / "ethucy")
+        path = DEFAULT_DATA_DIR
     p = Path(path).expanduser().resolve()
     if not (p / "splits.json").is_file():
         raise FileNotFoundError(f"no ETH/UCY data at {p} (expected splits.json); "

@@ -78,7 +78,8 @@ def build_manifest(model: SocialLSTM, meta: dict[str, Any], ckpt: dict[str, Any]
 
 
 def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
-           version: str | None = None, evaluate_metrics: bool = True) -> dict[str, Any]:
+           version: str | None = None, evaluate_metrics: bool = True,
+           root: str | Path | None = None) -> dict[str, Any]:
     """Script the network, write ``model.pt`` and ``manifest.json``; returns the manifest.
 
     Metrics (``evaluate_metrics``) are measured as for SSP by
@@ -98,7 +99,7 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
                               hashlib.sha256(pt.read_bytes()).hexdigest())
     write_manifest(out, manifest)
     if evaluate_metrics:
-        manifest["metrics"] = measure_metrics(TrackPredictor.load(out), meta["split"])
+        manifest["metrics"] = measure_metrics(TrackPredictor.load(out), meta["split"], root)
         write_manifest(out, manifest)
     log.info("exported %s to %s", manifest["name"], out)
     return manifest

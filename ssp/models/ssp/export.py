@@ -24,6 +24,7 @@ from ssp.contracts.manifest import MANIFEST_VERSION, write_manifest
 from ssp.core.calibration import apply_power, fit_cv_covariance, fit_power, report
 from ssp.core.constants import STEP_S
 from ssp.core.geometry import DEFAULT_SPEC
+from ssp.data.ethucy import data_dir
 from ssp.data.windows import load_windows
 from ssp.evaluation.benchmark import measure_metrics
 from ssp.models.ssp.decoder import DecoderConfig
@@ -71,7 +72,8 @@ def choose_decoder(rows: list[dict[str, Any]], tie_m: float = TIE_M) -> dict[str
     return min(cheap or near, key=lambda r: r["ade"])
 
 
-def tune_decoder(model: SSPNet, split: str, n_windows: int = 150, seed: int = 0
+def tune_decoder(model: SSPNet, split: str, n_windows: int = 150, seed: int = 0,
+                 root: str | Path | None = None
                  ) -> tuple[DecoderConfig, list[dict[str, Any]]]:
     """Pick decoder thresholds on the split's *val* files (never its test files).
 
@@ -80,7 +82,8 @@ def tune_decoder(model: SSPNet, split: str, n_windows: int = 150, seed: int = 0
     within :data:`TIE_M` going to the cheaper gate-0 decoder). Returns the config and the table of
     results (recorded in the manifest).
     """
-    windows = subsample(load_windows(split, "val", None, protocol=True), n_windows, seed)
+    windows = subsample(load_windows(split, "val", data_dir(root), protocol=True), n_windows,
+                        seed)
     masks = view_masks(model.cfg.variant == "i4")
     results = evaluate_decoders(model, windows, masks,
                                 [DecoderConfig(**o) for o in TUNING_GRID])
@@ -103,8 +106,10 @@ def default_name(meta: dict[str, Any]) -> str:
 
 def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
            version: str | None = None, evaluate_metrics: bool = True,
-           decoder: DecoderConfig | None = None, tune: bool = False) -> dict[str, Any]:
+           decoder: DecoderConfig | None = None, tune: bool = False,
+           root: str | Path | None = None) -> dict[str, Any]:
     """Script the network, write ``model.pt`` and ``manifest.json``; returns the manifest.
+    ``root``: the ETH/UCY directory the metrics and the tuning read (:func:`data_dir`).
 
     With ``tune``, the decoder thresholds are chosen on the split's val files first
     (:func:`tune_decoder`) and the table is recorded under ``decoder_tuning``.
@@ -113,7 +118,7 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
     meta = ckpt["meta"]
     tuning = None
     if tune and decoder is None:
-        decoder, tuning = tune_decoder(model, meta["split"])
+        decoder, tuning = tune_decoder(model, meta["split"], root=root)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scripted = torch.jit.script(model)
@@ -152,18 +157,19 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
     }
     write_manifest(out, manifest)
     if evaluate_metrics:
-        manifest["metrics"] = measure_metrics(load_ssp_model(out), meta["split"])
+        manifest["metrics"] = measure_metrics(load_ssp_model(out), meta["split"], root)
         write_manifest(out, manifest)
     log.info("exported %s to %s", manifest["name"], out)
     return manifest
 
 
-def calibrate_readout(model: Any, split: str) -> dict[str, Any]:
+def calibrate_readout(model: Any, split: str, root: str | Path | None = None
+                      ) -> dict[str, Any]:
     """The manifest's ``calibration`` block, fitted on every protocol window of the split's
     *val* files: the per-step re-mapping of the model's covariances
     (:func:`ssp.core.calibration.fit_power`) and the constant-velocity covariance of the
     fallbacks."""
-    windows = load_windows(split, "val", None, protocol=True)
+    windows = load_windows(split, "val", data_dir(root), protocol=True)
     res = predict_windows(model, windows, view_masks(model.cfg.variant == "i4"))
     mod = np.concatenate([r[3] for r in res])
     err = np.concatenate([r[0] - r[2] for r in res])[mod]
@@ -181,8 +187,8 @@ def calibrate_readout(model: Any, split: str) -> dict[str, Any]:
 
 
 def export_readout(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
-                   version: str | None = None, evaluate_metrics: bool = True
-                   ) -> dict[str, Any]:
+                   version: str | None = None, evaluate_metrics: bool = True,
+                   root: str | Path | None = None) -> dict[str, Any]:
     """Export an agent read-out checkpoint (:mod:`ssp.models.ssp.readout`): ``model.pt`` and a
     manifest
     with the covariance calibration fitted on the split's val files."""
@@ -207,7 +213,7 @@ def export_readout(checkpoint: str | Path, out_dir: str | Path, name: str | None
         "units": "metres", "raster": DEFAULT_SPEC.to_dict(), "net": cfg.to_dict(),
         "readout_cfg": rcfg.to_dict(), "params": sum(p.numel() for p in model.parameters()),
         "split": meta["split"], "training": training_record(meta, ckpt),
-        "calibration": calibrate_readout(model, meta["split"]),
+        "calibration": calibrate_readout(model, meta["split"], root),
         "model_sha256": hashlib.sha256(pt.read_bytes()).hexdigest(),
         "io": {
             "inputs": {"occupancy": [None, cfg.obs_steps, s, s],
@@ -219,7 +225,7 @@ def export_readout(checkpoint: str | Path, out_dir: str | Path, name: str | None
     }
     write_manifest(out, manifest)
     if evaluate_metrics:
-        manifest["metrics"] = measure_metrics(load_ssp_model(out), meta["split"])
+        manifest["metrics"] = measure_metrics(load_ssp_model(out), meta["split"], root)
         write_manifest(out, manifest)
     log.info("exported %s to %s", manifest["name"], out)
     return manifest
