@@ -72,7 +72,7 @@ class Manifest:
         decoder: the SSP decoder's thresholds (``DecoderConfig`` fields) or None.
         fields: the SSP field descriptions (``FieldMeta`` per field) or None.
         calibration: the uncertainty calibration block (:mod:`ssp.core.calibration`) or None.
-        raw: the whole JSON object.
+        raw: the whole JSON object; source: the file it was read from (for errors).
     """
 
     kind: str = "ssp"
@@ -89,6 +89,7 @@ class Manifest:
     fields: dict[str, Any] | None = None
     calibration: dict[str, Any] | None = None
     raw: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    source: str = field(default=MANIFEST_FILE, compare=False, repr=False)
 
     @classmethod
     def from_dict(cls, d: Any, source: str = MANIFEST_FILE, kind: str | None = None
@@ -135,7 +136,8 @@ class Manifest:
                    uses_semantics=_typed(d, "uses_semantics", bool, False, source),
                    readout=readout, decoder=_typed(d, "decoder", dict, None, source),
                    fields=_typed(d, "fields", dict, None, source),
-                   calibration=_typed(d, "calibration", dict, None, source), raw=d)
+                   calibration=_typed(d, "calibration", dict, None, source), raw=d,
+                   source=source)
 
     @classmethod
     def read(cls, model_dir: str | Path, kind: str | None = None) -> Manifest:

@@ -28,7 +28,7 @@ from ssp.data.ethucy import data_dir
 from ssp.data.windows import load_windows
 from ssp.evaluation.benchmark import measure_metrics
 from ssp.models.ssp.decoder import DecoderConfig
-from ssp.models.ssp.fields import ASSOCIATION, LOCALIZATION
+from ssp.models.ssp.fields import ASSOCIATION, LOCALIZATION, FieldMeta
 from ssp.models.ssp.network import NetConfig, SSPNet
 from ssp.models.ssp.predictor import load_ssp_model
 from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet
@@ -40,11 +40,21 @@ log = logging.getLogger(__name__)
 
 
 
+def field_block(model: SSPNet) -> dict[str, Any]:
+    """The manifest's (and a run's ``meta``'s) ``fields`` block: the network's field metas,
+    read back by :func:`ssp.models.ssp.predictor.field_metas`."""
+    return {"localization": model.loc_meta.to_dict(), "association": model.assoc_meta.to_dict()}
+
+
 def load_checkpoint(path: str | Path) -> tuple[SSPNet, dict[str, Any]]:
     """Rebuild the eager network from a training checkpoint; returns (model, checkpoint)."""
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
     cfg = NetConfig.from_dict(ckpt["meta"]["net"])
-    model = SSPNet(cfg)
+    fields = ckpt["meta"].get("fields", {})  # runs record their metas (older ones: defaults)
+    model = SSPNet(cfg, loc_meta=FieldMeta.from_dict(fields.get("localization",
+                                                                LOCALIZATION.to_dict())),
+                   assoc_meta=FieldMeta.from_dict(fields.get("association",
+                                                             ASSOCIATION.to_dict())))
     model.load_state_dict(ckpt["model"])
     model.eval()
     return model, ckpt
@@ -136,7 +146,7 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
         "step_s": STEP_S,
         "units": "metres",
         "raster": DEFAULT_SPEC.to_dict(),
-        "fields": {"localization": LOCALIZATION.to_dict(), "association": ASSOCIATION.to_dict()},
+        "fields": field_block(model),
         "decoder": (decoder or DecoderConfig()).to_dict(),
         "decoder_tuning": tuning,
         "net": cfg.to_dict(),
@@ -148,11 +158,12 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
             "inputs": {"occupancy": [None, cfg.obs_steps, DEFAULT_SPEC.size, DEFAULT_SPEC.size],
                        "semantics": [None, cfg.semantic_classes, DEFAULT_SPEC.size,
                                      DEFAULT_SPEC.size],
-                       "l_obs": [None, 5, DEFAULT_SPEC.field_size, DEFAULT_SPEC.field_size]},
-            "outputs": {"loc": [None, cfg.pred_steps, 3, DEFAULT_SPEC.field_size,
-                                DEFAULT_SPEC.field_size],
-                        "assoc": [None, cfg.pred_steps, 5, DEFAULT_SPEC.field_size,
-                                  DEFAULT_SPEC.field_size]},
+                       "l_obs": [None, model.loc_meta.n_channels + 2, DEFAULT_SPEC.field_size,
+                                 DEFAULT_SPEC.field_size]},
+            "outputs": {"loc": [None, cfg.pred_steps, model.loc_meta.n_channels,
+                                DEFAULT_SPEC.field_size, DEFAULT_SPEC.field_size],
+                        "assoc": [None, cfg.pred_steps, model.assoc_meta.n_channels,
+                                  DEFAULT_SPEC.field_size, DEFAULT_SPEC.field_size]},
         },
     }
     write_manifest(out, manifest)

@@ -48,6 +48,25 @@ class FieldMeta:
         """Number of (dx, dy) vector pairs before the final confidence channel."""
         return (self.n_channels - 1) // 2
 
+    def index(self, channel: str) -> int:
+        """The position of ``channel`` (e.g. ``"dx"``) in the field's channel axis."""
+        try:
+            return self.channels.index(channel)
+        except ValueError:
+            raise ValueError(f"field {self.name!r} has no channel {channel!r} "
+                             f"(channels {list(self.channels)})") from None
+
+    @property
+    def confidence(self) -> int:
+        """The position of the confidence channel ``p``."""
+        return self.index("p")
+
+    @property
+    def claim_radius(self) -> float:
+        """Manhattan distance (cells) from an agent within which a cell centre belongs to it:
+        ``d0 + 0.5``."""
+        return self.radius + 0.5
+
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["channels"] = list(self.channels)
@@ -122,20 +141,21 @@ def encode_localization(pos_cells: np.ndarray, grid: int = 64, meta: FieldMeta =
         grid: cells per side (64).
 
     Returns:
-        ``[T, 3, grid, grid]`` float32: ``(dx, dy)`` from cell centre to the agent (cells), ``p``.
+        ``[T, C, grid, grid]`` float32 in ``meta``'s channel order (``C = meta.n_channels``, 3
+        by default): ``(dx, dy)`` from cell centre to the agent (cells), ``p``.
     """
     pos = np.asarray(pos_cells, dtype=np.float64).transpose(1, 0, 2)  # [T, N, 2]
-    t_steps = pos.shape[0]
-    out = np.zeros((t_steps, 3, grid * grid), dtype=np.float32)
+    t_steps, n_ch = pos.shape[0], meta.n_channels
+    out = np.zeros((t_steps, n_ch, grid * grid), dtype=np.float32)
     if pos.shape[1] == 0:
-        return out.reshape(t_steps, 3, grid, grid)
+        return out.reshape(t_steps, n_ch, grid, grid)
     s, flat, a = _claim_cells(pos, meta.radius, grid)
     cx = flat % grid + 0.5
     cy = flat // grid + 0.5
-    out[s, 0, flat] = pos[s, a, 0] - cx
-    out[s, 1, flat] = pos[s, a, 1] - cy
-    out[s, 2, flat] = 1.0
-    return out.reshape(t_steps, 3, grid, grid)
+    out[s, meta.index("dx"), flat] = pos[s, a, 0] - cx
+    out[s, meta.index("dy"), flat] = pos[s, a, 1] - cy
+    out[s, meta.confidence, flat] = 1.0
+    return out.reshape(t_steps, n_ch, grid, grid)
 
 
 def encode_observation(last_cells: np.ndarray, vel_cells: np.ndarray, grid: int = 64,
@@ -148,20 +168,22 @@ def encode_observation(last_cells: np.ndarray, vel_cells: np.ndarray, grid: int 
         vel_cells: ``[N, 2]`` displacement per step (cells per step; 0 if unknown).
 
     Returns:
-        ``[5, grid, grid]`` float32: ``(dx, dy, p, vx, vy)``.
+        ``[C + 2, grid, grid]`` float32: the localization channels in ``meta``'s order
+        (``dx, dy, p`` by default), then ``vx, vy``.
     """
     pos = np.asarray(last_cells, dtype=np.float64)[None]  # [1, N, 2]
-    out = np.zeros((5, grid * grid), dtype=np.float32)
+    n_ch = meta.n_channels + 2
+    out = np.zeros((n_ch, grid * grid), dtype=np.float32)
     if pos.shape[1] == 0:
-        return out.reshape(5, grid, grid)
+        return out.reshape(n_ch, grid, grid)
     vel = np.nan_to_num(np.asarray(vel_cells, dtype=np.float64))
     _, flat, a = _claim_cells(pos, meta.radius, grid)
-    out[0, flat] = pos[0, a, 0] - (flat % grid + 0.5)
-    out[1, flat] = pos[0, a, 1] - (flat // grid + 0.5)
-    out[2, flat] = 1.0
-    out[3, flat] = vel[a, 0]
-    out[4, flat] = vel[a, 1]
-    return out.reshape(5, grid, grid)
+    out[meta.index("dx"), flat] = pos[0, a, 0] - (flat % grid + 0.5)
+    out[meta.index("dy"), flat] = pos[0, a, 1] - (flat // grid + 0.5)
+    out[meta.confidence, flat] = 1.0
+    out[n_ch - 2, flat] = vel[a, 0]
+    out[n_ch - 1, flat] = vel[a, 1]
+    return out.reshape(n_ch, grid, grid)
 
 
 def encode_association(prev_cells: np.ndarray, cur_cells: np.ndarray, grid: int = 64,
@@ -174,28 +196,30 @@ def encode_association(prev_cells: np.ndarray, cur_cells: np.ndarray, grid: int 
             it is present at both t-1 and t.
 
     Returns:
-        ``[T, 5, grid, grid]`` float32: ``(dx_prev, dy_prev, dx, dy, p)``.
+        ``[T, C, grid, grid]`` float32 in ``meta``'s channel order (``C = meta.n_channels``,
+        by default 5: ``(dx_prev, dy_prev, dx, dy, p)``).
     """
     prev = np.asarray(prev_cells, dtype=np.float64).transpose(1, 0, 2).copy()  # [T, N, 2]
     cur = np.asarray(cur_cells, dtype=np.float64).transpose(1, 0, 2)
     both = np.isfinite(prev).all(-1) & np.isfinite(cur).all(-1)
     prev[~both] = np.nan
-    t_steps = prev.shape[0]
-    out = np.zeros((t_steps, 5, grid * grid), dtype=np.float32)
+    t_steps, n_ch = prev.shape[0], meta.n_channels
+    out = np.zeros((t_steps, n_ch, grid * grid), dtype=np.float32)
     if prev.shape[1] == 0:
-        return out.reshape(t_steps, 5, grid, grid)
+        return out.reshape(t_steps, n_ch, grid, grid)
     s, flat, a = _claim_cells(prev, meta.radius, grid)
     cx = flat % grid + 0.5
     cy = flat // grid + 0.5
-    out[s, 0, flat] = prev[s, a, 0] - cx
-    out[s, 1, flat] = prev[s, a, 1] - cy
-    out[s, 2, flat] = cur[s, a, 0] - cx
-    out[s, 3, flat] = cur[s, a, 1] - cy
-    out[s, 4, flat] = 1.0
-    return out.reshape(t_steps, 5, grid, grid)
+    out[s, meta.index("dx_prev"), flat] = prev[s, a, 0] - cx
+    out[s, meta.index("dy_prev"), flat] = prev[s, a, 1] - cy
+    out[s, meta.index("dx"), flat] = cur[s, a, 0] - cx
+    out[s, meta.index("dy"), flat] = cur[s, a, 1] - cy
+    out[s, meta.confidence, flat] = 1.0
+    return out.reshape(t_steps, n_ch, grid, grid)
 
 
-def encode_targets(obs_last_cells: np.ndarray, fut_cells: np.ndarray, grid: int = 64
+def encode_targets(obs_last_cells: np.ndarray, fut_cells: np.ndarray, grid: int = 64,
+                   loc_meta: FieldMeta = LOCALIZATION, assoc_meta: FieldMeta = ASSOCIATION
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Both target fields for one window.
 
@@ -204,11 +228,12 @@ def encode_targets(obs_last_cells: np.ndarray, fut_cells: np.ndarray, grid: int 
         fut_cells: ``[N, T_pred, 2]`` future positions (cell coords, NaN = absent).
 
     Returns:
-        ``(L [T_pred, 3, g, g], A [T_pred, 5, g, g])`` float32.
+        ``(L [T_pred, 3, g, g], A [T_pred, 5, g, g])`` float32 (channels as the metas say).
     """
     fut = np.asarray(fut_cells, dtype=np.float64)
     prev = np.concatenate([np.asarray(obs_last_cells, np.float64)[:, None], fut[:, :-1]], axis=1)
-    return encode_localization(fut, grid), encode_association(prev, fut, grid)
+    return (encode_localization(fut, grid, loc_meta),
+            encode_association(prev, fut, grid, assoc_meta))
 
 
 def dihedral_field(field: np.ndarray, k: int, flip: bool, meta: FieldMeta) -> np.ndarray:

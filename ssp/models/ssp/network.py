@@ -44,6 +44,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ssp.core.constants import OBS_STEPS, PRED_STEPS
+from ssp.models.ssp.fields import ASSOCIATION, LOCALIZATION, FieldMeta
 
 VARIANTS = ("ed", "i1", "i2", "i3", "i4")
 RESIDUALS = ("motion", "field")
@@ -180,6 +181,15 @@ def cell_centres(field: Tensor) -> tuple[Tensor, Tensor]:
     return xs, ys
 
 
+def check_field_layout(loc_meta: FieldMeta, assoc_meta: FieldMeta) -> None:
+    """The network writes ``L`` as ``(dx, dy, p)`` and ``A`` as ``(dx_prev, dy_prev, dx, dy,
+    p)``; a meta with another layout is refused here (its radius may differ freely)."""
+    for meta, layout in ((loc_meta, LOCALIZATION.channels), (assoc_meta, ASSOCIATION.channels)):
+        if meta.channels != layout:
+            raise ValueError(f"SSPNet writes the {meta.name} field as {list(layout)}, the meta "
+                             f"says {list(meta.channels)}")
+
+
 def prior_logit(p: Tensor) -> Tensor:
     """The logit the heads' confidence residuals are added to: ``4 (2 p - 1)`` of the prior's
     confidence ``p`` in [0, 1] (-4 where the prior has no agent, +4 where it is certain)."""
@@ -187,7 +197,8 @@ def prior_logit(p: Tensor) -> Tensor:
 
 
 def cv_prior(prev: Tensor, flow: Tensor, delta: Tensor | None = None,
-             centres: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:
+             centres: tuple[Tensor, Tensor] | None = None, claim_radius: float = 2.5
+             ) -> tuple[Tensor, Tensor]:
     """Constant-velocity prediction of the next localization field, in two exact steps.
 
     1. **Move.** Every cell ``n`` moves by the change of its agent's base cell, ``s = floor(P +
@@ -212,6 +223,7 @@ def cv_prior(prev: Tensor, flow: Tensor, delta: Tensor | None = None,
         delta: optional ``[B, 2, g, g]`` change of that displacement for this step only (the
             cells move by ``flow + delta``; ``flow`` itself is what they carry on).
         centres: :func:`cell_centres` of the grid (computed here when not given).
+        claim_radius: ``d0 + 0.5`` cells (:attr:`ssp.models.ssp.fields.FieldMeta.claim_radius`).
 
     Returns:
         ``(prior [B, 3, g, g], flow at t [B, 2, g, g])`` (the flow in the prior's cells).
@@ -247,7 +259,7 @@ def cv_prior(prev: Tensor, flow: Tensor, delta: Tensor | None = None,
     u = xp.unfold(2, 3, 1).unfold(3, 3, 1)  # [B, 5, g, g, 3, 3]
     ddx = u[:, 0] - xs.unsqueeze(-1).unsqueeze(-1)
     ddy = u[:, 1] - ys.unsqueeze(-1).unsqueeze(-1)
-    ok = (ddx.abs() + ddy.abs()) <= 2.5
+    ok = (ddx.abs() + ddy.abs()) <= claim_radius
     sc = torch.where(ok, u[:, 2] - 0.01 * (ddx * ddx + ddy * ddy), torch.full_like(ddx, -1e9))
     best_s, idx = sc.reshape(b, h, wd, 9).max(dim=3)  # [B, g, g]
     gy = torch.arange(h, device=prev.device).view(1, h, 1)
@@ -338,9 +350,15 @@ class SSPNet(nn.Module):
 
     __ignored_properties__ = ["cfg"]
 
-    def __init__(self, cfg: NetConfig, decoder: bool = True) -> None:
+    def __init__(self, cfg: NetConfig, decoder: bool = True,
+                 loc_meta: FieldMeta = LOCALIZATION, assoc_meta: FieldMeta = ASSOCIATION) -> None:
         super().__init__()
+        check_field_layout(loc_meta, assoc_meta)
         self.cfg = cfg
+        self.loc_meta = loc_meta
+        self.assoc_meta = assoc_meta
+        # d0 + 0.5: the prior's diamonds claim cells as the target encoder does
+        self.claim_radius: float = loc_meta.claim_radius
         self.variant: str = cfg.variant
         self.pred_steps: int = cfg.pred_steps
         self.enc_channels: int = cfg.enc_channels
@@ -376,13 +394,16 @@ class SSPNet(nn.Module):
         # [L_{t-1}, L_{t-2}, flow] ([3 + 3 + 2, 64, 64]) pixel-unshuffled to 32 channels at
         # 32x32: the flow (each agent's velocity in its cells) is given explicitly, as a
         # difference of two diamonds' vectors it is hard to read for 3x3 convolutions
-        self.dec_lstm = ConvLSTMCell(32, d)
+        self.dec_lstm = ConvLSTMCell((2 * loc_meta.n_channels + 2) * 4, d)
         self.dec_norm = nn.GroupNorm(4, d)
-        # Head: 3x3 conv at 32x32, then a 1x1 conv to 8 channels x (2x2) and pixel shuffle -> 64x64.
+        # Head: 3x3 conv at 32x32, then a 1x1 conv to K channels x (2x2) and pixel shuffle ->
+        # 64x64; K: both fields' channels (8) for field residuals, the two confidences and
+        # the velocity change (4) for the motion head
+        n_out = 4 if cfg.residual == "motion" else loc_meta.n_channels + assoc_meta.n_channels
         self.head = nn.Sequential(
             nn.Conv2d(d, cfg.head_channels, 3, padding=1),
             nn.ReLU(inplace=True),
-            nn.Conv2d(cfg.head_channels, (4 if cfg.residual == "motion" else 8) * 4, 1),
+            nn.Conv2d(cfg.head_channels, n_out * 4, 1),
             nn.PixelShuffle(2),
         )
         _he_init(self)
@@ -458,14 +479,14 @@ class SSPNet(nn.Module):
                 # its own base cell, so all its cells move together); the vectors then follow
                 # from the moved diamonds exactly
                 delta = self.motion_scale * at_base_cell(out[:, 2:4], prev, centres)
-                prior, next_flow = cv_prior(prev, flow, delta, centres)
+                prior, next_flow = cv_prior(prev, flow, delta, centres, self.claim_radius)
                 loc = torch.cat([prior[:, 0:2], torch.sigmoid(
                     out[:, 0:1] + prior_logit(prior[:, 2:3]))], dim=1)
                 assoc = torch.cat([prev[:, 0:2], prev[:, 0:2] + flow + delta, torch.sigmoid(
                     out[:, 1:2] + prior_logit(prev[:, 2:3]))], dim=1)
             else:
                 # residuals of every channel over the prior
-                prior, next_flow = cv_prior(prev, flow, None, centres)
+                prior, next_flow = cv_prior(prev, flow, None, centres, self.claim_radius)
                 loc = torch.cat([out[:, 0:2] + prior[:, 0:2], torch.sigmoid(
                     out[:, 2:3] + prior_logit(prior[:, 2:3]))], dim=1)
                 assoc = torch.cat([out[:, 3:5] + prev[:, 0:2], out[:, 5:7] + prev[:, 0:2] + flow,

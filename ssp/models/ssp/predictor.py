@@ -24,26 +24,49 @@ from typing import Any
 import numpy as np
 import torch
 
-from ssp.contracts.manifest import Manifest
+from ssp.contracts.manifest import Manifest, ManifestError
 from ssp.contracts.predictor import StagedPredictor, WindowInput, WindowOutput, load_torchscript
 from ssp.core.calibration import apply_power, within_radius
 from ssp.core.constants import N_CLASSES
 from ssp.core.geometry import Window
 from ssp.models.ssp.decoder import STATUS_LOST, DecoderConfig, decode
-from ssp.models.ssp.fields import encode_observation
+from ssp.models.ssp.fields import ASSOCIATION, LOCALIZATION, FieldMeta, encode_observation
 from ssp.models.ssp.raster import rasterize
 
 log = logging.getLogger(__name__)
 
 
-def observed_fields(last_px: np.ndarray, prev_px: np.ndarray, stride: int, grid: int
-                    ) -> np.ndarray:
+def observed_fields(last_px: np.ndarray, prev_px: np.ndarray, stride: int, grid: int,
+                    meta: FieldMeta = LOCALIZATION) -> np.ndarray:
     """``[5, g, g]`` ``l_obs`` input from :func:`last_two`'s ``last_px``, ``prev_px`` ``[N, 2]``:
     the localization field of the last observation and each agent's last displacement per step
     in its cells (:func:`ssp.models.ssp.fields.encode_observation`; 0 for agents with one
     observation)."""
     vel = np.where(np.isfinite(prev_px).all(-1, keepdims=True), last_px - prev_px, 0.0)
-    return encode_observation(last_px / stride, vel / stride, grid)
+    return encode_observation(last_px / stride, vel / stride, grid, meta)
+
+
+def field_metas(manifest: Manifest) -> tuple[FieldMeta, FieldMeta]:
+    """``(localization, association)`` metas of the manifest's ``fields`` block (the defaults
+    when it has none); their stride must be the raster's field stride.
+
+    Raises:
+        ManifestError: a malformed ``fields`` block, or a stride other than the raster's.
+    """
+    block = manifest.fields or {}
+    out = []
+    for key, default in (("localization", LOCALIZATION), ("association", ASSOCIATION)):
+        try:
+            meta = FieldMeta.from_dict(block[key]) if key in block else default
+        except (KeyError, TypeError, ValueError) as e:
+            raise ManifestError(manifest.source, f"fields.{key}", f"not a field meta: {e}"
+                                ) from None
+        if meta.stride != manifest.raster.field_stride:
+            raise ManifestError(manifest.source, f"fields.{key}.stride",
+                                f"{meta.stride} px per cell, the raster has "
+                                f"{manifest.raster.field_stride}")
+        out.append(meta)
+    return out[0], out[1]
 
 
 class TorchScriptPredictor(StagedPredictor):
@@ -85,6 +108,7 @@ class FieldPredictor(TorchScriptPredictor):
                  ) -> None:
         super().__init__(module, manifest)
         self.decoder = DecoderConfig.from_dict(self.meta.decoder or {})
+        self.loc_meta, self.assoc_meta = field_metas(self.meta)
 
     # -- stages ---------------------------------------------------------------------------
 
@@ -94,10 +118,10 @@ class FieldPredictor(TorchScriptPredictor):
         ``l_obs [B,5,g,g]`` (float32 tensors)."""
         b, g = len(items), self.spec.field_size
         occ, sem = self.occupancy(items)
-        lobs = np.zeros((b, 5, g, g), dtype=np.float32)
+        lobs = np.zeros((b, self.loc_meta.n_channels + 2, g, g), dtype=np.float32)
         for i, it in enumerate(items):
             _, last, prev = it.pixels
-            lobs[i] = observed_fields(last, prev, self.spec.field_stride, g)
+            lobs[i] = observed_fields(last, prev, self.spec.field_stride, g, self.loc_meta)
         return torch.from_numpy(occ), torch.from_numpy(sem), torch.from_numpy(lobs)
 
     def forward(self, occ: torch.Tensor, sem: torch.Tensor, lobs: torch.Tensor
@@ -112,7 +136,8 @@ class FieldPredictor(TorchScriptPredictor):
         outs: list[WindowOutput] = []
         for i, it in enumerate(items):
             _, last, prev = it.pixels
-            res = decode(loc[i], assoc[i], last, prev, self.spec, self.decoder)
+            res = decode(loc[i], assoc[i], last, prev, self.spec, self.decoder, self.assoc_meta,
+                         self.loc_meta)
             outs.append(WindowOutput(
                 positions_m=it.window.pixel_to_world(res.positions_px),
                 confidence=res.confidence,

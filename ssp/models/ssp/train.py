@@ -49,7 +49,7 @@ from ssp.core.geometry import DEFAULT_SPEC, dihedral_array, dihedral_pixels
 from ssp.core.tracks import last_two
 from ssp.data.ethucy import data_dir, view_window
 from ssp.data.windows import SceneWindow, load_windows
-from ssp.models.ssp.fields import encode_targets
+from ssp.models.ssp.fields import ASSOCIATION, LOCALIZATION, encode_targets
 from ssp.models.ssp.network import NetConfig, SSPNet
 from ssp.models.ssp.predictor import observed_fields
 from ssp.models.ssp.raster import rasterize
@@ -307,7 +307,9 @@ def run_meta(args: argparse.Namespace, cfg: NetConfig, root: Path, vector_weight
     return {"split": args.split, "variant": args.variant, "net": cfg.to_dict(),
             **base_meta(args, root), "traj_weight": args.traj_weight,
             "vector_weight": vector_weight, "conf_weight": args.conf_weight,
-            "residual": args.residual}
+            "residual": args.residual,
+            "fields": {"localization": LOCALIZATION.to_dict(),
+                       "association": ASSOCIATION.to_dict()}}
 
 
 def run_epoch(model: SSPNet, opt: torch.optim.Optimizer, train_w: list[SceneWindow],

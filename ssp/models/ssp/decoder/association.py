@@ -8,7 +8,7 @@ import functools
 
 import numpy as np
 
-from ssp.models.ssp.fields import diamond_offsets
+from ssp.models.ssp.fields import FieldMeta, diamond_offsets
 
 from .peaks import _arange
 from .workspace import _Buffers
@@ -23,33 +23,38 @@ class _AssocTables:
     the field itself for the chosen cell only.
     """
 
-    def __init__(self, assoc: np.ndarray, stride: int, threshold: float, radius: int,
+    def __init__(self, assoc: np.ndarray, stride: int, threshold: float, meta: FieldMeta,
                  ws: _Buffers) -> None:
         t_steps, n_ch, g, _ = assoc.shape
+        radius = meta.radius
+        # channels dx_prev, dy_prev, dx, dy and p (positions in meta's order)
+        ch = [meta.index(c) for c in ("dx_prev", "dy_prev", "dx", "dy")]
+        i_p = meta.confidence
+        vec = slice(0, 4) if ch == [0, 1, 2, 3] else ch
         gg = g * g
         self.g, self.gg, self.n_ch, self.stride, self.radius = g, gg, n_ch, stride, radius
         pad = 2 * radius + 1  # base cells are clamped to [-radius-1, g+radius]
         ga = g + 2 * pad
         self.ga = ga
         self.flat = assoc.reshape(-1)
-        on = assoc[:, 4] > np.float32(threshold)
+        on = assoc[:, i_p] > np.float32(threshold)
         self.ax = ws.filled("ax", t_steps * ga * ga, np.float64, np.inf).reshape(t_steps, ga, ga)
         self.ay = ws.filled("ay", t_steps * ga * ga, np.float64, np.inf).reshape(t_steps, ga, ga)
         n_on = int(np.count_nonzero(on))
         if n_on > on.size // 4:  # dense: whole-grid arithmetic
-            valid = on & np.isfinite(assoc[:, :4]).all(axis=1)
+            valid = on & np.isfinite(assoc[:, vec]).all(axis=1)
             centre = np.arange(g) + 0.5
             inner = (slice(None), slice(pad, pad + g), slice(pad, pad + g))
-            np.copyto(self.ax[inner], (centre[None, None, :] + assoc[:, 0]) * stride,
+            np.copyto(self.ax[inner], (centre[None, None, :] + assoc[:, ch[0]]) * stride,
                       where=valid)
-            np.copyto(self.ay[inner], (centre[None, :, None] + assoc[:, 1]) * stride,
+            np.copyto(self.ay[inner], (centre[None, :, None] + assoc[:, ch[1]]) * stride,
                       where=valid)
         elif n_on:  # sparse: only the cells above the threshold
             nz = np.flatnonzero(on)
             st = nz // gg
             cell = nz - st * gg
             src = nz + st * ((n_ch - 1) * gg)  # channel 0 of (step, cell)
-            vals = self.flat.take(src[:, None] + np.arange(4) * gg)  # [V, 4]
+            vals = self.flat.take(src[:, None] + np.array(ch) * gg)  # [V, 4]
             fin = np.isfinite(vals).all(axis=1)
             if not fin.all():
                 st, cell, vals = st[fin], cell[fin], vals[fin]
@@ -63,7 +68,9 @@ class _AssocTables:
         self.ay = self.ay.reshape(t_steps, -1)
         self.diamond, self.unpad = _diamond_tables(g, radius)
         self.centre = _cell_centres(g)
-        self._ch23 = np.array([0, gg], np.intp)  # channels dx, dy relative to dx
+        self._ix = ch[2] * gg  # channel dx of (step 0, cell 0)
+        self._ch23 = np.array([0, (ch[3] - ch[2]) * gg], np.intp)  # dx, dy relative to dx
+        self._p_dx = (i_p - ch[2]) * gg  # p relative to dx
 
     def estimate(self, t: int, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Agents at ``pts [Q, 2]`` (finite, px) at t-1 -> (estimate ``[Q, 2]`` px at t,
@@ -88,11 +95,11 @@ class _AssocTables:
         flat += _arange(q, cand.shape[1])
         ok = np.isfinite(sx.take(flat))
         cell = self.unpad.take(cand.take(flat))
-        src = cell + (t * self.n_ch * gg + 2 * gg)  # channel 2 (dx) of (t, cell)
+        src = cell + (t * self.n_ch * gg + self._ix)  # channel dx of (t, cell)
         est = self.centre.take(cell, axis=0)
         est += self.flat.take(src[:, None] + self._ch23)
         est *= s
-        p = self.flat.take(src + 2 * gg).astype(np.float64)
+        p = self.flat.take(src + self._p_dx).astype(np.float64)
         np.clip(p, 0.0, 1.0, out=p)
         return est, p, ok
 

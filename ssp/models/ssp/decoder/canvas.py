@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from ssp.core.geometry import RasterSpec
+from ssp.models.ssp.fields import LOCALIZATION, FieldMeta
 
 from .config import DecoderConfig
 from .hmap import _TINY, _blur, _votes, blur_radius, refine_offsets
@@ -51,7 +52,8 @@ def _nms_offsets(radius: int, width: int) -> tuple[int, ...]:
     return tuple(dy * width + dx for dy, dx in offs)
 
 
-def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig, ws: _Buffers
+def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig, ws: _Buffers,
+                 meta: FieldMeta = LOCALIZATION
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Peaks of H of every step: (pos ``[P, 2]`` float64 px, step ``[P]``).
 
@@ -74,7 +76,7 @@ def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig, ws: _Buf
     nms = max(int(cfg.nms_radius_px), 1)
     mr = rb + max(1, (nms + 1) // 2)  # keeps NMS windows off a neighbouring run's weight
     mc = gap = rb + nms + 1
-    vx, vy, w, st = _votes(loc, stride, cfg.vote_threshold)
+    vx, vy, w, st = _votes(loc, stride, cfg.vote_threshold, meta)
     x, y = vx - 0.5, vy - 0.5  # pixel i has its centre at i + 0.5
     fx0, fy0 = np.floor(x), np.floor(y)
     ok = (np.minimum(fx0, fy0) >= -1) & (np.maximum(fx0, fy0) <= size - 1)  # NaN -> False

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ssp.core.geometry import DEFAULT_SPEC, RasterSpec
-from ssp.models.ssp.fields import ASSOCIATION, FieldMeta
+from ssp.models.ssp.fields import ASSOCIATION, LOCALIZATION, FieldMeta
 
 from .association import _AssocTables
 from .config import STATUS_LOST, STATUS_OK, DecoderConfig, DecodeResult
@@ -16,13 +16,15 @@ from .workspace import _WORKSPACE
 
 def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
            prev_obs_px: np.ndarray | None = None, spec: RasterSpec = DEFAULT_SPEC,
-           cfg: DecoderConfig = DecoderConfig(), assoc_meta: FieldMeta = ASSOCIATION
-           ) -> DecodeResult:
+           cfg: DecoderConfig = DecoderConfig(), assoc_meta: FieldMeta = ASSOCIATION,
+           loc_meta: FieldMeta = LOCALIZATION) -> DecodeResult:
     """Decode one window's fields into trajectories.
 
     Args:
-        loc: ``[T, 3, g, g]`` localization fields (offsets in cells).
-        assoc: ``[T, 5, g, g]`` association fields.
+        loc: ``[T, 3, g, g]`` localization fields (offsets in cells; channels as ``loc_meta``
+            says).
+        assoc: ``[T, 5, g, g]`` association fields (channels and radius d0 as ``assoc_meta``
+            says).
         last_obs_px: ``[N, 2]`` last observed position of each agent to chain (pixel coords).
         prev_obs_px: ``[N, 2]`` one step before it (for the constant-velocity continuation of
             lost agents); NaN or None -> stand still.
@@ -37,7 +39,7 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
     ws = _WORKSPACE
     gate = float(cfg.gate_px)
     # gate 0: no estimate may move to a peak, so H and its peaks are not computed at all
-    peaks = _find_all_peaks(loc, spec, cfg, ws) if gate > 0 else None
+    peaks = _find_all_peaks(loc, spec, cfg, ws, loc_meta) if gate > 0 else None
     t_steps = assoc.shape[0]
     last = np.asarray(last_obs_px, dtype=np.float64).reshape(-1, 2)
     n = len(last)
@@ -54,7 +56,7 @@ def decode(loc: np.ndarray, assoc: np.ndarray, last_obs_px: np.ndarray,
     active = np.isfinite(last).all(-1)
     lost_step[~active] = 0
     ai = np.flatnonzero(active)
-    tables = _AssocTables(assoc, spec.field_stride, cfg.assoc_threshold, assoc_meta.radius,
+    tables = _AssocTables(assoc, spec.field_stride, cfg.assoc_threshold, assoc_meta,
                           ws) if len(ai) else None
     for t in range(t_steps):
         cur = pos[t]

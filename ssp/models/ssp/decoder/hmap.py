@@ -11,6 +11,8 @@ import math
 import cv2
 import numpy as np
 
+from ssp.models.ssp.fields import LOCALIZATION, FieldMeta
+
 _TINY = float(np.finfo(np.float32).tiny)  # a zero-H pixel is never a peak
 
 
@@ -82,17 +84,17 @@ def refine_offsets(c0: np.ndarray, left: np.ndarray, right: np.ndarray, up: np.n
     return np.clip(ox, -0.5, 0.5), np.clip(oy, -0.5, 0.5)
 
 
-def _votes(loc: np.ndarray, stride: int, threshold: float
+def _votes(loc: np.ndarray, stride: int, threshold: float, meta: FieldMeta = LOCALIZATION
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``loc [T, 3, g, g]`` float32 -> votes of all steps: (u ``[K]`` float64 px, v,
-    weight ``[K]`` float32, step ``[K]``)."""
-    g = loc.shape[-1]
+    """``loc [T, C, g, g]`` float32 (channels as ``meta`` says) -> votes of all steps:
+    (u ``[K]`` float64 px, v, weight ``[K]`` float32, step ``[K]``)."""
+    n_ch, g = loc.shape[1], loc.shape[-1]
     n_cell = g * g
-    nz = np.flatnonzero(loc[:, 2] > np.float32(threshold))
+    nz = np.flatnonzero(loc[:, meta.confidence] > np.float32(threshold))
     st = nz // n_cell
     cell = nz - st * n_cell
     flat = loc.reshape(-1)
-    src = nz + st * (2 * n_cell)
-    vx = (cell % g + 0.5 + flat.take(src)) * stride
-    vy = (cell // g + 0.5 + flat.take(src + n_cell)) * stride
-    return vx, vy, flat.take(src + 2 * n_cell), st
+    src = nz + st * ((n_ch - 1) * n_cell)  # channel 0 of (step, cell)
+    vx = (cell % g + 0.5 + flat.take(src + meta.index("dx") * n_cell)) * stride
+    vy = (cell // g + 0.5 + flat.take(src + meta.index("dy") * n_cell)) * stride
+    return vx, vy, flat.take(src + meta.confidence * n_cell), st

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from ssp.core.geometry import DEFAULT_SPEC, RasterSpec
+from ssp.models.ssp.fields import LOCALIZATION, FieldMeta
 
 from .canvas import _field_peaks
 from .config import DecoderConfig
@@ -18,20 +19,21 @@ from .hmap import _DEDUP_PER_PX, _TINY
 from .workspace import _Buffers
 
 
-def _ed_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig
-              ) -> tuple[np.ndarray, np.ndarray]:
+def _ed_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig,
+              meta: FieldMeta = LOCALIZATION) -> tuple[np.ndarray, np.ndarray]:
     """ED baseline candidates: 3x3 local maxima of p, placed at their own vote (in-window only)."""
     t_steps, _, g, _ = loc.shape
     stride, size = spec.field_stride, spec.size
     pitch = g + 2
     p = np.zeros((t_steps, pitch, g), np.float32)
-    p[:, :g] = loc[:, 2]
+    p[:, :g] = loc[:, meta.confidence]
     p = p.reshape(-1, g)
     pmax = cv2.dilate(p, np.ones((3, 3), np.uint8))
     flat_idx = np.flatnonzero((p >= pmax) & (p > np.float32(max(cfg.peak_threshold, _TINY))))
     rows, cols = flat_idx // g, flat_idx % g
     step, rr = rows // pitch, rows % pitch
-    pos = np.stack([cols + 0.5 + loc[step, 0, rr, cols], rr + 0.5 + loc[step, 1, rr, cols]],
+    ix, iy = meta.index("dx"), meta.index("dy")
+    pos = np.stack([cols + 0.5 + loc[step, ix, rr, cols], rr + 0.5 + loc[step, iy, rr, cols]],
                    -1).astype(np.float64) * stride
     keep = (pos >= 0).all(-1) & (pos <= size).all(-1)  # NaN -> dropped
     return pos[keep], step[keep]
@@ -164,17 +166,19 @@ def _small_uint(a: np.ndarray, bound: int) -> np.ndarray:
 
 
 def find_all_peaks(loc: np.ndarray, spec: RasterSpec = DEFAULT_SPEC,
-                   cfg: DecoderConfig = DecoderConfig()) -> Peaks:
-    """Peaks (field mode: of H; ED mode: of p) of every step of ``loc [T, 3, g, g]``."""
-    return _find_all_peaks(loc, spec, cfg, _Buffers())
+                   cfg: DecoderConfig = DecoderConfig(), meta: FieldMeta = LOCALIZATION
+                   ) -> Peaks:
+    """Peaks (field mode: of H; ED mode: of p) of every step of ``loc [T, 3, g, g]``
+    (channels as ``meta`` says)."""
+    return _find_all_peaks(loc, spec, cfg, _Buffers(), meta)
 
 
-def _find_all_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig, ws: _Buffers
-                    ) -> Peaks:
+def _find_all_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig, ws: _Buffers,
+                    meta: FieldMeta = LOCALIZATION) -> Peaks:
     loc = np.ascontiguousarray(loc, dtype=np.float32)
     if cfg.mode == "ed":
-        pos, step = _ed_peaks(loc, spec, cfg)
+        pos, step = _ed_peaks(loc, spec, cfg, meta)
     else:
-        pos, step = _field_peaks(loc, spec, cfg, ws)
+        pos, step = _field_peaks(loc, spec, cfg, ws, meta)
     bucket = max(int(spec.field_stride), math.ceil(float(cfg.gate_px)), 1)
     return Peaks(pos, step, loc.shape[0], bucket, ws)
