@@ -20,7 +20,8 @@ import torch
 from common import median_ms
 
 from ssp.models.ssp.fields import encode_observation
-from ssp.models.ssp.network import VARIANTS, NetConfig, SSPNet, count_macs, cv_prior
+from ssp.models.ssp.network import VARIANTS, NetConfig, SSPNet, count_macs
+from ssp.models.ssp.prior import cv_prior
 from ssp.models.ssp.train import loss_fn
 
 log = logging.getLogger("bench_network")

@@ -25,8 +25,9 @@ from ssp.models.ssp.fields import (
     encode_observation,
     encode_targets,
 )
-from ssp.models.ssp.network import NetConfig, SSPNet, cv_prior
+from ssp.models.ssp.network import NetConfig, SSPNet
 from ssp.models.ssp.predictor import field_metas, observed_fields
+from ssp.models.ssp.prior import cv_prior
 
 G = DEFAULT_SPEC.field_size
 TINY = {"enc_channels": 8, "dec_channels": 8, "nl_channels": 4, "head_channels": 8}

@@ -9,21 +9,15 @@ import torch
 
 from ssp.models.ssp.decoder import decode
 from ssp.models.ssp.fields import encode_localization, encode_observation
-from ssp.models.ssp.network import (
-    MOTION_SCALE,
-    RESIDUALS,
-    VARIANTS,
+from ssp.models.ssp.layers import (
     ConvLSTMCell,
-    NetConfig,
-    SSPNet,
-    at_base_cell,
     concat_attention,
     concat_attention_dense,
-    count_macs,
-    cv_prior,
     space_to_depth,
 )
+from ssp.models.ssp.network import MOTION_SCALE, RESIDUALS, VARIANTS, NetConfig, SSPNet, count_macs
 from ssp.models.ssp.predictor import observed_fields
+from ssp.models.ssp.prior import at_base_cell, cv_prior
 
 TINY = {"enc_channels": 8, "dec_channels": 8, "nl_channels": 4, "head_channels": 8}
 
@@ -224,7 +218,7 @@ def test_at_base_cell_matches_a_brute_force_loop() -> None:
     field[0, 0, 0, 0], field[0, 1, 6, 10] = -3.0, 3.0  # off the grid: clamped
     want = _at_base_cell_loop(x, field)
     assert torch.equal(at_base_cell(x, field), want)
-    from ssp.models.ssp.network import cell_centres
+    from ssp.models.ssp.prior import cell_centres
 
     assert torch.equal(at_base_cell(x, field, cell_centres(field)), want)
 
