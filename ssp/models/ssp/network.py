@@ -24,8 +24,8 @@ Layout (B = batch, T = 8 observed steps, 12 future steps):
   :func:`ssp.models.ssp.prior.cv_prior` moves ``L_{t-1}``'s diamonds by it, exactly as the
   field encoder would draw the constant-velocity future. With ``residual="motion"`` (default)
   the head predicts, per step, each agent's velocity as a change of its observed one (read at
-  the agent's base cell, :func:`ssp.models.ssp.prior.at_base_cell`, so its diamond moves as a whole; changes do not
-  accumulate over steps) and logit offsets of the two confidences; the vectors of ``L_t`` and
+  the agent's base cell, :func:`ssp.models.ssp.prior.at_base_cell`, so its diamond moves as a
+  whole; changes do not accumulate over steps) and logit offsets of the two confidences; the vectors of ``L_t`` and
   ``A_t`` then follow from the moved diamonds exactly (t-1 vectors: ``L_{t-1}``'s, t vectors:
   those plus the step's velocity). With ``residual="field"`` it predicts residuals of all 8 field
   channels. Either way the head's last layer starts at (almost) zero, so the untrained network
