@@ -19,17 +19,17 @@ Layout (B = batch, T = 8 observed steps, 12 future steps):
   and ``L_obs`` pointing one step of motion back. The gate convolution over the static
   interaction features is computed once, outside the time loop. A conv + pixel-shuffle head maps
   each hidden state to ``L_t`` (3 ch) and ``A_t`` (5 ch) at 64x64.
-* **Constant-velocity prior in field space** (not in the paper; see the README for why and what
-  it measured). ``l_obs`` carries each agent's last displacement in its cells (the *flow*);
-  :func:`ssp.models.ssp.prior.cv_prior` moves ``L_{t-1}``'s diamonds by it, exactly as the
-  field encoder would draw the constant-velocity future. With ``residual="motion"`` (default)
-  the head predicts, per step, each agent's velocity as a change of its observed one (read at
-  the agent's base cell, :func:`ssp.models.ssp.prior.at_base_cell`, so its diamond moves as a
-  whole; changes do not accumulate over steps) and logit offsets of the two confidences; the vectors of ``L_t`` and
-  ``A_t`` then follow from the moved diamonds exactly (t-1 vectors: ``L_{t-1}``'s, t vectors:
-  those plus the step's velocity). With ``residual="field"`` it predicts residuals of all 8 field
-  channels. Either way the head's last layer starts at (almost) zero, so the untrained network
-  is a constant-velocity predictor that decodes like the encoder's own fields.
+* **Constant-velocity prior in field space** (not in the paper; see the README for why and what it
+  measured). ``l_obs`` carries each agent's last displacement in its cells (the *flow*);
+  :func:`ssp.models.ssp.prior.cv_prior` moves ``L_{t-1}``'s diamonds by it, exactly as the field
+  encoder would draw the constant-velocity future. With ``residual="motion"`` (default) the head
+  predicts, per step, each agent's velocity as a change of its observed one (read at the agent's
+  base cell, :func:`ssp.models.ssp.prior.at_base_cell`, so its diamond moves as a whole; changes do
+  not accumulate over steps) and logit offsets of the two confidences; the vectors of ``L_t`` and
+  ``A_t`` then follow from the moved diamonds exactly (t-1 vectors: ``L_{t-1}``'s, t vectors: those
+  plus the step's velocity). With ``residual="field"`` it predicts residuals of all 8 field
+  channels. Either way the head's last layer starts at (almost) zero, so the untrained network is a
+  constant-velocity predictor that decodes like the encoder's own fields.
 
 All convolutions use He-normal initialisation.
 """
