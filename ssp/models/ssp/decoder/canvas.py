@@ -71,11 +71,40 @@ def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig, ws: _Buf
     each in vote order (step, then cell raster order).
     """
     t_steps = loc.shape[0]
-    size, stride = spec.size, spec.field_stride
+    size = spec.size
     rb = blur_radius(cfg.sigma_px)
     nms = max(int(cfg.nms_radius_px), 1)
     mr = rb + max(1, (nms + 1) // 2)  # keeps NMS windows off a neighbouring run's weight
     mc = gap = rb + nms + 1
+    splat_in = _splat_weights(loc, spec, cfg, meta)
+    if splat_in is None:
+        return np.zeros((0, 2)), np.zeros(0, np.intp)
+    x0, y0, st, wts = splat_in
+    n_e = size + 2  # extended coordinates e = u + 1 (rows: v + 1) include the border
+    n_bands, width, col, ridx, kflat, core, offs_c, y0, wts = _layout(
+        x0, y0, st, wts, t_steps, size, mr, mc, nms)
+    crow, height, row_v, row_s = _rows(kflat, n_e, gap, nms, size)
+    rowmap = np.zeros(kflat[-1] // n_e * n_e + n_e, np.intp)
+    rowmap[kflat] = crow
+    base = rowmap.take(ridx) * width + col
+    n_px = height * width
+    splat = ws.filled("splat", n_px, np.float32, 0.0)
+    idx = [base, base + 1, base + width, base + width + 1]
+    if 64 * len(base) < n_px:  # resetting the written pixels next time beats a fill
+        ws.dirty("splat", idx)
+    for i, wc in zip(idx, wts, strict=True):
+        np.add.at(splat, i, wc)
+    h = _blur(splat.reshape(height, width), cfg.sigma_px,
+              ws.get("h", n_px, np.float32).reshape(height, width))
+    return _canvas_peaks(h, cfg, ws, row_s, row_v, n_bands, offs_c, core, size)
+
+
+def _splat_weights(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig, meta: FieldMeta
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]] | None:
+    """The votes' bilinear footprints: top-left pixel ``(x0, y0)``, step, and the float32
+    weights of the four corners (TL, TR, BL, BR; weight outside the image dropped); None
+    without votes."""
+    size, stride = spec.size, spec.field_stride
     vx, vy, w, st = _votes(loc, stride, cfg.vote_threshold, meta)
     x, y = vx - 0.5, vy - 0.5  # pixel i has its centre at i + 0.5
     fx0, fy0 = np.floor(x), np.floor(y)
@@ -83,7 +112,7 @@ def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig, ws: _Buf
     if not ok.all():
         x, y, fx0, fy0, w, st = x[ok], y[ok], fx0[ok], fy0[ok], w[ok], st[ok]
     if len(x) == 0:
-        return np.zeros((0, 2)), np.zeros(0, np.intp)
+        return None
     fx = (x - fx0).astype(np.float32)
     fy = (y - fy0).astype(np.float32)
     x0, y0 = fx0.astype(np.intp), fy0.astype(np.intp)
@@ -97,7 +126,16 @@ def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig, ws: _Buf
         inl, inr, int_, inb = ex0 >= 0, ex0 < size - 1, ey0 >= 0, ey0 < size - 1
         for i, m in enumerate((inl & int_, inr & int_, inl & inb, inr & inb)):
             wts[i][e[~m]] = 0  # weight outside the image is dropped
-    # extended coordinates e = u + 1 (rows: v + 1) in [0, size + 1] include the border
+    return x0, y0, st, wts
+
+
+def _layout(x0: np.ndarray, y0: np.ndarray, st: np.ndarray, wts: list[np.ndarray],
+            t_steps: int, size: int, mr: int, mc: int, nms: int) -> tuple:
+    """The canvas layout with the smallest area (one strip per step, or per column band of a
+    step): ``(n_bands, width, canvas column of each footprint, extended row index of each,
+    kept extended rows, per band its first and last peak column, per band the extended column
+    of canvas column 0, y0, wts)`` (footprints duplicated into a neighbouring band)."""
+    x_lo, x_hi = int(x0.min()), int(x0.max())
     n_e = size + 2
     e0 = x0 + 1  # footprint columns e0, e0 + 1
     ridx = st * n_e + y0 + 1
@@ -136,6 +174,14 @@ def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig, ws: _Buf
         col = e0[vi] - offs_c[band]
         y0 = y0[vi]
         wts = [wc.take(vi) for wc in wts]
+    return n_bands, width, col, ridx, kflat, core, offs_c, y0, wts
+
+
+def _rows(kflat: np.ndarray, n_e: int, gap: int, nms: int, size: int
+          ) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
+    """Canvas row of every kept extended row (runs stacked, ``gap`` zero rows where a run ends
+    on the image's border row), the canvas height, and per canvas row its image row (far
+    outside the image for gap rows) and strip."""
     ks = kflat // n_e
     ke = kflat - ks * n_e
     sep = np.zeros(len(kflat), bool)  # a gap before this row
@@ -143,22 +189,20 @@ def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig, ws: _Buf
                & ((ke[1:] == 0) | (ke[:-1] == n_e - 1)))
     crow = np.arange(len(kflat)) + gap * np.cumsum(sep) + nms  # NMS reach above and below
     height = int(crow[-1]) + 1 + nms
-    rowmap = np.zeros(ks[-1] * n_e + n_e, np.intp)
-    rowmap[kflat] = crow
     row_v = np.full(height, -1 - size, np.intp)  # gap rows: far outside the image
     row_v[crow] = ke - 1
     row_s = np.zeros(height, np.intp)
     row_s[crow] = ks
-    base = rowmap.take(ridx) * width + col
+    return crow, height, row_v, row_s
+
+
+def _canvas_peaks(h: np.ndarray, cfg: DecoderConfig, ws: _Buffers, row_s: np.ndarray,
+                  row_v: np.ndarray, n_bands: int, offs_c: np.ndarray, core: np.ndarray,
+                  size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Thresholded, non-maximum-suppressed and sub-pixel refined peaks of the canvas ``h``,
+    kept where they are in the image and in their strip's band: (pos ``[P, 2]`` px, step)."""
+    height, width = h.shape
     n_px = height * width
-    splat = ws.filled("splat", n_px, np.float32, 0.0)
-    idx = [base, base + 1, base + width, base + width + 1]
-    if 64 * len(base) < n_px:  # resetting the written pixels next time beats a fill
-        ws.dirty("splat", idx)
-    for i, wc in zip(idx, wts, strict=True):
-        np.add.at(splat, i, wc)
-    h = _blur(splat.reshape(height, width), cfg.sigma_px,
-              ws.get("h", n_px, np.float32).reshape(height, width))
     hf = h.reshape(-1)
     thr = np.float32(max(cfg.peak_threshold, _TINY))
     mask = ws.get("mask", n_px, np.uint8).reshape(height, width)
