@@ -143,46 +143,57 @@ def resample_flat(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, time
 
     # -- with timestamps: linear interpolation onto the grid ending at the last time --------
     if has_t.any():
-        idx = np.nonzero(has_t)[0]
-        sel = np.repeat(has_t, lengths)
-        t_flat = np.asarray(times, dtype=np.float64)[sel]
-        t_all[sel] = t_flat
-        sub_len = lengths[idx]
-        sub_ends = np.cumsum(sub_len)
-        sub_starts = sub_ends - sub_len
-        xy = flat[sel]
-        owner = np.repeat(np.arange(len(idx)), sub_len)
-        tau = t_flat - t_flat[sub_ends - 1][owner]  # <= 0, 0 at "now"
-        grid = -(k - 1 - np.arange(k)) * step_s  # [k], relative to now
-        # One sorted key for all agents: owner-major, time-minor. Points older than the grid
-        # are clamped to one step before it (only the newest of them is ever used).
-        floor_tau = -k * step_s
-        width = 2.0 * k * step_s + 1.0
-        key = owner * width + (np.maximum(tau, floor_tau) - floor_tau)
-        gkey = np.arange(len(idx))[:, None] * width + (grid[None, :] - floor_tau)  # [m, k]
-        j = np.searchsorted(key, gkey.ravel(), side="right").reshape(gkey.shape) - 1
-        j = np.clip(j, sub_starts[:, None], sub_ends[:, None] - 1)
-        j1 = np.minimum(j + 1, sub_ends[:, None] - 1)
-        t0, t1 = tau[j], tau[j1]
-        g = np.broadcast_to(grid[None, :], j.shape)
-        span = t1 - t0
-        with np.errstate(invalid="ignore", divide="ignore"):
-            w = np.where(span > 0, (g - t0) / span, 0.0)
-        w = np.clip(w, 0.0, 1.0)[..., None]
-        vals = xy[j] * (1.0 - w) + xy[j1] * w
-        first = tau[sub_starts][:, None]
-        vals[g < first - _T_EPS] = np.nan
+        idx, vals, v = _resample_timed(flat, lengths, has_t, times, step_s, k, t_all)
         tracks[idx] = vals
-        # Raw velocity per model step for the timestamped agents.
-        sel = sub_len >= 2
-        dt = tau[sub_ends - 1] - tau[np.maximum(sub_ends - 2, 0)]
-        v = np.full((len(idx), 2), np.nan)
-        v[sel] = (xy[sub_ends - 1][sel] - xy[np.maximum(sub_ends - 2, 0)][sel]) \
-            / dt[sel, None] * step_s
         raw_vel[idx] = v
 
     usable = np.isfinite(tracks).all(-1).sum(1)
     return Histories(tracks, usable, raw_vel, _max_speeds(flat, t_all, lengths))
+
+
+def _resample_timed(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, times: np.ndarray,
+                    step_s: float, k: int, t_all: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The timestamped agents of :func:`resample_flat`, linearly interpolated onto the ``k``
+    steps ending at each agent's last time: ``(agent indices [m], tracks [m, k, 2] metres, NaN
+    before the first point, raw velocity per model step [m, 2])``; writes the points' times
+    (s) into ``t_all``."""
+    idx = np.nonzero(has_t)[0]
+    sel = np.repeat(has_t, lengths)
+    t_flat = np.asarray(times, dtype=np.float64)[sel]
+    t_all[sel] = t_flat
+    sub_len = lengths[idx]
+    sub_ends = np.cumsum(sub_len)
+    sub_starts = sub_ends - sub_len
+    xy = flat[sel]
+    owner = np.repeat(np.arange(len(idx)), sub_len)
+    tau = t_flat - t_flat[sub_ends - 1][owner]  # <= 0, 0 at "now"
+    grid = -(k - 1 - np.arange(k)) * step_s  # [k], relative to now
+    # One sorted key for all agents: owner-major, time-minor. Points older than the grid
+    # are clamped to one step before it (only the newest of them is ever used).
+    floor_tau = -k * step_s
+    width = 2.0 * k * step_s + 1.0
+    key = owner * width + (np.maximum(tau, floor_tau) - floor_tau)
+    gkey = np.arange(len(idx))[:, None] * width + (grid[None, :] - floor_tau)  # [m, k]
+    j = np.searchsorted(key, gkey.ravel(), side="right").reshape(gkey.shape) - 1
+    j = np.clip(j, sub_starts[:, None], sub_ends[:, None] - 1)
+    j1 = np.minimum(j + 1, sub_ends[:, None] - 1)
+    t0, t1 = tau[j], tau[j1]
+    g = np.broadcast_to(grid[None, :], j.shape)
+    span = t1 - t0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where(span > 0, (g - t0) / span, 0.0)
+    w = np.clip(w, 0.0, 1.0)[..., None]
+    vals = xy[j] * (1.0 - w) + xy[j1] * w
+    first = tau[sub_starts][:, None]
+    vals[g < first - _T_EPS] = np.nan
+    # Raw velocity per model step for the timestamped agents.
+    sel = sub_len >= 2
+    dt = tau[sub_ends - 1] - tau[np.maximum(sub_ends - 2, 0)]
+    v = np.full((len(idx), 2), np.nan)
+    v[sel] = (xy[sub_ends - 1][sel] - xy[np.maximum(sub_ends - 2, 0)][sel]) \
+        / dt[sel, None] * step_s
+    return idx, vals, v
 
 
 def _max_speeds(flat: np.ndarray, t: np.ndarray, lengths: np.ndarray) -> np.ndarray:
