@@ -27,11 +27,11 @@ from app.batching import Batcher, on_torch_thread
 from app.settings import Settings
 from ssp.contracts.predictor import StagedPredictor
 from ssp.data import semantics
+from ssp.data.semantics import resolve_store
 from ssp.registry import load_predictor
 
 log = logging.getLogger(__name__)
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
 SCENES_DIR = "scenes"
 
 
@@ -45,13 +45,6 @@ class NotReady(RuntimeError):
 
 class SceneNotFound(LookupError):
     """No such scene bundle (404)."""
-
-
-def resolve_store(path: Path) -> Path:
-    """``path`` if absolute or present in the working directory, else under the repo root."""
-    if path.is_absolute() or path.exists():
-        return path.resolve()
-    return (REPO_ROOT / path).resolve()
 
 
 @dataclass

@@ -50,6 +50,7 @@ import numpy as np
 
 from ssp.core.constants import CLASSES, N_CLASSES
 from ssp.core.geometry import Window
+from ssp.data.ethucy import REPO_ROOT, load_scenes
 
 log = logging.getLogger(__name__)
 
@@ -145,8 +146,6 @@ def annotation_image_masks(annotation: dict[str, Any]) -> np.ndarray:
 
 
 def _view_transform(view: str, data_root: str | os.PathLike[str] | None) -> np.ndarray:
-    from ssp.data.ethucy import load_scenes  # local import: keeps this module importable alone
-
     root = Path(data_root) if data_root is not None else None
     return np.asarray(load_scenes(root)["views"][view]["world_to_image"], dtype=np.float64)
 
@@ -208,22 +207,6 @@ def rasterize_annotation(annotation: dict[str, Any], view: str | None, window: W
     out = np.zeros((N_CLASSES, window.spec.size, window.spec.size), dtype=np.uint8)
     out[:, ok] = masks[:, row[ok], col[ok]]
     return out
-
-
-def image_coverage(view: str | None, window: Window, image_size_wh: tuple[int, int],
-                   world_to_image: np.ndarray | None = None,
-                   data_root: str | os.PathLike[str] | None = None) -> np.ndarray:
-    """``bool [size, size]``: window pixels whose centre projects inside the video frame."""
-    if world_to_image is None:
-        if view is None:
-            raise ValueError("need view or world_to_image")
-        world_to_image = _view_transform(view, data_root)
-    uv = project_world_to_image(window_pixel_centres_world(window), world_to_image)
-    w, h = image_size_wh
-    with np.errstate(invalid="ignore"):
-        r = np.floor(uv + 0.5)
-        return (np.isfinite(uv).all(-1) & (r[..., 0] >= 0) & (r[..., 0] < w)
-                & (r[..., 1] >= 0) & (r[..., 1] < h))
 
 
 def labels_at(mask: np.ndarray, window: Window, xy: np.ndarray) -> np.ndarray:
@@ -357,14 +340,13 @@ def load_scene_bundle(directory: str | os.PathLike[str]) -> SceneBundle:
     )
 
 
-def _resolve_store(store_dir: str | os.PathLike[str]) -> Path:
-    """A relative store path is taken from the cwd if it exists there, else from the repo root."""
+def resolve_store(store_dir: str | os.PathLike[str]) -> Path:
+    """The model store directory, absolute: ``store_dir`` if absolute or present in the working
+    directory, else under the repository root (the one rule for the library and the service)."""
     p = Path(store_dir)
-    if not p.is_absolute() and not p.exists():
-        from ssp.data.ethucy import REPO_ROOT
-
-        p = REPO_ROOT / p
-    return p
+    if p.is_absolute() or p.exists():
+        return p.resolve()
+    return (REPO_ROOT / p).resolve()
 
 
 def list_scene_bundles(store_dir: str | os.PathLike[str] = "model_store") -> list[SceneBundle]:
@@ -372,7 +354,7 @@ def list_scene_bundles(store_dir: str | os.PathLike[str] = "model_store") -> lis
 
     A relative ``store_dir`` is looked up in the cwd first, then in the repository root.
     """
-    root = _resolve_store(store_dir) / "scenes"
+    root = resolve_store(store_dir) / "scenes"
     out = []
     for meta in sorted(root.glob(f"*/{SCENE_FILE}")):
         out.append(load_scene_bundle(meta.parent))
@@ -385,7 +367,7 @@ def load_view_mask(view: str, store_dir: str | os.PathLike[str] = "model_store"
 
     Use it with the view's window (``view_window(view)``; the bundle stores the same placement).
     """
-    root = _resolve_store(store_dir) / "scenes"
+    root = resolve_store(store_dir) / "scenes"
     cand = root / view / SCENE_FILE
     metas = [cand] if cand.is_file() else sorted(root.glob(f"*/{SCENE_FILE}"))
     for meta in metas:
