@@ -16,11 +16,12 @@ import os
 DEFAULT_THREADS = 2
 
 
-def add_data_argument(p: argparse.ArgumentParser, what: str = "the data") -> None:
-    """``--data DIR``, default ``$SSP_DATA`` (None: the library's default directory)."""
+def add_data_argument(p: argparse.ArgumentParser, what: str = "") -> None:
+    """``--data DIR``, default ``$SSP_DATA`` (None: the library's default directory); ``what``
+    says what is read from it."""
     p.add_argument("--data", default=os.environ.get("SSP_DATA") or None,
-                   help=f"ETH/UCY directory of {what} (default: $SSP_DATA, else "
-                        "../shared/datasets/ethucy)")
+                   help=f"ETH/UCY directory{' of ' + what if what else ''} (default: "
+                        "$SSP_DATA, else ../shared/datasets/ethucy)")
 
 
 def add_threads_argument(p: argparse.ArgumentParser) -> None:
