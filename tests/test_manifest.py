@@ -83,3 +83,15 @@ def test_write_validates_and_reads_back(tmp_path: Path):
 
 def test_the_registry_has_one_loader_per_kind():
     assert set(LOADERS) == set(KINDS)
+
+
+@pytest.mark.parametrize("name", ["ssp-i3-eth", "slstm-eth"])
+def test_every_loaded_model_is_a_predictor(name: str):
+    """What the registry returns honours the contract the service and ``ssp eval`` use."""
+    from ssp.contracts.predictor import Predictor, StagedPredictor
+    from ssp.registry import load_predictor
+
+    pred = load_predictor(STORE / name)
+    assert isinstance(pred, Predictor) and isinstance(pred, StagedPredictor)
+    assert pred.meta == Manifest.read(STORE / name) and pred.manifest == pred.meta.raw
+    assert (pred.name, pred.obs_steps, pred.pred_steps, pred.step_s) == (name, 8, 12, 0.4)
