@@ -1,11 +1,11 @@
 """Per-agent read-out of the dense features: SSP's trunk + an agent head (``readout="agent"``).
 
 The trunk is the paper's past-motion encoder and interaction module
-(:class:`ssp.models.ssp.network.SSPNet`'s
-``encode`` and ``interact``): one pass over the dense 256 x 256 occupancy maps (and, for I4, the
-semantic map), whose cost does not depend on the agent count. In place of the paper's
-future-motion decoder, which decodes fields into trajectories, each agent reads the dense
-features around its own last position and combines them with its own observed track:
+(:class:`ssp.models.ssp.network.SSPNet`'s ``encode`` and ``interact``): one pass over the dense 256
+x 256 occupancy maps (and, for I4, the semantic map), whose cost does not depend on the agent
+count. In place of the paper's future-motion decoder, which decodes fields into trajectories, each
+agent reads the dense features around its own last position and combines them with its own observed
+track:
 
 * **Heading frame.** Each agent's track is rotated so that its last per-step displacement points
   along +x, and translated so that its last position is the origin (metres). An agent that has
@@ -23,9 +23,8 @@ features around its own last position and combines them with its own observed tr
 The per-agent cost is one small MLP and ``P*P`` bilinear samples per agent
 (``bench/bench_network.py`` times it for 1024 agents).
 
-Units: tracks come in raster pixels (:class:`ssp.core.geometry.Window`), positions go out in pixels
-and
-covariances in pixels squared; the head works in metres inside (``px_m`` per pixel).
+Units: tracks come in raster pixels (:class:`ssp.core.geometry.Window`), positions go out in
+pixels and covariances in pixels squared; the head works in metres inside (``px_m`` per pixel).
 """
 
 from __future__ import annotations

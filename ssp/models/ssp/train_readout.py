@@ -3,10 +3,9 @@
 
 Samples are the same scene windows as the field network's (every agent visible, the view's fixed
 raster window, a random square symmetry per sample; :func:`ssp.models.ssp.train.make_sample`'s
-conventions).
-The agents predicted are those observed at the last step with at least two observations (those
-with one are the service's "standing still" fallback); each is scored on the future steps it is
-listed at.
+conventions). The agents predicted are those observed at the last step with at least two
+observations (those with one are the service's "standing still" fallback); each is scored on the
+future steps it is listed at.
 
 Loss, in metres: the mean Euclidean error of the predicted positions over every present
 (agent, step) (the training ADE), plus ``nll_weight`` times the mean Gaussian negative
