@@ -3,9 +3,9 @@
 Layout of ``SSP_MODEL_STORE`` (default ``model_store``; a relative path is taken from the working
 directory if it exists there, else from the repository root)::
 
-    <store>/<model name>/model.pt        TorchScript (see ssp.inference)
+    <store>/<model name>/model.pt        TorchScript (see ssp.models.*.predictor)
     <store>/<model name>/manifest.json   name, version, variant, obs/pred steps, raster, decoder...
-    <store>/scenes/<scene_id>/           scene bundles (ssp.semantics)
+    <store>/scenes/<scene_id>/           scene bundles (ssp.data.semantics)
 """
 
 from __future__ import annotations
@@ -25,16 +25,13 @@ import torch
 from app import metrics
 from app.batching import Batcher, on_torch_thread
 from app.settings import Settings
-from ssp.inference import FieldPredictor, load_predictor
-
-try:  # scene bundles are optional: without ssp.semantics the service lists no scenes
-    from ssp import semantics as _semantics
-except ImportError:  # pragma: no cover - depends on the checkout
-    _semantics = None
+from ssp.contracts.predictor import StagedPredictor
+from ssp.data import semantics
+from ssp.data.semantics import resolve_store
+from ssp.registry import load_predictor
 
 log = logging.getLogger(__name__)
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
 SCENES_DIR = "scenes"
 
 
@@ -50,20 +47,13 @@ class SceneNotFound(LookupError):
     """No such scene bundle (404)."""
 
 
-def resolve_store(path: Path) -> Path:
-    """``path`` if absolute or present in the working directory, else under the repo root."""
-    if path.is_absolute() or path.exists():
-        return path.resolve()
-    return (REPO_ROOT / path).resolve()
-
-
 @dataclass
 class ServedModel:
     """A loaded model and its batch worker."""
 
     name: str
     path: Path
-    predictor: FieldPredictor
+    predictor: StagedPredictor
     batcher: Batcher
     uses_semantics: bool
     loaded_s: float
@@ -293,7 +283,7 @@ class ModelRegistry:
 
 def map_legend(classes: list[str]) -> dict[str, str]:
     """Colour (``#rrggbb``) of each class in ``map.png``; black is no class."""
-    colors = getattr(_semantics, "CLASS_COLORS_RGB", {})
+    colors = semantics.CLASS_COLORS_RGB
     return {c: "#{:02x}{:02x}{:02x}".format(*colors[c]) for c in classes if c in colors}
 
 
@@ -301,7 +291,7 @@ def map_legend(classes: list[str]) -> dict[str, str]:
 class Scene:
     """A scene bundle prepared for serving."""
 
-    bundle: Any  # ssp.semantics.SceneBundle
+    bundle: Any  # ssp.data.semantics.SceneBundle
     semantics: np.ndarray  # float32 [5, S, S] in {0, 1}
 
     @property
@@ -310,7 +300,7 @@ class Scene:
 
 
 class SceneStore:
-    """Scene bundles of ``<store>/scenes`` (empty when ssp.semantics is unavailable)."""
+    """Scene bundles of ``<store>/scenes`` (empty when ssp.data.semantics is unavailable)."""
 
     def __init__(self, store_root: Path) -> None:
         self.root = store_root
@@ -320,10 +310,10 @@ class SceneStore:
     def load(self) -> list[str]:
         """Read every bundle (again, on a reload: the new set replaces the old one at once);
         a broken store is logged and the scenes already served are kept. Returns the ids."""
-        if _semantics is None or not (self.root / SCENES_DIR).is_dir():
+        if not (self.root / SCENES_DIR).is_dir():
             return sorted(self.scenes)
         try:
-            bundles = _semantics.list_scene_bundles(self.root)
+            bundles = semantics.list_scene_bundles(self.root)
         except Exception as e:
             self.error = f"{type(e).__name__}: {e}"
             log.error("scene bundles could not be read: %s", self.error)
@@ -355,7 +345,5 @@ class SceneStore:
         return d
 
     def map_png(self, scene: Scene) -> bytes:
-        """A PNG picture of the scene's classes (ssp.semantics.render_map_png)."""
-        if _semantics is None:  # pragma: no cover
-            raise SceneNotFound(scene.scene_id)
-        return _semantics.render_map_png(scene.bundle)
+        """A PNG picture of the scene's classes (ssp.data.semantics.render_map_png)."""
+        return semantics.render_map_png(scene.bundle)

@@ -5,12 +5,13 @@
                                   [--stat min] [--model DIR [--split zara1] [--windows 40]]
 
 Agents as in ``bench_core.py`` (uniform starts in one 25.6 m window, straight walks at
-0.5-1.5 m/s); their true futures are encoded into fields (:func:`ssp.fields.encode_targets`)
+0.5-1.5 m/s); their true futures are encoded into fields
+(:func:`ssp.models.ssp.fields.encode_targets`)
 and, with ``--noise S``, the offsets get Gaussian noise of S cells and the confidences are
 scaled by U(0.6, 1), so that votes spread as a trained model's do. Prints the median decode
 time in ms as a markdown table, for the settings in :data:`CONFIGS`.
 
-``--compare REV`` also times ``ssp/decoder.py`` as of git revision REV (e.g. ``HEAD``), loaded
+``--compare REV`` also times the decoder as of git revision REV (e.g. ``HEAD``), loaded
 as a separate module, interleaved with the current one call by call (so both see the same
 machine load), and adds a speed-up column. ``--cv-threads`` sets ``cv2.setNumThreads`` (the
 default leaves OpenCV's own choice). ``--clock cpu`` measures the calling thread's CPU time
@@ -40,8 +41,8 @@ import cv2
 import numpy as np
 from common import walker_tracks as tracks
 
-from ssp import decoder as current
-from ssp.fields import encode_targets
+from ssp.models.ssp import decoder as current
+from ssp.models.ssp.fields import encode_targets
 
 ROOT = Path(__file__).resolve().parents[1]
 # the decoder settings timed: field mode as by default (gate 4 px: snap to H-map peaks), field
@@ -63,13 +64,31 @@ def fields(px: np.ndarray, noise: float, seed: int = 1) -> tuple[np.ndarray, np.
     return loc, assoc
 
 
+#: Where the decoder lived: the package (relative imports inside), then the earlier modules.
+DECODER_PATHS = ("ssp/models/ssp/decoder", "ssp/models/ssp/decoder.py", "ssp/decoder.py")
+
+
 def load_revision(rev: str) -> ModuleType:
-    """``ssp/decoder.py`` as of git revision ``rev``, imported as module ``decoder_<rev>``."""
-    src = subprocess.run(["git", "show", f"{rev}:ssp/decoder.py"], cwd=ROOT, check=True,
-                         capture_output=True, text=True).stdout
-    path = Path(tempfile.mkdtemp()) / "decoder_rev.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location(f"decoder_{rev}", path)
+    """The decoder (package ``ssp/models/ssp/decoder/``, or the single module it was before)
+    as of git revision ``rev``, imported as module ``decoder_<rev>``."""
+    tmp = Path(tempfile.mkdtemp())
+    for src in DECODER_PATHS:
+        listing = subprocess.run(["git", "ls-tree", "-r", "--name-only", rev, "--", src],
+                                 cwd=ROOT, check=True, capture_output=True, text=True).stdout
+        files = [f for f in listing.split() if f.endswith(".py")]
+        if files:
+            break
+    else:
+        raise SystemExit(f"no decoder at revision {rev}")
+    for f in files:
+        dst = tmp / Path(f).relative_to(Path(src).parent)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_text(subprocess.run(["git", "show", f"{rev}:{f}"], cwd=ROOT, check=True,
+                                      capture_output=True, text=True).stdout)
+    path = tmp / Path(src).name
+    spec = (importlib.util.spec_from_file_location(
+        f"decoder_{rev}", path / "__init__.py", submodule_search_locations=[str(path)])
+        if path.is_dir() else importlib.util.spec_from_file_location(f"decoder_{rev}", path))
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod
@@ -94,9 +113,12 @@ def time_calls(fns: list, repeats: int, clock=time.perf_counter, stat=statistics
 def model_fields(model: str, split: str, n_windows: int
                  ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """``(loc, assoc, last_px, prev_px)`` of a model's forward pass on protocol windows."""
-    from ssp.data import OBS_STEPS, windows_for_split
-    from ssp.ethucy import view_window
-    from ssp.inference import FieldPredictor, WindowInput, last_two
+    from ssp.contracts.predictor import WindowInput
+    from ssp.core.constants import OBS_STEPS
+    from ssp.core.tracks import last_two
+    from ssp.data.ethucy import view_window
+    from ssp.data.windows import windows_for_split
+    from ssp.models.ssp.predictor import FieldPredictor
 
     pred = FieldPredictor.load(model)
     out = []
@@ -131,7 +153,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--noise", type=float, default=0.0, help="offset noise (cells)")
     ap.add_argument("--compare", default=None, metavar="REV",
-                    help="also time ssp/decoder.py of this git revision")
+                    help="also time ssp/models/ssp/decoder.py of this git revision")
     ap.add_argument("--cv-threads", type=int, default=None)
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall")
     ap.add_argument("--stat", choices=("median", "min"), default="median")

@@ -74,8 +74,10 @@ from app.pipeline import (  # noqa: E402
 from app.schemas import PredictRequest  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.store import ServedModel  # noqa: E402
-from ssp.inference import FieldPredictor  # noqa: E402
-from ssp.social_lstm import SLSTMConfig, SocialLSTM, TrackPredictor, build_manifest  # noqa: E402
+from ssp.models.social_lstm.export import build_manifest  # noqa: E402
+from ssp.models.social_lstm.model import SLSTMConfig, SocialLSTM  # noqa: E402
+from ssp.models.social_lstm.predictor import TrackPredictor  # noqa: E402
+from ssp.models.ssp.predictor import FieldPredictor  # noqa: E402
 
 
 def _median_ms(fn, repeats: int, warmup: int = 2) -> float:
@@ -94,9 +96,10 @@ def load_any(path: Path) -> Any:
 
 
 def fresh_ssp(out: Path) -> Path:
-    """Export a freshly initialised i3 network (training defaults) with :func:`ssp.export`."""
-    from ssp.export import export
-    from ssp.network import NetConfig, SSPNet
+    """Export a freshly initialised i3 network (training defaults) with
+    :func:`ssp.models.ssp.export`."""
+    from ssp.models.ssp.export import export
+    from ssp.models.ssp.network import NetConfig, SSPNet
 
     torch.manual_seed(0)
     net = SSPNet(NetConfig(variant="i3"))

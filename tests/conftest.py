@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
-from ssp.ethucy import data_dir
+from ssp.data.ethucy import data_dir
 
 
 @pytest.fixture(scope="session")
 def data_root() -> Path:
     """The ETH/UCY directory (``SSP_DATA`` or ``../shared/datasets/ethucy``); fails if absent."""
-    return data_dir()
+    return data_dir(os.environ.get("SSP_DATA"))

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ssp.ethucy import load_recording
-from ssp.semantics import list_scene_bundles
+from ssp.data.ethucy import load_recording
+from ssp.data.semantics import list_scene_bundles
 
 REPO = Path(__file__).resolve().parents[1]
 # tools/ is scripts, not a package of the install: load the script by path

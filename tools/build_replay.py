@@ -34,8 +34,8 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 
 import numpy as np  # noqa: E402
 
-from ssp.ethucy import data_dir, load_recording, load_scenes  # noqa: E402
-from ssp.semantics import list_scene_bundles  # noqa: E402
+from ssp.data.ethucy import data_dir, load_recording, load_scenes  # noqa: E402
+from ssp.data.semantics import list_scene_bundles  # noqa: E402
 
 REPLAY_FILE = "replay.json"
 FORMAT = 1

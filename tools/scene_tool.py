@@ -9,7 +9,8 @@ Usage (from the repository root; any of the three forms)::
     .venv/bin/python tools/scene_tool.py overlay zara --out /tmp/zara.png   # annotating aid
 
 ``render`` reads ``annotations/<view>.json``, rasterises it into the view's window
-(:func:`ssp.ethucy.view_window`), writes the bundle ``model_store/scenes/<view>/`` (scene.json +
+(:func:`ssp.data.ethucy.view_window`), writes the bundle ``model_store/scenes/<view>/`` (scene.json
++
 mask.png) and the preview ``docs/scenes/<view>.png``: the reference frame warped to the top-down
 window, classes tinted, every recording of the view drawn (subsampled), +y up.
 
@@ -38,9 +39,10 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ssp.ethucy import REPO_ROOT, VIEWS, data_dir, load_recording, load_scenes, view_window  # noqa: E402
-from ssp.geometry import Window  # noqa: E402
-from ssp.semantics import (  # noqa: E402
+from ssp.commands.options import add_data_argument  # noqa: E402
+from ssp.core.geometry import Window  # noqa: E402
+from ssp.data.ethucy import REPO_ROOT, VIEWS, data_dir, load_recording, load_scenes, view_window  # noqa: E402
+from ssp.data.semantics import (  # noqa: E402
     CLASS_COLORS_RGB,
     CLASSES,
     SceneBundle,
@@ -381,8 +383,7 @@ def cmd_overlay(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="scene_tool", description=__doc__.split("\n")[0])
-    p.add_argument("--data", default=None, help="ETH/UCY directory (default: SSP_DATA or "
-                   "../shared/datasets/ethucy)")
+    add_data_argument(p)
     p.add_argument("--store", default=str(REPO_ROOT / "model_store"), help="model store dir")
     p.add_argument("--docs", default=str(REPO_ROOT / "docs"), help="docs dir")
     sub = p.add_subparsers(dest="cmd", required=True)

@@ -1,6 +1,7 @@
 """Helpers of the service tests: small synthetic TorchScript models and request builders.
 
-The synthetic models honour the real export's I/O contract (see ``ssp.inference``) and are run
+The synthetic models honour the real export's I/O contract (see ``ssp.contracts.predictor``) and
+are run
 through the real rasterise -> forward -> decode path. They copy the localization field of the
 last observation (``l_obs``) into every future step, shifted by a drift of ``drift`` cells per
 step along +x, so the decoder chains every isolated agent and its prediction is known exactly:
@@ -22,9 +23,10 @@ import numpy as np
 import torch
 
 from app.settings import Settings
-from ssp.decoder import DecoderConfig
-from ssp.fields import ASSOCIATION, LOCALIZATION
-from ssp.geometry import RasterSpec, Window
+from ssp.contracts.manifest import write_manifest
+from ssp.core.geometry import RasterSpec, Window
+from ssp.models.ssp.decoder import DecoderConfig
+from ssp.models.ssp.fields import ASSOCIATION, LOCALIZATION
 
 REPO = Path(__file__).resolve().parents[2]
 DRIFT_CELLS = 0.25
@@ -78,7 +80,7 @@ def write_model(store: Path, name: str, module: torch.nn.Module, uses_semantics:
         "fields": {"localization": LOCALIZATION.to_dict(), "association": ASSOCIATION.to_dict()},
         "uses_semantics": uses_semantics,
     }
-    (d / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    write_manifest(d, manifest)
     return d
 
 
@@ -114,7 +116,7 @@ def metric_value(text: str, name: str, **labels: str) -> float:
 
 
 class SyntheticReadout(torch.nn.Module):
-    """A read-out model (``readout: agent``, :class:`ssp.inference.ReadoutPredictor`'s
+    """A read-out model (``readout: agent``, :class:`ssp.models.ssp.predictor.ReadoutPredictor`'s
     contract): every agent moves ``drift_px`` pixels per step along +x from its last observed
     pixel, with the covariance ``(k, 0, k) * var_px2`` px^2 at future step ``k``."""
 
@@ -136,7 +138,7 @@ class SyntheticReadout(torch.nn.Module):
         return pos, cov
 
 
-# A calibration block as ssp export writes it (ssp.calibration): model scales and the
+# A calibration block as ssp export writes it (ssp.core.calibration): model scales and the
 # constant-velocity covariance of the fallbacks, m^2 per step.
 CALIBRATION = {
     "model_scales": [1.5] * 12,
@@ -151,5 +153,5 @@ def write_readout_model(store: Path, name: str) -> Path:
     d = write_model(store, name, SyntheticReadout())
     manifest = json.loads((d / "manifest.json").read_text())
     manifest.update({"readout": "agent", "calibration": CALIBRATION})
-    (d / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    write_manifest(d, manifest)
     return d

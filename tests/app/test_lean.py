@@ -353,7 +353,7 @@ def test_a_scene_bundle_on_another_raster_gets_the_same_422(model_store, tmp_pat
     from fastapi.testclient import TestClient
 
     from app.main import create_app
-    from ssp.geometry import RasterSpec
+    from ssp.core.geometry import RasterSpec
 
     store = tmp_path / "store"
     shutil.copytree(model_store / "scenes", store / "scenes")

@@ -1,0 +1,244 @@
+"""Export: `ssp export CHECKPOINT OUT_DIR` -> ``model.pt`` (TorchScript) + ``manifest.json``.
+
+The TorchScript file loads with plain ``torch.jit.load`` (no project classes needed); its I/O
+contract is in :mod:`ssp.models.ssp.predictor`. The manifest records everything needed to use and to
+reproduce the model: variant, steps, raster and field descriptions, decoder thresholds, split,
+training command, seed, data files, git commit, and the metrics measured at export time (ADE/FDE on
+the split's test files for a leave-one-out model; on the val files for the ``all`` model, which
+has no held-out scene).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ssp.contracts.manifest import MANIFEST_VERSION, write_manifest
+from ssp.core.calibration import apply_power, fit_cv_covariance, fit_power, report
+from ssp.core.constants import STEP_S
+from ssp.core.geometry import DEFAULT_SPEC
+from ssp.data.ethucy import data_dir
+from ssp.data.windows import load_windows
+from ssp.evaluation.benchmark import measure_metrics
+from ssp.models.ssp.decoder import DecoderConfig
+from ssp.models.ssp.fields import ASSOCIATION, LOCALIZATION, FieldMeta
+from ssp.models.ssp.network import NetConfig, SSPNet
+from ssp.models.ssp.predictor import load_ssp_model
+from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet
+from ssp.models.ssp.train import evaluate_decoders, view_masks
+from ssp.models.ssp.train_readout import predict_windows
+from ssp.training.loop import subsample, training_record
+
+log = logging.getLogger(__name__)
+
+
+
+def field_block(model: SSPNet) -> dict[str, Any]:
+    """The manifest's (and a run's ``meta``'s) ``fields`` block: the network's field metas,
+    read back by :func:`ssp.models.ssp.predictor.field_metas`."""
+    return {"localization": model.loc_meta.to_dict(), "association": model.assoc_meta.to_dict()}
+
+
+def load_checkpoint(path: str | Path) -> tuple[SSPNet, dict[str, Any]]:
+    """Rebuild the eager network from a training checkpoint; returns (model, checkpoint)."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    cfg = NetConfig.from_dict(ckpt["meta"]["net"])
+    fields = ckpt["meta"].get("fields", {})  # runs record their metas (older ones: defaults)
+    model = SSPNet(cfg, loc_meta=FieldMeta.from_dict(fields.get("localization",
+                                                                LOCALIZATION.to_dict())),
+                   assoc_meta=FieldMeta.from_dict(fields.get("association",
+                                                             ASSOCIATION.to_dict())))
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    return model, ckpt
+
+
+TUNING_GRID = [
+    # gate_px: how far a chained estimate (from the association field) may snap to an H-map
+    # peak; 0 chains on the association vectors alone.
+    {"gate_px": g, "assoc_threshold": a, "peak_threshold": p}
+    for g, a, p in ((4.0, 0.2, 0.15), (1.5, 0.2, 0.15), (0.0, 0.2, 0.15), (4.0, 0.05, 0.15),
+                    (0.0, 0.05, 0.15), (4.0, 0.2, 0.5))
+]
+# Val ADE differences below this (metres) are taken as ties, and a tie goes to the cheaper
+# decoder: gate 0 builds no H map (a 12-step decode of 1024 agents took 3.0 ms instead of 18.2,
+# bench/bench_decoder.py). Between 150 val windows' ADEs, 2 mm is well inside the noise.
+TIE_M = 0.002
+
+
+def choose_decoder(rows: list[dict[str, Any]], tie_m: float = TIE_M) -> dict[str, Any]:
+    """The tuning row to ship: among the rows within ``tie_m`` of the lowest ADE, the lowest
+    ADE among those with ``gate_px == 0`` if any, else the lowest ADE."""
+    best = min(r["ade"] for r in rows)
+    near = [r for r in rows if r["ade"] <= best + tie_m]
+    cheap = [r for r in near if r["gate_px"] <= 0]
+    return min(cheap or near, key=lambda r: r["ade"])
+
+
+def tune_decoder(model: SSPNet, split: str, n_windows: int = 150, seed: int = 0,
+                 root: str | Path | None = None
+                 ) -> tuple[DecoderConfig, list[dict[str, Any]]]:
+    """Pick decoder thresholds on the split's *val* files (never its test files).
+
+    Evaluates :data:`TUNING_GRID` on ``n_windows`` protocol windows of the val files (a fixed
+    random subset, seed ``seed``) and keeps :func:`choose_decoder`'s row (the lowest ADE, ties
+    within :data:`TIE_M` going to the cheaper gate-0 decoder). Returns the config and the table of
+    results (recorded in the manifest).
+    """
+    windows = subsample(load_windows(split, "val", data_dir(root), protocol=True), n_windows,
+                        seed)
+    masks = view_masks(model.cfg.variant == "i4")
+    results = evaluate_decoders(model, windows, masks,
+                                [DecoderConfig(**o) for o in TUNING_GRID])
+    rows = []
+    for overrides, res in zip(TUNING_GRID, results, strict=True):
+        rows.append({**overrides, **res})
+        log.info("decoder %s: val ADE %.4f FDE %.4f lost %.3f", overrides, res["ade"],
+                 res["fde"], res["lost"])
+    best = choose_decoder(rows)
+    return DecoderConfig(**{k: best[k] for k in TUNING_GRID[0]}), rows
+
+
+def default_name(meta: dict[str, Any]) -> str:
+    if meta["split"] == "all":
+        return "ssp-all"
+    if meta.get("readout") == "agent":
+        return f"ssp-{meta['split']}"
+    return f"ssp-{meta['variant']}-{meta['split']}"
+
+
+def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
+           version: str | None = None, evaluate_metrics: bool = True,
+           decoder: DecoderConfig | None = None, tune: bool = False,
+           root: str | Path | None = None) -> dict[str, Any]:
+    """Script the network, write ``model.pt`` and ``manifest.json``; returns the manifest.
+    ``root``: the ETH/UCY directory the metrics and the tuning read (:func:`data_dir`).
+
+    With ``tune``, the decoder thresholds are chosen on the split's val files first
+    (:func:`tune_decoder`) and the table is recorded under ``decoder_tuning``.
+    """
+    model, ckpt = load_checkpoint(checkpoint)
+    meta = ckpt["meta"]
+    tuning = None
+    if tune and decoder is None:
+        decoder, tuning = tune_decoder(model, meta["split"], root=root)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    scripted = torch.jit.script(model)
+    pt = out / "model.pt"
+    scripted.save(str(pt))
+    cfg = model.cfg
+    manifest: dict[str, Any] = {
+        "manifest_version": MANIFEST_VERSION,
+        "name": name or default_name(meta),
+        "version": version or dt.date.today().strftime("%Y.%m.%d"),
+        "variant": cfg.variant,
+        "uses_semantics": cfg.variant == "i4",
+        "obs_steps": cfg.obs_steps,
+        "pred_steps": cfg.pred_steps,
+        "step_s": STEP_S,
+        "units": "metres",
+        "raster": DEFAULT_SPEC.to_dict(),
+        "fields": field_block(model),
+        "decoder": (decoder or DecoderConfig()).to_dict(),
+        "decoder_tuning": tuning,
+        "net": cfg.to_dict(),
+        "params": sum(p.numel() for p in model.parameters()),
+        "split": meta["split"],
+        "training": training_record(meta, ckpt),
+        "model_sha256": hashlib.sha256(pt.read_bytes()).hexdigest(),
+        "io": {
+            "inputs": {"occupancy": [None, cfg.obs_steps, DEFAULT_SPEC.size, DEFAULT_SPEC.size],
+                       "semantics": [None, cfg.semantic_classes, DEFAULT_SPEC.size,
+                                     DEFAULT_SPEC.size],
+                       "l_obs": [None, model.loc_meta.n_channels + 2, DEFAULT_SPEC.field_size,
+                                 DEFAULT_SPEC.field_size]},
+            "outputs": {"loc": [None, cfg.pred_steps, model.loc_meta.n_channels,
+                                DEFAULT_SPEC.field_size, DEFAULT_SPEC.field_size],
+                        "assoc": [None, cfg.pred_steps, model.assoc_meta.n_channels,
+                                  DEFAULT_SPEC.field_size, DEFAULT_SPEC.field_size]},
+        },
+    }
+    write_manifest(out, manifest)
+    if evaluate_metrics:
+        manifest["metrics"] = measure_metrics(load_ssp_model(out), meta["split"], root)
+        write_manifest(out, manifest)
+    log.info("exported %s to %s", manifest["name"], out)
+    return manifest
+
+
+def calibrate_readout(model: Any, split: str, root: str | Path | None = None
+                      ) -> dict[str, Any]:
+    """The manifest's ``calibration`` block, fitted on every protocol window of the split's
+    *val* files: the per-step re-mapping of the model's covariances
+    (:func:`ssp.core.calibration.fit_power`) and the constant-velocity covariance of the
+    fallbacks."""
+    windows = load_windows(split, "val", data_dir(root), protocol=True)
+    res = predict_windows(model, windows, view_masks(model.cfg.variant == "i4"))
+    mod = np.concatenate([r[3] for r in res])
+    err = np.concatenate([r[0] - r[2] for r in res])[mod]
+    cov = np.concatenate([r[1] for r in res])[mod]
+    power = fit_power(err, cov)
+    obs = np.concatenate([w.obs[w.eval_mask] for w in windows])
+    gt = np.concatenate([w.fut[w.eval_mask] for w in windows])
+    cv = fit_cv_covariance(obs, gt, model.cfg.pred_steps)
+    cal = {"fitted_on": f"{split} val files, {len(windows)} protocol windows",
+           "model_power": power, "cv": cv,
+           "val_model": report(err, apply_power(cov, power)),
+           "val_model_uncalibrated": report(err, cov)}
+    log.info("calibration on val: %s", json.dumps(cal["val_model"]))
+    return cal
+
+
+def export_readout(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
+                   version: str | None = None, evaluate_metrics: bool = True,
+                   root: str | Path | None = None) -> dict[str, Any]:
+    """Export an agent read-out checkpoint (:mod:`ssp.models.ssp.readout`): ``model.pt`` and a
+    manifest
+    with the covariance calibration fitted on the split's val files."""
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    meta = ckpt["meta"]
+    cfg = NetConfig.from_dict(meta["net"])
+    rcfg = ReadoutConfig.from_dict(meta["readout_cfg"])
+    model = ReadoutNet(cfg, rcfg, DEFAULT_SPEC.size)
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    pt = out / "model.pt"
+    torch.jit.script(model).save(str(pt))
+    s = DEFAULT_SPEC.size
+    manifest: dict[str, Any] = {
+        "manifest_version": MANIFEST_VERSION, "kind": "ssp", "readout": "agent",
+        "name": name or default_name(meta),
+        "version": version or dt.date.today().strftime("%Y.%m.%d"),
+        "variant": cfg.variant, "uses_semantics": cfg.variant == "i4",
+        "obs_steps": cfg.obs_steps, "pred_steps": cfg.pred_steps, "step_s": STEP_S,
+        "units": "metres", "raster": DEFAULT_SPEC.to_dict(), "net": cfg.to_dict(),
+        "readout_cfg": rcfg.to_dict(), "params": sum(p.numel() for p in model.parameters()),
+        "split": meta["split"], "training": training_record(meta, ckpt),
+        "calibration": calibrate_readout(model, meta["split"], root),
+        "model_sha256": hashlib.sha256(pt.read_bytes()).hexdigest(),
+        "io": {
+            "inputs": {"occupancy": [None, cfg.obs_steps, s, s],
+                       "semantics": [None, cfg.semantic_classes, s, s],
+                       "tracks": [None, None, cfg.obs_steps, 2]},
+            "outputs": {"positions": [None, None, cfg.pred_steps, 2],
+                        "covariance": [None, None, cfg.pred_steps, 3]},
+        },
+    }
+    write_manifest(out, manifest)
+    if evaluate_metrics:
+        manifest["metrics"] = measure_metrics(load_ssp_model(out), meta["split"], root)
+        write_manifest(out, manifest)
+    log.info("exported %s to %s", manifest["name"], out)
+    return manifest
+
+
