@@ -9,12 +9,10 @@ import numpy as np
 import torch
 
 from ssp.core.calibration import (
-    apply_power,
     chi2_2,
     coverage,
     cv_covariance,
     fit_cv_covariance,
-    fit_power,
     fit_scale,
     fit_scales,
     mahalanobis2,
@@ -62,8 +60,8 @@ def test_fit_scale_recovers_the_true_factor_and_nominal_coverage() -> None:
     assert coverage(err, cov, 0.5) < 0.3
     s = fit_scale(mahalanobis2(err, cov))
     assert 2.8 < s < 3.2
-    assert abs(coverage(err, s * cov, 0.5) - 0.5) < 0.01
-    assert abs(coverage(err, s * cov, 0.9) - 0.9) < 0.01
+    assert abs(coverage(err, s * cov, 0.9) - 0.9) < 0.002  # the calibrated ellipse, exactly
+    assert abs(coverage(err, s * cov, 0.5) - 0.5) < 0.01  # Gaussian errors: the 50 % one too
 
 
 def test_fit_scales_per_step() -> None:
@@ -114,21 +112,14 @@ def test_cv_covariance_along_and_across_the_heading() -> None:
     np.testing.assert_allclose(still[0, :, 2], block["still"])
 
 
-def test_fit_power_spreads_sizes_that_are_too_alike() -> None:
-    """Predicted covariances whose sizes are the square roots of the true ones (right order, too
-    alike): one factor cannot hold both ellipses, the power re-mapping can (gamma = 2 exactly;
-    the fit may stop nearer 1 within POWER_TIE of the best gap)."""
+def test_heavy_tails_the_90_ellipse_holds_and_the_50_is_conservative() -> None:
+    """Errors heavier-tailed than the predicted Gaussians (Student t, 3 degrees of freedom):
+    after the fit the 90 % ellipse holds exactly on the fitting points, and the 50 % ellipse
+    holds more than 50 % (a factor cannot hold both; the calibration keeps the outer one)."""
     rng = np.random.default_rng(5)
-    true = _random_cov(rng, 30000) * rng.uniform(0.05, 20, 30000)[:, None]
-    g = np.sqrt(true[:, 0] * true[:, 2] - true[:, 1] ** 2)
-    pred = true / np.sqrt(g)[:, None]  # sizes sqrt(g): compressed
-    err = _draw(rng, true)[:, None]
-    pred = pred[:, None]
-    s = fit_scales(err, pred)[0]
-    gap_scale = abs(coverage(err, s * pred, 0.5) - 0.5) + abs(coverage(err, s * pred, 0.9) - 0.9)
-    params = fit_power(err, pred)
-    assert 1.3 <= params[0]["power"] <= 2.2  # 2 is exact; nearer 1 within POWER_TIE's gap
-    cal = apply_power(pred, params)
-    assert abs(coverage(err, cal, 0.5) - 0.5) < 0.015
-    assert abs(coverage(err, cal, 0.9) - 0.9) < 0.015
-    assert gap_scale > 0.05  # what a single factor left
+    cov = _random_cov(rng, 20000)
+    w = np.sqrt(3.0 / rng.chisquare(3.0, 20000))[:, None]
+    err = (_draw(rng, cov) * w)[:, None]
+    cal = cov[:, None] * fit_scales(err, cov[:, None])[0]
+    assert abs(coverage(err, cal, 0.9) - 0.9) < 0.002
+    assert coverage(err, cal, 0.5) > 0.55

@@ -4,14 +4,13 @@ A covariance is stored per agent and step as ``(xx, xy, yy)`` in m^2. Its ``p`` 
 ``{e : e^T S^-1 e <= q(p)}`` with ``q(p) = -2 ln(1 - p)`` (the chi-square quantile with two degrees
 of freedom), so a calibrated predictor has a share ``p`` of the ground-truth points inside it.
 
-* :func:`fit_scales` chooses, per future step, the factor that makes the 50 % and 90 % ellipses of
-  a predictor's covariances on the *val* files hold as close to 50 % and 90 % as one factor can
-  (a grid over factors; the constant-velocity covariances are calibrated this way).
-* :func:`fit_power` also re-maps each covariance's size: ``S' = s (g / g_ref)^(gamma - 1) S``
-  with ``g = sqrt(det S)``, per step. A factor alone cannot hold both ellipses when the
-  predicted sizes are right in order but too alike (the errors are then heavier-tailed than the
-  Gaussians say: measured on the models' val files, docs/accuracy.md); ``gamma > 1`` spreads
-  them. The model's learned covariances are calibrated this way at export.
+* :func:`fit_scales` chooses, per future step, the factor that makes the **90 % ellipse** of a
+  predictor's covariances hold exactly on the *val* files (the 0.9 quantile of the squared
+  Mahalanobis distances). One factor cannot also hold the 50 % ellipse when the errors are
+  heavier-tailed than the Gaussians say (most walkers move almost exactly as predicted, a few
+  turn: measured on every split's val files, docs/accuracy.md); the 50 % ellipse then holds
+  more than 50 %, i.e. it is conservative. The model's learned covariances and the
+  constant-velocity ones are both calibrated this way at export.
 * :func:`cv_covariance` is the covariance of the constant-velocity fallback: per step, variances
   along and across each agent's heading, fitted on val errors (isotropic for agents that stand).
 * :func:`within_radius` turns a covariance into the ``confidence`` the service returns: the
@@ -25,9 +24,8 @@ from typing import Any
 
 import numpy as np
 
-NOMINAL = (0.5, 0.9)
-# A scale grid from 1/30 to 30 (multiplicative steps of about 1.2 %).
-SCALE_GRID = np.exp(np.linspace(math.log(1 / 30), math.log(30), 600))
+# The ellipse the calibration holds exactly on the val files.
+CALIBRATED_P = 0.9
 # The confidence radius (metres): about a pedestrian's personal space.
 CONFIDENCE_RADIUS_M = 0.5
 # The smallest variance returned along x and y (m^2): 1 cm standard deviation, below the
@@ -61,18 +59,13 @@ def coverage(err: np.ndarray, cov: np.ndarray, p: float) -> float:
     return float((mahalanobis2(err, cov) <= chi2_2(p)).mean())
 
 
-def fit_scale(d2: np.ndarray) -> float:
-    """The factor ``s`` (covariance -> ``s`` covariance) whose 50 % and 90 % coverages of the
-    squared Mahalanobis distances ``d2`` are closest to nominal (the larger of the two gaps is
-    the smallest)."""
-    d2 = np.sort(np.asarray(d2, dtype=np.float64).ravel())
+def fit_scale(d2: np.ndarray, p: float = CALIBRATED_P) -> float:
+    """The factor ``s`` (covariance -> ``s`` covariance) whose ``p`` ellipse holds exactly a
+    share ``p`` of the points with squared Mahalanobis distances ``d2`` (1 when empty)."""
+    d2 = np.asarray(d2, dtype=np.float64).ravel()
     if not len(d2):
         return 1.0
-    gaps = np.zeros(len(SCALE_GRID))
-    for p in NOMINAL:
-        inside = np.searchsorted(d2, chi2_2(p) * SCALE_GRID, side="right") / len(d2)
-        gaps = np.maximum(gaps, np.abs(inside - p))
-    return float(SCALE_GRID[int(np.argmin(gaps))])
+    return float(max(np.quantile(d2, p), 1e-12) / chi2_2(p))
 
 
 def fit_scales(err: np.ndarray, cov: np.ndarray) -> list[float]:
@@ -90,54 +83,6 @@ def apply_scales(cov: np.ndarray, scales: list[float] | np.ndarray | None) -> np
     out[..., 0] = np.maximum(out[..., 0], VAR_FLOOR_M2)
     out[..., 2] = np.maximum(out[..., 2], VAR_FLOOR_M2)
     return out
-
-
-POWER_GRID = np.linspace(0.5, 3.0, 26)
-# A power other than 1 is used only when it brings the larger coverage gap down by more than this.
-POWER_TIE = 0.01
-
-
-def _size(cov: np.ndarray) -> np.ndarray:
-    """Geometric-mean variance ``sqrt(det)`` of ``cov [..., 3]`` (m^2)."""
-    return np.sqrt(np.maximum(cov[..., 0] * cov[..., 2] - cov[..., 1] ** 2, 1e-18))
-
-
-def _gap(d2: np.ndarray, s: float) -> float:
-    return max(abs(float((d2 <= chi2_2(p) * s).mean()) - p) for p in NOMINAL)
-
-
-def fit_power(err: np.ndarray, cov: np.ndarray) -> list[dict[str, float]]:
-    """Per step ``{"scale", "power", "ref"}`` for :func:`apply_power`, fitted on ``err [n, T, 2]``
-    and ``cov [n, T, 3]``: for every ``power`` of :data:`POWER_GRID` the best scale
-    (:func:`fit_scale`), and among the pairs within :data:`POWER_TIE` of the smallest coverage
-    gap the one whose power is nearest 1. ``ref`` is the median size, so ``scale`` stays the
-    factor of a typical agent."""
-    d2 = mahalanobis2(err, cov)
-    size = _size(cov)
-    out = []
-    for t in range(err.shape[1]):
-        ref = float(np.median(size[:, t]))
-        cands = []
-        for g in POWER_GRID:
-            d2g = d2[:, t] / (size[:, t] / ref) ** (g - 1.0)
-            sc = fit_scale(d2g)
-            cands.append((_gap(d2g, sc), abs(g - 1.0), float(g), sc))
-        best = min(c[0] for c in cands)
-        _, _, g, sc = min((c for c in cands if c[0] <= best + POWER_TIE), key=lambda c: c[1])
-        out.append({"scale": sc, "power": g, "ref": ref})
-    return out
-
-
-def apply_power(cov: np.ndarray, params: list[dict[str, float]] | None) -> np.ndarray:
-    """``cov [..., T, 3]`` re-mapped by :func:`fit_power`'s per-step parameters, with the
-    variance floor of :func:`apply_scales`."""
-    if not params:
-        return apply_scales(cov, None)
-    scale = np.asarray([p["scale"] for p in params])
-    power = np.asarray([p["power"] for p in params])
-    ref = np.asarray([p["ref"] for p in params])
-    factor = scale * (_size(cov) / ref) ** (power - 1.0)
-    return apply_scales(cov * factor[..., None], None)
 
 
 def heading(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

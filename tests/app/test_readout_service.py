@@ -36,8 +36,7 @@ def write_readout_model(store: Path, name: str) -> Path:
     manifest = {"name": name, "version": "0.0.1-test", "kind": "ssp", "readout": "agent",
                 "variant": "ed", "obs_steps": 8, "pred_steps": 12, "step_s": 0.4,
                 "raster": RasterSpec().to_dict(), "uses_semantics": False,
-                "calibration": {"model_power": [{"scale": f, "power": 1.0, "ref": 1.0}
-                                                for f in SCALES], "cv": CV_BLOCK}}
+                "calibration": {"model_scales": SCALES, "cv": CV_BLOCK}}
     (d / "manifest.json").write_text(json.dumps(manifest))
     return d
 

@@ -26,7 +26,7 @@ import torch
 
 from ssp.contracts.manifest import Manifest, ManifestError
 from ssp.contracts.predictor import StagedPredictor, WindowInput, WindowOutput, load_torchscript
-from ssp.core.calibration import apply_power, within_radius
+from ssp.core.calibration import apply_scales, within_radius
 from ssp.core.constants import N_CLASSES
 from ssp.core.geometry import Window
 from ssp.models.ssp.decoder import STATUS_LOST, DecoderConfig, decode
@@ -177,12 +177,12 @@ class ReadoutPredictor(TorchScriptPredictor):
 
     def decode(self, items: list[WindowInput], pos: np.ndarray, cov: np.ndarray
                ) -> list[WindowOutput]:
-        params = (self.calibration or {}).get("model_power")
+        scales = (self.calibration or {}).get("model_scales")
         res2 = self.spec.resolution ** 2
         outs: list[WindowOutput] = []
         for i, it in enumerate(items):
             n = len(it.tracks_m)
-            c = apply_power(cov[i, :n] * res2, params)
+            c = apply_scales(cov[i, :n] * res2, scales)
             outs.append(WindowOutput(
                 positions_m=it.window.pixel_to_world(pos[i, :n]),
                 confidence=within_radius(c),
