@@ -28,8 +28,10 @@ import random
 import shlex
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -163,6 +165,50 @@ def validate(model: ReadoutNet, windows: list[SceneWindow], masks: dict[str, np.
             "nll": float(nll.mean()), "agents": int(len(gt))}
 
 
+def _run_meta(args: argparse.Namespace, cfg: NetConfig, rcfg: ReadoutConfig, root: Path
+              ) -> dict[str, Any]:
+    """The checkpoints' ``meta``: how to rebuild and reproduce the run."""
+    return {
+        "split": args.split, "variant": args.variant, "readout": "agent", "net": cfg.to_dict(),
+        "readout_cfg": rcfg.to_dict(), "seed": args.seed,
+        "command": "ssp " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
+        "train_files": split_files(args.split, "train", root),
+        "val_files": split_files(args.split, "val", root),
+        "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
+        "nll_weight": args.nll_weight, "epoch_windows": args.epoch_windows,
+        "max_minutes": args.max_minutes, "scale_aug": args.scale_aug, "bf16": args.bf16,
+    }
+
+
+def _batches(rng: np.random.Generator, train_w: list[SceneWindow], masks: dict[str, np.ndarray],
+             args: argparse.Namespace) -> Iterator[list[TrackSample]]:
+    """One epoch's batches of augmented samples, drawn from ``rng`` lazily (batch by batch)."""
+    order = rng.permutation(len(train_w))
+    if args.epoch_windows:
+        order = order[: args.epoch_windows]
+    for bi in range(len(order) // args.batch_size):
+        idx = order[bi * args.batch_size:(bi + 1) * args.batch_size]
+        yield [make_track_sample(train_w[i], masks, k=int(rng.integers(4)),
+                                 flip=bool(rng.integers(2)),
+                                 scale=scale_draw(rng, args.scale_aug)) for i in idx]
+
+
+def _step(model: ReadoutNet, opt: torch.optim.Optimizer, samples: list[TrackSample],
+          args: argparse.Namespace) -> tuple[float, dict[str, float]]:
+    """One optimiser step on a batch; returns the loss and its parts."""
+    occ, sem, tr, fut, _ = collate_tracks(samples)
+    # bf16 autocast (--bf16) for the dense trunk only; the agent head runs in fp32
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+        feats = model.features(occ, sem)
+    pos, cov = model.agent_head(feats.float(), tr)
+    loss, parts = readout_loss(pos, cov, fut, DEFAULT_SPEC.resolution, args.nll_weight)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+    opt.step()
+    return loss.item(), parts
+
+
 def train_readout(args: argparse.Namespace) -> Path:
     """Run (or resume) a training run of the agent read-out network; returns ``best.pt``."""
     out = Path(args.out or f"runs/agent-{args.variant}-{args.split}")
@@ -192,16 +238,7 @@ def train_readout(args: argparse.Namespace) -> Path:
     state_path = out / "last.pt"
     epoch0, step, best, history, elapsed0 = resume_state(
         state_path if args.resume else None, model, opt, sched)
-    meta = {
-        "split": args.split, "variant": args.variant, "readout": "agent", "net": cfg.to_dict(),
-        "readout_cfg": rcfg.to_dict(), "seed": args.seed,
-        "command": "ssp " + " ".join(shlex.quote(a) for a in getattr(args, "argv", sys.argv[1:])),
-        "train_files": split_files(args.split, "train", root),
-        "val_files": split_files(args.split, "val", root),
-        "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
-        "nll_weight": args.nll_weight, "epoch_windows": args.epoch_windows,
-        "max_minutes": args.max_minutes, "scale_aug": args.scale_aug, "bf16": args.bf16,
-    }
+    meta = _run_meta(args, cfg, rcfg, root)
     t_start = time.time() - elapsed0
 
     def over_budget() -> bool:
@@ -222,35 +259,18 @@ def train_readout(args: argparse.Namespace) -> Path:
     for epoch in range(epoch0, args.epochs):
         if over_budget():
             break
-        rng = np.random.default_rng(args.seed + epoch + 1)
         model.train()
-        order = rng.permutation(len(train_w))
-        if args.epoch_windows:
-            order = order[: args.epoch_windows]
-        n_batches = len(order) // args.batch_size
         sums: dict[str, float] = {}
         done = 0
-        for bi in range(n_batches):
-            idx = order[bi * args.batch_size:(bi + 1) * args.batch_size]
-            samples = [make_track_sample(train_w[i], masks, k=int(rng.integers(4)),
-                                         flip=bool(rng.integers(2)),
-                                         scale=scale_draw(rng, args.scale_aug)) for i in idx]
-            occ, sem, tr, fut, _ = collate_tracks(samples)
-            # bf16 autocast (--bf16) for the dense trunk only; the agent head runs in fp32
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
-                feats = model.features(occ, sem)
-            pos, cov = model.agent_head(feats.float(), tr)
-            loss, parts = readout_loss(pos, cov, fut, DEFAULT_SPEC.resolution, args.nll_weight)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-            opt.step()
+        for samples in _batches(np.random.default_rng(args.seed + epoch + 1), train_w, masks,
+                                args):
+            loss, parts = _step(model, opt, samples, args)
             step += 1
             done += 1
             for k_, v in parts.items():
                 sums[k_] = sums.get(k_, 0.0) + v
             if step % 50 == 0:
-                log.info("epoch %d step %d loss %.4f %s", epoch + 1, step, loss.item(),
+                log.info("epoch %d step %d loss %.4f %s", epoch + 1, step, loss,
                          " ".join(f"{k_}={v:.4f}" for k_, v in parts.items()))
             if over_budget():
                 log.info("time budget of %.1f min reached at step %d", args.max_minutes, step)
@@ -258,4 +278,6 @@ def train_readout(args: argparse.Namespace) -> Path:
         sched.step()
         best = end_epoch(epoch + 1, {k_: v / max(done, 1) for k_, v in sums.items()})
     log.info("done: best val ADE %.4f m", best)
+    logging.getLogger().removeHandler(handler)
+    handler.close()
     return out / "best.pt"
