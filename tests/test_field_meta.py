@@ -42,7 +42,7 @@ def _agents(seed: int, n: int = 6) -> tuple[np.ndarray, np.ndarray]:
     return last, rng.normal(0, 0.4, (n, 2))
 
 
-@pytest.mark.parametrize("name", ["ssp-i3-eth", "ssp-i4-zara1", "ssp-ed-hotel", "ssp-all"])
+@pytest.mark.parametrize("name", ["ssp-i3-eth", "ssp-i4-zara1", "ssp-ed-hotel", "ssp-i3-zara2"])
 def test_default_metas_build_the_shipped_shapes(name: str):
     """The metas the shipped models were trained with give exactly their weights' shapes, and
     their manifests carry those metas."""

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -78,3 +79,31 @@ def test_train_export_reload_predict(tmp_path: Path, store: Path,
         assert [a["id"] for a in agents] == ["a", "b"]
         assert all(len(a["positions"]) == 12 and a["source"] == "model" for a in agents)
         assert agents[0]["positions"][-1][0] > 1.0 + 0.35 * 7  # keeps walking along +x
+
+
+def test_readout_recipe_serves_covariances(tmp_path: Path, store: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """The README's recipe with the shipped kind of model (``--readout agent``): trained a few
+    steps, exported (covariances calibrated on the split's val files), reloaded, asked by name:
+    every agent comes back with 12 finite positions and 12 covariances."""
+    settings = Settings(model_store=store, background_load=False, warmup_passes=1)
+    with TestClient(create_app(settings), raise_server_exceptions=False) as service:
+        run = tmp_path / "runs" / "my-hotel"
+        assert main(["train", "--readout", "agent", "--split", "hotel", "--variant", "ed",
+                     "--epochs", "1", "--epoch-windows", "8", "--batch-size", "4",
+                     "--val-windows", "4", "--threads", "1", "--no-progress",
+                     "--out", str(run)]) == 0
+        assert main(["export", str(run / "best.pt"), str(store / "my-hotel"),
+                     "--no-metrics"]) == 0
+        man = json.loads((store / "my-hotel" / "manifest.json").read_text())
+        assert man["readout"] == "agent" and len(man["calibration"]["model_scales"]) == 12
+        capsys.readouterr()
+        assert "my-hotel" in service.post("/v1/models/reload").json()["loaded"]
+        r = service.post("/predict", json={**WALKERS, "model": "my-hotel"})
+        assert r.status_code == 200, r.text
+        for a in r.json()["scenes"][0]["agents"]:
+            assert a["source"] == "model"
+            cov = np.asarray(a["covariance"])
+            assert cov.shape == (12, 3) and np.isfinite(cov).all()
+            assert (cov[:, 0] > 0).all() and (cov[:, 0] * cov[:, 2] > cov[:, 1] ** 2).all()
+            assert np.isfinite(np.asarray(a["positions"])).all()
