@@ -166,12 +166,7 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
                                   DEFAULT_SPEC.field_size, DEFAULT_SPEC.field_size]},
         },
     }
-    write_manifest(out, manifest)
-    if evaluate_metrics:
-        manifest["metrics"] = measure_metrics(load_ssp_model(out), meta["split"], root)
-        write_manifest(out, manifest)
-    log.info("exported %s to %s", manifest["name"], out)
-    return manifest
+    return _finish(out, manifest, meta["split"], root, evaluate_metrics)
 
 
 def calibrate_readout(model: Any, split: str, root: str | Path | None = None
@@ -234,11 +229,16 @@ def export_readout(checkpoint: str | Path, out_dir: str | Path, name: str | None
                         "covariance": [None, None, cfg.pred_steps, 3]},
         },
     }
+    return _finish(out, manifest, meta["split"], root, evaluate_metrics)
+
+
+def _finish(out: Path, manifest: dict[str, Any], split: str, root: Any,
+            evaluate_metrics: bool) -> dict[str, Any]:
+    """Write the manifest and, with ``evaluate_metrics``, score the exported model
+    (:func:`ssp.evaluation.benchmark.measure_metrics`) into it."""
     write_manifest(out, manifest)
     if evaluate_metrics:
-        manifest["metrics"] = measure_metrics(load_ssp_model(out), meta["split"], root)
+        manifest["metrics"] = measure_metrics(load_ssp_model(out), split, root)
         write_manifest(out, manifest)
     log.info("exported %s to %s", manifest["name"], out)
     return manifest
-
-
