@@ -62,9 +62,13 @@ ORDER = (SSP_JSON, SSP_BINARY, SLSTM_JSON)
 TARGETS_MS = {SSP_JSON: (8.0, 4.0), SSP_BINARY: (3.0, 1.5)}  # (target, goal), issue 13
 # ``python -m app`` (app.__main__.main) serving on the inherited socket argv[1]: only uvicorn's
 # bind is replaced (its ``fd``), the rest is the launcher's (settings, timeouts, metrics dir).
-_LAUNCH = ("import sys, uvicorn, app.__main__ as launch; fd = int(sys.argv[1]); "
-           "run = uvicorn.run; uvicorn.run = lambda target, **o: run(target, fd=fd, "
-           "**{k: v for k, v in o.items() if k not in ('host', 'port')}); launch.main()")
+# The socket is rebuilt with its own family (socket.socket(fileno=...): AF_INET), not with
+# uvicorn's ``fd=`` (which takes every descriptor for a Unix socket, so asyncio leaves Nagle on
+# and a small answer waits ~40 ms for a delayed ACK: measured 60 ms against curl's 20).
+_LAUNCH = ("import socket, sys, uvicorn, app.__main__ as launch; fd = int(sys.argv[1]); "
+           "uvicorn.run = lambda target, **o: uvicorn.Server(uvicorn.Config(target, "
+           "**{k: v for k, v in o.items() if k not in ('host', 'port', 'workers')}))"
+           ".run(sockets=[socket.socket(fileno=fd)]); launch.main()")
 
 
 @dataclass
@@ -120,6 +124,10 @@ def measure(host: str, port: int, requests: list[Request], calls: int, warmup: i
     rng = random.Random(seed)
     times: dict[str, dict[int, list[float]]] = {}
     conn = http.client.HTTPConnection(host, port, timeout=120)
+    conn.connect()
+    # http.client sends a request's head and body in two writes: without TCP_NODELAY a small
+    # body waits for the ACK of the head (Nagle), which the server delays by up to 40 ms
+    conn.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     try:
         for r in range(warmup + calls):
             order = list(requests)
