@@ -124,10 +124,6 @@ def measure(host: str, port: int, requests: list[Request], calls: int, warmup: i
     rng = random.Random(seed)
     times: dict[str, dict[int, list[float]]] = {}
     conn = http.client.HTTPConnection(host, port, timeout=120)
-    conn.connect()
-    # http.client sends a request's head and body in two writes: without TCP_NODELAY a small
-    # body waits for the ACK of the head (Nagle), which the server delays by up to 40 ms
-    conn.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     try:
         for r in range(warmup + calls):
             order = list(requests)

@@ -253,6 +253,7 @@ def test_make_serve_and_python_m_app_use_the_server_options() -> None:
     opts = uvicorn_options(Settings(shutdown_timeout_s=7, port=9001))
     assert opts["http"] == HTTP_PROTOCOL and opts["timeout_graceful_shutdown"] == 7
     assert opts["port"] == 9001
-    out = subprocess.run(["make", "-n", "serve", "PORT=9001"], cwd=REPO, capture_output=True,
+    out = subprocess.run(["make", "--no-print-directory", "-n", "serve", "PORT=9001"], cwd=REPO,
+                         capture_output=True,
                          text=True, timeout=30).stdout
     assert "python -m app" in out.splitlines()[-1] and "PORT=9001" in out.splitlines()[-1]
