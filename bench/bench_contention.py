@@ -51,13 +51,13 @@ def child(args: argparse.Namespace) -> None:
 
     from ssp.contracts.predictor import WindowInput
     from ssp.core.geometry import Window
-    from ssp.models.ssp.predictor import FieldPredictor
+    from ssp.registry import load_predictor
 
     out: dict[str, Any] = {}
 
     def run() -> None:
         torch.set_num_threads(args.child_threads)
-        pred = FieldPredictor.load(args.model)
+        pred = load_predictor(args.model)  # field or read-out model: its own stages
         tracks = build_agents(args.agents)
         c = np.nanmean(tracks[:, -1], 0)
         half = pred.spec.extent_m / 2
