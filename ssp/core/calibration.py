@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from ssp.core.tracks import last_two
+
 # The ellipse the calibration holds exactly on the val files.
 CALIBRATED_P = 0.9
 # The confidence radius (metres): about a pedestrian's personal space.
@@ -31,7 +33,8 @@ CONFIDENCE_RADIUS_M = 0.5
 # The smallest variance returned along x and y (m^2): 1 cm standard deviation, below the
 # precision of the tracks themselves.
 VAR_FLOOR_M2 = 1e-4
-# Below this speed (metres per step) an agent has no heading: the CV covariance is isotropic.
+# Below this speed (metres per step) an agent has no heading: the CV covariance is isotropic,
+# and the agent read-out keeps the world axes (ssp.models.ssp.readout).
 MIN_HEADING_M = 0.01
 
 
@@ -87,16 +90,10 @@ def apply_scales(cov: np.ndarray, scales: list[float] | np.ndarray | None) -> np
 
 def heading(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(cos, sin, moving)`` ``[N]`` of each agent's last per-step displacement of
-    ``obs [N, T, 2]`` (metres, NaN gaps; :func:`ssp.core.baselines.constant_velocity`'s
-    velocity)."""
-    from ssp.core.baselines import constant_velocity
-
-    last_v = constant_velocity(obs, 1)[:, 0]
-    ok = np.isfinite(obs).all(-1)
-    idx = np.arange(obs.shape[1])[None, :]
-    last_i = np.where(ok, idx, -1).max(1)
-    last = obs[np.arange(len(obs)), np.maximum(last_i, 0)]
-    vel = np.nan_to_num(last_v - last)
+    ``obs [N, T, 2]`` (metres, NaN gaps; :func:`ssp.core.tracks.last_two`, the velocity of
+    :func:`ssp.core.baselines.constant_velocity`; 0 with fewer than two observations)."""
+    last, prev = last_two(obs)
+    vel = np.nan_to_num(last - prev)
     speed = np.linalg.norm(vel, axis=-1)
     moving = speed > MIN_HEADING_M
     safe = np.where(moving, speed, 1.0)

@@ -37,10 +37,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ssp.core.calibration import MIN_HEADING_M
 from ssp.models.ssp.network import NetConfig, SSPNet
 
-# Standing agents: below this per-step displacement (metres) the heading frame is the world's.
-MIN_HEADING_M = 0.01
 # Inputs in metres are divided by this so that walking tracks (~0.5 m per step) are O(1).
 TRACK_SCALE_M = 2.0
 # The correlation of the per-step Gaussians is kept inside (-RHO_MAX, RHO_MAX).
