@@ -29,6 +29,7 @@ from ssp.core.calibration import report
 from ssp.core.constants import OBS_STEPS
 from ssp.data.ethucy import SPLITS
 from ssp.data.windows import windows_for_split
+from ssp.evaluation.benchmark import displacement_errors
 from ssp.training.loop import subsample
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -58,7 +59,7 @@ def replay_split(client: TestClient, model: str, split: str, n_windows: int) -> 
             if a.get("covariance") is not None:
                 covs.append(np.asarray(a["covariance"]))
     err = np.stack(errs)
-    d = np.linalg.norm(err, axis=-1)
+    d = displacement_errors(err, np.zeros_like(err))  # [agents, 12] metres
     res = {"ade": float(d.mean()), "fde": float(d[:, -1].mean()), "windows": len(windows),
            "agents": len(err), "fallback": float(np.mean(fallback))}
     if len(covs) == len(err):
