@@ -1,29 +1,47 @@
 #!/usr/bin/env bash
-# The ablation of issue "predictions worth calling" (docs/accuracy.md): every trunk variant (ED,
-# I1, I2, I3, I4) and the agent-only head (no dense features) with the agent read-out, on all
-# five leave-one-out splits, at one equal budget per run (MINUTES, default 12), seeds 0 and 1
-# for I3 and I4; two chains at a time, one thread each, resumable
-# (runs/abl-<variant>-<split>-s<seed>). Not run yet: ~40 runs, about 4 hours on 2 cores.
+# The ablation of issue "predictions worth calling" (docs/accuracy.md, "Ablation"): every trunk
+# variant (ED, I1, I2, I3, I4) and the agent-only head (no dense features, so no neighbours and
+# no scene) with the agent read-out, on all five leave-one-out splits, seeds 0 and 1 for I3 and
+# I4. One equal budget per run, counted in optimiser steps so that a busy machine changes the
+# time a run takes and not its result: EPOCHS (default 4) x 100 steps of 16 windows, the rest of
+# the recipe as scripts/train_readout.sh (I4 without scale augmentation: its semantic maps are not
+# rescaled). Each run is exported with its test metrics (whole set, interaction subset,
+# calibration) to runs/abl-<variant>-<split>[-agentonly]-s<seed>/export; two runs at a time, one
+# thread each, in an order that completes whole rows first; every run resumable and skipped once
+# exported. `python scripts/ablation_table.py` prints the table.
+# Usage: scripts/ablation_readout.sh [JOBS...]   (a job is "variant seed split [flags]")
 set -euo pipefail
 cd "$(dirname "$0")/.."
-MINUTES=${MINUTES:-12}
+EPOCHS=${EPOCHS:-4}
+SSP="env PYTHONPATH=. .venv/bin/python -m ssp.cli"
+SPLITS=(eth hotel univ zara1 zara2)
 one() {  # variant seed split [extra flags]
   local v=$1 seed=$2 s=$3; shift 3
   local tag="-s$seed"
   [[ $* == *--no-context* ]] && tag="-agentonly-s$seed"
-  MINUTES=$MINUTES VARIANT=$v SEED=$seed TAG="$tag" EXTRA="$*" \
-    scripts/train_readout.sh "$s"
+  local run="runs/abl-$v-$s$tag"
+  [[ -f $run/export/manifest.json ]] && return 0
+  mkdir -p "$run"
+  local aug=0.15
+  [[ $v == i4 ]] && aug=0
+  $SSP train --readout agent --split "$s" --variant "$v" --seed "$seed" --epochs "$EPOCHS" \
+    --epoch-windows 1600 --val-windows 300 --batch-size 16 --lr 1e-3 --lr-step 8 \
+    --lr-gamma 0.5 --nll-weight 0.2 --scale-aug "$aug" --bf16 --threads 1 --no-progress \
+    --resume --out "$run" "$@" > "$run.out" 2>&1
+  $SSP export --force --threads 1 "$run/best.pt" "$run/export" --name "abl-$v-$s$tag" \
+    >> "$run.out" 2>&1
 }
-chain_a() {
-  for s in eth hotel univ zara1 zara2; do
-    one ed 0 "$s"; one i1 0 "$s"; one i3 0 "$s"; one i3 1 "$s"; one i3 0 "$s" --no-context
+export -f one
+export EPOCHS SSP
+jobs=()
+if [[ $# -gt 0 ]]; then
+  jobs=("$@")
+else
+  for row in "i3 0" "ed 0" "i4 0" "i3 0 --no-context" "i1 0" "i2 0" "i3 1" "i4 1"; do
+    for s in "${SPLITS[@]}"; do
+      read -r v seed flags <<< "$row"
+      jobs+=("$v $seed $s ${flags:-}")
+    done
   done
-}
-chain_b() {
-  for s in eth hotel univ zara1 zara2; do
-    one i2 0 "$s"; one i4 0 "$s" --scale-aug 0; one i4 1 "$s" --scale-aug 0
-  done
-}
-chain_a &
-chain_b &
-wait
+fi
+printf '%s\n' "${jobs[@]}" | xargs -P 2 -I{} bash -c 'one {}'

@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from ssp.commands.options import add_data_argument
+from ssp.commands.options import add_data_argument, add_threads_argument
 from ssp.contracts.manifest import write_manifest
 from ssp.core.errors import UserError
 from ssp.models.social_lstm import export as social_lstm
@@ -42,6 +42,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--no-metrics", action="store_true", help="skip the test-set evaluation")
     p.add_argument("--tune-decoder", action="store_true",
                    help="choose decoder thresholds on the split's val files first")
+    add_threads_argument(p)
     p.set_defaults(func=_run)
 
 
@@ -84,6 +85,7 @@ def flag_untrained(out: Path, manifest: dict[str, Any]) -> dict[str, Any]:
 
 def _run(args: argparse.Namespace) -> int:
     out, name = export_target(args.out_dir, args.name, args.store, args.force)
+    torch.set_num_threads(args.threads)
     meta = torch.load(args.checkpoint, map_location="cpu", weights_only=False).get("meta", {})
     if social_lstm.is_slstm_checkpoint(args.checkpoint):
         m = social_lstm.export(args.checkpoint, out, name, args.version,
