@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +29,9 @@ from ssp.core.calibration import cv_covariance, report
 from ssp.data.ethucy import SPLITS
 from ssp.data.windows import windows_for_split
 from ssp.evaluation.benchmark import average, evaluate
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import ablation_table  # noqa: E402  (scripts/ablation_table.py)
 
 ROOT = Path(__file__).resolve().parent.parent
 MODELS = (("agent", "SSP agent read-out (I3)", "ssp-{}"),
@@ -159,6 +163,9 @@ def main() -> None:
                     for k, r in rows.items()},
          "cv_calibration": cvcal, "published": PUBLISHED}, indent=1))
     print_tables(rows, labels, info, cvcal)
+    if ablation_table.JSON.is_file():
+        print("\n" + ablation_table.markdown(json.loads(ablation_table.JSON.read_text()),
+                                             rows["cv"]))
 
 
 if __name__ == "__main__":
