@@ -9,13 +9,17 @@ import numpy as np
 import torch
 
 from ssp.core.calibration import (
+    apply_scales,
+    calibration_block,
     chi2_2,
     coverage,
     cv_covariance,
     fit_cv_covariance,
+    fit_model_calibration,
     fit_scale,
     fit_scales,
     mahalanobis2,
+    model_covariance,
     nll,
     report,
     within_radius,
@@ -123,3 +127,69 @@ def test_heavy_tails_the_90_ellipse_holds_and_the_50_is_conservative() -> None:
     cal = cov[:, None] * fit_scales(err, cov[:, None])[0]
     assert abs(coverage(err, cal, 0.9) - 0.9) < 0.002
     assert coverage(err, cal, 0.5) > 0.55
+
+
+def _walkers(rng: np.random.Generator, n: int) -> np.ndarray:
+    """``[n, 8, 2]`` tracks: half walk at 1.2 m/step in random directions, half stand."""
+    ang = rng.uniform(0, 2 * np.pi, n)
+    speed = np.where(np.arange(n) % 2 == 0, 0.5, 0.0)
+    vel = np.stack([np.cos(ang), np.sin(ang)], -1) * speed[:, None]
+    return np.arange(8)[None, :, None] * vel[:, None, :]
+
+
+def test_model_calibration_keeps_exact_covariances_unblended() -> None:
+    """Errors drawn from the model's own (varied) covariances: adding anything only loses
+    likelihood, so lambda is 0 and the scales are about 1."""
+    rng = np.random.default_rng(7)
+    n, steps = 6000, 2
+    cov = np.stack([_random_cov(rng, n) for _ in range(steps)], 1)
+    err = np.stack([_draw(rng, cov[:, t]) for t in range(steps)], 1)
+    block = fit_model_calibration(err, cov, _walkers(rng, n))
+    assert block["lambda"] == 0.0
+    np.testing.assert_allclose(block["scales"], 1.0, atol=0.08)
+    np.testing.assert_allclose(model_covariance(cov, _walkers(rng, n), block),
+                               apply_scales(cov, block["scales"]))
+
+
+def test_model_calibration_blends_in_the_heading_frame_covariance_of_overconfident_models(
+        ) -> None:
+    """A model that says 1 cm for everyone while the errors are 0.3 m along the heading and
+    0.1 m across it: the blend takes the heading-frame covariance (lambda > 0), which fits far
+    better than any rescaling of the model's own, and the served covariance of an agent walking
+    along +x is elongated along x."""
+    rng = np.random.default_rng(8)
+    n = 6000
+    obs = _walkers(rng, n)
+    moving = np.arange(n) % 2 == 0
+    vel = obs[:, -1] - obs[:, -2]
+    unit = np.where(moving[:, None], vel / np.maximum(np.linalg.norm(vel, axis=-1,
+                                                                     keepdims=True), 1e-9), 0)
+    normal = np.stack([-unit[:, 1], unit[:, 0]], -1)
+    a, c = rng.normal(0, 0.3, n), rng.normal(0, 0.1, n)
+    err = (a[:, None] * unit + c[:, None] * normal)[:, None]
+    err[~moving, 0] = rng.normal(0, 0.05, (int((~moving).sum()), 2))
+    cov = np.tile([1e-4, 0.0, 1e-4], (n, 1, 1))
+    block = fit_model_calibration(err, cov, obs)
+    assert block["lambda"] > 0
+    scaled_only = apply_scales(cov, [float(np.quantile(mahalanobis2(err, cov), 0.9)
+                                           / chi2_2(0.9))])
+    served = model_covariance(cov, obs, block)
+    assert nll(err, served).mean() < nll(err, scaled_only).mean() - 1.0
+    assert abs(coverage(err, served, 0.9) - 0.9) < 0.01
+    east = np.zeros((1, 8, 2))
+    east[0, :, 0] = 0.5 * np.arange(8)
+    xx, xy, yy = model_covariance(cov[:1], east, block)[0, 0]
+    assert xx > 4 * yy and abs(xy) < 1e-9
+
+
+def test_calibration_block_reads_both_manifest_forms() -> None:
+    assert calibration_block(None) is None and calibration_block({}) is None
+    old = calibration_block({"model_scales": [2.0, 3.0], "cv": {}})
+    assert old == {"lambda": 0.0, "scales": [2.0, 3.0]}
+    cov = np.full((1, 2, 3), [0.01, 0.0, 0.02])
+    np.testing.assert_allclose(model_covariance(cov, np.zeros((1, 8, 2)), old)[0, 1],
+                               [0.03, 0.0, 0.06])
+    new = {"lambda": 1.0, "along": [1.0], "across": [1.0], "still": [1.0], "scales": [1.0]}
+    assert calibration_block({"model": new, "model_scales": [5.0]}) is new
+    np.testing.assert_allclose(model_covariance(np.full((1, 1, 3), [1e-6, 0, 1e-6]), None, None),
+                               [[[1e-4, 0, 1e-4]]])  # no block: the variance floor only

@@ -9,8 +9,12 @@ of freedom), so a calibrated predictor has a share ``p`` of the ground-truth poi
   Mahalanobis distances). One factor cannot also hold the 50 % ellipse when the errors are
   heavier-tailed than the Gaussians say (most walkers move almost exactly as predicted, a few
   turn: measured on every split's val files, docs/accuracy.md); the 50 % ellipse then holds
-  more than 50 %, i.e. it is conservative. The model's learned covariances and the
+  more than 50 %, i.e. it is conservative (``scripts/calibration_tails.py`` measures how far
+  the models' errors are from that). The model's learned covariances and the
   constant-velocity ones are both calibrated this way at export.
+* :func:`fit_model_calibration` first adds to a model's learned covariances a weighted
+  heading-frame covariance of its own val errors, the weight chosen for the lowest val NLL;
+  :func:`model_covariance` serves the result.
 * :func:`cv_covariance` is the covariance of the constant-velocity fallback: per step, variances
   along and across each agent's heading, fitted on val errors (isotropic for agents that stand).
 * :func:`within_radius` turns a covariance into the ``confidence`` the service returns: the
@@ -28,6 +32,8 @@ from ssp.core.tracks import last_two
 
 # The ellipse the calibration holds exactly on the val files.
 CALIBRATED_P = 0.9
+# The weights of the heading-frame covariance added to a model's own (fit_model_calibration).
+BLEND_LAMBDAS = (0.0, 0.1, 0.3, 1.0, 2.0, 4.0, 10.0)
 # The confidence radius (metres): about a pedestrian's personal space.
 CONFIDENCE_RADIUS_M = 0.5
 # The smallest variance returned along x and y (m^2): 1 cm standard deviation, below the
@@ -107,26 +113,81 @@ def rotate(aa: np.ndarray, cc: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> 
     return np.stack([c * c * aa + s * s * cc, c * s * (aa - cc), s * s * aa + c * c * cc], -1)
 
 
-def fit_cv_covariance(obs: np.ndarray, gt: np.ndarray, pred_steps: int) -> dict[str, Any]:
-    """Fit the constant-velocity covariance on val: per step the mean squared error along and
-    across the heading (moving agents) and isotropic (standing agents), then per-step scales
-    (:func:`fit_scales`). Returns the manifest block ``{"along", "across", "still", "scales"}``
-    (m^2 per step, factors)."""
-    from ssp.core.baselines import constant_velocity
-
-    err = gt - constant_velocity(obs, pred_steps)
+def heading_moments(obs: np.ndarray, err: np.ndarray) -> dict[str, list[float]]:
+    """Per step, the mean squared error ``err [n, T, 2]`` along and across each agent's heading
+    (moving agents) and per axis (standing agents, isotropic): ``{"along", "across", "still"}``
+    in m^2 (1.0 where a group is empty)."""
+    pred_steps = err.shape[1]
     cos, sin, moving = heading(obs)
     along = cos[:, None] * err[..., 0] + sin[:, None] * err[..., 1]
     across = -sin[:, None] * err[..., 0] + cos[:, None] * err[..., 1]
-    block = {
+    return {
         "along": (along[moving] ** 2).mean(0).tolist() if moving.any() else [1.0] * pred_steps,
         "across": (across[moving] ** 2).mean(0).tolist() if moving.any() else [1.0] * pred_steps,
         "still": ((err[~moving] ** 2).sum(-1).mean(0) / 2).tolist() if (~moving).any()
         else [1.0] * pred_steps,
-        "scales": None,
     }
+
+
+def fit_cv_covariance(obs: np.ndarray, gt: np.ndarray, pred_steps: int) -> dict[str, Any]:
+    """Fit the constant-velocity covariance on val: :func:`heading_moments` of the constant-
+    velocity errors, then per-step scales (:func:`fit_scales`). Returns the manifest block
+    ``{"along", "across", "still", "scales"}`` (m^2 per step, factors)."""
+    from ssp.core.baselines import constant_velocity
+
+    err = gt - constant_velocity(obs, pred_steps)
+    block: dict[str, Any] = {**heading_moments(obs, err), "scales": None}
     block["scales"] = fit_scales(err, cv_covariance(obs, block, pred_steps, scaled=False))
     return block
+
+
+def fit_model_calibration(err: np.ndarray, cov: np.ndarray, obs: np.ndarray
+                          ) -> dict[str, Any]:
+    """Fit on val how a model's covariances ``cov [n, T, 3]`` are served: ``scales_t * (cov +
+    lambda * B)``, where ``B`` is a heading-frame covariance of the same model's val errors
+    ``err [n, T, 2]`` (:func:`heading_moments`, agents of ``obs [n, T_obs, 2]``). ``lambda``
+    (of :data:`BLEND_LAMBDAS`) gives the lowest val NLL once the per-step scales hold the 90 %
+    ellipse (:func:`fit_scales`): the learned covariances alone are too sure of the agents that
+    then turn or start walking (their NLL is dominated by those). Returns the manifest block
+    ``{"lambda", "along", "across", "still", "scales", "val_nll"}``."""
+    shape = heading_moments(obs, err)
+    base = cv_covariance(obs, {**shape, "scales": None}, err.shape[1], scaled=False)
+    best: dict[str, Any] | None = None
+    for lam in BLEND_LAMBDAS:
+        blended = cov + lam * base
+        scales = fit_scales(err, blended)
+        score = float(nll(err, apply_scales(blended, scales)).mean())
+        if best is None or score < best["val_nll"]:
+            best = {"lambda": lam, **shape, "scales": scales, "val_nll": score}
+    assert best is not None
+    return best
+
+
+def calibration_block(calibration: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The ``model`` block of a manifest's ``calibration`` for :func:`model_covariance`; a
+    manifest of the per-step scales alone (``model_scales``, before the blend) as a block with
+    ``lambda`` 0; None without calibration."""
+    if not calibration:
+        return None
+    if "model" in calibration:
+        return calibration["model"]
+    if calibration.get("model_scales") is not None:
+        return {"lambda": 0.0, "scales": calibration["model_scales"]}
+    return None
+
+
+def model_covariance(cov: np.ndarray, obs: np.ndarray, block: dict[str, Any] | None
+                     ) -> np.ndarray:
+    """A model's served covariances: ``cov [N, T, 3]`` m^2 calibrated by the manifest's
+    ``calibration.model`` block of :func:`fit_model_calibration` for agents ``obs [N, T_obs, 2]``
+    (metres); only the variance floor without a block (an uncalibrated model)."""
+    if block is None:
+        return apply_scales(cov, None)
+    blended = cov
+    if block["lambda"]:
+        base = cv_covariance(obs, {**block, "scales": None}, cov.shape[1], scaled=False)
+        blended = cov + block["lambda"] * base
+    return apply_scales(blended, block["scales"])
 
 
 def cv_covariance(obs: np.ndarray, block: dict[str, Any], pred_steps: int,

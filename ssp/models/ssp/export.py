@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ssp.contracts.manifest import MANIFEST_VERSION, write_manifest
-from ssp.core.calibration import apply_scales, fit_cv_covariance, fit_scales, report
+from ssp.core.calibration import fit_cv_covariance, fit_model_calibration, model_covariance, report
 from ssp.core.constants import STEP_S
 from ssp.core.geometry import DEFAULT_SPEC
 from ssp.data.ethucy import data_dir
@@ -172,21 +172,21 @@ def export(checkpoint: str | Path, out_dir: str | Path, name: str | None = None,
 def calibrate_readout(model: Any, split: str, root: str | Path | None = None
                       ) -> dict[str, Any]:
     """The manifest's ``calibration`` block, fitted on every protocol window of the split's
-    *val* files: the per-step re-mapping of the model's covariances
-    (:func:`ssp.core.calibration.fit_scales`) and the constant-velocity covariance of the
-    fallbacks."""
+    *val* files: how the model's covariances are served
+    (:func:`ssp.core.calibration.fit_model_calibration`) and the constant-velocity covariance
+    of the fallbacks."""
     windows = load_windows(split, "val", data_dir(root), protocol=True)
     res = predict_windows(model, windows, view_masks(model.cfg.variant == "i4"))
     mod = np.concatenate([r[3] for r in res])
     err = np.concatenate([r[0] - r[2] for r in res])[mod]
     cov = np.concatenate([r[1] for r in res])[mod]
-    scales = fit_scales(err, cov)
     obs = np.concatenate([w.obs[w.eval_mask] for w in windows])
     gt = np.concatenate([w.fut[w.eval_mask] for w in windows])
+    block = fit_model_calibration(err, cov, obs[mod])
     cv = fit_cv_covariance(obs, gt, model.cfg.pred_steps)
     cal = {"fitted_on": f"{split} val files, {len(windows)} protocol windows",
-           "model_scales": scales, "cv": cv,
-           "val_model": report(err, apply_scales(cov, scales)),
+           "model": block, "cv": cv,
+           "val_model": report(err, model_covariance(cov, obs[mod], block)),
            "val_model_uncalibrated": report(err, cov)}
     log.info("calibration on val: %s", json.dumps(cal["val_model"]))
     return cal

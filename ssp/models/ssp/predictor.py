@@ -26,7 +26,7 @@ import torch
 
 from ssp.contracts.manifest import Manifest, ManifestError
 from ssp.contracts.predictor import StagedPredictor, WindowInput, WindowOutput, load_torchscript
-from ssp.core.calibration import apply_scales, within_radius
+from ssp.core.calibration import calibration_block, model_covariance, within_radius
 from ssp.core.constants import N_CLASSES
 from ssp.core.geometry import Window
 from ssp.models.ssp.decoder import STATUS_LOST, DecoderConfig, decode
@@ -177,12 +177,12 @@ class ReadoutPredictor(TorchScriptPredictor):
 
     def decode(self, items: list[WindowInput], pos: np.ndarray, cov: np.ndarray
                ) -> list[WindowOutput]:
-        scales = (self.calibration or {}).get("model_scales")
+        block = calibration_block(self.calibration)
         res2 = self.spec.resolution ** 2
         outs: list[WindowOutput] = []
         for i, it in enumerate(items):
             n = len(it.tracks_m)
-            c = apply_scales(cov[i, :n] * res2, scales)
+            c = model_covariance(cov[i, :n] * res2, it.tracks_m, block)
             outs.append(WindowOutput(
                 positions_m=it.window.pixel_to_world(pos[i, :n]),
                 confidence=within_radius(c),
