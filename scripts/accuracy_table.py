@@ -32,6 +32,7 @@ from ssp.evaluation.benchmark import average, evaluate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import ablation_table  # noqa: E402  (scripts/ablation_table.py)
+import calibration_tails  # noqa: E402  (scripts/calibration_tails.py)
 
 ROOT = Path(__file__).resolve().parent.parent
 MODELS = (("agent", "SSP agent read-out (I3)", "ssp-{}"),
@@ -163,6 +164,15 @@ def main() -> None:
                     for k, r in rows.items()},
          "cv_calibration": cvcal, "published": PUBLISHED}, indent=1))
     print_tables(rows, labels, info, cvcal)
+    if calibration_tails.OUT.is_file():
+        tails = json.loads(calibration_tails.OUT.read_text())["splits"]
+        print("\nWhy the 50 % ellipse over-covers: the ratio q90 / q50 of the squared Mahalanobis "
+              "distances of the truth under the network's own covariances and under the served "
+              "ones (the blend; median over the 12 steps; a Gaussian has 3.32 whatever its "
+              "covariance, and a per-step factor does not change the ratio; `python "
+              "scripts/calibration_tails.py`, docs/calibration_tails.json). Standing: last "
+              "observed displacement <= 0.05 m.\n")
+        print(calibration_tails.markdown(tails))
     if ablation_table.JSON.is_file():
         print("\n" + ablation_table.markdown(json.loads(ablation_table.JSON.read_text()),
                                              rows["cv"]))

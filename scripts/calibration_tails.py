@@ -11,8 +11,9 @@ calibration, :func:`ssp.core.calibration.fit_scales`) moves every ``d2`` of a st
 factor and leaves that ratio unchanged; so when the models' ``d2`` have a ratio well above 3.32,
 no calibration of this form can put both the 50 % and the 90 % share within 5 points of
 nominal. Printed per split, for the val files (where the calibration is fitted) and the test
-files: the median over the 12 steps of ``q90 / q50`` of the uncalibrated ``d2``, for all
-agents, moving agents and standing ones (last observed displacement <= 0.05 m per step, about
+files: the median over the 12 steps of ``q90 / q50`` of ``d2`` under the network's own
+covariances, and under the served ones (``manifest.calibration``'s blend) for all agents,
+moving agents and standing ones (last observed displacement <= 0.05 m per step, about
 0.12 m/s), and the share of standing agents.
 """
 
@@ -26,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ssp.core.calibration import mahalanobis2
+from ssp.core.calibration import calibration_block, mahalanobis2, model_covariance
 from ssp.data.ethucy import SPLITS
 from ssp.data.windows import load_windows
 from ssp.models.ssp.train import view_masks
@@ -45,16 +46,21 @@ def ratio(d2: np.ndarray) -> float:
     return float(np.median(np.quantile(d2, 0.9, axis=0) / np.quantile(d2, 0.5, axis=0)))
 
 
-def tails(model: torch.jit.ScriptModule, split: str, part: str, uses_semantics: bool
+def tails(model: torch.jit.ScriptModule, split: str, part: str, manifest: dict
           ) -> dict[str, float]:
+    """The ratios for the network's own covariances and for the served ones (the blend of
+    ``manifest.calibration``; its per-step factors do not change a ratio)."""
     windows = load_windows(split, part, None, protocol=True)
-    res = predict_windows(model, windows, view_masks(uses_semantics))
+    res = predict_windows(model, windows, view_masks(manifest["uses_semantics"]))
     mod = np.concatenate([r[3] for r in res])
-    d2 = mahalanobis2(np.concatenate([r[0] - r[2] for r in res])[mod],
-                      np.concatenate([r[1] for r in res])[mod])
+    err = np.concatenate([r[0] - r[2] for r in res])[mod]
+    cov = np.concatenate([r[1] for r in res])[mod]
     obs = np.concatenate([w.obs[w.eval_mask] for w in windows])[mod]
+    served = model_covariance(cov, obs, calibration_block(manifest.get("calibration")))
+    d2 = mahalanobis2(err, served)
     standing = np.linalg.norm(np.nan_to_num(obs[:, -1] - obs[:, -2]), axis=-1) <= STANDING_M
-    return {"all": ratio(d2), "moving": ratio(d2[~standing]), "standing": ratio(d2[standing]),
+    return {"network": ratio(mahalanobis2(err, cov)), "all": ratio(d2),
+            "moving": ratio(d2[~standing]), "standing": ratio(d2[standing]),
             "standing_share": float(standing.mean()), "agents": int(len(d2))}
 
 
@@ -68,7 +74,7 @@ def main() -> None:
         model_dir = ROOT / "model_store" / f"ssp-{split}"
         man = json.loads((model_dir / "manifest.json").read_text())
         model = torch.jit.load(str(model_dir / "model.pt"), map_location="cpu")
-        out[split] = {part: tails(model, split, part, man["uses_semantics"])
+        out[split] = {part: tails(model, split, part, man)
                       for part in ("val", "test")}
     OUT.write_text(json.dumps({"gaussian_ratio": GAUSSIAN_RATIO, "splits": out}, indent=1)
                    + "\n")
@@ -76,14 +82,15 @@ def main() -> None:
 
 
 def markdown(out: dict[str, dict]) -> str:
-    lines = ["| split | files | q90/q50 all | moving | standing | standing share | agents |",
-             "|---|---|---:|---:|---:|---:|---:|"]
+    lines = ["| split | files | network's own | served: all | moving | standing | "
+             "standing share | agents |", "|---|---|---:|---:|---:|---:|---:|---:|"]
     for split, parts in out.items():
         for part, r in parts.items():
-            lines.append(f"| {split} | {part} | {r['all']:.1f} | {r['moving']:.1f} | "
-                         f"{r['standing']:.1f} | {r['standing_share']:.2f} | {r['agents']} |")
-    lines.append(f"| (a Gaussian) | | {GAUSSIAN_RATIO:.2f} | {GAUSSIAN_RATIO:.2f} | "
-                 f"{GAUSSIAN_RATIO:.2f} | | |")
+            lines.append(f"| {split} | {part} | {r['network']:.1f} | {r['all']:.1f} | "
+                         f"{r['moving']:.1f} | {r['standing']:.1f} | "
+                         f"{r['standing_share']:.2f} | {r['agents']} |")
+    g = f"{GAUSSIAN_RATIO:.2f}"
+    lines.append(f"| (a Gaussian) | | {g} | {g} | {g} | {g} | | |")
     return "\n".join(lines)
 
 
