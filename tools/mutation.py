@@ -96,6 +96,11 @@ def prepare(path: str, text: str, cfg: dict) -> Path:
         link = d / name
         if not link.is_symlink():
             link.symlink_to(REPO / name, target_is_directory=True)
+    # the library's default data directory is ../shared of the tree it runs from (the mutants'
+    # tree sits in this folder): the repository's ../shared, linked in
+    shared = d / "shared"
+    if (REPO.parent / "shared").is_dir() and not shared.is_symlink():
+        shared.symlink_to(REPO.parent / "shared", target_is_directory=True)
     mm = module_config(path, cfg)
     body = "\n".join(f"{k} = {_toml_value(v)}" for k, v in mm.items())
     new = f"{without_mutation_tables(text)}\n[tool.mutmut]\n{body}\n"
