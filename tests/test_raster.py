@@ -1,6 +1,7 @@
 """Rasteriser against the brute-force reference."""
 
 import numpy as np
+import pytest
 
 from ssp.core.geometry import RasterSpec
 from ssp.models.ssp.raster import diamond_kernel, rasterize, rasterize_reference
@@ -35,3 +36,13 @@ def test_other_spec_and_empty_input() -> None:
     np.testing.assert_array_equal(rasterize(tracks, spec), rasterize_reference(tracks, spec))
     assert rasterize(np.zeros((0, 8, 2))).shape == (8, 256, 256)
     assert rasterize(np.zeros((0, 8, 2))).sum() == 0
+
+
+def test_tracks_of_the_wrong_shape_are_refused_naming_the_shape() -> None:
+    """[N, T, 3] (three coordinates) and [N, 2] (no step axis) are both refused, each with the
+    expected and the given shape in the message (the check is `ndim != 3 or last != 2`)."""
+
+    with pytest.raises(ValueError, match=r"must be \[N, T, 2\], got \(2, 3, 3\)"):
+        rasterize(np.zeros((2, 3, 3)))
+    with pytest.raises(ValueError, match=r"must be \[N, T, 2\], got \(5, 2\)"):
+        rasterize(np.zeros((5, 2)))
