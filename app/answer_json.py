@@ -4,22 +4,25 @@ orjson writes each answer array (``positions`` ``[N, T, 2]``, ``confidence`` ``[
 ``covariance`` ``[N, T, 3]``) once; the text is cut into the agents' rows where one row ends and
 the next begins (``]],[[`` between rows of a 3-D array, ``],[`` of a 2-D one: numbers hold no
 brackets, and inside a row the separators are one level shallower), and the agents' objects are
-joined from those pieces, the ids and the reasons (``orjson.dumps`` each) without a Python loop
-per agent. The text is the one ``orjson.dumps`` gives for the same list of per-agent dicts of
-numpy rows (``tests/app/test_lean.py`` compares them byte for byte): keys ``id``, ``positions``,
-``confidence``, ``covariance``, ``source``, ``reason`` in that order.
+joined from those pieces without a Python loop or an ``orjson.dumps`` call per agent: the ids are
+written as one list and cut at ``","`` (:func:`_id_texts`), and the ``source`` and ``reason`` of
+each agent are one of a few texts, written once per distinct reason (:func:`_tails`). The text is
+the one ``orjson.dumps`` gives for the same list of per-agent dicts of numpy rows
+(``tests/app/test_answer_json.py`` and ``tests/app/test_lean.py`` compare them byte for byte):
+keys ``id``, ``positions``, ``confidence``, ``covariance``, ``source``, ``reason`` in that order.
 """
 
 from __future__ import annotations
 
 from itertools import chain, repeat
-from operator import is_not
 
 import numpy as np
 import orjson
 
 _NUMPY = orjson.OPT_SERIALIZE_NUMPY
-_SOURCE = {False: b'"model"', True: b'"fallback"'}
+# Between two agents: the end of one object and the start of the next one's id string.
+_NEXT = b'},{"id":"'
+_MODEL_TAIL = b'"model","reason":null' + _NEXT
 
 
 def _rows3(arr: np.ndarray) -> list[bytes]:
@@ -32,6 +35,28 @@ def _rows2(arr: np.ndarray) -> list[bytes]:
     """Per row of ``[N, T]`` (N, T >= 1), its JSON without the outer ``[`` and ``]``."""
     text = orjson.dumps(np.ascontiguousarray(arr), option=_NUMPY)
     return text[2:-2].split(b"],[")
+
+
+def _id_texts(ids: list[str]) -> list[bytes]:
+    """Per id, its JSON string without the quotes (``orjson.dumps(id)[1:-1]``), from one
+    ``orjson.dumps`` of the list cut at ``","``: without a backslash in that text no id needed
+    an escape, so none holds a quote and ``","`` only stands between two ids."""
+    text = orjson.dumps(ids)
+    if b"\\" in text:
+        return [orjson.dumps(i)[1:-1] for i in ids]
+    return text[2:-2].split(b'","')
+
+
+def _tails(reasons: list[str | None]) -> list[bytes]:
+    """Per agent, the text from its ``source`` value to the opening quote of the next agent's
+    id (to the closing ``]`` of the list for the last one): one text per distinct reason."""
+    texts = {None: _MODEL_TAIL}
+    for r in set(reasons):
+        if r is not None:
+            texts[r] = b'"fallback","reason":' + orjson.dumps(r) + _NEXT
+    tails = list(map(texts.__getitem__, reasons))
+    tails[-1] = tails[-1][:-len(_NEXT)] + b"}]"
+    return tails
 
 
 def agents_json(ids: list[str], positions: np.ndarray, confidence: np.ndarray,
@@ -49,21 +74,15 @@ def agents_json(ids: list[str], positions: np.ndarray, confidence: np.ndarray,
     n = len(ids)
     if n == 0:
         return b"[]"
-    cov: list[bytes] | repeat[bytes]
-    if covariance is None:
-        cov = repeat(b"")
-        cov_open, cov_close = b'],"covariance":null', b',"source":'
-    else:
-        cov = _rows3(covariance)
-        cov_open, cov_close = b'],"covariance":[[', b']],"source":'
     pos, conf = _rows3(positions), _rows2(confidence)
-    if not len(pos) == len(conf) == len(reasons) == n or (isinstance(cov, list)
-                                                          and len(cov) != n):
+    cov = None if covariance is None else _rows3(covariance)
+    if not len(pos) == len(conf) == len(reasons) == n or (cov is not None and len(cov) != n):
         raise ValueError(f"agents_json: {n} ids but rows {len(pos)}, {len(conf)}")
-    sources = map(_SOURCE.__getitem__, map(is_not, reasons, repeat(None)))
-    pieces = zip(repeat(b'{"id":'), map(orjson.dumps, ids), repeat(b',"positions":[['),
-                 pos, repeat(b']],"confidence":['), conf, repeat(cov_open), cov,
-                 repeat(cov_close), sources, repeat(b',"reason":'), map(orjson.dumps, reasons),
-                 repeat(b"},"))
-    body = b"".join(chain.from_iterable(pieces))
-    return b"[" + body[:-1] + b"]"
+    head = (_id_texts(ids), repeat(b'","positions":[['), pos, repeat(b']],"confidence":['),
+            conf)
+    if cov is None:
+        pieces = zip(*head, repeat(b'],"covariance":null,"source":'), _tails(reasons))
+    else:
+        pieces = zip(*head, repeat(b'],"covariance":[['), cov, repeat(b']],"source":'),
+                     _tails(reasons))
+    return b"".join(chain((b'[{"id":"',), chain.from_iterable(pieces)))

@@ -50,3 +50,27 @@ def test_one_step_and_non_contiguous_arrays() -> None:
 def test_mismatched_rows_are_refused() -> None:
     with pytest.raises(ValueError, match="2 ids"):
         agents_json(["a", "b"], np.zeros((3, 12, 2)), np.zeros((3, 12)), None, [None, None])
+
+
+# ids that need no escape (the ids are then written as one list and cut at '","'), and ids
+# that do (one orjson.dumps each), mixed with reasons repeated over many agents
+PLAIN_IDS = ["a", "", "],[", "]],[[", ",", "ünï\u2028", "x" * 200, " ", "{", "'", "/"]
+ESCAPED_IDS = ['","', '"', "\\", "a\nb", "\x00", 'end",']
+
+
+@pytest.mark.parametrize("ids", [PLAIN_IDS, ESCAPED_IDS, PLAIN_IDS + ESCAPED_IDS[:1]],
+                         ids=["plain", "escaped", "one escaped"])
+@pytest.mark.parametrize("with_cov", [True, False])
+def test_ids_written_as_one_list_and_reasons_once_each(ids: list[str], with_cov: bool) -> None:
+    rng = np.random.default_rng(len(ids))
+    n = 3 * len(ids)
+    ids = [ids[i % len(ids)] + ("" if i < len(ids) else str(i)) for i in range(n)]
+    pos = np.round(rng.normal(0, 10, (n, 12, 2)), 4)
+    conf = np.round(rng.uniform(0, 1, (n, 12)), 4)
+    cov = rng.uniform(0, 3, (n, 12, 3)).astype(np.float32) if with_cov else None
+    texts = [None, "chain lost at step 3 of 12", 'a "quoted" reason ]],[[', "é\\"]
+    reasons = [texts[int(k)] for k in rng.integers(0, len(texts), n)]
+    reasons[-1] = texts[2]  # the last agent's tail closes the list
+    got = agents_json(ids, pos, conf, cov, reasons)
+    assert got == _reference(ids, pos, conf, cov, reasons)
+    assert [a["id"] for a in orjson.loads(got)] == ids
