@@ -25,6 +25,9 @@ The checks, in the order they run (each a set of types, a length or a comparison
 
 from __future__ import annotations
 
+import gc
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from itertools import chain, compress, repeat
 from operator import is_not, itemgetter
@@ -45,8 +48,6 @@ from app.schemas import PredictRequest
 
 _TOP = frozenset({"model", "scenes"})
 _SCENE = frozenset({"scene_id", "agents"})
-_AGENT = frozenset({"id", "positions", "timestamps"})
-_AGENT_REQUIRED = frozenset({"id", "positions"})
 _NUMBER = frozenset({int, float})
 _LIST = {list}
 _get_id = itemgetter("id")
@@ -111,17 +112,22 @@ def _agents(agents: list[Any]) -> tuple[list[str], list[Any], list[Any]] | None:
     are valid (positions and timestamps not looked into yet)."""
     if set(map(type, agents)) != {dict}:
         return None
-    for keys in set(map(frozenset, agents)):
-        if not _AGENT_REQUIRED <= keys <= _AGENT:
-            return None
-    ids = list(map(_get_id, agents))
+    try:
+        ids = list(map(_get_id, agents))
+        positions = list(map(_get_positions, agents))
+    except KeyError:  # an agent without id or positions
+        return None
+    # Every agent has id and positions, so it has no other key than timestamps exactly when
+    # it has 2 + ("timestamps" in it) keys: the sums over the agents agree only then.
+    if sum(map(len, agents)) != 2 * len(agents) + sum(map(dict.__contains__, agents,
+                                                          repeat("timestamps"))):
+        return None
     if set(map(type, ids)) != {str}:
         return None
     id_len = list(map(len, ids))
     if min(id_len) < 1 or max(id_len) > MAX_NAME_CHARS or len(set(ids)) != len(ids):
         return None
-    return ids, list(map(_get_positions, agents)), list(map(dict.get, agents,
-                                                            repeat("timestamps")))
+    return ids, positions, list(map(dict.get, agents, repeat("timestamps")))
 
 
 def _times(stamps: list[Any], lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -167,7 +173,9 @@ def _scene(s: Any) -> LeanScene | None:
     if lengths.min() < 1:
         return None
     points = list(chain.from_iterable(positions))
-    if set(map(type, points)) != _LIST or set(map(len, points)) != {2}:
+    # len() refuses a number, and a string or an object of two (characters, keys) is refused
+    # by _numbers: only [x, y] lists of numbers pass these two checks
+    if set(map(len, points)) != {2}:
         return None
     flat = _numbers(list(chain.from_iterable(points)), MAX_ABS_COORD_M)
     if flat is None:
@@ -181,7 +189,34 @@ def _scene(s: Any) -> LeanScene | None:
 def parse_lean(raw: bytes, limits: Limits) -> LeanRequest | None:
     """A ``POST /predict`` body (JSON bytes) as a :class:`LeanRequest`, or None when anything
     is wrong with it (not JSON, a check of the module docstring, a count over ``limits``):
-    the caller then lets pydantic say what."""
+    the caller then lets pydantic say what.
+
+    The cyclic garbage collector is held meanwhile (:func:`_collector_held`)."""
+    with _collector_held():
+        return _parse(raw, limits)
+
+
+@contextmanager
+def _collector_held() -> Iterator[None]:
+    """Python's cyclic garbage collector off while inside (when it was on).
+
+    orjson makes a dict per agent and a list per agent and per point (~10 000 objects for 1024
+    agents) that all die when :func:`_parse` returns, before the collector is back on: no
+    collection runs for them. With the collector on, each such parse set off ~13 young and
+    ~1 middle collection (that found nothing to free) and one parse in ~10 a full one, over
+    every object of the process (the models, FastAPI, pydantic: ~200 000). The allocation
+    count those objects added is taken back as they are freed, so nothing is left owed."""
+    if not gc.isenabled():
+        yield
+        return
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
+
+
+def _parse(raw: bytes, limits: Limits) -> LeanRequest | None:
     try:
         doc = orjson.loads(raw)
     except orjson.JSONDecodeError:

@@ -45,11 +45,53 @@ def test_parse_lean_puts_the_agents_into_flat_arrays() -> None:
     _scene({"id": "a", "positions": [[1, 2]], "timestamps": [0, 1]}),
     _scene({"id": "a", "positions": [[1, False]]}),
     _scene({"id": "a", "positions": [[1, 100000.001]]}),
+    # the key and point checks of issue 13's faster walk (sums of key counts; len of points)
+    _scene({"id": "a", "positions": [[1, 2]]}, {"id": "b", "positions": [[1, 2]], "x": 1}),
+    _scene({"id": "a", "positions": [[1, 2]], "timestamps": [0], "x": 1}),
+    _scene({"id": "a", "positions": [[1, 2]]}, {"positions": [[1, 2]], "timestamps": [0]}),
+    _scene({"id": "a", "positions": [[1, 2]]}, {"id": "b", "timestamps": [0], "x": [[1, 2]]}),
+    _scene({"id": "a", "positions": [[1, 2], "ab"]}),
+    _scene({"id": "a", "positions": [[1, 2], {"x": 1, "y": 2}]}),
+    _scene({"id": "a", "positions": [[1, 2], 3]}),
+    _scene({"id": "a", "positions": [[1, 2], None]}),
+    _scene({"id": "a", "positions": [[1, 2], [[1], [2]]]}),
+    _scene({"id": "a", "positions": [[1, 2], [1, 2, 3]]}),
+    _scene({"id": "a", "positions": [[1, 2], ["1", 2]]}),
 ])
 def test_parse_lean_refuses_what_pydantic_refuses(body) -> None:
     assert lean.parse_lean(orjson.dumps(body), LIMITS) is None
     with pytest.raises(Exception, match="validation error"):
         lean.PredictRequest.model_validate_json(orjson.dumps(body))
+
+
+def test_the_collector_is_held_during_the_parse_and_restored() -> None:
+    """parse_lean turns the cyclic collector off while it runs and back on after, whatever the
+    answer (and leaves it off when it was off)."""
+    import gc
+
+    seen: list[bool] = []
+    real = lean._parse
+
+    def spy(raw: bytes, limits: Limits) -> object:
+        seen.append(gc.isenabled())
+        return real(raw, limits)
+
+    good = orjson.dumps(_scene({"id": "a", "positions": [[1, 2]]}))
+    mp = pytest.MonkeyPatch()
+    mp.setattr(lean, "_parse", spy)
+    try:
+        assert gc.isenabled()
+        assert lean.parse_lean(good, LIMITS) is not None
+        assert lean.parse_lean(b"[not json", LIMITS) is None
+        assert seen == [False, False] and gc.isenabled()
+        gc.disable()
+        try:
+            assert lean.parse_lean(good, LIMITS) is not None
+            assert not gc.isenabled()
+        finally:
+            gc.enable()
+    finally:
+        mp.undo()
 
 
 def test_timestamps_of_consecutive_agents_are_not_compared_across_agents() -> None:
