@@ -134,13 +134,22 @@ def speed_errors(max_speed_m_s: np.ndarray, loc_prefix: Loc, limit: int = MAX_ER
 def bound_positions(pos: np.ndarray, last: np.ndarray, step_s: float) -> np.ndarray:
     """Predictions ``[N, T, 2]`` bounded in place: non-finite points replaced by the last
     position, and each point at future step ``k`` (1-based) pulled back towards the last
-    position ``[N, 2]`` to within ``k * step_s * MAX_SPEED_M_S``. Returns ``pos``."""
+    position ``[N, 2]`` to within ``k * step_s * MAX_SPEED_M_S``. Returns ``pos``.
+
+    The common case costs no distance: when every ``|dx| + |dy|`` is below the bound with room
+    for rounding (``hypot(dx, dy) <= |dx| + |dy|``, each within a few ulps), no point is
+    over it and ``pos`` is left as it is; otherwise the distances decide."""
     anchor = last[:, None, :]
-    bad = ~np.isfinite(pos).all(-1)  # [N, T]: the whole point, not one coordinate
-    if bad.any():
+    if not np.isfinite(pos).all():
+        fin = np.isfinite(pos)
+        bad = ~(fin[..., 0] & fin[..., 1])  # [N, T]: the whole point, not one coordinate
         pos[bad] = np.broadcast_to(anchor, pos.shape)[bad]
-    d = pos - anchor
+    d = np.empty_like(pos)  # pos - anchor, per axis (a broadcast over an axis of 2 is slow)
+    np.subtract(pos[..., 0], last[:, None, 0], out=d[..., 0])
+    np.subtract(pos[..., 1], last[:, None, 1], out=d[..., 1])
     r = np.arange(1, pos.shape[1] + 1, dtype=np.float64)[None, :] * (step_s * MAX_SPEED_M_S)
+    if (np.abs(d[..., 0]) + np.abs(d[..., 1]) <= r * (1.0 - 1e-9)).all():
+        return pos
     norm = np.hypot(d[..., 0], d[..., 1])
     over = norm > r
     if over.any():

@@ -95,16 +95,18 @@ def _observed(pos: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
         observed = ~nan[..., 0]
     else:
         observed = np.asarray(valid, dtype=bool)
-        bad = observed & ~np.isfinite(pos).all(-1)
+        fin = np.isfinite(pos)
+        bad = observed & ~(fin[..., 0] & fin[..., 1])
         if bad.any():
             raise OIPError(f"input 'positions': step {_first(bad)} is not finite but 'valid' "
                            "is true there")
-    pts = pos[observed]
+    every = bool(observed.all())
+    pts = pos if every else pos[observed]
     if not np.isfinite(pts).all() or (np.abs(pts) > MAX_ABS_COORD_M).any():
         bad = observed & ~(np.isfinite(pos) & (np.abs(pos) <= MAX_ABS_COORD_M)).all(-1)
         raise OIPError(f"input 'positions': step {_first(bad)} is infinite or beyond "
                        f"+-{MAX_ABS_COORD_M:g} m")
-    empty = ~observed.any(1)
+    empty = np.zeros(len(observed), bool) if every else ~observed.any(1)
     if empty.any():
         raise OIPError(f"input 'positions': agent {_first(empty)} has no observed step (at "
                        "least one is needed)")
@@ -144,11 +146,16 @@ def histories(inputs: dict[str, tuple[str, np.ndarray]], obs_steps: int, step_s:
     pos = _positions(inputs, obs_steps, max_agents)
     valid = inputs[VALID][1] if VALID in inputs else None
     observed = _observed(pos, valid)
-    lengths = observed.sum(1)
-    flat = pos[observed].astype(np.float64)
+    n, t_steps = observed.shape
+    every = bool(observed.all())  # the usual request: no step missing, no copy by mask
+    lengths = np.full(n, t_steps, np.int64) if every else observed.sum(1)
+    flat = (pos.reshape(-1, 2) if every else pos[observed]).astype(np.float64)
     if TIMESTAMPS in inputs:
         times = _timestamps(inputs[TIMESTAMPS][1], observed, lengths)
         has_t = np.ones(len(pos), bool)
+    elif every:
+        times = np.tile(np.arange(t_steps), n) * step_s
+        has_t = np.zeros(n, bool)
     else:
         cols = np.nonzero(observed)[1]
         times = cols * step_s
@@ -156,6 +163,16 @@ def histories(inputs: dict[str, tuple[str, np.ndarray]], obs_steps: int, step_s:
         last = observed.shape[1] - 1 - np.argmax(observed[:, ::-1], 1)
         has_t = last - first + 1 != lengths  # a gap inside the observed steps
     return resample_flat(flat, lengths, has_t, times, step_s, obs_steps)
+
+
+_ROW_IDS: list[str] = []
+
+
+def row_ids(n: int) -> list[str]:
+    """The ids ``"0" .. "n-1"`` of a request's rows (a new list; the strings are made once)."""
+    if len(_ROW_IDS) < n:
+        _ROW_IDS.extend(map(str, range(len(_ROW_IDS), n)))
+    return _ROW_IDS[:n]
 
 
 def check_outputs(model: ServedModel, requested: list[RequestedOutput] | None

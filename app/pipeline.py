@@ -142,7 +142,7 @@ def _scene_windows(sp: ScenePlan, spec: Any, scene: Scene | None, uses_semantics
         members = window_members(window, sp.hist.tracks_m, mine)
         k = int(mine.sum())
         slot[members[:k]] = np.arange(k)
-        sp.windows.append(WindowInput(window, sp.hist.tracks_m[members], sem))
+        sp.windows.append(WindowInput(window, np.take(sp.hist.tracks_m, members, axis=0), sem))
     sp.assign, sp.slot = assign, slot
 
 
@@ -209,11 +209,16 @@ def _fallback_covariance(pred: Any, tracks_m: np.ndarray, fallback: np.ndarray, 
                          conf: np.ndarray) -> None:
     """Fill the fallback agents' covariance (the calibrated constant-velocity one) and their
     confidence from it, in place; rows the model left without a covariance get it too."""
-    fill = fallback | ~np.isfinite(cov).all((1, 2))
+    fill = fallback if np.isfinite(cov).all() else fallback | ~_finite_rows(cov)
     if fill.any():
         cv = pred.fallback_covariance(tracks_m[fill])
         cov[fill] = cv
         conf[fill] = within_radius(cv)
+
+
+def _finite_rows(a: np.ndarray) -> np.ndarray:
+    """``[N]``: the rows of ``a [N, ...]`` that are finite throughout."""
+    return np.isfinite(a).reshape(len(a), -1).all(1)
 
 
 def _r(x: float) -> float:
@@ -242,17 +247,25 @@ class SceneAnswer:
     kinds: dict[str, int]
 
 
-def merge_scene(sp: ScenePlan, outputs: list[WindowOutput], pred: Any) -> SceneAnswer:
-    """The outputs of a scene's windows, back in request order, with the fallbacks applied
-    (see the module docstring)."""
-    t_steps = pred.pred_steps
-    steps = np.arange(1, t_steps + 1, dtype=np.float64)[None, :, None]
+def _gather(sp: ScenePlan, outputs: list[WindowOutput], t_steps: int, with_cov: bool
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """The windows' outputs in request order: ``(positions, confidence, lost, lost_step,
+    covariance or None)``, fresh arrays (the fallbacks write into them); a scene of one
+    window whose rows are the agents in order is copied as a whole."""
     n = len(sp.ids)
+    if len(outputs) == 1 and len(outputs[0].lost) == n and (sp.slot == np.arange(n)).all():
+        out = outputs[0]
+        cov = None
+        if with_cov:
+            cov = (out.covariance_m2.astype(np.float64) if out.covariance_m2 is not None
+                   else np.full((n, t_steps, 3), np.nan))
+        return (out.positions_m.astype(np.float64), out.confidence.astype(np.float64),
+                out.lost.astype(bool), out.lost_step.astype(np.int64), cov)
     pos = np.zeros((n, t_steps, 2))
     conf = np.zeros((n, t_steps))
     lost = np.zeros(n, bool)
     lost_step = np.full(n, -1, np.int64)
-    cov = np.full((n, t_steps, 3), np.nan) if pred.calibration else None
+    cov = np.full((n, t_steps, 3), np.nan) if with_cov else None
     for w, out in enumerate(outputs):
         a = np.nonzero(sp.assign == w)[0]
         s = sp.slot[a]
@@ -262,42 +275,62 @@ def merge_scene(sp: ScenePlan, outputs: list[WindowOutput], pred: Any) -> SceneA
         lost_step[a] = out.lost_step[s]
         if cov is not None and out.covariance_m2 is not None:
             cov[a] = out.covariance_m2[s]
+    return pos, conf, lost, lost_step, cov
+
+
+def _reasons(n: int, t_steps: int, kinds: dict[str, np.ndarray], lost_step: np.ndarray
+             ) -> list[str | None]:
+    """Per agent, the reason text of its fallback (the four kinds are disjoint) or None."""
+    reasons: list[str | None] = [None] * n
+    for kind, text in (("single_point", REASON_SINGLE), ("short_history", REASON_SHORT),
+                       ("non_finite", REASON_NON_FINITE)):
+        for i in np.flatnonzero(kinds[kind]).tolist():
+            reasons[i] = text
+    for i in np.flatnonzero(kinds["chain_lost"]).tolist():
+        reasons[i] = reason_chain_lost(int(lost_step[i]), t_steps)
+    return reasons
+
+
+def merge_scene(sp: ScenePlan, outputs: list[WindowOutput], pred: Any) -> SceneAnswer:
+    """The outputs of a scene's windows, back in request order, with the fallbacks applied
+    (see the module docstring)."""
+    t_steps = pred.pred_steps
+    steps = np.arange(1, t_steps + 1, dtype=np.float64)[None, :, None]
+    n = len(sp.ids)
+    pos, conf, lost, lost_step, cov = _gather(sp, outputs, t_steps, bool(pred.calibration))
     last = sp.hist.last_m
     single = sp.hist.usable <= 1
-    short = single & np.isfinite(sp.hist.raw_velocity).all(-1)
+    raw_vel = sp.hist.raw_velocity
+    short = single & np.isfinite(raw_vel[:, 0]) & np.isfinite(raw_vel[:, 1])
     still = single & ~short
-    non_finite = ~single & ~(np.isfinite(pos).all((1, 2)) & np.isfinite(conf).all(1))
+    if np.isfinite(pos).all() and np.isfinite(conf).all():
+        non_finite = np.zeros(n, bool)
+    else:
+        non_finite = ~single & ~(_finite_rows(pos) & _finite_rows(conf))
     chain_lost = lost & ~single & ~non_finite
-    pos[still] = last[still][:, None, :]
-    pos[short] = last[short][:, None, :] + steps * sp.hist.raw_velocity[short][:, None, :]
+    if single.any():
+        pos[still] = last[still][:, None, :]
+        pos[short] = last[short][:, None, :] + steps * raw_vel[short][:, None, :]
     if non_finite.any():
         l2, p2 = last_two(sp.hist.tracks_m[non_finite])
         vel = np.nan_to_num(l2 - p2)
         pos[non_finite] = l2[:, None, :] + steps * vel[:, None, :]
     conf[single | non_finite] = 0.0
     bound_positions(pos, last, pred.step_s)  # finite, at most MAX_SPEED_M_S from "now"
-    conf = np.nan_to_num(conf, nan=0.0)
+    if not np.isfinite(conf).all():
+        conf = np.nan_to_num(conf, nan=0.0)
     fallback = single | non_finite | chain_lost
     if cov is not None:
         _fallback_covariance(pred, sp.hist.tracks_m, fallback, cov, conf)
-    reasons: list[str | None] = [None] * n
-    for i in np.nonzero(fallback)[0]:
-        if still[i]:
-            reasons[i] = REASON_SINGLE
-        elif short[i]:
-            reasons[i] = REASON_SHORT
-        elif non_finite[i]:
-            reasons[i] = REASON_NON_FINITE
-        else:
-            reasons[i] = reason_chain_lost(int(lost_step[i]), t_steps)
+    kinds = {"single_point": still, "short_history": short, "non_finite": non_finite,
+             "chain_lost": chain_lost}
+    reasons = _reasons(n, t_steps, kinds, lost_step) if fallback.any() else [None] * n
     if not (np.isfinite(pos).all() and np.isfinite(conf).all()
             and (cov is None or np.isfinite(cov).all())):  # the fallbacks above
         raise RuntimeError("non-finite prediction left after the fallbacks")
-    kinds = {"single_point": int(still.sum()), "short_history": int(short.sum()),
-             "non_finite": int(non_finite.sum()), "chain_lost": int(chain_lost.sum())}
     return SceneAnswer(np.round(pos, 4), np.round(np.clip(conf, 0.0, 1.0), 4),
                        cov.astype(np.float32) if cov is not None else None, fallback, reasons,
-                       kinds)
+                       {k: int(v.sum()) for k, v in kinds.items()})
 
 
 def merge_request(plan: RequestPlan, result: JobResult, model: ServedModel

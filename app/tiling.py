@@ -119,17 +119,17 @@ def resample_flat(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, time
     ends = np.cumsum(lengths)
     starts = ends - lengths
     tracks = np.full((n, k, 2), np.nan)
-    raw_vel = np.full((n, 2), np.nan)
     if n == 0:
-        return Histories(tracks, np.zeros(0, np.int64), raw_vel, np.zeros(0))
+        return Histories(tracks, np.zeros(0, np.int64), np.full((0, 2), np.nan), np.zeros(0))
     # each point's time (s): its timestamp, or its place one model step apart
     t_all = (np.arange(len(flat)) - np.repeat(starts, lengths)) * float(step_s)
 
     # Raw per-step velocity from the last two points.
+    # (np.take: row gathers ~10x cheaper than fancy indexing)
     two = lengths >= 2
-    last_xy = flat[ends - 1]
-    prev_xy = flat[np.maximum(ends - 2, 0)]
-    raw_vel[two] = last_xy[two] - prev_xy[two]
+    last_xy = np.take(flat, ends - 1, axis=0)
+    prev_xy = np.take(flat, np.maximum(ends - 2, 0), axis=0)
+    raw_vel = np.where(two[:, None], last_xy - prev_xy, np.nan)
 
     # -- without timestamps: the newest obs_steps points, right-aligned ---------------------
     no_t = ~has_t
@@ -137,9 +137,12 @@ def resample_flat(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, time
         idx = np.nonzero(no_t)[0]
         src = ends[idx, None] - k + np.arange(k)[None, :]  # [n0, k]
         ok = src >= starts[idx, None]
-        vals = flat[np.clip(src, 0, len(flat) - 1)]
+        vals = np.take(flat, np.clip(src, 0, len(flat) - 1), axis=0)
         vals[~ok] = np.nan
-        tracks[idx] = vals
+        if len(idx) == n:
+            tracks = vals
+        else:
+            tracks[idx] = vals
 
     # -- with timestamps: linear interpolation onto the grid ending at the last time --------
     if has_t.any():
@@ -147,7 +150,8 @@ def resample_flat(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, time
         tracks[idx] = vals
         raw_vel[idx] = v
 
-    usable = np.isfinite(tracks).all(-1).sum(1)
+    fin = np.isfinite(tracks)
+    usable = (fin[..., 0] & fin[..., 1]).sum(1)
     return Histories(tracks, usable, raw_vel, _max_speeds(flat, t_all, lengths))
 
 
@@ -183,8 +187,11 @@ def _resample_timed(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, ti
     span = t1 - t0
     with np.errstate(invalid="ignore", divide="ignore"):
         w = np.where(span > 0, (g - t0) / span, 0.0)
-    w = np.clip(w, 0.0, 1.0)[..., None]
-    vals = xy[j] * (1.0 - w) + xy[j1] * w
+    w = np.clip(w, 0.0, 1.0)
+    a, b = np.take(xy, j, axis=0), np.take(xy, j1, axis=0)
+    vals = np.empty(a.shape)  # a * (1 - w) + b * w, per axis (no broadcast over an axis of 2)
+    for c in (0, 1):
+        vals[..., c] = a[..., c] * (1.0 - w) + b[..., c] * w
     first = tau[sub_starts][:, None]
     vals[g < first - _T_EPS] = np.nan
     # Raw velocity per model step for the timestamped agents.
@@ -197,16 +204,25 @@ def _resample_timed(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, ti
 
 
 def _max_speeds(flat: np.ndarray, t: np.ndarray, lengths: np.ndarray) -> np.ndarray:
-    """``[N]`` highest speed between consecutive points of each agent (m/s)."""
+    """``[N]`` highest speed between consecutive points of each agent (m/s; 0 with one point).
+
+    Speeds of all consecutive pairs at once, those across two agents set to 0, then one
+    maximum per agent over its own pairs (``maximum.reduceat``: a segment runs to the next
+    agent with pairs, so beyond its own it holds only the zeros of pairs across agents)."""
     n = len(lengths)
-    owner = np.repeat(np.arange(n), lengths)
-    same = owner[1:] == owner[:-1]
-    dist = np.hypot(*(flat[1:] - flat[:-1]).T)[same]
-    dt = (t[1:] - t[:-1])[same]
+    out = np.zeros(n)
+    if len(flat) < 2:
+        return out
+    ends = np.cumsum(lengths)
+    d = flat[1:] - flat[:-1]
+    dist = np.hypot(d[:, 0], d[:, 1])
+    dt = t[1:] - t[:-1]
     with np.errstate(divide="ignore", invalid="ignore"):
         v = np.where(dt > 0, dist / np.where(dt > 0, dt, 1.0), np.inf)
-    out = np.zeros(n)
-    np.maximum.at(out, owner[1:][same], v)
+    v[ends[:-1] - 1] = 0.0  # the pair from one agent's last point to the next one's first
+    two = lengths >= 2
+    if two.any():
+        out[two] = np.maximum(np.maximum.reduceat(v, (ends - lengths)[two]), 0.0)
     return out
 
 
@@ -296,11 +312,13 @@ def window_members(window: Window, tracks_m: np.ndarray, assigned: np.ndarray) -
     Returns:
         ``[M]`` int agent indices, assigned agents first (in request order), then the others.
     """
+    if assigned.all():  # one window for the scene: no neighbour left to add
+        return np.arange(len(assigned), dtype=np.int64)
     r_m = window.spec.diamond_radius * window.spec.resolution
     lo = window.origin - r_m
     hi = window.origin + window.spec.extent_m + r_m
-    with np.errstate(invalid="ignore"):
-        inside = ((tracks_m >= lo) & (tracks_m < hi)).all(-1).any(-1)
+    x, y = tracks_m[..., 0], tracks_m[..., 1]  # per coordinate: no reduction over an axis of 2
+    inside = ((x >= lo[0]) & (x < hi[0]) & (y >= lo[1]) & (y < hi[1])).any(-1)
     others = np.nonzero(inside & ~assigned)[0]
     return np.concatenate([np.nonzero(assigned)[0], others]).astype(np.int64)
 

@@ -76,8 +76,7 @@ from app.settings import Settings  # noqa: E402
 from app.store import ServedModel  # noqa: E402
 from ssp.models.social_lstm.export import build_manifest  # noqa: E402
 from ssp.models.social_lstm.model import SLSTMConfig, SocialLSTM  # noqa: E402
-from ssp.models.social_lstm.predictor import TrackPredictor  # noqa: E402
-from ssp.models.ssp.predictor import FieldPredictor  # noqa: E402
+from ssp.registry import load_predictor  # noqa: E402
 
 
 def _median_ms(fn, repeats: int, warmup: int = 2) -> float:
@@ -90,9 +89,9 @@ STAGES = ("parse", "plan", "rasterise", "forward", "decode", "merge", "serialise
 
 
 def load_any(path: Path) -> Any:
-    """FieldPredictor or TrackPredictor by the manifest's ``kind``."""
-    kind = json.loads((path / "manifest.json").read_text()).get("kind") or "ssp"
-    return TrackPredictor.load(path) if kind == "social-lstm" else FieldPredictor.load(path)
+    """The predictor the manifest asks for (``kind``, and for SSP models ``readout``: the
+    agent read-out ssp-all has other network inputs than the field models)."""
+    return load_predictor(path)
 
 
 def fresh_ssp(out: Path) -> Path:
@@ -190,7 +189,7 @@ def _binary_stages(served: ServedModel, n: int, repeats: int, settings: Settings
     def plan_v2() -> Any:
         hist = oip_tracks.histories(req.inputs, pred.obs_steps, pred.step_s,
                                     settings.max_agents_per_scene)
-        sp = ScenePlan(None, [str(i) for i in range(len(hist.tracks_m))], hist)
+        sp = ScenePlan(None, oip_tracks.row_ids(len(hist.tracks_m)), hist)
         return plan_scenes([sp], served, [None], settings)
 
     plan = plan_v2()

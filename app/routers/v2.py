@@ -165,8 +165,8 @@ def _prepare(body: bytes, headers: Headers, model: ServedModel, scenes: SceneSto
     pred = model.predictor
     hist = oip_tracks.histories(req.inputs, pred.obs_steps, pred.step_s,
                                 settings.max_agents_per_scene)
-    sp = ScenePlan(bundle.scene_id if bundle else None,
-                   [str(i) for i in range(len(hist.tracks_m))], hist)
+    sp = ScenePlan(bundle.scene_id if bundle else None, oip_tracks.row_ids(len(hist.tracks_m)),
+                   hist)
     try:
         plan = plan_scenes([sp], model, [bundle], settings)
     except PlanError as e:

@@ -48,10 +48,16 @@ class WindowInput:
     semantics: np.ndarray | None = None
 
     @functools.cached_property
+    def tracks_px(self) -> np.ndarray:
+        """``[N, T, 2]`` the tracks in the window's raster pixels, computed once (the
+        occupancy and the agent read-out's input need no more)."""
+        return self.window.world_to_pixel(self.tracks_m)
+
+    @functools.cached_property
     def pixels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(tracks_px [N, T, 2], last_px [N, 2], prev_px [N, 2])`` computed once and shared
         by :meth:`FieldPredictor.rasterise` and :meth:`FieldPredictor.decode`."""
-        px = self.window.world_to_pixel(self.tracks_m)
+        px = self.tracks_px
         last, prev = last_two(px)
         return px, last, prev
 

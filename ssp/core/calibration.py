@@ -81,8 +81,11 @@ def apply_scales(cov: np.ndarray, scales: list[float] | np.ndarray | None) -> np
     """``cov [..., T, 3]`` times the per-step factors (none when ``scales`` is None), with the
     variances along x and y raised to at least :data:`VAR_FLOOR_M2` (adding a non-negative
     diagonal keeps the matrix positive definite)."""
-    out = cov if scales is None else cov * np.asarray(scales, dtype=cov.dtype)[:, None]
-    out = out.copy() if out is cov else out
+    if scales is None:
+        out = cov.copy()
+    else:  # the factors as a [T, 3] array: a broadcast over the last axis of 3 is slow
+        s = np.asarray(scales, dtype=cov.dtype)
+        out = cov * np.repeat(s, cov.shape[-1]).reshape(len(s), cov.shape[-1])
     out[..., 0] = np.maximum(out[..., 0], VAR_FLOOR_M2)
     out[..., 2] = np.maximum(out[..., 2], VAR_FLOOR_M2)
     return out

@@ -101,11 +101,26 @@ class Window:
 
     def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
         """``[..., 2]`` metres -> ``[..., 2]`` continuous pixel coords ``(u, v)``; NaN passes."""
-        return (np.asarray(xy, dtype=np.float64) - self.origin) / self.spec.resolution
+        xy = np.asarray(xy, dtype=np.float64)
+        if xy.ndim < 2 or xy.shape[-1] != 2:
+            return (xy - self.origin) / self.spec.resolution
+        o = self.origin
+        out = np.empty(xy.shape)  # per axis: a broadcast over an axis of 2 costs ~10x more
+        np.subtract(xy[..., 0], o[0], out=out[..., 0])
+        np.subtract(xy[..., 1], o[1], out=out[..., 1])
+        out /= self.spec.resolution
+        return out
 
     def pixel_to_world(self, uv: np.ndarray) -> np.ndarray:
         """``[..., 2]`` pixel coords -> ``[..., 2]`` metres."""
-        return np.asarray(uv, dtype=np.float64) * self.spec.resolution + self.origin
+        uv = np.asarray(uv, dtype=np.float64)
+        if uv.ndim < 2 or uv.shape[-1] != 2:
+            return uv * self.spec.resolution + self.origin
+        o = self.origin
+        out = uv * self.spec.resolution
+        out[..., 0] += o[0]
+        out[..., 1] += o[1]
+        return out
 
     def world_to_cell(self, xy: np.ndarray) -> np.ndarray:
         """``[..., 2]`` metres -> ``[..., 2]`` continuous field-cell coords."""
@@ -120,7 +135,8 @@ class Window:
         uv = self.world_to_pixel(xy) * self.spec.resolution
         lo, hi = margin_m, self.spec.extent_m - margin_m
         with np.errstate(invalid="ignore"):
-            return np.all((uv >= lo) & (uv < hi), axis=-1)
+            inside = (uv >= lo) & (uv < hi)
+        return inside[..., 0] & inside[..., 1]
 
     def to_dict(self) -> dict[str, Any]:
         return {"x0": self.x0, "y0": self.y0, "spec": self.spec.to_dict()}

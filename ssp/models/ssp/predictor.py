@@ -95,7 +95,7 @@ class TorchScriptPredictor(StagedPredictor):
         occ = np.zeros((b, self.obs_steps, s, s), dtype=np.float32)
         sem = np.zeros((b, N_CLASSES, s, s), dtype=np.float32)
         for i, it in enumerate(items):
-            occ[i] = rasterize(it.pixels[0], self.spec)
+            occ[i] = rasterize(it.tracks_px, self.spec)
             if it.semantics is not None:
                 sem[i] = it.semantics
         return occ, sem
@@ -166,7 +166,7 @@ class ReadoutPredictor(TorchScriptPredictor):
         n = max(1, max(len(it.tracks_m) for it in items))
         tracks = np.full((len(items), n, self.obs_steps, 2), np.nan, dtype=np.float32)
         for i, it in enumerate(items):
-            tracks[i, :len(it.tracks_m)] = it.pixels[0]
+            tracks[i, :len(it.tracks_m)] = it.tracks_px
         return torch.from_numpy(occ), torch.from_numpy(sem), torch.from_numpy(tracks)
 
     def forward(self, occ: torch.Tensor, sem: torch.Tensor, tracks: torch.Tensor

@@ -48,10 +48,13 @@ def rasterize(tracks_px: np.ndarray, spec: RasterSpec = DEFAULT_SPEC) -> np.ndar
     if n:
         with np.errstate(invalid="ignore"):
             ij = np.floor(tracks_px).astype(np.int64) + r  # [N, T, 2] (col, row) in padded
-            ok = np.isfinite(tracks_px).all(-1) & (ij >= 0).all(-1) & (ij < padded).all(-1)
+        col, row = ij[..., 0], ij[..., 1]
+        fin = np.isfinite(tracks_px)
+        # per coordinate, not .all(-1): a reduction over an axis of 2 costs ~15x more
+        ok = (fin[..., 0] & fin[..., 1] & (col >= 0) & (row >= 0) & (col < padded)
+              & (row < padded))
         tt = np.broadcast_to(np.arange(t_steps)[None, :], (n, t_steps))[ok]
-        col, row = ij[ok][:, 0], ij[ok][:, 1]
-        canvas[tt * padded + row, col] = 1
+        canvas[tt * padded + row[ok], col[ok]] = 1
         kernel = _KERNELS.get(r)
         if kernel is None:
             kernel = _KERNELS[r] = diamond_kernel(r)
