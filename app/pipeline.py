@@ -328,9 +328,10 @@ def merge_scene(sp: ScenePlan, outputs: list[WindowOutput], pred: Any) -> SceneA
     if not (np.isfinite(pos).all() and np.isfinite(conf).all()
             and (cov is None or np.isfinite(cov).all())):  # the fallbacks above
         raise RuntimeError("non-finite prediction left after the fallbacks")
-    return SceneAnswer(np.round(pos, 4), np.round(np.clip(conf, 0.0, 1.0), 4),
-                       cov.astype(np.float32) if cov is not None else None, fallback, reasons,
-                       {k: int(v.sum()) for k, v in kinds.items()})
+    np.round(pos, 4, out=pos)  # the arrays are this merge's own: rounded in place
+    np.round(np.clip(conf, 0.0, 1.0, out=conf), 4, out=conf)
+    return SceneAnswer(pos, conf, cov.astype(np.float32) if cov is not None else None,
+                       fallback, reasons, {k: int(v.sum()) for k, v in kinds.items()})
 
 
 def merge_request(plan: RequestPlan, result: JobResult, model: ServedModel

@@ -133,7 +133,9 @@ def resample_flat(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, time
 
     # -- without timestamps: the newest obs_steps points, right-aligned ---------------------
     no_t = ~has_t
-    if no_t.any():
+    if no_t.all() and lengths.min() >= k:  # the usual body: k points or more each
+        tracks = np.take(flat, (ends - k)[:, None] + np.arange(k)[None, :], axis=0)
+    elif no_t.any():
         idx = np.nonzero(no_t)[0]
         src = ends[idx, None] - k + np.arange(k)[None, :]  # [n0, k]
         ok = src >= starts[idx, None]
@@ -276,7 +278,8 @@ def plan_windows(last_m: np.ndarray, spec: RasterSpec, margin_m: float,
     inner = spec.extent_m - 2.0 * margin_m
     if inner <= 0:
         raise ValueError(f"margin {margin_m} m leaves no room in a {spec.extent_m} m window")
-    lo, hi = pts.min(0), pts.max(0)
+    x, y = pts[:, 0], pts[:, 1]  # per column: a reduction to [2] runs row by row
+    lo, hi = np.array([x.min(), y.min()]), np.array([x.max(), y.max()])
     span = hi - lo
     if np.all(span <= inner):
         return WindowPlan([Window.centered((lo + hi) / 2.0, spec)], np.zeros(n, np.int64))
@@ -294,7 +297,8 @@ def plan_windows(last_m: np.ndarray, spec: RasterSpec, margin_m: float,
         centres[w] = (p.min(0) + p.max(0)) / 2.0
     # Each agent goes to the window where it is most central; it was within inner/2 of its own
     # cell's centre, so it is still within inner/2 (inside the margin) of the chosen one.
-    cheb = np.abs(pts[:, None, :] - centres[None, :, :]).max(-1)  # [N, W]
+    cheb = np.maximum(np.abs(x[:, None] - centres[None, :, 0]),
+                      np.abs(y[:, None] - centres[None, :, 1]))  # [N, W] Chebyshev
     assign = np.argmin(cheb, axis=1)
     used, assign = np.unique(assign, return_inverse=True)
     windows = [Window.centered(centres[w], spec) for w in used]

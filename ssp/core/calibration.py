@@ -86,8 +86,8 @@ def apply_scales(cov: np.ndarray, scales: list[float] | np.ndarray | None) -> np
     else:  # the factors as a [T, 3] array: a broadcast over the last axis of 3 is slow
         s = np.asarray(scales, dtype=cov.dtype)
         out = cov * np.repeat(s, cov.shape[-1]).reshape(len(s), cov.shape[-1])
-    out[..., 0] = np.maximum(out[..., 0], VAR_FLOOR_M2)
-    out[..., 2] = np.maximum(out[..., 2], VAR_FLOOR_M2)
+    np.maximum(out[..., 0], VAR_FLOOR_M2, out=out[..., 0])
+    np.maximum(out[..., 2], VAR_FLOOR_M2, out=out[..., 2])
     return out
 
 
@@ -150,9 +150,17 @@ def cv_covariance(obs: np.ndarray, block: dict[str, Any], pred_steps: int,
 def within_radius(cov: np.ndarray, radius: float = CONFIDENCE_RADIUS_M) -> np.ndarray:
     """Probability that a 2-D Gaussian point lies within ``radius`` of its mean, with the
     covariance ``cov [..., 3]`` taken as isotropic of the same determinant (its geometric-mean
-    variance ``sqrt(det)``): ``1 - exp(-r^2 / (2 sqrt(det)))``."""
+    variance ``sqrt(det)``): ``1 - exp(-r^2 / (2 sqrt(det)))``.
+
+    The exponent is raised to at least :data:`_EXP_FLOOR` first: below it ``exp`` is under
+    ``2**-54``, so ``1 - exp`` is 1.0 either way (in float32 too), and numpy's ``exp`` takes a
+    slow path (~15x per element) for results that underflow, which confident predictions (a
+    small determinant) are."""
     det = np.maximum(cov[..., 0] * cov[..., 2] - cov[..., 1] ** 2, 1e-18)
-    return 1.0 - np.exp(-(radius ** 2) / (2.0 * np.sqrt(det)))
+    return 1.0 - np.exp(np.maximum(-(radius ** 2) / (2.0 * np.sqrt(det)), _EXP_FLOOR))
+
+
+_EXP_FLOOR = -40.0  # exp(-40) = 4.2e-18 < 2**-54: 1 - exp rounds to 1.0 below it
 
 
 def report(err: np.ndarray, cov: np.ndarray) -> dict[str, float]:

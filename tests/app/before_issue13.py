@@ -21,9 +21,9 @@ from app.pipeline import (
     reason_chain_lost,
 )
 from app.schemas import MAX_ABS_COORD_M
-from app.tiling import _T_EPS, Histories
+from app.tiling import _T_EPS, Histories, TooManyWindows, WindowPlan
 from ssp.contracts.predictor import WindowOutput
-from ssp.core.calibration import VAR_FLOOR_M2, within_radius
+from ssp.core.calibration import CONFIDENCE_RADIUS_M, VAR_FLOOR_M2
 from ssp.core.geometry import DEFAULT_SPEC, RasterSpec, Window
 from ssp.core.tracks import last_two
 from ssp.models.ssp.raster import _KERNELS, diamond_kernel
@@ -32,18 +32,6 @@ from ssp.models.ssp.raster import _KERNELS, diamond_kernel
 
 def resample_flat(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, times: np.ndarray,
                   step_s: float, obs_steps: int) -> Histories:
-    """:func:`resample_histories` on the points of all agents in one array (no Python loop
-    over points: what ``POST /v2/models/{name}/infer`` sends as tensors).
-
-    Args:
-        flat: ``[P, 2]`` metres, the agents' points one agent after the other, oldest first.
-        lengths: ``[N]`` points per agent (``>= 1``, summing to ``P``).
-        has_t: ``[N]`` bool, agents whose points carry timestamps.
-        times: ``[P]`` seconds, strictly increasing within each agent; only read for the
-            points of agents with ``has_t``.
-        step_s: model step (0.4 s).
-        obs_steps: grid length (8).
-    """
     n, k = len(lengths), obs_steps
     flat = np.asarray(flat, dtype=np.float64).reshape(-1, 2)
     lengths = np.asarray(lengths, dtype=np.int64)
@@ -86,10 +74,6 @@ def resample_flat(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, time
 def _resample_timed(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, times: np.ndarray,
                     step_s: float, k: int, t_all: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The timestamped agents of :func:`resample_flat`, linearly interpolated onto the ``k``
-    steps ending at each agent's last time: ``(agent indices [m], tracks [m, k, 2] metres, NaN
-    before the first point, raw velocity per model step [m, 2])``; writes the points' times
-    (s) into ``t_all``."""
     idx = np.nonzero(has_t)[0]
     sel = np.repeat(has_t, lengths)
     t_flat = np.asarray(times, dtype=np.float64)[sel]
@@ -129,7 +113,6 @@ def _resample_timed(flat: np.ndarray, lengths: np.ndarray, has_t: np.ndarray, ti
 
 
 def _max_speeds(flat: np.ndarray, t: np.ndarray, lengths: np.ndarray) -> np.ndarray:
-    """``[N]`` highest speed between consecutive points of each agent (m/s)."""
     n = len(lengths)
     owner = np.repeat(np.arange(n), lengths)
     same = owner[1:] == owner[:-1]
@@ -142,17 +125,41 @@ def _max_speeds(flat: np.ndarray, t: np.ndarray, lengths: np.ndarray) -> np.ndar
     return out
 
 
+def plan_windows(last_m: np.ndarray, spec: RasterSpec, margin_m: float,
+                 max_windows: int | None = None) -> WindowPlan:
+    pts = np.asarray(last_m, dtype=np.float64).reshape(-1, 2)
+    n = len(pts)
+    if n == 0:
+        return WindowPlan([], np.zeros(0, np.int64))
+    inner = spec.extent_m - 2.0 * margin_m
+    if inner <= 0:
+        raise ValueError(f"margin {margin_m} m leaves no room in a {spec.extent_m} m window")
+    lo, hi = pts.min(0), pts.max(0)
+    span = hi - lo
+    if np.all(span <= inner):
+        return WindowPlan([Window.centered((lo + hi) / 2.0, spec)], np.zeros(n, np.int64))
+    counts = np.maximum(np.ceil(span / inner), 1).astype(np.int64)  # cells per axis
+    cell = np.where(span > 0, span / counts, inner)
+    ij = np.clip(np.floor((pts - lo) / cell).astype(np.int64), 0, counts - 1)
+    key = ij[:, 0] * counts[1] + ij[:, 1]
+    uniq, inv = np.unique(key, return_inverse=True)
+    if max_windows is not None and len(uniq) > max_windows:
+        raise TooManyWindows(len(uniq), max_windows)
+    # Centre each non-empty cell's window on its agents (their box is at most one cell wide).
+    centres = np.empty((len(uniq), 2))
+    for w in range(len(uniq)):
+        p = pts[inv == w]
+        centres[w] = (p.min(0) + p.max(0)) / 2.0
+    # Each agent goes to the window where it is most central; it was within inner/2 of its own
+    # cell's centre, so it is still within inner/2 (inside the margin) of the chosen one.
+    cheb = np.abs(pts[:, None, :] - centres[None, :, :]).max(-1)  # [N, W]
+    assign = np.argmin(cheb, axis=1)
+    used, assign = np.unique(assign, return_inverse=True)
+    windows = [Window.centered(centres[w], spec) for w in used]
+    return WindowPlan(windows, assign.astype(np.int64))
+
+
 def window_members(window: Window, tracks_m: np.ndarray, assigned: np.ndarray) -> np.ndarray:
-    """Agents drawn in ``window``: the assigned ones first, then neighbours touching it.
-
-    Args:
-        window: the raster window.
-        tracks_m: ``[N, T, 2]`` histories (NaN = missing).
-        assigned: ``[N]`` bool, agents predicted from this window.
-
-    Returns:
-        ``[M]`` int agent indices, assigned agents first (in request order), then the others.
-    """
     r_m = window.spec.diamond_radius * window.spec.resolution
     lo = window.origin - r_m
     hi = window.origin + window.spec.extent_m + r_m
@@ -166,9 +173,6 @@ def window_members(window: Window, tracks_m: np.ndarray, assigned: np.ndarray) -
 # -- app/limits.py -----------------------------------------------------------------------------
 
 def bound_positions(pos: np.ndarray, last: np.ndarray, step_s: float) -> np.ndarray:
-    """Predictions ``[N, T, 2]`` bounded in place: non-finite points replaced by the last
-    position, and each point at future step ``k`` (1-based) pulled back towards the last
-    position ``[N, 2]`` to within ``k * step_s * MAX_SPEED_M_S``. Returns ``pos``."""
     anchor = last[:, None, :]
     bad = ~np.isfinite(pos).all(-1)  # [N, T]: the whole point, not one coordinate
     if bad.any():
@@ -187,8 +191,6 @@ def bound_positions(pos: np.ndarray, last: np.ndarray, step_s: float) -> np.ndar
 
 def _fallback_covariance(pred: Any, tracks_m: np.ndarray, fallback: np.ndarray, cov: np.ndarray,
                          conf: np.ndarray) -> None:
-    """Fill the fallback agents' covariance (the calibrated constant-velocity one) and their
-    confidence from it, in place; rows the model left without a covariance get it too."""
     fill = fallback | ~np.isfinite(cov).all((1, 2))
     if fill.any():
         cv = pred.fallback_covariance(tracks_m[fill])
@@ -197,8 +199,6 @@ def _fallback_covariance(pred: Any, tracks_m: np.ndarray, fallback: np.ndarray, 
 
 
 def merge_scene(sp: ScenePlan, outputs: list[WindowOutput], pred: Any) -> SceneAnswer:
-    """The outputs of a scene's windows, back in request order, with the fallbacks applied
-    (see the module docstring)."""
     t_steps = pred.pred_steps
     steps = np.arange(1, t_steps + 1, dtype=np.float64)[None, :, None]
     n = len(sp.ids)
@@ -283,19 +283,6 @@ def _observed(pos: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
 
 def histories(inputs: dict[str, tuple[str, np.ndarray]], obs_steps: int, step_s: float,
               max_agents: int) -> Histories:
-    """The agents' :class:`Histories` on the model grid from the decoded inputs (see the module
-    docstring).
-
-    Args:
-        inputs: name -> ``(datatype, array)``: ``positions`` FP32 ``[N, T, 2]`` metres,
-            optional ``valid`` BOOL ``[N, T]``, optional ``timestamps`` FP64 ``[N, T]`` s.
-        obs_steps, step_s: the model's grid (8 steps of 0.4 s).
-        max_agents: agents per request (``SSP_MAX_AGENTS_PER_SCENE``).
-
-    Raises:
-        OIPError: unknown input, wrong datatype or shape, a row with no observed step, a
-            non-finite or absurd coordinate or time, non-increasing timestamps.
-    """
     pos = _positions(inputs, obs_steps, max_agents)
     valid = inputs[VALID][1] if VALID in inputs else None
     observed = _observed(pos, valid)
@@ -316,16 +303,6 @@ def histories(inputs: dict[str, tuple[str, np.ndarray]], obs_steps: int, step_s:
 # -- ssp/models/ssp/raster.py, ssp/core/geometry.py, ssp/core/calibration.py -------------------
 
 def rasterize(tracks_px: np.ndarray, spec: RasterSpec = DEFAULT_SPEC) -> np.ndarray:
-    """Draw tracks as binary occupancy maps.
-
-    Args:
-        tracks_px: ``[N, T, 2]`` continuous pixel coords ``(u, v)`` of N agents over T steps;
-            NaN where an agent is absent at a step.
-        spec: raster description (size, diamond radius).
-
-    Returns:
-        ``[T, size, size]`` uint8 maps indexed ``[t, row=v, col=u]``, 1 = occupied.
-    """
     tracks_px = np.asarray(tracks_px, dtype=np.float64)
     if tracks_px.ndim != 3 or tracks_px.shape[-1] != 2:
         raise ValueError(f"tracks_px must be [N, T, 2], got {tracks_px.shape}")
@@ -366,9 +343,6 @@ def contains(window: Window, xy: np.ndarray, margin_m: float = 0.0) -> np.ndarra
 
 
 def apply_scales(cov: np.ndarray, scales: list[float] | np.ndarray | None) -> np.ndarray:
-    """``cov [..., T, 3]`` times the per-step factors (none when ``scales`` is None), with the
-    variances along x and y raised to at least :data:`VAR_FLOOR_M2` (adding a non-negative
-    diagonal keeps the matrix positive definite)."""
     out = cov if scales is None else cov * np.asarray(scales, dtype=cov.dtype)[:, None]
     out = out.copy() if out is cov else out
     out[..., 0] = np.maximum(out[..., 0], VAR_FLOOR_M2)
@@ -376,3 +350,9 @@ def apply_scales(cov: np.ndarray, scales: list[float] | np.ndarray | None) -> np
     return out
 
 
+def within_radius(cov: np.ndarray, radius: float = CONFIDENCE_RADIUS_M) -> np.ndarray:
+    """Probability that a 2-D Gaussian point lies within ``radius`` of its mean, with the
+    covariance ``cov [..., 3]`` taken as isotropic of the same determinant (its geometric-mean
+    variance ``sqrt(det)``): ``1 - exp(-r^2 / (2 sqrt(det)))``."""
+    det = np.maximum(cov[..., 0] * cov[..., 2] - cov[..., 1] ** 2, 1e-18)
+    return 1.0 - np.exp(-(radius ** 2) / (2.0 * np.sqrt(det)))

@@ -81,6 +81,18 @@ def test_window_members_as_before(seed: int) -> None:
 
 
 @pytest.mark.parametrize("seed", SEEDS)
+def test_plan_windows_as_before(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    spec = RasterSpec()
+    for extent in (5.0, 19.0, 60.0, 200.0):
+        pts = rng.uniform(-extent / 2, extent / 2, (int(rng.integers(1, 500)), 2))
+        pts[: len(pts) // 3, 1] = 7.25  # a line of agents (span 0 on one axis)
+        got, want = tiling.plan_windows(pts, spec, 3.0), before.plan_windows(pts, spec, 3.0)
+        _same(got.assign, want.assign)
+        assert got.windows == want.windows
+
+
+@pytest.mark.parametrize("seed", SEEDS)
 def test_bound_positions_as_before(seed: int) -> None:
     rng = np.random.default_rng(seed)
     n, t, step_s = int(rng.integers(1, 200)), 12, 0.4
@@ -224,3 +236,17 @@ def test_apply_scales_as_before(dtype: type) -> None:
     for s in (scales, np.asarray(scales), None):
         _same(calibration.apply_scales(cov, s), before.apply_scales(cov, s))
     _same(calibration.apply_scales(cov[:1], scales), before.apply_scales(cov[:1], scales))
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("radius", [0.5, 0.05, 3.0, 0.0])
+def test_within_radius_as_before(dtype: type, radius: float) -> None:
+    """Confidences from covariances of every size (those whose exp underflows included)."""
+    rng = np.random.default_rng(3)
+    var = 10.0 ** rng.uniform(-12, 3, (500, 12, 2))
+    rho = rng.uniform(-0.99, 0.99, (500, 12))
+    cov = np.stack([var[..., 0], rho * np.sqrt(var[..., 0] * var[..., 1]), var[..., 1]], -1)
+    cov[rng.random((500, 12)) < 0.02] = np.nan
+    cov = cov.astype(dtype)
+    _same(calibration.within_radius(cov, radius), before.within_radius(cov, radius))
+    _same(calibration.within_radius(cov), before.within_radius(cov))

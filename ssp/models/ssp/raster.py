@@ -50,11 +50,12 @@ def rasterize(tracks_px: np.ndarray, spec: RasterSpec = DEFAULT_SPEC) -> np.ndar
             ij = np.floor(tracks_px).astype(np.int64) + r  # [N, T, 2] (col, row) in padded
         col, row = ij[..., 0], ij[..., 1]
         fin = np.isfinite(tracks_px)
-        # per coordinate, not .all(-1): a reduction over an axis of 2 costs ~15x more
-        ok = (fin[..., 0] & fin[..., 1] & (col >= 0) & (row >= 0) & (col < padded)
-              & (row < padded))
-        tt = np.broadcast_to(np.arange(t_steps)[None, :], (n, t_steps))[ok]
-        canvas[tt * padded + row[ok], col[ok]] = 1
+        # per coordinate, not .all(-1) (a reduction over an axis of 2 costs ~15x more); as
+        # unsigned, a negative index is beyond the canvas too: one comparison per coordinate
+        ok = (fin[..., 0] & fin[..., 1] & (col.view(np.uint64) < padded)
+              & (row.view(np.uint64) < padded))
+        at = (np.arange(t_steps)[None, :] * padded + row) * padded + col  # [N, T] flat index
+        canvas.reshape(-1)[at[ok]] = 1
         kernel = _KERNELS.get(r)
         if kernel is None:
             kernel = _KERNELS[r] = diamond_kernel(r)
