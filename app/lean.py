@@ -26,8 +26,6 @@ The checks, in the order they run (each a set of types, a length or a comparison
 from __future__ import annotations
 
 import gc
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from itertools import chain, compress, repeat
 from operator import is_not, itemgetter
@@ -191,29 +189,21 @@ def parse_lean(raw: bytes, limits: Limits) -> LeanRequest | None:
     is wrong with it (not JSON, a check of the module docstring, a count over ``limits``):
     the caller then lets pydantic say what.
 
-    The cyclic garbage collector is held meanwhile (:func:`_collector_held`)."""
-    with _collector_held():
-        return _parse(raw, limits)
-
-
-@contextmanager
-def _collector_held() -> Iterator[None]:
-    """Python's cyclic garbage collector off while inside (when it was on).
-
-    orjson makes a dict per agent and a list per agent and per point (~10 000 objects for 1024
-    agents) that all die when :func:`_parse` returns, before the collector is back on: no
-    collection runs for them. With the collector on, each such parse set off ~13 young and
-    ~1 middle collection (that found nothing to free) and one parse in ~10 a full one, over
-    every object of the process (the models, FastAPI, pydantic: ~200 000). The allocation
-    count those objects added is taken back as they are freed, so nothing is left owed."""
-    if not gc.isenabled():
-        yield
-        return
-    gc.disable()
+    Python's cyclic garbage collector is off meanwhile (when it was on). orjson makes a dict per
+    agent and a list per agent and per point (~10 000 objects for 1024 agents) that all die
+    when :func:`_parse` returns, before the collector is back on: no collection runs for them.
+    With the collector on, each such parse set off ~13 young and ~1 middle collection (that
+    found nothing to free) and one parse in ~12 a full one, over every object of the process
+    (the models, FastAPI, pydantic: ~200 000). The allocation count those objects added is
+    taken back as they are freed, so nothing is left owed."""
+    held = gc.isenabled()
+    if held:
+        gc.disable()
     try:
-        yield
+        return _parse(raw, limits)
     finally:
-        gc.enable()
+        if held:
+            gc.enable()
 
 
 def _parse(raw: bytes, limits: Limits) -> LeanRequest | None:
