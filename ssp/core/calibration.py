@@ -147,6 +147,10 @@ def cv_covariance(obs: np.ndarray, block: dict[str, Any], pred_steps: int,
     return apply_scales(cov, block.get("scales")) if scaled else cov
 
 
+# within_radius's exponent floor: exp(-40) = 4.2e-18 < 2**-54, 1 - exp rounds to 1.0 below it
+_EXP_FLOOR = -40.0
+
+
 def within_radius(cov: np.ndarray, radius: float = CONFIDENCE_RADIUS_M) -> np.ndarray:
     """Probability that a 2-D Gaussian point lies within ``radius`` of its mean, with the
     covariance ``cov [..., 3]`` taken as isotropic of the same determinant (its geometric-mean
@@ -158,9 +162,6 @@ def within_radius(cov: np.ndarray, radius: float = CONFIDENCE_RADIUS_M) -> np.nd
     small determinant) are."""
     det = np.maximum(cov[..., 0] * cov[..., 2] - cov[..., 1] ** 2, 1e-18)
     return 1.0 - np.exp(np.maximum(-(radius ** 2) / (2.0 * np.sqrt(det)), _EXP_FLOOR))
-
-
-_EXP_FLOOR = -40.0  # exp(-40) = 4.2e-18 < 2**-54: 1 - exp rounds to 1.0 below it
 
 
 def report(err: np.ndarray, cov: np.ndarray) -> dict[str, float]:
