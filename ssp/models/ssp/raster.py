@@ -48,10 +48,14 @@ def rasterize(tracks_px: np.ndarray, spec: RasterSpec = DEFAULT_SPEC) -> np.ndar
     if n:
         with np.errstate(invalid="ignore"):
             ij = np.floor(tracks_px).astype(np.int64) + r  # [N, T, 2] (col, row) in padded
-            ok = np.isfinite(tracks_px).all(-1) & (ij >= 0).all(-1) & (ij < padded).all(-1)
-        tt = np.broadcast_to(np.arange(t_steps)[None, :], (n, t_steps))[ok]
-        col, row = ij[ok][:, 0], ij[ok][:, 1]
-        canvas[tt * padded + row, col] = 1
+        col, row = ij[..., 0], ij[..., 1]
+        fin = np.isfinite(tracks_px)
+        # per coordinate, not .all(-1) (a reduction over an axis of 2 costs ~15x more); as
+        # unsigned, a negative index is beyond the canvas too: one comparison per coordinate
+        ok = (fin[..., 0] & fin[..., 1] & (col.view(np.uint64) < padded)
+              & (row.view(np.uint64) < padded))
+        at = (np.arange(t_steps)[None, :] * padded + row) * padded + col  # [N, T] flat index
+        canvas.reshape(-1)[at[ok]] = 1
         kernel = _KERNELS.get(r)
         if kernel is None:
             kernel = _KERNELS[r] = diamond_kernel(r)
