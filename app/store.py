@@ -10,6 +10,7 @@ directory if it exists there, else from the repository root)::
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import logging
@@ -34,6 +35,16 @@ log = logging.getLogger(__name__)
 
 SCENES_DIR = "scenes"
 
+
+
+def freeze_loaded_objects() -> None:
+    """Move everything alive once the models are loaded (modules, models, scene bundles) out
+    of the garbage collector's generations (:func:`gc.freeze`): the collections that a
+    request's many short-lived objects trigger then no longer walk them (a full collection
+    over them took ~0.2 s on a loaded 2-core machine, a latency spike of any request it falls
+    into)."""
+    gc.collect()
+    gc.freeze()
 
 class ModelNotFound(LookupError):
     """No such model in the store (404)."""
@@ -155,6 +166,7 @@ class ModelRegistry:
                     self._load_safely(name)
                 self.complete = True
                 log.info("all models loaded: %s", ", ".join(self.models))
+                freeze_loaded_objects()
             except Exception as e:  # reported on /readyz and in the log
                 self.error = f"{type(e).__name__}: {e}"
                 self.pending = []

@@ -47,3 +47,19 @@ def test_broken_models_are_logged_and_the_good_ones_served(tmp_path: Path, model
     assert str(store / "bad-json" / "manifest.json") in bad_json[0]
     bad_model = [m for m in lines if "bad-model" in m]
     assert len(bad_model) == 1 and str(store / "bad-model" / "model.pt") in bad_model[0]
+
+
+def test_objects_alive_once_the_models_are_loaded_are_frozen_out_of_the_collector(
+        tmp_path: Path, model_store: Path) -> None:
+    """After loading, the loaded models' objects sit in the permanent generation
+    (app.store.freeze_loaded_objects), so request-time collections do not walk them."""
+    import gc
+
+    gc.unfreeze()
+    assert gc.get_freeze_count() == 0
+    try:
+        with TestClient(create_app(make_settings(model_store, load_models="*"))) as c:
+            assert c.get("/readyz?all=true").status_code == 200
+            assert gc.get_freeze_count() > 1000
+    finally:
+        gc.unfreeze()
