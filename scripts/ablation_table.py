@@ -110,7 +110,7 @@ def markdown(data: dict[str, Any], cv: dict[str, dict] | None = None) -> str:
     out += table(data, "ade", "fde", cv)
     out += ["", "The same runs on the interaction subset (agents with another agent within "
             "1.5 m at the last observed step):", ""]
-    out += table(data, "ade_interact", "fde_interact", None)
+    out += table(data, "ade_interact", "fde_interact", cv)
     return "\n".join(out) + "\n"
 
 
