@@ -30,6 +30,13 @@ LOG_FILE = Path(".ssp-serve.log")
 
 def _alive(pid: int) -> bool:
     try:
+        # Our own child (``up`` stopping a server that failed to start) stays a zombie, which
+        # signal 0 still reaches, until it is reaped: reap it here.
+        if os.waitpid(pid, os.WNOHANG)[0] == pid:
+            return False
+    except ChildProcessError:  # not our child (`make down`): its parent reaps it
+        pass
+    try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
