@@ -27,6 +27,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -34,6 +35,7 @@ from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 POLICY_DEFAULT = "default"  # OMP_WAIT_POLICY unset
+SPIN = "print('spinning', flush=True)\nwhile True: pass"  # one busy process
 
 
 def _csv(kind: type) -> Any:
@@ -92,19 +94,25 @@ def run_case(args: argparse.Namespace, threads: int, policy: str, workers: int, 
         env["OMP_WAIT_POLICY"] = policy
     go = tmp / f"go-{threads}-{policy}-{workers}-{busy}"
     go.unlink(missing_ok=True)
-    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
-                for _ in range(busy)]
     cmd = [sys.executable, __file__, "--child", "--child-threads", str(threads),
            "--model", args.model, "--agents", str(args.agents), "--repeats", str(args.repeats),
            "--warmup", str(args.warmup), "--max-case-s", str(args.max_case_s),
            "--go-file", str(go)]
     procs = [subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE, text=True)
              for _ in range(workers)]
+    spinners: list[subprocess.Popen] = []
     try:
         for p in procs:  # each prints {"ready": true} once loaded and warmed up
             line = p.stdout.readline()
             if not line:
                 raise RuntimeError(f"worker exited with {p.wait()}")
+        # The busy processes spin from just before the timed passes (not while the workers
+        # load: that is not measured), each once it has said it runs.
+        spinners = [subprocess.Popen([sys.executable, "-c", SPIN], stdout=subprocess.PIPE)
+                    for _ in range(busy)]
+        for s in spinners:
+            if not s.stdout.readline():
+                raise RuntimeError(f"busy process exited with {s.wait()}")
         go.touch()
         results = [json.loads(p.communicate(timeout=args.max_case_s + 120)[0].splitlines()[-1])
                    for p in procs]
@@ -173,13 +181,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"WARNING: load average {load1:.2f}: the machine is not idle, the numbers are "
               "not the ones the threading rule needs", file=sys.stderr)
     rows = []
-    tmp = Path(os.environ.get("TMPDIR", "/tmp"))
-    for t, pol, w, b in itertools.product(args.threads, args.wait_policies, args.workers,
-                                          args.busy):
-        rows.append(run_case(args, t, pol, w, b, tmp))
-        r = rows[-1]
-        print(f"  threads {t} {pol} workers {w} busy {b}: median {r['median_ms']:.1f} ms "
-              f"({r['passes']} passes)", flush=True)
+    # the cases' start files: a directory of this run's own (another run may be going on)
+    with tempfile.TemporaryDirectory(prefix="ssp-contention-") as tmp:
+        for t, pol, w, b in itertools.product(args.threads, args.wait_policies, args.workers,
+                                              args.busy):
+            rows.append(run_case(args, t, pol, w, b, Path(tmp)))
+            r = rows[-1]
+            print(f"  threads {t} {pol} workers {w} busy {b}: median {r['median_ms']:.1f} ms "
+                  f"({r['passes']} passes)", flush=True)
     print()
     print(markdown(rows))
     if args.json:
