@@ -196,6 +196,9 @@ def test_a_prediction_over_the_timeout_answers_504_and_is_dropped(make_client) -
         r = c.post("/predict", json=body)
         assert r.status_code == 504 and "0.2 s" in r.json()["detail"]
         assert batcher.depth == 1  # still queued, but abandoned: the worker will skip it
+    # The next request is served: given time to spare, so that a loaded machine (a forward
+    # beyond 0.2 s) cannot turn it into a 504 too.
+    c.app.state.settings.request_timeout_s = 30.0
     assert c.post("/predict", json=body).status_code == 200
     assert batcher.depth == 0
 
