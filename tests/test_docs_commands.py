@@ -262,19 +262,21 @@ def server(clone: Path) -> Iterator[int]:
     from app.settings import Settings
     from ssp_client import SSPClient
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    # served on a socket bound to port 0 here (no port picked, released and bound again)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
     settings = Settings(model_store=clone / "model_store", load_models="ssp-all",
                         warmup_passes=1, background_load=False)
     srv = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port,
                                         log_level="warning"))
-    t = threading.Thread(target=srv.run, daemon=True)
+    t = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)
     t.start()
     SSPClient(f"http://127.0.0.1:{port}").wait_ready(60)
     yield port
     srv.should_exit = True
     t.join(10)
+    sock.close()
 
 
 def _run(block: Block, clone: Path, port: int | None) -> str:

@@ -12,7 +12,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -30,7 +29,13 @@ sys.path.insert(0, str(REPO / "loadtest"))
 
 import promstats  # noqa: E402
 import sweep  # noqa: E402
-from app_testlib import DRIFT_CELLS, SyntheticSSP, agent, write_model  # noqa: E402
+from app_testlib import (  # noqa: E402
+    DRIFT_CELLS,
+    SyntheticSSP,
+    agent,
+    start_python_m_app,
+    write_model,
+)
 
 from tools.prom_local import LocalPrometheus, quantiles_between, render_config  # noqa: E402
 
@@ -39,12 +44,6 @@ ADAPTER = REPO / "deploy" / "k8s" / "prometheus-adapter-rules.yaml"
 # What Grafana substitutes before it sends a query (the test's stand-ins).
 GRAFANA_VARS = {"$__rate_interval": "30s", "$__interval": "5s", "$job": "ssp-serve",
                 "$agents": ".+"}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _http(method: str, url: str, body: dict | None = None) -> int:
@@ -86,13 +85,10 @@ def service_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     store = tmp_path_factory.mktemp("store")
     write_model(store, "ssp-all", SyntheticSSP(DRIFT_CELLS))
     write_model(store, "ssp-lost", SyntheticSSP(DRIFT_CELLS, p_scale=0.0))
-    port = _free_port()
     env = {**os.environ, "SSP_MODEL_STORE": str(store), "SSP_BACKGROUND_LOAD": "false",
-           "SSP_WARMUP_PASSES": "1", "HOST": "127.0.0.1", "PORT": str(port),
-           "PROMETHEUS_MULTIPROC_DIR": str(tmp_path_factory.mktemp("mp")),
+           "SSP_WARMUP_PASSES": "1", "PROMETHEUS_MULTIPROC_DIR": str(tmp_path_factory.mktemp("mp")),
            "SSP_LOG_LEVEL": "warning", "SSP_TORCH_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "app"], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc, port = start_python_m_app(env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     try:
         t_end = time.time() + 60

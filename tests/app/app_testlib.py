@@ -17,6 +17,9 @@ from __future__ import annotations
 
 import json
 import re
+import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -155,3 +158,25 @@ def write_readout_model(store: Path, name: str) -> Path:
     manifest.update({"readout": "agent", "calibration": CALIBRATION})
     write_manifest(d, manifest)
     return d
+
+
+# ``python -m app`` (app.__main__.main: settings, workers, server options, metrics directory)
+# serving on a listening socket bound to port 0 by the test and handed over as argv[1]: only
+# uvicorn's bind is replaced (its ``fd``), so no port is picked, released and bound again by
+# the server (a race with any other process, e.g. a parallel test worker).
+LAUNCH_ON_FD = ("import sys, uvicorn, app.__main__ as launch; fd = int(sys.argv[1]); "
+                "run = uvicorn.run; uvicorn.run = lambda target, **o: run(target, fd=fd, "
+                "**{k: v for k, v in o.items() if k not in ('host', 'port')}); launch.main()")
+
+
+def start_python_m_app(env: dict[str, str], **popen: object
+                       ) -> tuple[subprocess.Popen, int]:
+    """``python -m app`` as :data:`LAUNCH_ON_FD` runs it, with ``env``, in the repository;
+    returns the process and the port it serves on (the socket is closed here: the server holds
+    its own copy)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.listen(128)
+        proc = subprocess.Popen([sys.executable, "-c", LAUNCH_ON_FD, str(sock.fileno())],
+                                cwd=REPO, env=env, pass_fds=(sock.fileno(),), **popen)
+        return proc, int(sock.getsockname()[1])

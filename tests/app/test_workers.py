@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,7 +19,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from app_testlib import REPO, agent, metric_value
+from app_testlib import agent, metric_value, start_python_m_app
 from prometheus_client import CollectorRegistry, Histogram, generate_latest
 from prometheus_client.mmap_dict import MmapedDict, mmap_key
 
@@ -32,12 +31,6 @@ N_REQUESTS = 40
 N_AGENTS = 3
 STALE_PID = 4_000_000  # above any pid_max: never a live process
 BODY = {"scenes": [{"agents": [agent(f"a{i}", (5.0 + i, 3.0)) for i in range(N_AGENTS)]}]}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _write_sample(path: Path, metric: str, name: str, labels: dict[str, str], help_text: str,
@@ -87,6 +80,16 @@ def _wait_two_ready_workers(proc: subprocess.Popen, base: str, mp_dir: Path,
     raise AssertionError("two ready workers not seen in time")
 
 
+def _settled(read, want: float, timeout_s: float = 10.0) -> float:
+    """``read()`` once it returns ``want``, or its last value after ``timeout_s``: a worker
+    counts a request once the answer is sent (:class:`app.middleware.MetricsMiddleware`), so the
+    client may see the answer a moment before the count."""
+    t_end = time.monotonic() + timeout_s
+    while (got := read()) != want and time.monotonic() < t_end:
+        time.sleep(0.05)
+    return got
+
+
 def _post(base: str) -> int:
     r = httpx.post(base + "/predict", json=BODY, headers={"Connection": "close"}, timeout=30)
     return r.status_code
@@ -110,13 +113,11 @@ def test_two_workers_add_up_and_dead_workers_are_marked(model_store: Path,
                   {"endpoint": "/predict", "code": "200"}, "", 1000)
     _write_sample(mp_dir / f"gauge_livesum_{STALE_PID}.db", "ssp_queue_depth",
                   "ssp_queue_depth", {"model": "ssp-all"}, "", 9)
-    port = _free_port()
     env = {**os.environ, "SSP_MODEL_STORE": str(model_store), "SSP_BACKGROUND_LOAD": "false",
            "SSP_WARMUP_PASSES": "1", "SSP_LOAD_MODELS": "ssp-all", "SSP_WORKERS": "2",
-           "HOST": "127.0.0.1", "PORT": str(port), "PROMETHEUS_MULTIPROC_DIR": str(mp_dir),
-           "SSP_LOG_LEVEL": "warning", "SSP_TORCH_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "app"], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+           "PROMETHEUS_MULTIPROC_DIR": str(mp_dir), "SSP_LOG_LEVEL": "warning",
+           "SSP_TORCH_THREADS": "1"}
+    proc, port = start_python_m_app(env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
         pids = _wait_two_ready_workers(proc, base, mp_dir)
@@ -125,7 +126,12 @@ def test_two_workers_add_up_and_dead_workers_are_marked(model_store: Path,
             codes = list(pool.map(lambda _: _post(base), range(N_REQUESTS)))
         assert codes == [200] * N_REQUESTS
         key = ("ssp_requests_total", (("code", "200"), ("endpoint", "/predict")))
-        per_worker = {p: _file_values(mp_dir / f"counter_{p}.db").get(key, 0.0) for p in pids}
+
+        def counts() -> dict[int, float]:
+            return {p: _file_values(mp_dir / f"counter_{p}.db").get(key, 0.0) for p in pids}
+
+        _settled(lambda: sum(counts().values()), N_REQUESTS)
+        per_worker = counts()
         assert sum(per_worker.values()) == N_REQUESTS, per_worker
         assert min(per_worker.values()) > 0, per_worker  # both workers answered some
         # Every scrape, whichever worker answers it, shows the sum over both workers.
@@ -162,8 +168,9 @@ def test_two_workers_add_up_and_dead_workers_are_marked(model_store: Path,
         assert metric_value(text, "ssp_requests_total", endpoint="/predict",
                             code="200") == N_REQUESTS
         assert _post(base) == 200
-        assert metric_value(_scrape(base), "ssp_requests_total", endpoint="/predict",
-                            code="200") == N_REQUESTS + 1
+        assert _settled(lambda: metric_value(_scrape(base), "ssp_requests_total",
+                                             endpoint="/predict", code="200"),
+                        N_REQUESTS + 1) == N_REQUESTS + 1
     finally:
         _stop(proc)
     assert proc.returncode == 0, proc.stdout.read().decode() if proc.stdout else ""
