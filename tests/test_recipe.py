@@ -15,12 +15,40 @@ from fastapi.testclient import TestClient
 from app.main import create_app
 from app.settings import Settings
 from ssp.cli import EXIT_USAGE, main
+from ssp.data.windows import split_files
 
 REPO = Path(__file__).resolve().parents[1]
 BUDGET_MIN = 0.05  # 3 s
 WALKERS = {"scenes": [{"agents": [  # hotel, biwi_hotel.txt-like walkers (metres)
     {"id": "a", "positions": [[1.0 + 0.35 * k, -3.0] for k in range(8)]},
     {"id": "b", "positions": [[4.0, -8.0 + 0.3 * k] for k in range(8)]}]}]}
+
+
+VAL_FRAMES = 24  # frames kept of each val file in ``short_val_data``
+
+
+@pytest.fixture
+def short_val_data(tmp_path: Path, data_root: Path) -> Path:
+    """The data set with the hotel split's val files cut to their first :data:`VAL_FRAMES`
+    frames (27 protocol windows instead of 621; everything else linked): the export's
+    calibration runs the network on every val window, which on the full files is most of the
+    test's time."""
+    root = tmp_path / "ethucy"
+    (root / "trajectories").mkdir(parents=True)
+    for name in ("splits.json", "scenes.json", "scenes"):
+        (root / name).symlink_to(data_root / name)
+    val = set(split_files("hotel", "val", data_root))
+    for f in (data_root / "trajectories").iterdir():
+        rel = f"trajectories/{f.name}"
+        if rel not in val:
+            (root / rel).symlink_to(f)
+            continue
+        lines = f.read_text().splitlines()
+        frames = sorted({float(line.split()[0]) for line in lines if line.strip()})
+        keep = set(frames[:VAL_FRAMES])
+        (root / rel).write_text("".join(line + "\n" for line in lines
+                                        if line.strip() and float(line.split()[0]) in keep))
+    return root
 
 
 @pytest.fixture
@@ -81,22 +109,24 @@ def test_train_export_reload_predict(tmp_path: Path, store: Path,
         assert agents[0]["positions"][-1][0] > 1.0 + 0.35 * 7  # keeps walking along +x
 
 
-def test_readout_recipe_serves_covariances(tmp_path: Path, store: Path,
+def test_readout_recipe_serves_covariances(tmp_path: Path, store: Path, short_val_data: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
     """The README's recipe with the shipped kind of model (``--readout agent``): trained a few
-    steps, exported (covariances calibrated on the split's val files), reloaded, asked by name:
-    every agent comes back with 12 finite positions and 12 covariances."""
+    steps, exported (covariances calibrated on the split's val files, here shortened:
+    ``short_val_data``), reloaded, asked by name: every agent comes back with 12 finite
+    positions and 12 covariances."""
     settings = Settings(model_store=store, background_load=False, warmup_passes=1)
     with TestClient(create_app(settings), raise_server_exceptions=False) as service:
         run = tmp_path / "runs" / "my-hotel"
         assert main(["train", "--readout", "agent", "--split", "hotel", "--variant", "ed",
                      "--epochs", "1", "--epoch-windows", "8", "--batch-size", "4",
                      "--val-windows", "4", "--threads", "1", "--no-progress",
-                     "--out", str(run)]) == 0
+                     "--data", str(short_val_data), "--out", str(run)]) == 0
         assert main(["export", str(run / "best.pt"), str(store / "my-hotel"),
-                     "--no-metrics"]) == 0
+                     "--no-metrics", "--data", str(short_val_data)]) == 0
         man = json.loads((store / "my-hotel" / "manifest.json").read_text())
         assert man["readout"] == "agent" and len(man["calibration"]["model_scales"]) == 12
+        assert man["calibration"]["fitted_on"] == "hotel val files, 27 protocol windows"
         capsys.readouterr()
         assert "my-hotel" in service.post("/v1/models/reload").json()["loaded"]
         r = service.post("/predict", json={**WALKERS, "model": "my-hotel"})
