@@ -7,7 +7,14 @@ from pathlib import Path
 
 import pytest
 
-from ssp.data.ethucy import data_dir
+# One OpenMP (torch intra-op) thread per process, unless the caller says otherwise: the tests
+# run in two processes (``make test``: pytest-xdist) beside the servers and tools they start,
+# all inherit this, and on a 2-core machine more threads per process only oversubscribe the
+# cores (idle OpenMP threads spin and take CPU from the other processes; measured, issue 16:
+# half the CPU time on the torch-heavy test files). Set before anything imports torch.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from ssp.data.ethucy import data_dir  # noqa: E402
 
 
 @pytest.fixture(scope="session")
