@@ -70,9 +70,12 @@ def _wait_two_ready_workers(proc: subprocess.Popen, base: str, mp_dir: Path,
     while time.time() < t_end:
         assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
         try:
+            # The workers whose files are there before the scrape are the ones it read: a
+            # worker that starts while it runs (a replacement) is not in its ssp_ready.
+            before = _live_pids(mp_dir) - {exclude}
             text = _scrape(base)  # a scrape also drops the files of dead workers
             pids = _live_pids(mp_dir) - {exclude}
-            if len(pids) == 2 and metric_value(text, "ssp_ready") == 1:
+            if len(pids) == 2 and pids == before and metric_value(text, "ssp_ready") == 1:
                 return pids
         except httpx.TransportError:
             pass
