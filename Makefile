@@ -39,9 +39,12 @@ prometheus-tools:
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
 	  $$SUDO apt-get install -y -qq --no-install-recommends prometheus >/dev/null; }
 
+# The tests in TEST_WORKERS processes (pytest-xdist), each test file in one of them (its module
+# fixtures, e.g. one server for the file, are started once); TEST_WORKERS=0: one process.
+TEST_WORKERS ?= 2
 test: install prometheus-tools
 	$(BIN)/ruff check .
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # python -m app: uvicorn with the SSP_* server settings (header and shutdown timeouts);
 # SSP_WORKERS=N: N worker processes, metrics added up across them (app/__main__.py).
