@@ -40,11 +40,12 @@ prometheus-tools:
 	  $$SUDO apt-get install -y -qq --no-install-recommends prometheus >/dev/null; }
 
 # The tests in TEST_WORKERS processes (pytest-xdist), each test file in one of them (its module
-# fixtures, e.g. one server for the file, are started once); TEST_WORKERS=0: one process.
+# fixtures, e.g. one server for the file, are started once), handed out in the order of
+# collection (tests/conftest.py puts the longest files first); TEST_WORKERS=0: one process.
 TEST_WORKERS ?= 2
 test: install prometheus-tools
 	$(BIN)/ruff check .
-	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 # python -m app: uvicorn with the SSP_* server settings (header and shutdown timeouts);
 # SSP_WORKERS=N: N worker processes, metrics added up across them (app/__main__.py).

@@ -21,3 +21,29 @@ from ssp.data.ethucy import data_dir  # noqa: E402
 def data_root() -> Path:
     """The ETH/UCY directory (``SSP_DATA`` or ``../shared/datasets/ethucy``); fails if absent."""
     return data_dir(os.environ.get("SSP_DATA"))
+
+
+# The longest test files (servers, browser, Prometheus, benchmarks, training; measured, issue
+# 16), longest first. They run first: ``make test`` hands each of its two processes one file at
+# a time (``--dist loadfile --no-loadscope-reorder``: in this order), so the run does not end
+# with one process busy with a long file while the other has nothing left. Every other file
+# keeps its place after them, in the usual order.
+LONG_FILES = (
+    "app/test_added_latency.py", "app/test_demo.py", "app/test_hardening_server.py",
+    "test_monitoring.py", "app/test_workers.py", "test_bench_contention.py", "app/test_client.py",
+    "test_social_lstm.py", "app/test_server.py", "test_recipe.py", "test_cli_errors.py",
+    "app/test_oip.py",
+)
+TESTS = Path(__file__).resolve().parent
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(LONG_FILES)}
+
+    def key(item: pytest.Item) -> int:
+        try:
+            return rank.get(item.path.resolve().relative_to(TESTS).as_posix(), len(rank))
+        except ValueError:  # a test outside tests/
+            return len(rank)
+
+    items.sort(key=key)  # stable: within a file, and among the other files, the order stays
