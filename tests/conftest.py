@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -15,6 +17,19 @@ import pytest
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from ssp.data.ethucy import data_dir  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _torch_threads_kept() -> Iterator[None]:
+    """Each test leaves torch's thread count (of the test process) as it found it: ``ssp train``
+    and ``ssp export`` run in-process (``ssp.cli.main``) set it (``--threads``, default 2), which
+    made every later torch test of that process run on two threads (up to 50x slower on a
+    loaded machine, issue 16)."""
+    torch = sys.modules.get("torch")
+    before = torch.get_num_threads() if torch is not None else None
+    yield
+    if before is not None and torch.get_num_threads() != before:
+        torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="session")
