@@ -79,3 +79,17 @@ def test_openapi_and_docs(client) -> None:
     refs = re.findall(r'"\$ref": "#/components/schemas/([^"]+)"', json.dumps(spec))
     assert refs and set(refs) <= set(spec["components"]["schemas"])
     assert client.get("/docs").status_code == 200
+
+
+def test_error_bodies_use_error_under_v2_and_detail_elsewhere(client) -> None:
+    """The Open Inference Protocol's ``{"error": ...}`` under /v2 (tritonclient reads it),
+    FastAPI's ``{"detail": ...}`` on every other route."""
+    r = client.get("/v2/models/nope")
+    assert r.status_code == 404
+    assert r.json() == {"error": "unknown model 'nope'; served: ['ssp-all', 'ssp-lost', 'ssp-sem']"}
+    r = client.get("/v2/no-such-route")
+    assert r.status_code == 404 and r.json() == {"error": "Not Found"}
+    r = client.get("/v1/models/nope")
+    assert r.status_code == 404 and set(r.json()) == {"detail"}
+    r = client.get("/v2x")
+    assert r.status_code == 404 and r.json() == {"detail": "Not Found"}

@@ -178,3 +178,97 @@ def test_validation_detail_echoes_scalars_and_strings_up_to_200_characters() -> 
     (d,) = validation_detail([{"type": "t", "loc": ("body",), "msg": "m",
                                "ctx": {"limit": float("inf"), "seen": [float("nan"), 1.0]}}])
     assert d["ctx"] == {"limit": "inf", "seen": ["nan", 1.0]} and d["input"] is None
+
+
+def _err(i: int) -> dict:
+    return {"type": "t", "loc": ("body", "x", i), "msg": f"m{i}", "input": i}
+
+
+def test_clip_and_too_many_errors_exact_forms() -> None:
+    from app.errors import clip, too_many_errors
+
+    assert clip("abc", 3) == "abc" and clip("abcd", 3) == "abc...(4 characters)"
+    assert clip("y" * 200) == "y" * 200 and clip("y" * 201) == "y" * 200 + "...(201 characters)"
+    assert too_many_errors(25, 20) == {
+        "type": "too_many_errors", "loc": ("body",), "input": None,
+        "msg": "5 more problems not listed (the first 20 are)", "ctx": {"not_listed": 5}}
+    assert too_many_errors(5000, 0) == {
+        "type": "too_many_errors", "loc": ("body",), "input": None,
+        "msg": "5000 problems, too many to list (each unknown field is one)",
+        "ctx": {"not_listed": 5000}}
+
+
+def test_capped_and_is_capped_at_the_20_error_boundary() -> None:
+    from app.errors import _is_capped, capped, too_many_errors
+
+    twenty = [_err(i) for i in range(20)]
+    assert capped(twenty) == twenty  # exactly 20: no "0 more problems" item
+    assert capped(twenty, 20) == twenty
+    assert capped(twenty[:3], 50) == twenty[:3] + [too_many_errors(50, 20)]
+    assert capped(twenty + [_err(20)]) == twenty + [too_many_errors(21, 20)]
+    marker = too_many_errors(99, 20)
+    assert _is_capped(twenty) and _is_capped(twenty + [marker]) and _is_capped([])
+    assert not _is_capped(twenty + [_err(20)])  # 21 problems, the last a plain one
+    assert not _is_capped(twenty + [_err(20), marker])  # 22 items: not capped
+    assert not _is_capped(twenty + [_err(20)] * 5 + [marker])
+
+
+def test_validation_detail_caps_errors_it_is_given_uncapped() -> None:
+    """Raw lists over 20 are cut to 20 plus a count; an already capped list (20 plus the
+    count item) is passed as it is; one too many is capped again."""
+    def types_and_tail(errors: list) -> tuple[int, object]:
+        d = validation_detail(errors)
+        assert all(e["type"] == "t" for e in d[:-1])
+        return len(d), d[-1]["type"] == "too_many_errors" and d[-1]["ctx"]["not_listed"]
+
+    raw = [_err(i) for i in range(25)]
+    assert types_and_tail(raw) == (21, 5)
+    d = validation_detail(raw)
+    assert [e["loc"] for e in d[:20]] == [["body", "x", i] for i in range(20)]
+    assert d[20]["msg"] == "5 more problems not listed (the first 20 are)"
+    assert types_and_tail(raw[:21]) == (21, 1)
+    assert types_and_tail(raw[:20]) == (20, False)
+    from app.errors import too_many_errors
+    assert types_and_tail(raw[:20] + [too_many_errors(400, 20)]) == (21, 380)
+    # 21 problems and a count item: not a capped list, cut again (the old count is dropped)
+    assert types_and_tail(raw[:21] + [too_many_errors(400, 20)]) == (21, 2)
+
+
+def test_validation_detail_accepts_error_items_given_as_key_value_pairs() -> None:
+    """An item that is not a mapping (pairs that ``dict`` takes) has no ``input`` to echo, and
+    as the last of 21 items it is capped like any other."""
+    pairs = (("type", "t"), ("loc", ("body", "p")), ("msg", "m"), ("input", 5))
+    (d,) = validation_detail([pairs])
+    assert d == {"type": "t", "loc": ["body", "p"], "msg": "m", "input": None}
+    d = validation_detail([_err(i) for i in range(20)] + [pairs])
+    assert len(d) == 21 and d[19]["loc"] == ["body", "x", 19]
+    assert d[20]["type"] == "too_many_errors" and d[20]["ctx"] == {"not_listed": 1}
+
+
+def test_validation_detail_cuts_loc_msg_and_ctx() -> None:
+    """Field names in ``loc`` cut at 100 characters and ``loc`` at 16 entries, ``msg`` at 500,
+    strings in ``ctx`` at 200 and its lists and dicts at 20 entries; a missing ``loc`` or
+    ``msg`` answers empty."""
+    long_loc = ["body"] + [f"k{i}" for i in range(19)] + ["z" * 150]
+    (d,) = validation_detail([{"type": "t", "loc": ("body", "f" * 150, 3), "msg": "m" * 300,
+                               "ctx": {"s": "c" * 300, "l": list(range(30)),
+                                       "d": {str(i): i for i in range(30)}}}])
+    assert d == {"type": "t", "loc": ["body", "f" * 100 + "...(150 characters)", 3],
+                 "msg": "m" * 300,
+                 "ctx": {"s": "c" * 200 + "...(300 characters)", "l": list(range(20)),
+                         "d": {str(i): i for i in range(20)}},
+                 "input": None}
+    (d,) = validation_detail([{"type": "t", "loc": long_loc, "msg": "m" * 600}])
+    assert d["loc"] == long_loc[:16]
+    assert d["msg"] == "m" * 500 + "...(600 characters)"
+    assert set(d) == {"type", "loc", "msg", "input"}
+    (d,) = validation_detail([{"type": "t"}])
+    assert d == {"type": "t", "loc": [], "msg": "", "input": None}
+
+
+def test_is_v2() -> None:
+    from app.errors import is_v2
+
+    assert is_v2("/v2") and is_v2("/v2/") and is_v2("/v2/models/ssp-all/infer")
+    assert not is_v2("/v2x") and not is_v2("/v20/models") and not is_v2("/predict")
+    assert not is_v2("/v1/models") and not is_v2("/")
