@@ -1,5 +1,7 @@
 """Rasteriser against the brute-force reference."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -46,3 +48,16 @@ def test_tracks_of_the_wrong_shape_are_refused_naming_the_shape() -> None:
         rasterize(np.zeros((2, 3, 3)))
     with pytest.raises(ValueError, match=r"must be \[N, T, 2\], got \(5, 2\)"):
         rasterize(np.zeros((5, 2)))
+
+
+def test_absent_and_non_finite_points_draw_nothing_and_warn_nothing() -> None:
+    """NaN (absent) and infinite coordinates, alone or in one coordinate only, draw nothing and
+    raise no floating-point warning (the service turns warnings into log lines per request)."""
+    tracks = np.array([[[np.nan, 50.0], [50.0, np.nan], [np.inf, 50.0], [np.nan, np.nan]],
+                       [[-np.inf, -np.inf], [40.0, 40.0], [1e30, 30.0], [30.0, -1e30]]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        m = rasterize(tracks)
+    assert m.shape == (4, 256, 256)
+    assert [int(m[t].sum()) for t in range(4)] == [0, 221, 0, 0]
+    np.testing.assert_array_equal(m, rasterize_reference(tracks))
