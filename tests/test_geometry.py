@@ -144,3 +144,28 @@ def test_dihedral_transforms_leave_their_input_alone_and_work_in_float() -> None
     for k in range(4):
         assert dihedral_pixels(np.array([3, 4]), k, False, 8).dtype == np.float64
         assert dihedral_vectors(np.array([3, 4]), k, True).dtype == np.float64
+
+
+def test_single_points_and_batches_convert_alike_both_ways() -> None:
+    """A single point ``[2]`` (the general path) and batches ``[N, 2]``, ``[N, T, 2]`` (the
+    per-axis path) give the same known values: 1 m is 10 px from the origin corner."""
+    w = Window(-3.0, 2.0)
+    np.testing.assert_allclose(w.pixel_to_world([10.0, 20.0]), [-2.0, 4.0])
+    np.testing.assert_allclose(w.pixel_to_world([0.0, 0.0]), [-3.0, 2.0])
+    np.testing.assert_allclose(w.cell_to_world([2.5, 5.0]), [-2.0, 4.0])
+    uv = np.array([[[10.0, 20.0], [0.0, 0.0]], [[-30.0, 5.0], [1.0, 2.0]], [[0.5, 0.5], [7, 8]]])
+    xy = uv * 0.1 + [-3.0, 2.0]
+    np.testing.assert_allclose(w.pixel_to_world(uv), xy)
+    np.testing.assert_allclose(w.world_to_pixel(xy), uv, atol=1e-12)
+    for a, b in zip(uv.reshape(-1, 2), xy.reshape(-1, 2), strict=True):
+        np.testing.assert_allclose(w.pixel_to_world(a), b)
+        np.testing.assert_allclose(w.world_to_pixel(b), a, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", [(4, 3), (2, 3), (3, 2, 3)])
+def test_points_with_three_coordinates_are_refused_not_half_converted(shape) -> None:
+    w = Window(-3.0, 2.0)
+    with pytest.raises(ValueError, match="broadcast"):
+        w.world_to_pixel(np.ones(shape))
+    with pytest.raises(ValueError, match="broadcast"):
+        w.pixel_to_world(np.ones(shape))
