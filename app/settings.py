@@ -59,7 +59,8 @@ class Settings(BaseSettings):
     retry_after_s: int = Field(1, ge=0, description="Retry-After header on 503.")
     request_timeout_s: float = Field(60.0, gt=0, description="Time a request may wait for its "
                                                              "prediction (504 after).")
-    torch_threads: int = Field(0, ge=0, description="torch.set_num_threads (0 = torch default).")
+    torch_threads: int = Field(1, ge=0, description="torch.set_num_threads per worker process "
+                               "(0 = torch default, one per core; docs/operations.md).")
     max_concurrency: int = Field(128, ge=1, description="HTTP requests in progress at once "
                                                         "(health, readiness and metrics not "
                                                         "counted); 503 beyond.")
