@@ -15,6 +15,7 @@ from fastapi.testclient import TestClient
 from app.main import create_app
 from app.settings import Settings
 from ssp.cli import EXIT_USAGE, main
+from ssp.core.calibration import BLEND_LAMBDAS
 from ssp.data.windows import split_files
 
 REPO = Path(__file__).resolve().parents[1]
@@ -125,7 +126,10 @@ def test_readout_recipe_serves_covariances(tmp_path: Path, store: Path, short_va
         assert main(["export", str(run / "best.pt"), str(store / "my-hotel"),
                      "--no-metrics", "--data", str(short_val_data)]) == 0
         man = json.loads((store / "my-hotel" / "manifest.json").read_text())
-        assert man["readout"] == "agent" and len(man["calibration"]["model_scales"]) == 12
+        block = man["calibration"]["model"]
+        assert man["readout"] == "agent" and len(block["scales"]) == 12
+        assert block["lambda"] in BLEND_LAMBDAS
+        assert len(block["along"]) == len(block["across"]) == len(block["still"]) == 12
         assert man["calibration"]["fitted_on"] == "hotel val files, 27 protocol windows"
         capsys.readouterr()
         assert "my-hotel" in service.post("/v1/models/reload").json()["loaded"]
