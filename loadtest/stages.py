@@ -23,13 +23,16 @@ def stage_tables(store: Path, manifests: dict[str, dict[str, Any]], repeats: int
     """``bench/bench_stages.py`` at 1 and 1024 agents for the first SSP model and the first
     Social-LSTM of the sweep (``kind`` in their manifests), in a process of its own; its tables
     (also ``out/stages.md``, its output ``out/stages.log``), or None when ``repeats`` is 0, no
-    SSP model is measured or the benchmark fails (logged)."""
+    SSP model is measured or the benchmark fails (logged). The forward runs with the torch
+    threads of the service's settings (``SSP_TORCH_THREADS``, default 1)."""
     ssp, slstm = pick_models(manifests)
     if repeats <= 0 or ssp is None:
         return None
+    from app.settings import Settings  # the torch threads of the service the sweep starts
+
     cmd = [sys.executable, str(REPO / "bench" / "bench_stages.py"), "--model", str(store / ssp),
            "--agents", "1,1024", "--batches", "1,16", "--repeats", str(repeats),
-           "--markdown", str(out / "stages.md")]
+           "--threads", str(Settings().torch_threads), "--markdown", str(out / "stages.md")]
     if slstm:
         cmd += ["--slstm", str(store / slstm)]
     with open(out / "stages.log", "w") as logf:
