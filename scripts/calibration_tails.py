@@ -31,7 +31,7 @@ from ssp.core.calibration import calibration_block, mahalanobis2, model_covarian
 from ssp.data.ethucy import SPLITS
 from ssp.data.windows import load_windows
 from ssp.models.ssp.train import view_masks
-from ssp.models.ssp.train_readout import predict_windows
+from ssp.models.ssp.train_readout import modelled_errors
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "docs" / "calibration_tails.json"
@@ -51,11 +51,7 @@ def tails(model: torch.jit.ScriptModule, split: str, part: str, manifest: dict
     """The ratios for the network's own covariances and for the served ones (the blend of
     ``manifest.calibration``; its per-step factors do not change a ratio)."""
     windows = load_windows(split, part, None, protocol=True)
-    res = predict_windows(model, windows, view_masks(manifest["uses_semantics"]))
-    mod = np.concatenate([r[3] for r in res])
-    err = np.concatenate([r[0] - r[2] for r in res])[mod]
-    cov = np.concatenate([r[1] for r in res])[mod]
-    obs = np.concatenate([w.obs[w.eval_mask] for w in windows])[mod]
+    err, cov, obs = modelled_errors(model, windows, view_masks(manifest["uses_semantics"]))
     served = model_covariance(cov, obs, calibration_block(manifest.get("calibration")))
     d2 = mahalanobis2(err, served)
     standing = np.linalg.norm(np.nan_to_num(obs[:, -1] - obs[:, -2]), axis=-1) <= STANDING_M

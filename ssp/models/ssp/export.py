@@ -33,7 +33,7 @@ from ssp.models.ssp.network import NetConfig, SSPNet
 from ssp.models.ssp.predictor import load_ssp_model
 from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet
 from ssp.models.ssp.train import evaluate_decoders, view_masks
-from ssp.models.ssp.train_readout import predict_windows
+from ssp.models.ssp.train_readout import modelled_errors
 from ssp.training.loop import subsample, training_record
 
 log = logging.getLogger(__name__)
@@ -176,17 +176,14 @@ def calibrate_readout(model: Any, split: str, root: str | Path | None = None
     (:func:`ssp.core.calibration.fit_model_calibration`) and the constant-velocity covariance
     of the fallbacks."""
     windows = load_windows(split, "val", data_dir(root), protocol=True)
-    res = predict_windows(model, windows, view_masks(model.cfg.variant == "i4"))
-    mod = np.concatenate([r[3] for r in res])
-    err = np.concatenate([r[0] - r[2] for r in res])[mod]
-    cov = np.concatenate([r[1] for r in res])[mod]
+    err, cov, obs_mod = modelled_errors(model, windows, view_masks(model.cfg.variant == "i4"))
     obs = np.concatenate([w.obs[w.eval_mask] for w in windows])
     gt = np.concatenate([w.fut[w.eval_mask] for w in windows])
-    block = fit_model_calibration(err, cov, obs[mod])
+    block = fit_model_calibration(err, cov, obs_mod)
     cv = fit_cv_covariance(obs, gt, model.cfg.pred_steps)
     cal = {"fitted_on": f"{split} val files, {len(windows)} protocol windows",
            "model": block, "cv": cv,
-           "val_model": report(err, model_covariance(cov, obs[mod], block)),
+           "val_model": report(err, model_covariance(cov, obs_mod, block)),
            "val_model_uncalibrated": report(err, cov)}
     log.info("calibration on val: %s", json.dumps(cal["val_model"]))
     return cal

@@ -151,6 +151,19 @@ def predict_windows(model: ReadoutNet, windows: list[SceneWindow], masks: dict[s
     return out
 
 
+def modelled_errors(model: ReadoutNet, windows: list[SceneWindow], masks: dict[str, np.ndarray]
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`predict_windows` of the agents the model predicts, pooled over the windows:
+    ``(err [n,12,2] m, cov [n,12,3] m^2, obs [n,8,2] m)`` (prediction minus truth, the model's
+    own covariances, the observed tracks), what the calibration fits and measures."""
+    res = predict_windows(model, windows, masks)
+    mod = np.concatenate([r[3] for r in res])
+    err = np.concatenate([r[0] - r[2] for r in res])[mod]
+    cov = np.concatenate([r[1] for r in res])[mod]
+    obs = np.concatenate([w.obs[w.eval_mask] for w in windows])[mod]
+    return err, cov, obs
+
+
 def validate(model: ReadoutNet, windows: list[SceneWindow], masks: dict[str, np.ndarray]
              ) -> dict[str, float]:
     """Validation ADE/FDE (metres) and mean NLL of the modelled agents."""
