@@ -41,8 +41,7 @@ def freeze_loaded_objects() -> None:
     """Move everything alive once the models are loaded (modules, models, scene bundles) out
     of the garbage collector's generations (:func:`gc.freeze`): the collections that a
     request's many short-lived objects trigger then no longer walk them (a full collection
-    over them took ~0.2 s on a loaded 2-core machine, a latency spike of any request it falls
-    into)."""
+    over them is a latency spike of any request it falls into; docs/performance.md)."""
     gc.collect()
     gc.freeze()
 
