@@ -1,10 +1,13 @@
 """Export: TorchScript + manifest; parity of exported and eager fields and decoded tracks, and
 the exported model's predictions in metres against an independent constant-motion reference."""
 
+import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from ssp.contracts.predictor import WindowInput
@@ -12,6 +15,7 @@ from ssp.core.geometry import Window
 from ssp.core.tracks import last_two
 from ssp.data.ethucy import view_window
 from ssp.data.windows import windows_for_split
+from ssp.models.ssp import export as export_mod
 from ssp.models.ssp.decoder import decode
 from ssp.models.ssp.export import choose_decoder, export, load_checkpoint
 from ssp.models.ssp.network import MOTION_SCALE, NetConfig, SSPNet
@@ -108,3 +112,39 @@ def test_exported_model_predicts_a_known_motion_in_metres(tmp_path: Path) -> Non
     assert not res.lost.any()
     np.testing.assert_allclose(res.positions_m, want, atol=0.05)  # half a pixel
     assert (res.confidence > 0.5).all()
+
+
+def test_rescript_readout_keeps_the_function_and_refuses_a_different_one(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A shipped read-out model rebuilt from its own weights: same outputs as the file it
+    replaced (to 1e-3 px), the manifest's hash of the new file and a record of the old one;
+    with a bound no rebuild can meet, nothing is written."""
+    src = Path(__file__).resolve().parent.parent / "model_store" / "ssp-hotel"
+    dst = tmp_path / "ssp-hotel"
+    shutil.copytree(src, dst)
+    old_bytes = (dst / "model.pt").read_bytes()
+    old = torch.jit.load(str(dst / "model.pt")).eval()
+
+    monkeypatch.setattr(export_mod, "RESCRIPT_ATOL", -1.0)
+    with pytest.raises(ValueError, match="differs"):
+        export_mod.rescript_readout(dst)
+    assert (dst / "model.pt").read_bytes() == old_bytes
+    monkeypatch.undo()
+
+    man = export_mod.rescript_readout(dst)
+    new_bytes = (dst / "model.pt").read_bytes()
+    assert man["model_sha256"] == hashlib.sha256(new_bytes).hexdigest()
+    assert man["rescripted"]["from_sha256"] == hashlib.sha256(old_bytes).hexdigest()
+    on_disk = json.loads((dst / "manifest.json").read_text())
+    assert on_disk["model_sha256"] == man["model_sha256"]
+    assert on_disk["calibration"] == json.loads((src / "manifest.json").read_text())["calibration"]
+    new = torch.jit.load(str(dst / "model.pt")).eval()
+    g = torch.Generator().manual_seed(3)
+    occ = (torch.rand(1, 8, 256, 256, generator=g) > 0.99).float()
+    tracks = torch.rand(1, 30, 1, 2, generator=g) * 200 + 28 + torch.arange(
+        8, dtype=torch.float32).view(1, 1, 8, 1) * torch.randn(1, 30, 1, 2, generator=g) * 3
+    with torch.inference_mode():
+        (p0, c0), (p1, c1) = old(occ, torch.zeros(1, 5, 256, 256), tracks), new(
+            occ, torch.zeros(1, 5, 256, 256), tracks)
+    torch.testing.assert_close(p1, p0, atol=1e-3, rtol=0)
+    torch.testing.assert_close(c1, c0, atol=1e-3, rtol=1e-4)

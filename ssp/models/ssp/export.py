@@ -34,7 +34,7 @@ from ssp.models.ssp.predictor import load_ssp_model
 from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet
 from ssp.models.ssp.train import evaluate_decoders, view_masks
 from ssp.models.ssp.train_readout import modelled_errors
-from ssp.training.loop import subsample, training_record
+from ssp.training.loop import git_commit, subsample, training_record
 
 log = logging.getLogger(__name__)
 
@@ -238,4 +238,55 @@ def _finish(out: Path, manifest: dict[str, Any], split: str, root: Any,
         manifest["metrics"] = measure_metrics(load_ssp_model(out), split, root)
         write_manifest(out, manifest)
     log.info("exported %s to %s", manifest["name"], out)
+    return manifest
+
+
+# rescript_readout's parity bound: positions (px) and covariances (px^2, relative to the
+# largest variance of the step) of the rebuilt file against the one it replaces.
+RESCRIPT_ATOL = 1e-3
+
+
+def rescript_readout(model_dir: str | Path, seed: int = 0) -> dict[str, Any]:
+    """Rebuild an exported agent read-out ``model.pt`` from its own weights with the current
+    code of :mod:`ssp.models.ssp.readout` (a faster form of the same function), after checking
+    that the rebuilt module gives the old file's outputs on random occupancy maps and tracks
+    with missing steps (:data:`RESCRIPT_ATOL`); the manifest's ``model_sha256`` is updated and
+    ``rescripted`` records the file it replaced. Nothing is written when the check fails
+    (``ValueError``). Returns the manifest."""
+    out = Path(model_dir)
+    manifest = json.loads((out / "manifest.json").read_text())
+    if manifest.get("readout") != "agent":
+        raise ValueError(f"{out}: not an agent read-out model (readout: "
+                         f"{manifest.get('readout')!r})")
+    pt = out / "model.pt"
+    old = torch.jit.load(str(pt), map_location="cpu").eval()
+    model = ReadoutNet(NetConfig.from_dict(manifest["net"]),
+                       ReadoutConfig.from_dict(manifest["readout_cfg"]), DEFAULT_SPEC.size)
+    state = model.state_dict()
+    model.load_state_dict({k: v for k, v in old.state_dict().items() if k in state})
+    new = torch.jit.script(model.eval())
+    g = torch.Generator().manual_seed(seed)
+    s, t_obs = DEFAULT_SPEC.size, model.cfg.obs_steps
+    occ = (torch.rand(2, t_obs, s, s, generator=g) > 0.995).float()
+    sem = (torch.rand(2, model.cfg.semantic_classes, s, s, generator=g) > 0.5).float()
+    start = torch.rand(2, 64, 1, 2, generator=g) * (s - 40) + 20
+    tracks = start + torch.randn(2, 64, 1, 2, generator=g) * 4 * torch.arange(
+        t_obs, dtype=torch.float32).view(1, 1, -1, 1)
+    tracks[:, ::5, :3] = float("nan")  # short histories
+    tracks[:, ::7, :-1] = float("nan")  # the last step alone
+    with torch.inference_mode():
+        (p0, c0), (p1, c1) = old(occ, sem, tracks), new(occ, sem, tracks)
+    scale = torch.maximum(c0[..., 0], c0[..., 2]).unsqueeze(-1)
+    dp = float((p0 - p1).abs().max())
+    dc = float(((c0 - c1).abs() / scale).max())
+    if not (dp <= RESCRIPT_ATOL and dc <= RESCRIPT_ATOL):
+        raise ValueError(f"{out}: the rebuilt model differs (positions {dp:.2e} px, "
+                         f"covariance {dc:.2e} relative): not written")
+    old_sha = manifest.get("model_sha256")
+    new.save(str(pt))
+    manifest["model_sha256"] = hashlib.sha256(pt.read_bytes()).hexdigest()
+    manifest["rescripted"] = {"from_sha256": old_sha, "git_commit": git_commit(),
+                              "max_position_diff_px": dp, "max_covariance_diff_rel": dc}
+    write_manifest(out, manifest)
+    log.info("rescripted %s: positions within %.1e px, covariances %.1e", out, dp, dc)
     return manifest

@@ -148,8 +148,9 @@ class AgentHead(nn.Module):
         self.rho_max = RHO_MAX
         k = cfg.context_channels
         self.ctx = nn.Conv2d(feat_channels, k, 1)
-        self.register_buffer("offsets_px", patch_offsets(cfg.patch, cfg.patch_m / cfg.px_m),
-                             persistent=False)
+        # the sampling grid's offsets in grid_sample's normalised units (2 / raster_px per px)
+        self.register_buffer("offsets_norm", patch_offsets(cfg.patch, cfg.patch_m / cfg.px_m)
+                             * (2.0 / raster_px), persistent=False)
         n_ctx = cfg.patch * cfg.patch * k if cfg.context else 0
         n_in = 3 * obs_steps + 1 + n_ctx
         self.mlp = nn.Sequential(
@@ -174,12 +175,13 @@ class AgentHead(nn.Module):
         (the layout one matrix product with the first layer's weights needs, no copy)."""
         b, n = last.shape[0], last.shape[1]
         ctx = self.ctx(feats)  # [B, K, h, w]
-        ox = self.offsets_px[:, 0].view(1, -1, 1)  # [1, P*P, 1]
-        oy = self.offsets_px[:, 1].view(1, -1, 1)
+        ox = self.offsets_norm[:, 0].view(1, -1, 1)  # [1, P*P, 1]
+        oy = self.offsets_norm[:, 1].view(1, -1, 1)
         c, s = cos.unsqueeze(1), sin.unsqueeze(1)  # [B, 1, N]
-        px = last[..., 0].unsqueeze(1) + c * ox - s * oy  # [B, P*P, N]
-        py = last[..., 1].unsqueeze(1) + s * ox + c * oy
-        grid = torch.stack([px, py], dim=-1).reshape(b, -1, 1, 2) / self.raster_px * 2.0 - 1.0
+        centre = last * (2.0 / self.raster_px) - 1.0  # [B, N, 2] normalised (-1..1 = raster)
+        gx = centre[..., 0].unsqueeze(1) + c * ox - s * oy  # [B, P*P, N]
+        gy = centre[..., 1].unsqueeze(1) + s * ox + c * oy
+        grid = torch.stack([gx, gy], dim=-1).view(b, -1, 1, 2)
         out = F.grid_sample(ctx, grid, mode="bilinear", padding_mode="zeros",
                             align_corners=False)  # [B, K, P*P*N, 1]
         return out.reshape(b, -1, n)
@@ -207,16 +209,21 @@ class AgentHead(nn.Module):
             w = first.weight[:, n_own:]
             k = self.ctx.out_channels
             w = w.reshape(w.shape[0], -1, k).transpose(1, 2).reshape(w.shape[0], -1)
-            h = h + torch.matmul(w, self.sample_context(feats, last, cos, sin)).transpose(1, 2)
+            # h + context @ w^T in one product (the context's transpose is a view)
+            h = torch.baddbmm(h, self.sample_context(feats, last, cos, sin).transpose(1, 2),
+                              w.t().unsqueeze(0).expand(b, -1, -1))
         out = self.mlp[4](self.mlp[3](self.mlp[2](self.mlp[1](h))))
         out = out.view(b, n, self.pred_steps, 5)
         steps = torch.arange(1, self.pred_steps + 1, dtype=tracks.dtype, device=tracks.device)
-        cv_m = (speed * self.track_scale_m).unsqueeze(-1) * steps.view(1, 1, -1, 1)  # along x
-        cv_local = torch.cat([cv_m, torch.zeros_like(cv_m)], dim=-1)
-        mean_local = cv_local + out[..., 0:2]
-        pos = last.unsqueeze(2) + from_heading(mean_local, cos, sin) / self.px_m
-        sa = torch.exp(out[..., 2].clamp(-8.0, 5.0)) / self.px_m
-        sc = torch.exp(out[..., 3].clamp(-8.0, 5.0)) / self.px_m
+        # the mean in the heading frame: constant velocity along +x plus the learned offset
+        mx = out[..., 0] + (speed * self.track_scale_m) * steps  # [B, N, T_pred] metres
+        my = out[..., 1]
+        c, s = cos.unsqueeze(-1), sin.unsqueeze(-1)
+        inv_px = 1.0 / self.px_m
+        pos = torch.stack([last[..., 0:1] + (c * mx - s * my) * inv_px,
+                           last[..., 1:2] + (s * mx + c * my) * inv_px], dim=-1)
+        sa = torch.exp(out[..., 2].clamp(-8.0, 5.0)) * inv_px
+        sc = torch.exp(out[..., 3].clamp(-8.0, 5.0)) * inv_px
         rho = self.rho_max * torch.tanh(out[..., 4])
         return pos, rotate_covariance(sa * sa, rho * sa * sc, sc * sc, cos, sin)
 
