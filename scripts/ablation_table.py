@@ -8,8 +8,9 @@ leave-one-out test splits, whole set and interaction subset, at the one budget o
 
 ``--collect`` reads every exported ablation run (``runs/abl-<variant>-<split>[-agentonly]-s<seed>
 /export/manifest.json``: the test metrics ``ssp export`` measured, the training record) into
-``docs/ablation.json``, which is committed (``runs/`` is not). A cell with two seeds shows their
-mean and, after ``±``, half their range; the average column averages the per-split means.
+``docs/ablation.json``, which is committed (``runs/`` is not): a run found there replaces its
+entry (row, split, seed), and the entries of runs no longer on disk are kept (:func:`merge`).
+A cell with two seeds shows their mean and, after ``±``, half their range; the average column averages the per-split means.
 ``scripts/accuracy_table.py`` prints the same section into ``docs/accuracy.md``.
 """
 
@@ -46,6 +47,17 @@ def collect(runs: Path = ROOT / "runs") -> dict[str, Any]:
             **{k: man["metrics"]["test"][k] for k in KEYS},
             "epoch": tr.get("epoch"), "val_ade": tr.get("val", {}).get("ade"),
             "budget": budget(tr["command"]), "command": tr["command"]}
+    return out
+
+
+def merge(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+    """``old``'s entries (row -> split -> seed -> metrics) with those of ``new`` added or
+    replaced; neither argument is changed."""
+    out = {row: {split: dict(seeds) for split, seeds in splits.items()}
+           for row, splits in old.items()}
+    for row, splits in new.items():
+        for split, seeds in splits.items():
+            out.setdefault(row, {}).setdefault(split, {}).update(seeds)
     return out
 
 
@@ -120,7 +132,8 @@ def main() -> None:
                     help="read runs/abl-*/export into docs/ablation.json first")
     args = ap.parse_args()
     if args.collect:
-        JSON.write_text(json.dumps(collect(), indent=1) + "\n")
+        old = json.loads(JSON.read_text()) if JSON.is_file() else {}
+        JSON.write_text(json.dumps(merge(old, collect()), indent=1) + "\n")
     data = json.loads(JSON.read_text())
     acc = ROOT / "docs" / "accuracy.json"
     cv = json.loads(acc.read_text())["models"].get("cv") if acc.is_file() else None

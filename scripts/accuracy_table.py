@@ -32,6 +32,7 @@ from ssp.evaluation.benchmark import average, evaluate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import ablation_table  # noqa: E402  (scripts/ablation_table.py)
+import calibration_families  # noqa: E402  (scripts/calibration_families.py)
 import calibration_tails  # noqa: E402  (scripts/calibration_tails.py)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -173,6 +174,14 @@ def main() -> None:
               "scripts/calibration_tails.py`, docs/calibration_tails.json). Standing: last "
               "observed displacement <= 0.05 m.\n")
         print(calibration_tails.markdown(tails))
+    if calibration_families.OUT.is_file():
+        print("\nRicher calibrations, each fitted on the split's val files and scored on its test "
+              "files (the modelled agents; inside 50 % / inside 90 % / NLL; `python "
+              "scripts/calibration_families.py`, docs/calibration_families.json): a factor per "
+              "step and speed group chosen to balance the two misses, or a base covariance "
+              "that grows with speed. Neither brings both ellipses within 5 points on every "
+              "split, and both lose NLL against the served calibration.\n")
+        print(calibration_families.markdown(json.loads(calibration_families.OUT.read_text())))
     if ablation_table.JSON.is_file():
         print("\n" + ablation_table.markdown(json.loads(ablation_table.JSON.read_text()),
                                              rows["cv"]))

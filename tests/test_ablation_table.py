@@ -59,3 +59,17 @@ def test_two_seeds_print_their_mean_and_half_range_and_the_average_needs_every_s
     assert "4 epochs x 1600 training windows (batch 16: 400 optimiser steps)" in md
     interact = md.split("interaction subset")[1]
     assert "0.700±0.100 / 1.300±0.200" in interact
+
+
+def test_merge_keeps_runs_no_longer_on_disk_and_replaces_rerun_ones() -> None:
+    old = {"i3": {"eth": {"0": {"ade": 0.5}}, "hotel": {"0": {"ade": 0.3}, "1": {"ade": 0.31}}},
+           "ed": {"univ": {"0": {"ade": 0.52}}}}
+    new = {"i3": {"eth": {"1": {"ade": 0.55}}, "hotel": {"1": {"ade": 0.29}}},
+           "i4": {"zara1": {"1": {"ade": 0.42}}}}
+    merged = ablation_table.merge(old, new)
+    assert merged == {
+        "i3": {"eth": {"0": {"ade": 0.5}, "1": {"ade": 0.55}},
+               "hotel": {"0": {"ade": 0.3}, "1": {"ade": 0.29}}},
+        "ed": {"univ": {"0": {"ade": 0.52}}},
+        "i4": {"zara1": {"1": {"ade": 0.42}}}}
+    assert old["i3"]["hotel"]["1"] == {"ade": 0.31} and "1" not in old["i3"]["eth"]
