@@ -10,7 +10,8 @@ leave-one-out test splits, whole set and interaction subset, at the one budget o
 /export/manifest.json``: the test metrics ``ssp export`` measured, the training record) into
 ``docs/ablation.json``, which is committed (``runs/`` is not): a run found there replaces its
 entry (row, split, seed), and the entries of runs no longer on disk are kept (:func:`merge`).
-A cell with two seeds shows their mean and, after ``±``, half their range; the average column averages the per-split means.
+A cell with two seeds shows their mean and, after ``±``, half their range; the average column
+averages the per-split means.
 ``scripts/accuracy_table.py`` prints the same section into ``docs/accuracy.md``.
 """
 
