@@ -10,6 +10,8 @@
 # thread each, in an order that completes whole rows first; every run resumable and skipped once
 # exported. `python scripts/ablation_table.py` prints the table.
 # Usage: scripts/ablation_readout.sh [JOBS...]   (a job is "variant seed split [flags]")
+#   PARALLEL (2) runs at a time; BF16= (set and empty) trains in fp32 instead of bf16 autocast, for
+#   CPUs without bf16 matrix units (bf16 is ~13x slower than fp32 on this AMD EPYC, which has none)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 EPOCHS=${EPOCHS:-4}
@@ -26,7 +28,7 @@ one() {  # variant seed split [extra flags]
   [[ $v == i4 ]] && aug=0
   $SSP train --readout agent --split "$s" --variant "$v" --seed "$seed" --epochs "$EPOCHS" \
     --epoch-windows 1600 --val-windows 300 --batch-size 16 --lr 1e-3 --lr-step 8 \
-    --lr-gamma 0.5 --nll-weight 0.2 --scale-aug "$aug" --bf16 --threads 1 --no-progress \
+    --lr-gamma 0.5 --nll-weight 0.2 --scale-aug "$aug" ${BF16---bf16} --threads 1 --no-progress \
     --resume --out "$run" "$@" > "$run.out" 2>&1
   $SSP export --force --threads 1 "$run/best.pt" "$run/export" --name "abl-$v-$s$tag" \
     >> "$run.out" 2>&1
@@ -44,4 +46,4 @@ else
     done
   done
 fi
-printf '%s\n' "${jobs[@]}" | xargs -P 2 -I{} bash -c 'one {}'
+printf '%s\n' "${jobs[@]}" | xargs -P "${PARALLEL:-2}" -I{} bash -c 'one {}'
