@@ -120,6 +120,12 @@ def markdown(data: dict[str, Any], cv: dict[str, dict] | None = None) -> str:
            "--collect`; numbers in docs/ablation.json). A smaller budget than the shipped "
            "models' (42 min per run), so the rows compare the parts, not the product. Two "
            "seeds: mean ± half the range. ADE / FDE in metres.", ""]
+    fp32 = sorted(f"{row} {split} seed {seed}" for row, per in data.items()
+                  for split, sp in per.items() for seed, r in sp.items()
+                  if "--bf16" not in r["command"].split())
+    if fp32:
+        out[0] += (" Every run trained with bf16 autocast (`--bf16`) except, in fp32 (a CPU "
+                   "without bf16 units, README \"Training\"): " + ", ".join(fp32) + ".")
     out += table(data, "ade", "fde", cv)
     out += ["", "The same runs on the interaction subset (agents with another agent within "
             "1.5 m at the last observed step):", ""]
