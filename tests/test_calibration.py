@@ -18,6 +18,8 @@ from ssp.core.calibration import (
     fit_model_calibration,
     fit_scale,
     fit_scales,
+    heading,
+    heading_moments,
     mahalanobis2,
     model_covariance,
     nll,
@@ -193,3 +195,191 @@ def test_calibration_block_reads_both_manifest_forms() -> None:
     assert calibration_block({"model": new, "model_scales": [5.0]}) is new
     np.testing.assert_allclose(model_covariance(np.full((1, 1, 3), [1e-6, 0, 1e-6]), None, None),
                                [[[1e-4, 0, 1e-4]]])  # no block: the variance floor only
+
+
+def _on_the_boundary(q: float) -> float:
+    """An ``x`` with ``x * x == q`` exactly in float64 (searched from ``sqrt(q)`` a few ulps
+    either way), so that the error ``(x, 0)`` under the identity covariance has the squared
+    Mahalanobis distance ``q`` itself."""
+    x = math.sqrt(q)
+    for _ in range(8):
+        for cand in (x, np.nextafter(x, 0.0), np.nextafter(x, 4.0)):
+            if float(cand) * float(cand) == q:
+                return float(cand)
+        x = float(np.nextafter(x, 0.0))
+    raise AssertionError(f"no float64 square root of {q!r} found")
+
+
+def test_points_on_the_ellipse_or_the_radius_count_as_inside() -> None:
+    """The ``p`` ellipse is ``{e : e^T S^-1 e <= q(p)}`` (closed) and the confidence is the
+    share within ``radius`` (``|e| <= r``): a point exactly on either boundary is inside."""
+    eye = np.array([[1.0, 0.0, 1.0]])
+    x = _on_the_boundary(chi2_2(0.5))
+    err = np.array([[x, 0.0]])
+    assert mahalanobis2(err, eye)[0] == chi2_2(0.5)
+    assert coverage(err, eye, 0.5) == 1.0
+    assert coverage(np.array([[float(np.nextafter(x, 4.0)), 0.0]]), eye, 0.5) == 0.0
+    rep = report(np.array([[[0.5, 0.0]], [[0.0, -0.5]], [[0.6, 0.0]]]),
+                 np.tile([0.01, 0.0, 0.01], (3, 1, 1)))
+    assert rep["within_radius"] == 2 / 3
+
+
+def test_fit_scale_known_values_float32_empty_and_zero_distances() -> None:
+    """The quantile in float64 of float32 distances (1.9 exactly between 1 and 2, not float32's
+    1.8999999), 1 without points, and a small scale kept (only zero distances are floored)."""
+    np.testing.assert_allclose(fit_scale(np.array([1.0, 2.0], np.float32)), 1.9 / chi2_2(0.9),
+                               rtol=1e-15)
+    assert fit_scale(np.zeros(0)) == 1.0 and fit_scales(np.zeros((0, 2, 2)),
+                                                       np.zeros((0, 2, 3))) == [1.0, 1.0]
+    np.testing.assert_allclose(fit_scale(np.full(10, 0.04)), 0.04 / chi2_2(0.9), rtol=1e-12)
+    assert fit_scale(np.zeros(5)) == 1e-12 / chi2_2(0.9)
+
+
+def test_apply_scales_keeps_the_dtype_and_floors_after_scaling() -> None:
+    cov = np.array([[[1e-5, 2e-6, 3e-3], [0.5, 0.1, 0.25]]], np.float32)  # [1, 2 steps, 3]
+    out = apply_scales(cov, [10.0, 2.0])
+    assert out.dtype == np.float32
+    np.testing.assert_allclose(out, [[[1e-4, 2e-5, 3e-2], [1.0, 0.2, 0.5]]], rtol=1e-6)
+    np.testing.assert_allclose(cov[0, 0], [1e-5, 2e-6, 3e-3], rtol=1e-6)  # input unchanged
+
+
+def test_heading_known_values() -> None:
+    """The last per-step displacement's direction, away from the origin (a track starting at
+    (10, 5)); exactly ``MIN_HEADING_M`` a step has no heading, a little more has one."""
+    obs = np.full((4, 3, 2), np.nan)
+    obs[0, :] = [[10.6, 4.2], [10.3, 4.6], [10.0, 5.0]]  # (-0.3, 0.4) m a step
+    obs[1, 1:] = [[10.0, 5.0], [10.0, 5.0]]  # stands
+    obs[2, 1:] = [[0.0, 0.0], [0.01, 0.0]]  # exactly MIN_HEADING_M
+    obs[3, 1:] = [[0.0, 0.0], [0.0, -0.0125]]
+    cos, sin, moving = heading(obs)
+    np.testing.assert_allclose(cos, [-0.6, 1.0, 1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(sin, [0.8, 0.0, 0.0, -1.0], atol=1e-12)
+    assert moving.tolist() == [True, False, False, True]
+
+
+def test_heading_moments_known_values_and_empty_groups() -> None:
+    """One agent heading (0.6, 0.8) with errors (1, 2) then (0, 1): along 2.2 then 0.8, across
+    0.4 then 0.6; one standing agent with errors (0.3, 0.4) then (1, 0): per axis 0.125 then
+    0.5. A group with no agent gets 1.0 per step."""
+    obs = np.zeros((2, 2, 2))
+    obs[0, 1] = [0.6, 0.8]
+    err = np.array([[[1.0, 2.0], [0.0, 1.0]], [[0.3, 0.4], [1.0, 0.0]]])
+    m = heading_moments(obs, err)
+    np.testing.assert_allclose(m["along"], [2.2 ** 2, 0.8 ** 2])
+    np.testing.assert_allclose(m["across"], [0.4 ** 2, 0.6 ** 2])
+    np.testing.assert_allclose(m["still"], [0.125, 0.5])
+    assert set(m) == {"along", "across", "still"}
+    still_only = heading_moments(obs[1:], err[1:])
+    assert still_only["along"] == [1.0, 1.0] and still_only["across"] == [1.0, 1.0]
+    np.testing.assert_allclose(still_only["still"], [0.125, 0.5])
+    moving_only = heading_moments(obs[:1], err[:1])
+    assert moving_only["still"] == [1.0, 1.0]
+    np.testing.assert_allclose(moving_only["along"], [2.2 ** 2, 0.8 ** 2])
+
+
+def test_fit_cv_covariance_block_and_scales_of_millimetre_errors() -> None:
+    """The manifest block has exactly its four keys; the scales are fitted to the covariance
+    before the variance floor (errors of 3 mm a step are Gaussian at scale 1, although the
+    served variances are then raised to the 1 cm floor)."""
+    rng = np.random.default_rng(11)
+    n = 4000
+    obs = np.zeros((n, 8, 2))
+    obs[..., 0] = 0.5 * np.arange(8)
+    cv = obs[:, -1:] + np.arange(1, 3)[None, :, None] * np.array([0.5, 0.0])
+    gt = cv + rng.normal(0, 0.003, (n, 2, 2))
+    block = fit_cv_covariance(obs, gt, 2)
+    assert set(block) == {"along", "across", "still", "scales"}
+    np.testing.assert_allclose(block["scales"], 1.0, rtol=0.1)
+    np.testing.assert_allclose(block["along"], 0.003 ** 2, rtol=0.1)
+
+
+def test_cv_covariance_applies_the_scales_by_default() -> None:
+    obs = np.zeros((1, 8, 2))
+    obs[0, :, 1] = 0.5 * np.arange(8)  # along +y
+    block = {"along": [0.04, 0.09], "across": [0.01, 0.02], "still": [0.5, 0.5],
+             "scales": [2.0, 3.0]}
+    np.testing.assert_allclose(cv_covariance(obs, block, 2),
+                               [[[0.02, 0.0, 0.08], [0.06, 0.0, 0.27]]], atol=1e-15)
+    np.testing.assert_allclose(cv_covariance(obs, block, 2, scaled=False),
+                               [[[0.01, 0.0, 0.04], [0.02, 0.0, 0.09]]], atol=1e-15)
+
+
+def test_model_covariance_blends_per_step_and_floors_after_scaling() -> None:
+    """``scales_t * (cov + lambda * B)`` with ``B`` the heading-frame covariance of the block
+    (here below the variance floor: it is floored only after the blend and the scales), for
+    two future steps."""
+    obs = np.zeros((1, 8, 2))
+    obs[0, :, 0] = 0.5 * np.arange(8)  # along +x
+    block = {"lambda": 2.0, "along": [2e-6, 4e-6], "across": [5e-7, 1e-6], "still": [1.0, 1.0],
+             "scales": [100.0, 10.0]}
+    cov = np.array([[[1e-6, 0.0, 1e-6], [0.0, 0.0, 0.0]]])
+    np.testing.assert_allclose(model_covariance(cov, obs, block),
+                               [[[5e-4, 0.0, 2e-4], [1e-4, 0.0, 1e-4]]], rtol=1e-12)
+
+
+def test_model_calibration_scales_a_too_confident_model_of_the_right_shape() -> None:
+    """Errors drawn from 9 times the model's covariances (shapes right, all 3x too sure): the
+    per-step scales alone fix that (about 9), so nothing is blended in; three future steps.
+    The block's val NLL is that of the served covariances on the same errors."""
+    rng = np.random.default_rng(12)
+    n, steps = 6000, 3
+    cov = np.stack([_random_cov(rng, n) for _ in range(steps)], 1)
+    err = np.stack([_draw(rng, 9.0 * cov[:, t]) for t in range(steps)], 1)
+    obs = _walkers(rng, n)
+    block = fit_model_calibration(err, cov, obs)
+    assert block["lambda"] == 0.0
+    np.testing.assert_allclose(block["scales"], 9.0, rtol=0.08)
+    served = model_covariance(cov, obs, block)
+    assert block["val_nll"] == float(nll(err, served).mean())
+
+
+def test_model_calibration_val_nll_is_the_served_covariances_nll() -> None:
+    """A blended fit (lambda > 0) with three future steps: the block's val NLL is what
+    :func:`model_covariance` serves on the same val errors, and errors of zero (nothing to
+    blend in: every lambda gives the same covariances) keep lambda 0."""
+    rng = np.random.default_rng(13)
+    n, steps = 3000, 3
+    obs = _walkers(rng, n)
+    err = rng.normal(0, 0.2, (n, steps, 2))
+    cov = np.tile([1e-4, 0.0, 1e-4], (n, steps, 1))
+    block = fit_model_calibration(err, cov, obs)
+    assert block["lambda"] > 0
+    served = model_covariance(cov, obs, block)
+    np.testing.assert_allclose(block["val_nll"], nll(err, served).mean(), rtol=1e-12)
+    assert fit_model_calibration(np.zeros((n, steps, 2)), cov, obs)["lambda"] == 0.0
+
+
+def test_within_radius_uses_the_determinant_with_the_correlation() -> None:
+    cov = np.array([[1.0, 0.6, 1.0], [4.0, -1.0, 1.0]])  # det 0.64 and 3
+    want = [1 - math.exp(-0.25 / 1.6), 1 - math.exp(-0.25 / (2 * math.sqrt(3)))]
+    np.testing.assert_allclose(within_radius(cov, 0.5), want)
+
+
+def test_report_keys_and_nll() -> None:
+    rng = np.random.default_rng(14)
+    cov = _random_cov(rng, 50)[:, None]
+    err = rng.normal(size=(50, 1, 2))
+    rep = report(err, cov)
+    assert set(rep) == {"cover50", "cover90", "nll", "confidence", "within_radius"}
+    assert rep["nll"] == float(nll(err, cov).mean())
+
+
+def test_model_calibration_scales_hold_the_90_ellipse_of_the_unfloored_blend() -> None:
+    """The fitted ``scales_t`` hold the 90 % ellipse of ``scales_t * (cov + lambda * B)`` with
+    ``B`` the heading-frame covariance itself (what :func:`model_covariance` serves), also where
+    ``B`` is below the variance floor: walkers along +x with 10 cm errors along the heading
+    and 1 mm across it (``B = diag(mean ex^2, mean ey^2)``, the across part 1e-6 m^2)."""
+    rng = np.random.default_rng(15)
+    n, steps = 4000, 2
+    obs = np.zeros((n, 8, 2))
+    obs[..., 0] = 0.5 * np.arange(8)
+    k = np.arange(1, steps + 1)
+    err = np.stack([rng.normal(0, 0.1, (n, steps)) * k, rng.normal(0, 0.001, (n, steps))], -1)
+    cov = np.tile([1e-8, 0.0, 1e-8], (n, steps, 1))
+    block = fit_model_calibration(err, cov, obs)
+    assert block["lambda"] > 0
+    b = np.stack([(err[..., 0] ** 2).mean(0), np.zeros(steps), (err[..., 1] ** 2).mean(0)], -1)
+    assert b[0, 2] < 1e-4  # below the floor
+    blend = cov + block["lambda"] * b
+    for t in range(steps):
+        assert abs(coverage(err[:, t], block["scales"][t] * blend[:, t], 0.9) - 0.9) < 0.002

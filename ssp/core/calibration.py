@@ -39,8 +39,8 @@ CONFIDENCE_RADIUS_M = 0.5
 # The smallest variance returned along x and y (m^2): 1 cm standard deviation, below the
 # precision of the tracks themselves.
 VAR_FLOOR_M2 = 1e-4
-# Below this speed (metres per step) an agent has no heading: the CV covariance is isotropic,
-# and the agent read-out keeps the world axes (ssp.models.ssp.readout).
+# At or below this speed (metres per step) an agent has no heading: the CV covariance is
+# isotropic, and the agent read-out keeps the world axes (ssp.models.ssp.readout).
 MIN_HEADING_M = 0.01
 
 
