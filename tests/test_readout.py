@@ -233,3 +233,138 @@ def test_scripted_network_matches_eager_on_padded_batches() -> None:
     torch.testing.assert_close(p1[:, :4], p0, atol=1e-4, rtol=0)
     torch.testing.assert_close(c1[:, :4], c0, atol=1e-4, rtol=1e-4)
     assert torch.isfinite(p1).all() and torch.isfinite(c1).all()
+
+
+def test_readout_config_round_trip_ignores_unknown_keys() -> None:
+    cfg = ReadoutConfig(context_channels=4, patch=3, patch_m=0.4, hidden=16, context=False,
+                        px_m=0.05)
+    d = cfg.to_dict()
+    assert d == {"context_channels": 4, "patch": 3, "patch_m": 0.4, "hidden": 16,
+                 "context": False, "px_m": 0.05}
+    assert ReadoutConfig.from_dict({**d, "unknown": 1}) == cfg
+    assert ReadoutConfig.from_dict({"patch": 7}) == ReadoutConfig(patch=7)
+
+
+def test_patch_offsets_known_values() -> None:
+    """Row-major over (along, across), centred on the agent."""
+    assert patch_offsets(3, 8.0).tolist() == [[-8, -8], [-8, 0], [-8, 8], [0, -8], [0, 0],
+                                              [0, 8], [8, -8], [8, 0], [8, 8]]
+    assert patch_offsets(2, 1.0).tolist() == [[-0.5, -0.5], [-0.5, 0.5], [0.5, -0.5],
+                                              [0.5, 0.5]]
+    assert patch_offsets(3, 8.0).dtype == torch.float32
+
+
+def test_heading_frame_previous_observation_at_the_first_step_and_the_threshold() -> None:
+    """The only earlier observation at step 0 (seven steps back) gives the velocity; exactly
+    ``min_heading_m`` a step keeps the world axes (as ssp.core.calibration.heading), a little
+    more takes the heading."""
+    tr = np.full((1, 3, 8, 2), np.nan)
+    tr[0, 0, 0], tr[0, 0, 7] = (10.0, 10.0), (10.0, 24.0)  # 2 px a step along +y
+    tr[0, 1, 6:] = [(5.0, 5.0), (5.0, 5.5)]  # exactly the threshold below
+    tr[0, 2, 6:] = [(5.0, 5.0), (5.0, 5.75)]
+    ok, last, vel, cos, sin = heading_frame(torch.from_numpy(tr), 1.0, 0.5)
+    np.testing.assert_allclose(vel[0].numpy(), [[0, 2], [0, 0.5], [0, 0.75]])
+    np.testing.assert_allclose(cos[0].numpy(), [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(sin[0].numpy(), [1, 0, 1], atol=1e-12)
+
+
+def test_head_inputs_and_state_without_constant_buffers() -> None:
+    """The MLP's first layer takes ``3 T + 1`` inputs, plus ``P*P*K`` with the context; the
+    patch offsets are not saved in checkpoints; the read-out net's trunk has no field decoder
+    and keeps its config."""
+    own = AgentHead(6, ReadoutConfig(context=False), 8, 12, 256)
+    assert own.mlp[0].in_features == 25
+    ctx = AgentHead(6, ReadoutConfig(context_channels=4, patch=3), 8, 12, 256)
+    assert ctx.mlp[0].in_features == 25 + 36
+    assert "offsets_px" not in ctx.state_dict() and "offsets_px" in dict(ctx.named_buffers())
+    rcfg = ReadoutConfig(context_channels=4, patch=3)
+    net = ReadoutNet(NetConfig(variant="i3", enc_channels=8, dec_channels=8), rcfg)
+    assert net.readout_cfg is rcfg
+    assert not any(k.startswith(("dec_", "head")) for k in net.state_dict())
+
+
+def test_read_out_net_samples_a_256_pixel_raster_by_default() -> None:
+    torch.manual_seed(3)
+    net = ReadoutNet(NetConfig(variant="i3", enc_channels=8, dec_channels=8),
+                     ReadoutConfig(context_channels=4, patch=3)).eval()
+    ref = AgentHead(64, ReadoutConfig(context_channels=4, patch=3), 8, 12, 256).eval()
+    ref.load_state_dict(net.agent_head.state_dict())
+    for p in ref.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    net.agent_head.load_state_dict(ref.state_dict())
+    feats = torch.randn(1, 64, 32, 32)
+    tr = torch.from_numpy(_tracks(np.random.default_rng(8), 4)[None]).float()
+    with torch.no_grad():
+        torch.testing.assert_close(net.agent_head(feats, tr), ref(feats, tr), rtol=0, atol=0)
+
+
+def test_head_outputs_are_made_on_the_tracks_device() -> None:
+    head = AgentHead(4, ReadoutConfig(), 8, 12, 256).to("meta")
+    tr = torch.zeros(1, 3, 8, 2, device="meta")
+    pos, cov = head(torch.zeros(1, 4, 32, 32, device="meta"), tr)
+    assert pos.device.type == "meta" and cov.device.type == "meta"
+    assert pos.shape == (1, 3, 12, 2) and cov.shape == (1, 3, 12, 3)
+    assert heading_frame(tr, PX_M)[2].device.type == "meta"
+
+
+@pytest.mark.parametrize("log_sa,log_sc", [(-20.0, 20.0), (20.0, -20.0)])
+def test_head_covariance_known_values_with_clamped_deviations(log_sa: float,
+                                                              log_sc: float) -> None:
+    """A head that outputs constants (zero weights): log standard deviations clamped to
+    [-8, 5] (metres), correlation ``0.95 tanh(1)``, rotated into the world by the heading of an
+    agent walking along (0.6, 0.8): ``R S R^T`` with the numpy rotation matrix."""
+    head = AgentHead(4, ReadoutConfig(context=False), 8, 2, 256).double().eval()
+    with torch.no_grad():
+        last = head.mlp[4]
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([0.0, 0.0, log_sa, log_sc, 1.0] * 2))
+    tr = 100.0 + np.arange(8)[:, None] * np.array([3.0, 4.0])  # 5 px a step along (0.6, 0.8)
+    with torch.no_grad():
+        _, cov = head(torch.zeros(1, 4, 32, 32).double(), torch.from_numpy(tr[None, None]))
+    sa = math.exp(min(max(log_sa, -8.0), 5.0)) / PX_M
+    sc = math.exp(min(max(log_sc, -8.0), 5.0)) / PX_M
+    rho = 0.95 * math.tanh(1.0)
+    s = np.array([[sa * sa, rho * sa * sc], [rho * sa * sc, sc * sc]])
+    r = np.array([[0.6, -0.8], [0.8, 0.6]])
+    want = r @ s @ r.T
+    np.testing.assert_allclose(cov[0, 0].numpy(), np.tile([want[0, 0], want[0, 1], want[1, 1]],
+                                                          (2, 1)), rtol=1e-6)
+
+
+def test_agent_only_head_is_rotation_equivariant_for_slow_walkers() -> None:
+    """Walkers at 3-8 cm a step (0.3-0.8 px, above the 1 cm heading threshold at 0.1 m per
+    pixel) have a heading too: rotating their tracks rotates the predictions."""
+    torch.manual_seed(4)
+    head = AgentHead(4, ReadoutConfig(context=False), 8, 12, 256).double().eval()
+    for p in head.mlp.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    rng = np.random.default_rng(9)
+    ang = rng.uniform(-math.pi, math.pi, 5)
+    speed = np.linspace(0.3, 0.8, 5)
+    vel = np.stack([np.cos(ang), np.sin(ang)], -1) * speed[:, None]
+    tr = rng.uniform(80, 170, (5, 1, 2)) + vel[:, None] * np.arange(8)[None, :, None]
+    a = 1.1
+    r = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    centre = np.array([128.0, 128.0])
+    tr_rot = (tr - centre) @ r.T + centre
+    feats = torch.zeros(1, 4, 32, 32, dtype=torch.float64)
+    with torch.no_grad():
+        p0, _ = head(feats, torch.from_numpy(tr[None]))
+        p1, _ = head(feats, torch.from_numpy(tr_rot[None]))
+    np.testing.assert_allclose(p1[0].numpy(), (p0[0].numpy() - centre) @ r.T + centre,
+                               atol=1e-6)
+
+
+def test_i4_read_out_features_use_the_semantic_map() -> None:
+    torch.manual_seed(5)
+    net = ReadoutNet(NetConfig(variant="i4", enc_channels=8, dec_channels=8),
+                     ReadoutConfig(context_channels=4, patch=3)).eval()
+    for p in net.agent_head.mlp.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    occ = (torch.rand(1, 8, 256, 256) > 0.98).float()
+    sem = (torch.rand(1, 5, 256, 256) > 0.5).float()
+    tr = torch.from_numpy(_tracks(np.random.default_rng(10), 3)[None]).float()
+    with torch.no_grad():
+        a = net(occ, sem, tr)[0]
+        b = net(occ, torch.zeros_like(sem), tr)[0]
+    assert not torch.allclose(a, b)
