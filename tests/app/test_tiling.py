@@ -248,6 +248,7 @@ def test_every_history_field_matches_a_per_agent_reference(timed: float, min_len
 def test_an_empty_request_gives_empty_histories_and_no_window() -> None:
     h = resample_histories([], [], STEP, OBS)
     assert h.tracks_m.shape == (0, OBS, 2) and h.raw_velocity.shape == (0, 2)
+    assert h.raw_velocity.dtype == np.float64 and h.max_speed_m_s.dtype == np.float64
     assert h.usable.shape == (0,) and h.usable.dtype == np.int64
     assert h.max_speed_m_s.shape == (0,)
     plan = plan_windows(np.zeros((0, 2)), SPEC, 3.0)
@@ -289,6 +290,9 @@ def test_max_speed_of_two_points_and_of_points_at_the_same_time() -> None:
     assert h.max_speed_m_s[1] == math.inf
     one = resample_histories([[[0.0, 0.0], [0.3, 0.4]]], [None], STEP, OBS)
     np.testing.assert_allclose(one.max_speed_m_s, [0.5 / STEP])
+    slow = resample_histories([[[0.0, 0.0], [0.1, 0.0]], [[5.0, 5.0], [5.0, 5.2]]],
+                              [[0.0, 1.0], [0.0, 1.0]], STEP, OBS)  # 0.1 and 0.2 m/s
+    np.testing.assert_allclose(slow.max_speed_m_s, [0.1, 0.2])
 
 
 def test_one_window_for_one_agent_and_for_a_group_far_from_the_origin() -> None:
