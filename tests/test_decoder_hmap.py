@@ -93,8 +93,10 @@ def test_refine_offsets_known_values_flat_and_clipped() -> None:
     one = np.ones(1, np.float32)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        flat = refine_offsets(one, one, one, one, one)
+        flat = refine_offsets(one, one, one, one, one)  # 0 / 0
+        line = refine_offsets(one, one * 4, one / 4, one * 4, one / 4)  # log H linear: x / 0
     assert flat[0].tolist() == [0.0] and flat[1].tolist() == [0.0]
+    assert line[0].tolist() == [0.0] and line[1].tolist() == [0.0]
     convex = refine_offsets(one, one * 1.3, one * 1.1, one * 1.1, one * 1.3)  # den in (0, 1)
     assert convex[0].tolist() == [0.0] and convex[1].tolist() == [0.0]
     e = np.float32(math.e)
