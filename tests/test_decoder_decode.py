@@ -81,3 +81,14 @@ def test_without_a_gate_no_peaks_are_sought_and_none_are_counted() -> None:
     res = decode(loc, assoc, last, prev, cfg=DecoderConfig(gate_px=0.0))
     assert res.n_peaks.tolist() == [0] * 12 and res.n_peaks.dtype == np.int64
     assert res.unmatched.all()
+
+
+def test_float64_fields_decode_as_their_float32_values() -> None:
+    """The decoder reads the fields in float32 (as the network writes them): float64 fields
+    with digits beyond float32's decode exactly as their float32 copies."""
+    loc, assoc, last, prev = _crowd_fields()
+    rng = np.random.default_rng(4)
+    loc64 = loc.astype(np.float64) + rng.uniform(-1e-9, 1e-9, loc.shape) * (loc != 0)
+    assoc64 = assoc.astype(np.float64) + rng.uniform(-1e-9, 1e-9, assoc.shape) * (assoc != 0)
+    want = decode(loc64.astype(np.float32), assoc64.astype(np.float32), last, prev)
+    _same(decode(loc64, assoc64, last, prev), want)
