@@ -26,11 +26,14 @@ def _kept(pos: np.ndarray, step: np.ndarray) -> list[int]:
     return out
 
 
-@pytest.mark.parametrize("seed,n,bucket", [(0, 400, 4), (1, 60, 6), (2, 1, 4), (3, 0, 4)])
+@pytest.mark.parametrize("seed,n,bucket,t_steps", [(0, 400, 4, 5), (1, 60, 6, 5), (2, 1, 4, 5),
+                                                   (3, 0, 4, 5), (4, 300, 4, 20)])
 def test_peaks_merge_duplicates_and_answer_nearest_queries_exactly(seed: int, n: int,
-                                                                   bucket: int) -> None:
+                                                                   bucket: int,
+                                                                   t_steps: int) -> None:
+    """Also: ``pos`` in its documented order (step, rank within the bucket, bucket in raster
+    order), float64 from float32 input, 20 steps (sort keys beyond 16 bits), one query."""
     rng = np.random.default_rng(seed)
-    t_steps = 5
     pos = rng.uniform(-3.0, 259.0, (n, 2))
     step = rng.integers(0, t_steps, n)
     if n >= 60:  # plateau duplicates: the same 1/1024 px square, and one just outside it
@@ -43,6 +46,17 @@ def test_peaks_merge_duplicates_and_answer_nearest_queries_exactly(seed: int, n:
     pk = Peaks(pos, step, t_steps, bucket)
     kept = _kept(pos, step)
     assert len(pk.pos) == len(kept)
+    seen: dict[tuple, int] = {}
+    order = []
+    for i in kept:
+        bx, by = math.floor(pos[i, 0] / bucket), math.floor(pos[i, 1] / bucket)
+        rank = seen.get((int(step[i]), bx, by), 0)
+        seen[(int(step[i]), bx, by)] = rank + 1
+        order.append((int(step[i]), rank, by, bx, i))
+    want = [i for *_, i in sorted(order)]
+    np.testing.assert_array_equal(pk.pos, pos[want].reshape(-1, 2))
+    np.testing.assert_array_equal(pk.step, step[want])
+    assert Peaks(pos.astype(np.float32), step, t_steps, bucket).pos.dtype == np.float64
     assert sorted(map(tuple, np.c_[pk.step, pk.pos])) == sorted(
         map(tuple, np.c_[step[kept], pos[kept]]))
     assert pk.count().tolist() == np.bincount(step[kept], minlength=t_steps).tolist()
@@ -63,7 +77,10 @@ def test_peaks_merge_duplicates_and_answer_nearest_queries_exactly(seed: int, n:
                 assert pk.step[k[qi]] == t and d[qi] == math.sqrt(e[0] * e[0] + e[1] * e[1])
                 assert d[qi] >= best
             else:
-                assert d[qi] == math.inf
+                assert d[qi] == math.inf and k[qi] == -1
+        if len(queries):
+            k1, d1 = pk.nearest(t, queries[:1])  # one query alone: the same answer
+            assert k1[0] == k[0] and d1[0] == d[0]
     assert pk.nearest(0, np.zeros((0, 2)))[0].shape == (0,)
 
 
@@ -96,6 +113,11 @@ def test_ed_peaks_match_a_per_cell_loop_with_a_permuted_meta() -> None:
     loc[1, 2, 15, 7], loc[1, 0:2, 15, 7] = 0.99, 0.0  # a maximum on the last row
     loc[2, 2, 5, 5], loc[2, 2, 5, 6] = 0.8, 0.8  # a plateau: both kept
     loc[2, 2, 9, 9] = 0.15  # exactly the threshold
+    loc[2, 2, 8:11, 8:11][loc[2, 2, 8:11, 8:11] > 0.15] = 0.1  # ... and a maximum
+    loc[1, :, 4, 0] = [-0.5, 0.0, 1.0]  # votes exactly on the raster's edges: kept
+    loc[1, :, 4, 1] = [0.0, 0.0, 0.0]
+    loc[1, :, 9, 15] = [0.5, 0.0, 1.0]
+    loc[1, :, 9, 14] = [0.0, 0.0, 0.0]
     cfg = DecoderConfig(mode="ed")
     want = _ed_reference(loc, spec, cfg.peak_threshold)
     pk = find_all_peaks(loc, spec, cfg)
@@ -107,3 +129,21 @@ def test_ed_peaks_match_a_per_cell_loop_with_a_permuted_meta() -> None:
     pk2 = find_all_peaks(np.ascontiguousarray(loc[:, [2, 1, 0]]), spec, cfg, meta)
     np.testing.assert_array_equal(pk2.pos, pk.pos)
     np.testing.assert_array_equal(pk2.step, pk.step)
+
+
+def test_field_peaks_of_float64_or_permuted_fields_and_buckets_as_wide_as_the_gate() -> None:
+    rng = np.random.default_rng(5)
+    loc = np.zeros((4, 3, 64, 64), np.float32)
+    on = rng.random((4, 64, 64)) < 0.02
+    loc[:, 0:2] = rng.uniform(-1, 1, (4, 2, 64, 64))
+    loc[:, 2] = np.where(on, rng.uniform(0.3, 1.0, (4, 64, 64)), 0)
+    cfg = DecoderConfig(peak_threshold=0.02)
+    want = find_all_peaks(loc, cfg=cfg)
+    assert len(want.pos) > 20
+    for got in (find_all_peaks(loc.astype(np.float64), cfg=cfg),
+                find_all_peaks(np.ascontiguousarray(loc[:, [2, 1, 0]]), cfg=cfg,
+                               meta=FieldMeta("localization", ("p", "dy", "dx")))):
+        np.testing.assert_array_equal(got.pos, want.pos)
+        np.testing.assert_array_equal(got.step, want.step)
+    for gate in (0.5, 4.0, 9.0, 12.5):
+        assert find_all_peaks(loc, cfg=DecoderConfig(gate_px=gate)).bucket_px >= gate
