@@ -276,7 +276,11 @@ def test_head_inputs_and_state_without_constant_buffers() -> None:
     assert own.mlp[0].in_features == 25
     ctx = AgentHead(6, ReadoutConfig(context_channels=4, patch=3), 8, 12, 256)
     assert ctx.mlp[0].in_features == 25 + 36
-    assert "offsets_px" not in ctx.state_dict() and "offsets_px" in dict(ctx.named_buffers())
+    assert "offsets_norm" not in ctx.state_dict()
+    # 0.8 m = 8 px apart, in grid_sample's units of 2 / 256 per pixel
+    torch.testing.assert_close(dict(ctx.named_buffers())["offsets_norm"],
+                               patch_offsets(3, 8.0) * (2.0 / 256), atol=0, rtol=0)
+    assert dict(ctx.named_buffers())["offsets_norm"][0].tolist() == [-0.0625, -0.0625]
     rcfg = ReadoutConfig(context_channels=4, patch=3)
     net = ReadoutNet(NetConfig(variant="i3", enc_channels=8, dec_channels=8), rcfg)
     assert net.readout_cfg is rcfg
