@@ -11,7 +11,7 @@
 # exported. `python scripts/ablation_table.py` prints the table.
 # Usage: scripts/ablation_readout.sh [JOBS...]   (a job is "variant seed split [flags]")
 #   PARALLEL (2) runs at a time; BF16= (set and empty) trains in fp32 instead of bf16 autocast, for
-#   CPUs without bf16 matrix units (bf16 is ~13x slower than fp32 on this AMD EPYC, which has none)
+#   CPUs without bf16 matrix units (bf16 autocast is ~5x slower than fp32 on an AMD EPYC without them: README "Training")
 set -euo pipefail
 cd "$(dirname "$0")/.."
 EPOCHS=${EPOCHS:-4}
