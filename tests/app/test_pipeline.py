@@ -22,7 +22,7 @@ from app.limits import MAX_ERRORS, error
 from app.pipeline import PlanError, ScenePlan, plan_request, plan_scenes
 from app.schemas import PredictRequest
 from app.store import Scene
-from app.tiling import Histories
+from app.tiling import Histories, TooManyWindows
 from ssp.core.geometry import RasterSpec, Window
 
 SPEC = RasterSpec()  # 25.6 m windows, diamond reach 10 px = 1 m
@@ -244,6 +244,8 @@ def test_a_scene_spread_over_more_windows_than_are_left() -> None:
     with pytest.raises(PlanError) as e:
         plan_scenes(plans, model(), [None, bundle()], settings(max_windows=3))
     assert e.value.errors == [_window_error(1 + 1 + 3, 3, 1)]
+    # the window planner was stopped at the one window left, not run over the whole spread
+    assert isinstance(e.value.__cause__, TooManyWindows) and e.value.__cause__.limit == 1
     # with one cell fewer outside the bundle, 1 + 1 + 2 windows fit a limit of 4 exactly
     plans = [scene_plan([walk((0.0, 0.0))]),
              scene_plan([walk((110.0, 210.0)), *far[:2]], scene_id="plaza")]

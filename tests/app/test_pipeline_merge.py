@@ -107,10 +107,10 @@ def test_model_answers_come_back_in_request_order(layout: str) -> None:
 
 def test_one_window_whose_rows_are_in_another_order() -> None:
     sp = plan([walk((1.0, 1.0)), walk((2.0, 2.0)), walk((3.0, 3.0))])
-    # agent 0 in row 0, agent 1 in row 2, agent 2 in row 1
-    sp.assign, sp.slot = np.zeros(3, np.int64), np.array([0, 2, 1])
-    pos = np.stack([np.add(p, KK * [0.1, 0.0]) for p in [(1.0, 1.0), (3.0, 3.0), (2.0, 2.0)]])
-    out = WindowOutput(pos, np.array([[0.1], [0.3], [0.2]]).repeat(12, 1), np.zeros(3, bool),
+    # agent 0 in row 2, agent 1 in row 0, agent 2 in row 1: none in its own row
+    sp.assign, sp.slot = np.zeros(3, np.int64), np.array([2, 0, 1])
+    pos = np.stack([np.add(p, KK * [0.1, 0.0]) for p in [(2.0, 2.0), (3.0, 3.0), (1.0, 1.0)]])
+    out = WindowOutput(pos, np.array([[0.2], [0.3], [0.1]]).repeat(12, 1), np.zeros(3, bool),
                        np.full(3, -1))
     ans = merge_scene(sp, [out], _Pred())
     np.testing.assert_allclose(ans.positions[:, 0], [[1.1, 1.0], [2.1, 2.0], [3.1, 3.0]])
@@ -237,7 +237,7 @@ def test_answers_are_rounded_and_clipped_and_the_outputs_left_as_they_are(layout
     sp = plan([walk((1.0, 1.0)), walk((2.0, 2.0))])
     rows = model_rows(2)
     rows["pos"][:] = [1.123456, 2.987654]
-    rows["conf"][:, :5] = [1.00004, 0.56789, -0.00003, 1.2, 0.12344]
+    rows["conf"][:, :5] = [1.00004, 0.56789, -0.001, 1.2, 0.12344]
     outputs = lay_out(sp, rows, layout)
     before = [(o.positions_m.copy(), o.confidence.copy(), o.covariance_m2.copy())
               for o in outputs]
@@ -257,8 +257,9 @@ def test_a_fallback_covariance_that_is_not_finite_is_an_error(bad: float) -> Non
     is not finite."""
     sp = plan([single((1.0, 1.0))])
     outputs = lay_out(sp, model_rows(1), "one window")
-    with pytest.raises(RuntimeError, match="non-finite prediction left after the fallbacks"):
+    with pytest.raises(RuntimeError) as e:
         merge_scene(sp, outputs, _Pred(CALIBRATED, cv_bad=bad))
+    assert str(e.value) == "non-finite prediction left after the fallbacks"
 
 
 def test_reason_of_a_lost_chain_counts_steps_from_one() -> None:
