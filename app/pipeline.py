@@ -61,9 +61,12 @@ class PlanError(ValueError):
 
     @classmethod
     def of(cls, errors: list[dict[str, Any]]) -> PlanError:
-        """From errors in pydantic's format (:func:`app.limits.error`)."""
+        """From errors in pydantic's format (:func:`app.limits.error`), each kept whole (the
+        first one's ``ctx`` too)."""
         first = errors[0]
-        return cls(first["loc"], first["msg"], first["type"], errors[1:])
+        err = cls(first["loc"], first["msg"], first["type"], errors[1:])
+        err.errors[0] = dict(first)
+        return err
 
 
 @dataclass

@@ -125,6 +125,8 @@ def test_plan_error_of_a_list_keeps_every_error_in_order() -> None:
     first = e.errors[0]
     assert (first["type"], first["loc"], first["msg"], first["input"]) == (
         "too_many_windows", ("body", "scenes", 1, "agents"), "needs 5 windows", None)
+    assert first == errs[0]  # its ctx too: {"needed": 5, "max_windows": 3}
+    assert first["ctx"] == {"needed": 5, "max_windows": 3}
     assert e.errors[1:] == errs[1:] and len(e.errors) == 3
     one = PlanError.of(errs[1:2])
     assert len(one.errors) == 1 and one.errors[0]["msg"] == "fast"
@@ -217,7 +219,7 @@ def test_a_bundle_that_does_not_fit_the_model_is_a_scene_incompatible_error(scen
 
 def _window_error(needed: int, limit: int, scene: int) -> dict:
     return {"type": "too_many_windows", "loc": ("body", "scenes", scene, "agents"),
-            "input": None,
+            "input": None, "ctx": {"needed": needed, "max_windows": limit},
             "msg": f"the request needs {needed} windows of 25.6 m, all scenes together (one per "
                    f"scene, more where agents are spread out); the limit is {limit} windows per "
                    "request"}
