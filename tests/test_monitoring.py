@@ -132,6 +132,9 @@ def prom(service_url: str) -> Iterator[LocalPrometheus]:
             _traffic(service_url, 8)
             time.sleep(0.3)
         time.sleep(2.5)  # the last requests scraped and the rules evaluated on them
+        # the end of the traffic, for queries whose window must still hold it however long
+        # the tests before them take (a 30 s rate is 0 once the traffic is 30 s old)
+        p.traffic_end_s = time.time()  # type: ignore[attr-defined]
         yield p
 
 
@@ -173,7 +176,8 @@ def test_every_dashboard_query_runs_and_returns_data(prom: LocalPrometheus) -> N
             empty.append((title, expr))
     assert not empty, empty
     fallbacks = prom.query(substitute(
-        'sum by (reason) (rate(ssp_fallbacks_total{job="$job"}[$__rate_interval]))'))
+        'sum by (reason) (rate(ssp_fallbacks_total{job="$job"}[$__rate_interval]))'),
+        at=prom.traffic_end_s)  # type: ignore[attr-defined]
     assert any(float(r["value"][1]) > 0 for r in fallbacks), fallbacks  # ssp-lost answered
 
 
