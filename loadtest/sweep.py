@@ -454,7 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scrape interval of that Prometheus (s)")
     p.add_argument("--latency-calls", type=int, default=40,
                    help="calls per point of loadtest/added_latency.py (0: not run; --quick: 8)")
-    p.add_argument("--stage-repeats", type=int, default=5,
+    p.add_argument("--stage-repeats", type=int, default=20,
                    help="repeats of bench/bench_stages.py at 1 and 1024 agents, after the "
                         "service is stopped (0: not run; --quick: 2)")
     p.add_argument("--update-docs", default=None, metavar="MD",
