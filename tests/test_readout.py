@@ -17,7 +17,6 @@ from ssp.models.ssp.readout import (
     AgentHead,
     ReadoutConfig,
     ReadoutNet,
-    from_heading,
     gaussian_nll,
     heading_frame,
     patch_offsets,
@@ -26,6 +25,14 @@ from ssp.models.ssp.readout import (
 )
 
 PX_M = 0.1
+
+
+def from_heading(d: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """The inverse of :func:`to_heading` (heading frame -> world axes), written out as the
+    reference the head's positions are checked against (the head inlines it)."""
+    shape = [cos.shape[0], cos.shape[1]] + [1] * (d.dim() - 3)
+    c, s = cos.view(shape), sin.view(shape)
+    return torch.stack([c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1]], dim=-1)
 
 
 def _tracks(rng: np.random.Generator, n: int, gaps: bool = True) -> np.ndarray:

@@ -118,13 +118,6 @@ def to_heading(d: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
     return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], dim=-1)
 
 
-def from_heading(d: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    """Inverse of :func:`to_heading`."""
-    shape = [cos.shape[0], cos.shape[1]] + [1] * (d.dim() - 3)
-    c, s = cos.view(shape), sin.view(shape)
-    return torch.stack([c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1]], dim=-1)
-
-
 def patch_offsets(patch: int, spacing: float) -> Tensor:
     """``[P*P, 2]`` offsets of the sampling grid in the heading frame (same unit as
     ``spacing``), centred on the agent, row-major over (along, across)."""
