@@ -175,13 +175,15 @@ def main() -> None:
               "observed displacement <= 0.05 m.\n")
         print(calibration_tails.markdown(tails))
     if calibration_families.OUT.is_file():
+        fams = json.loads(calibration_families.OUT.read_text())
+        worst = ", ".join(f"{f} {r['worst']:.3f} (pooled NLL {r['pooled']['nll']:.2f})"
+                          for f, r in fams.items())
         print("\nRicher calibrations, each fitted on the split's val files and scored on its test "
               "files (the modelled agents; inside 50 % / inside 90 % / NLL; `python "
               "scripts/calibration_families.py`, docs/calibration_families.json): a factor per "
               "step and speed group chosen to balance the two misses, or a base covariance "
-              "that grows with speed. Neither brings both ellipses within 5 points on every "
-              "split, and both lose NLL against the served calibration.\n")
-        print(calibration_families.markdown(json.loads(calibration_families.OUT.read_text())))
+              f"that grows with speed. The largest miss of either ellipse: {worst}.\n")
+        print(calibration_families.markdown(fams))
     if ablation_table.JSON.is_file():
         print("\n" + ablation_table.markdown(json.loads(ablation_table.JSON.read_text()),
                                              rows["cv"]))

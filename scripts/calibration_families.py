@@ -31,17 +31,16 @@ import numpy as np
 import torch
 
 from ssp.core.calibration import (
-    BLEND_LAMBDAS,
     apply_scales,
+    best_blend,
     calibration_block,
     chi2_2,
     coverage,
-    fit_scales,
-    heading,
+    cv_covariance,
+    heading_moments,
     mahalanobis2,
     model_covariance,
     nll,
-    rotate,
 )
 from ssp.core.tracks import last_two
 from ssp.data.ethucy import SPLITS
@@ -83,37 +82,17 @@ def speed_groups(val: tuple, test: tuple, block: dict[str, Any]) -> np.ndarray:
     return model_covariance(ct, ot, unscaled) * factors[gt][..., None]
 
 
-def _speed_base(err: np.ndarray | None, obs: np.ndarray, shape: dict | None = None
-                ) -> tuple[np.ndarray, dict]:
-    """Heading-frame covariance per unit of ``(speed + offset)^2``: fitted on ``err`` when
-    ``shape`` is None, then applied to ``obs``'s agents."""
-    cos, sin, moving = heading(obs)
-    f = (speed(obs) + SPEED_OFFSET_M) ** 2
-    if shape is None:
-        assert err is not None
-        e = err / np.sqrt(f)[:, None, None]
-        along = cos[:, None] * e[..., 0] + sin[:, None] * e[..., 1]
-        across = -sin[:, None] * e[..., 0] + cos[:, None] * e[..., 1]
-        shape = {"along": (along[moving] ** 2).mean(0), "across": (across[moving] ** 2).mean(0),
-                 "still": (e[~moving] ** 2).sum(-1).mean(0) / 2}
-    aa = np.where(moving[:, None], shape["along"], shape["still"]) * f[:, None]
-    cc = np.where(moving[:, None], shape["across"], shape["still"]) * f[:, None]
-    return rotate(aa, cc, cos, sin), shape
-
-
 def speed_scaled(val: tuple, test: tuple) -> np.ndarray:
-    """The speed-scaled blend (module docstring), weight by val NLL, 90 % factors per step."""
+    """The speed-scaled blend (module docstring), weight by val NLL, 90 % factors per step:
+    the heading-frame moments of the val errors per unit of ``f = (speed + offset)^2``, served
+    as the constant-velocity covariance of those moments times each agent's ``f``."""
     (ev, cv, ov), (_, ct, ot) = val, test
-    base_v, shape = _speed_base(ev, ov)
-    base_t, _ = _speed_base(None, ot, shape)
-    best = None
-    for lam in BLEND_LAMBDAS:
-        scales = fit_scales(ev, cv + lam * base_v)
-        score = float(nll(ev, apply_scales(cv + lam * base_v, scales)).mean())
-        if best is None or score < best[0]:
-            best = (score, lam, scales)
-    assert best is not None
-    return apply_scales(ct + best[1] * base_t, best[2])
+    fv, ft = ((speed(o) + SPEED_OFFSET_M) ** 2 for o in (ov, ot))
+    shape = {**heading_moments(ov, ev / np.sqrt(fv)[:, None, None]), "scales": None}
+    base_v, base_t = (cv_covariance(o, shape, ev.shape[1], scaled=False) * f[:, None, None]
+                      for o, f in ((ov, fv), (ot, ft)))
+    best = best_blend(ev, cv, base_v)
+    return apply_scales(ct + best["lambda"] * base_t, best["scales"])
 
 
 def scores(err: np.ndarray, cov: np.ndarray) -> dict[str, float]:

@@ -155,13 +155,20 @@ def fit_model_calibration(err: np.ndarray, cov: np.ndarray, obs: np.ndarray
     ``{"lambda", "along", "across", "still", "scales", "val_nll"}``."""
     shape = heading_moments(obs, err)
     base = cv_covariance(obs, {**shape, "scales": None}, err.shape[1], scaled=False)
+    return {**shape, **best_blend(err, cov, base)}
+
+
+def best_blend(err: np.ndarray, cov: np.ndarray, base: np.ndarray) -> dict[str, Any]:
+    """The weight ``lambda`` of :data:`BLEND_LAMBDAS` whose ``cov + lambda * base`` (``[n, T,
+    3]``), scaled per step to hold the 90 % ellipse of ``err`` (:func:`fit_scales`), has the
+    lowest mean NLL: ``{"lambda", "scales", "val_nll"}``."""
     best: dict[str, Any] | None = None
     for lam in BLEND_LAMBDAS:
         blended = cov + lam * base
         scales = fit_scales(err, blended)
         score = float(nll(err, apply_scales(blended, scales)).mean())
         if best is None or score < best["val_nll"]:
-            best = {"lambda": lam, **shape, "scales": scales, "val_nll": score}
+            best = {"lambda": lam, "scales": scales, "val_nll": score}
     assert best is not None
     return best
 
