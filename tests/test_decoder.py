@@ -496,3 +496,13 @@ def test_config_dict_round_trip() -> None:
     assert DecoderConfig.from_dict(cfg.to_dict()) == cfg
     assert DecoderConfig.from_dict({**cfg.to_dict(), "future_key": 3}) == cfg
     assert DecoderConfig.from_dict({}) == DecoderConfig()
+
+
+@pytest.mark.parametrize("bad", [{"nms_radius_px": 0}, {"nms_radius_px": -1},
+                                 {"nms_radius_px": 1.5}, {"nms_radius_px": True},
+                                 {"sigma_px": 0.0}, {"sigma_px": float("nan")}])
+def test_config_refuses_a_radius_below_one_and_a_sigma_not_above_zero(bad: dict) -> None:
+    name = next(iter(bad))
+    with pytest.raises(ValueError, match=name):
+        DecoderConfig(**bad)
+    assert DecoderConfig(nms_radius_px=1, sigma_px=0.5).nms_radius_px == 1

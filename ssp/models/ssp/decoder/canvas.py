@@ -20,9 +20,6 @@ from .workspace import _Buffers
 _BANDS = (4,)  # numbers of column bands tried for the canvas layout
 
 
-_BANDS = (4,)  # numbers of column bands tried for the canvas layout
-
-
 def _kept_rows(ridx: np.ndarray, n_strips: int, n_e: int, margin: int) -> np.ndarray:
     """Flat ``strip * n_e + e`` indices (sorted) of the rows within ``margin`` of a footprint
     row; ``ridx`` holds each vote's top footprint row (the row below is a footprint row too)."""
@@ -81,7 +78,7 @@ def _field_peaks(loc: np.ndarray, spec: RasterSpec, cfg: DecoderConfig, ws: _Buf
         return np.zeros((0, 2)), np.zeros(0, np.intp)
     x0, y0, st, wts = splat_in
     n_e = size + 2  # extended coordinates e = u + 1 (rows: v + 1) include the border
-    n_bands, width, col, ridx, kflat, core, offs_c, y0, wts = _layout(
+    n_bands, width, col, ridx, kflat, core, offs_c, wts = _layout(
         x0, y0, st, wts, t_steps, size, mr, mc, nms)
     crow, height, row_v, row_s = _rows(kflat, n_e, gap, nms, size)
     rowmap = np.zeros(kflat[-1] // n_e * n_e + n_e, np.intp)
@@ -134,7 +131,7 @@ def _layout(x0: np.ndarray, y0: np.ndarray, st: np.ndarray, wts: list[np.ndarray
     """The canvas layout with the smallest area (one strip per step, or per column band of a
     step): ``(n_bands, width, canvas column of each footprint, extended row index of each,
     kept extended rows, per band its first and last peak column, per band the extended column
-    of canvas column 0, y0, wts)`` (footprints duplicated into a neighbouring band)."""
+    of canvas column 0, wts)`` (footprints duplicated into a neighbouring band)."""
     x_lo, x_hi = int(x0.min()), int(x0.max())
     n_e = size + 2
     e0 = x0 + 1  # footprint columns e0, e0 + 1
@@ -172,9 +169,8 @@ def _layout(x0: np.ndarray, y0: np.ndarray, st: np.ndarray, wts: list[np.ndarray
         offs_c = bands * bw - mc - 1
         core = np.stack([np.maximum(bands * bw, 1), np.minimum((bands + 1) * bw - 1, size)], -1)
         col = e0[vi] - offs_c[band]
-        y0 = y0[vi]
         wts = [wc.take(vi) for wc in wts]
-    return n_bands, width, col, ridx, kflat, core, offs_c, y0, wts
+    return n_bands, width, col, ridx, kflat, core, offs_c, wts
 
 
 def _rows(kflat: np.ndarray, n_e: int, gap: int, nms: int, size: int

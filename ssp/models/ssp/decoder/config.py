@@ -18,7 +18,8 @@ class DecoderConfig:
     """Decoder thresholds (recorded in every model manifest). Distances in pixels (0.1 m).
 
     ``peak_threshold`` must be > 0 (values <= 0 act as the smallest positive float32: a pixel
-    with H = 0 is never a peak).
+    with H = 0 is never a peak). ``nms_radius_px`` must be >= 1 (0 would make every pixel
+    above the threshold a peak) and ``sigma_px`` > 0: ``ValueError`` otherwise.
     """
 
     mode: Literal["field", "ed"] = "field"
@@ -28,6 +29,13 @@ class DecoderConfig:
     nms_radius_px: int = 2
     assoc_threshold: float = 0.2
     gate_px: float = 4.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.nms_radius_px, bool) or int(self.nms_radius_px) != self.nms_radius_px \
+                or self.nms_radius_px < 1:
+            raise ValueError(f"nms_radius_px must be an integer >= 1, got {self.nms_radius_px!r}")
+        if not self.sigma_px > 0:
+            raise ValueError(f"sigma_px must be > 0, got {self.sigma_px!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
