@@ -77,7 +77,8 @@ bench-stages: install
 # block (with --prometheus: the server-side quantiles Prometheus computes beside
 # locust's); <= 15 min. LOADTEST_ARGS for more options (e.g. --models ssp-all).
 loadtest: install prometheus-tools
-	$(BIN)/python loadtest/sweep.py --prometheus --update-docs docs/performance.md $(LOADTEST_ARGS)
+	$(BIN)/python loadtest/sweep.py --prometheus --sat-workers 2 --update-docs docs/performance.md \
+	  $(LOADTEST_ARGS)
 
 loadtest-quick: install
 	$(BIN)/python loadtest/sweep.py --quick $(LOADTEST_ARGS)

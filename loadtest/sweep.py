@@ -15,7 +15,8 @@ Steps (all on loopback, a free port picked at start):
    locust's client-side numbers;
 3. per model, throughput at saturation: ``--sat-users`` users sending ``--sat-agents``-agent
    scenes for ``--sat-s`` seconds, with dynamic batching on, then again after restarting the
-   service with ``SSP_BATCHING=false``;
+   service with ``SSP_BATCHING=false``; with ``--sat-workers W`` (``make loadtest``: 2) once
+   more, batching on, as ``W`` worker processes of one torch thread each (docs/operations.md);
 4. the added latency of 1023 more agents, JSON ``/predict``, the binary ``/v2`` path and
    Social-LSTM, interleaved (``loadtest/added_latency.py``, ``--latency-calls`` per point, its
    own service; ``added_latency.json``);
@@ -412,11 +413,13 @@ def machine_info() -> dict[str, Any]:
             "torch_threads_default": threads, "os": platform.platform(), "git_commit": commit}
 
 
-def estimate_s(n_models: int, n_points: int, point_s: float, sat_s: float, sat: bool) -> float:
+def estimate_s(n_models: int, n_points: int, point_s: float, sat_s: float, sat: bool,
+               sat_workers: int = 0) -> float:
     """Expected wall time of a sweep (seconds), checked against ``--max-minutes``."""
-    starts = 2 if sat else 1
-    runs = n_models * (3 if sat else 1)
-    return (n_models * n_points * point_s + (2 * n_models * sat_s if sat else 0.0)
+    sat_modes = (3 if sat_workers > 1 else 2) if sat else 0
+    starts = 1 + (sat_modes - 1 if sat else 0)
+    runs = n_models * (1 + sat_modes)
+    return (n_models * n_points * point_s + sat_modes * n_models * sat_s
             + starts * STARTUP_S + runs * RUN_OVERHEAD_S)
 
 
@@ -447,6 +450,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "loadtest/results/<UTC date_time>)")
     p.add_argument("--workers", type=int, default=1,
                    help="worker processes of the service (python -m app, SSP_WORKERS)")
+    p.add_argument("--sat-workers", type=int, default=0, metavar="W",
+                   help="also a saturation run, batching on, with W worker processes of one "
+                        "torch thread each (the 2-core pod of docs/operations.md: 2; 0 or 1: "
+                        "none)")
     p.add_argument("--prometheus", action="store_true",
                    help="run a local Prometheus (OS package) scraping the service and report "
                         "its quantiles beside locust's")
@@ -511,7 +518,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.error("none of %s in %s", wanted, store)
         return 2
     sat = not args.no_saturation
-    est = estimate_s(len(models), len(args.points), args.point_s, args.sat_s, sat)
+    est = estimate_s(len(models), len(args.points), args.point_s, args.sat_s, sat,
+                     args.sat_workers)
     est += added_latency.estimate_s(args.latency_calls)
     est += stages.ESTIMATE_S if args.stage_repeats > 0 else 0.0
     if est > args.max_minutes * 60:
@@ -546,6 +554,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                                        args.prometheus, scrape_s) as prom):
             for m in models:
                 satr[m]["off"] = saturation(args, url, prom, out / f"{m}_sat_batching-off", m)
+    if sat and args.sat_workers > 1:
+        w = args.sat_workers
+        env = {"SSP_TORCH_THREADS": "1", "OMP_NUM_THREADS": "1"}
+        with (service(store, models, True, out / f"service_{w}-workers.log", extra_env=env,
+                      workers=w) as url,
+              promstats.prometheus_for(url, out / f"prometheus_{w}-workers.log",
+                                       args.prometheus, scrape_s) as prom):
+            for m in models:
+                satr[m][f"on, {w} workers"] = saturation(args, url, prom,
+                                                         out / f"{m}_sat_{w}-workers", m)
     added = added_latency.for_sweep(store, manifests, args.latency_calls, out)
     stage_md = stages.stage_tables(store, manifests, args.stage_repeats, out)
     elapsed = time.time() - t_start
@@ -559,7 +577,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                "settings": {"points": args.points, "point_s": args.point_s,
                             "warmup_s": args.warmup_s, "sat_users": args.sat_users,
                             "sat_agents": args.sat_agents, "sat_s": args.sat_s,
-                            "workers": args.workers, "latency_calls": args.latency_calls,
+                            "workers": args.workers, "sat_workers": args.sat_workers,
+                            "latency_calls": args.latency_calls,
                             "stage_repeats": args.stage_repeats},
                "models": {m: {"version": manifests[m].get("version"),
                               "kind": manifests[m].get("kind", "ssp"),
@@ -629,8 +648,12 @@ def render_summary(summary: dict[str, Any], tables: dict[str, dict[int, PointSta
                   "span, warm-up left out to one scrape interval), beside locust's client-side "
                   "numbers, ms:", "", promstats.markdown_prometheus(tables, prom), ""]
     if sat:
-        lines += ["Throughput at saturation, dynamic batching on (`SSP_BATCHING=true`) and off "
-                  "(`SSP_BATCHING=false`, service restarted):", "",
+        w = st.get("sat_workers", 0)
+        more = (f"; `on, {w} workers`: batching on, `SSP_WORKERS={w}` processes of one torch "
+                "thread each, the pod of docs/operations.md" if w and w > 1 else "")
+        lines += ["Throughput at saturation, one worker process, dynamic batching on "
+                  "(`SSP_BATCHING=true`) and off (`SSP_BATCHING=false`, service restarted)"
+                  + more + ":", "",
                   markdown_throughput(sat, st["sat_users"], st["sat_agents"]), ""]
     return "\n".join(lines)
 

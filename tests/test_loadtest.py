@@ -188,3 +188,17 @@ def test_throughput_p95_and_prometheus_columns(tmp_path: Path) -> None:
     r.update(prometheus_p50_ms=190.0, prometheus_p95_ms=300.0)
     md = sweep.markdown_throughput({"m": {"on": r}}, 8, 21)
     assert "p95 ms (Prometheus) |" in md and md.endswith("| 200.0 | 290.0 | 190.0 | 300.0 |")
+
+
+def test_a_saturation_run_with_workers_adds_one_start_and_a_run_per_model() -> None:
+    base = sweep.estimate_s(2, 5, 20.0, 30.0, True)
+    assert base == pytest.approx(2 * 5 * 20.0 + 2 * 2 * 30.0 + 2 * sweep.STARTUP_S
+                                 + 6 * sweep.RUN_OVERHEAD_S)
+    more = sweep.estimate_s(2, 5, 20.0, 30.0, True, sat_workers=2)
+    assert more - base == pytest.approx(2 * 30.0 + sweep.STARTUP_S + 2 * sweep.RUN_OVERHEAD_S)
+    assert sweep.estimate_s(2, 5, 20.0, 30.0, True, sat_workers=1) == base
+    none = sweep.estimate_s(2, 5, 20.0, 30.0, False)
+    assert sweep.estimate_s(2, 5, 20.0, 30.0, False, sat_workers=2) == none
+    r = {"scenes_per_s": 81.234, "requests": 1600, "failures": 0, "p50_ms": 95.0, "p95_ms": 140.0}
+    md = sweep.markdown_throughput({"m": {"on": dict(r), "on, 2 workers": dict(r)}}, 8, 21)
+    assert md.splitlines()[-1] == "| m | on, 2 workers | 81.23 | 1600 | 0 | 95.0 | 140.0 |"
