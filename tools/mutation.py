@@ -137,7 +137,9 @@ def run_module(path: str, cfg: dict, jobs: int, budget_s: float) -> str:
         names = [k for k, v in selected(path, codes, cfg).items() if v is None]
         if not names:
             return "nothing left to try"
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+           # tests/conftest.py then runs each mutant's tests fastest first
+           "SSP_MUTATION_STATS": str(workdir(path) / "mutants" / "mutmut-stats.json")}
     cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(jobs), *names]
     print(f"+ (cd {workdir(path).relative_to(REPO)} && mutmut run --max-children {jobs} "
           f"[{len(names) or 'all'} mutants])", flush=True)
@@ -253,7 +255,9 @@ def main(argv: list[str] | None = None) -> int:
                 ended[path] = "budget spent before it"
                 continue
             prepare(path, text, cfg)
-            ended[path] = run_module(path, cfg, args.jobs, left)
+            t_mod = time.monotonic()
+            ended[path] = (f"{run_module(path, cfg, args.jobs, left)} in "
+                           f"{(time.monotonic() - t_mod) / 60:.1f} min")
             print(f"  {path}: {ended[path]}", flush=True)
     os.chdir(REPO)
     text_out = report(modules, cfg, ended, (time.monotonic() - t0) / 60,
