@@ -75,7 +75,8 @@ bench-stages: install
 # Load test (loadtest/README.md): starts the service on a free loopback port, runs locust for
 # ssp-all and slstm-all, then loadtest/added_latency.py (as `make latency`), writes loadtest/results/<UTC date_time>/ and docs/performance.md's
 # block (with --prometheus: the server-side quantiles Prometheus computes beside
-# locust's); <= 15 min. LOADTEST_ARGS for more options (e.g. --models ssp-all).
+# locust's; saturation also as 2 workers of one torch thread); <= 15 min. LOADTEST_ARGS
+# for more options (e.g. --models ssp-all).
 loadtest: install prometheus-tools
 	$(BIN)/python loadtest/sweep.py --prometheus --sat-workers 2 --update-docs docs/performance.md \
 	  $(LOADTEST_ARGS)
