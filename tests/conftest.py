@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 from collections.abc import Iterator
@@ -53,23 +52,7 @@ LONG_FILES = (
 TESTS = Path(__file__).resolve().parent
 
 
-def _mutation_durations() -> dict[str, float]:
-    """Per test id, its time in mutmut's stats run, when ``tools/mutation.py`` runs mutmut
-    (``SSP_MUTATION_STATS`` names that run's ``mutmut-stats.json``); else empty."""
-    path = os.environ.get("SSP_MUTATION_STATS")
-    if not path:
-        return {}
-    try:
-        return dict(json.loads(Path(path).read_text())["duration_by_test"])
-    except (OSError, ValueError, KeyError):  # not written yet: the stats run itself
-        return {}
-
-
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    durations = _mutation_durations()
-    if durations:  # a mutant's tests, fastest first: pytest -x stops at the cheapest failure
-        items.sort(key=lambda item: durations.get(item.nodeid, 0.0))
-        return
     rank = {name: i for i, name in enumerate(LONG_FILES)}
 
     def key(item: pytest.Item) -> int:

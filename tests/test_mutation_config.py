@@ -8,8 +8,6 @@ import sys
 import tomllib
 from pathlib import Path
 
-import pytest
-
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tools"))
 
@@ -66,47 +64,3 @@ def test_equivalent_mutants_are_named_after_core_functions_with_a_reason() -> No
         assert name.rsplit(".", 1)[0] in mods, name
         assert len(reason) > 20, name
 
-
-def _tests_conftest():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("tests_conftest_copy",
-                                                  REPO / "tests" / "conftest.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_under_mutation_a_mutants_tests_run_fastest_first(tmp_path: Path, monkeypatch) -> None:
-    import json
-    from types import SimpleNamespace
-
-    conftest = _tests_conftest()
-    items = [SimpleNamespace(nodeid=n, path=REPO / n.split("::")[0])
-             for n in ("tests/b.py::slow", "tests/app/test_demo.py::t", "tests/a.py::fast")]
-    stats = tmp_path / "mutmut-stats.json"
-    monkeypatch.setenv("SSP_MUTATION_STATS", str(stats))
-    conftest.pytest_collection_modifyitems(items)  # no stats yet (mutmut's stats run)
-    assert [i.nodeid for i in items][0] == "tests/app/test_demo.py::t"  # LONG_FILES first
-    stats.write_text(json.dumps({"duration_by_test": {"tests/b.py::slow": 2.0,
-                                                      "tests/a.py::fast": 0.1,
-                                                      "tests/app/test_demo.py::t": 0.5}}))
-    conftest.pytest_collection_modifyitems(items)
-    assert [i.nodeid for i in items] == ["tests/a.py::fast", "tests/app/test_demo.py::t",
-                                         "tests/b.py::slow"]
-    # tools/mutation.py names the stats file of the module's folder
-    env: dict[str, str] = {}
-
-    def popen(*args: object, **kwargs: dict) -> None:
-        env.update(kwargs["env"])
-        raise RuntimeError("not started")
-
-    monkeypatch.setattr(mutation, "REPO", tmp_path)
-    monkeypatch.setattr(mutation, "WORK", tmp_path / "build")
-    monkeypatch.setattr(mutation, "_codes", lambda path: None)
-    monkeypatch.setattr(mutation.subprocess, "Popen", popen)
-    mutation.workdir("ssp/core/geometry.py").mkdir(parents=True)
-    with pytest.raises(RuntimeError, match="not started"):
-        mutation.run_module("ssp/core/geometry.py", _cfg()[1], 1, 1.0)
-    assert env["SSP_MUTATION_STATS"] == str(tmp_path / "build" / "ssp_core_geometry"
-                                            / "mutants" / "mutmut-stats.json")

@@ -137,9 +137,7 @@ def run_module(path: str, cfg: dict, jobs: int, budget_s: float) -> str:
         names = [k for k, v in selected(path, codes, cfg).items() if v is None]
         if not names:
             return "nothing left to try"
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-           # tests/conftest.py then runs each mutant's tests fastest first
-           "SSP_MUTATION_STATS": str(workdir(path) / "mutants" / "mutmut-stats.json")}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(jobs), *names]
     print(f"+ (cd {workdir(path).relative_to(REPO)} && mutmut run --max-children {jobs} "
           f"[{len(names) or 'all'} mutants])", flush=True)
