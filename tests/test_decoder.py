@@ -148,6 +148,22 @@ def reference_peaks(loc: np.ndarray, cfg: DecoderConfig) -> np.ndarray:
     return np.array(rows).reshape(-1, 3)
 
 
+def assert_peaks_match_reference(loc: np.ndarray, cfg: DecoderConfig, min_peaks: int
+                                 ) -> np.ndarray:
+    """``find_all_peaks`` (the compact canvas) gives the full-image reference's peaks: the same
+    steps and count (at least ``min_peaks``), positions within 1e-4 px. Returns the sorted
+    ``[P, 3]`` (step, u, v)."""
+    peaks = find_all_peaks(loc, cfg=cfg)
+    got = np.concatenate([peaks.step[:, None], peaks.pos], 1)
+    ref = reference_peaks(loc, cfg)
+    assert len(ref) >= min_peaks
+    assert len(got) == len(ref)
+    got, ref = (a[np.lexsort((a[:, 1], a[:, 2], a[:, 0]))] for a in (got, ref))
+    np.testing.assert_array_equal(got[:, 0], ref[:, 0])
+    np.testing.assert_allclose(got[:, 1:], ref[:, 1:], atol=1e-4)
+    return got
+
+
 # --- synthetic inputs ---------------------------------------------------------------------
 
 def crowd(n: int, seed: int, lo: float = 20.0, hi: float = 236.0) -> np.ndarray:
@@ -306,14 +322,7 @@ def test_peaks_match_full_image(cfg: DecoderConfig, n_crowd: int) -> None:
     loc, _ = perturbed_fields(px, seed=7, clutter_rate=0.01 if n_crowd > 10 else 0.0005)
     loc[3, :, 0:2, 10:14] = [[[0.3]], [[-0.6]], [[0.9]]]  # top border votes at step 3
     loc[2, :, 62:64, 10:14] = [[[0.1]], [[0.7]], [[0.8]]]  # bottom border at step 2
-    peaks = find_all_peaks(loc, cfg=cfg)
-    got = np.concatenate([peaks.step[:, None], peaks.pos], 1)
-    ref = reference_peaks(loc, cfg)
-    assert len(ref) > 50
-    assert len(got) == len(ref)
-    got, ref = (a[np.lexsort((a[:, 1], a[:, 2], a[:, 0]))] for a in (got, ref))
-    np.testing.assert_array_equal(got[:, 0], ref[:, 0])
-    np.testing.assert_allclose(got[:, 1:], ref[:, 1:], atol=1e-4)
+    got = assert_peaks_match_reference(loc, cfg, 51)
     assert ((got[:, 1:] >= 0) & (got[:, 1:] <= SIZE)).all()
 
 
@@ -335,14 +344,8 @@ def test_peaks_match_full_image_everywhere_votes(monkeypatch: pytest.MonkeyPatch
 
     monkeypatch.setattr(cv2, "dilate", dilate)
     cfg = DecoderConfig(peak_threshold=0.05)
-    peaks = find_all_peaks(loc, cfg=cfg)
+    assert_peaks_match_reference(loc, cfg, 1001)
     assert any(whole)
-    got = np.concatenate([peaks.step[:, None], peaks.pos], 1)
-    ref = reference_peaks(loc, cfg)
-    assert len(got) == len(ref) > 1000
-    got, ref = (a[np.lexsort((a[:, 1], a[:, 2], a[:, 0]))] for a in (got, ref))
-    np.testing.assert_array_equal(got[:, 0], ref[:, 0])
-    np.testing.assert_allclose(got[:, 1:], ref[:, 1:], atol=1e-4)
 
 
 def test_plateau_is_one_peak() -> None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_decoder import reference_peaks
+from test_decoder import assert_peaks_match_reference
 
 from ssp.models.ssp.decoder import DecoderConfig, find_all_peaks
 from ssp.models.ssp.decoder.canvas import _canvas_peaks
@@ -55,17 +55,6 @@ def _vote(loc: np.ndarray, t: int, pts: list, rng: np.random.Generator) -> None:
         loc[t, 2, r, c] = rng.uniform(0.3, 1.0)
 
 
-def _assert_matches_reference(loc: np.ndarray, cfg: DecoderConfig, min_peaks: int) -> None:
-    peaks = find_all_peaks(loc, cfg=cfg)
-    got = np.concatenate([peaks.step[:, None], peaks.pos], 1)
-    ref = reference_peaks(loc, cfg)
-    assert len(ref) >= min_peaks
-    assert len(got) == len(ref)
-    got, ref = (a[np.lexsort((a[:, 1], a[:, 2], a[:, 0]))] for a in (got, ref))
-    np.testing.assert_array_equal(got[:, 0], ref[:, 0])
-    np.testing.assert_allclose(got[:, 1:], ref[:, 1:], atol=1e-4)
-
-
 @pytest.mark.parametrize("seed,n_agents", [(0, 3), (1, 10), (2, 40)])
 @pytest.mark.parametrize("cfg", [DecoderConfig(peak_threshold=1e-3),
                                  DecoderConfig(sigma_px=0.7, nms_radius_px=1,
@@ -76,7 +65,7 @@ def _assert_matches_reference(loc: np.ndarray, cfg: DecoderConfig, min_peaks: in
 def test_canvas_peaks_match_the_full_image_at_the_layouts_edges(cfg: DecoderConfig, seed: int,
                                                                  n_agents: int) -> None:
     loc = _edge_fields(seed, n_agents)
-    _assert_matches_reference(loc, cfg, 13)
+    assert_peaks_match_reference(loc, cfg, 13)
     peaks = find_all_peaks(loc, cfg=cfg)
     assert peaks.pos.dtype == np.float64 and peaks.step.dtype == np.intp
 
@@ -86,7 +75,7 @@ def test_sparse_peaks_next_to_the_gap_rows_match_the_full_image(seed: int) -> No
     """A threshold low enough that H in the zero rows between a run ending on the image's
     bottom border and the next step's run is above it, with few votes (NMS at the pixels
     above the threshold, not over the whole canvas): those rows are not image rows."""
-    _assert_matches_reference(_edge_fields(seed, 2), DecoderConfig(peak_threshold=0.004), 13)
+    assert_peaks_match_reference(_edge_fields(seed, 2), DecoderConfig(peak_threshold=0.004), 13)
 
 
 # footprints (top-left pixel -1 or size - 1) on one edge of the image and no other
@@ -108,7 +97,7 @@ def test_footprints_on_one_edge_only_drop_their_weight_outside(edge: str) -> Non
             pts.append((across, along) if edge in ("left", "right") else (along, across))
         pts.append(tuple(rng.uniform(20, 236, 2)))
         _vote(loc, t, pts, rng)
-    _assert_matches_reference(loc, DecoderConfig(peak_threshold=1e-3), 12)
+    assert_peaks_match_reference(loc, DecoderConfig(peak_threshold=1e-3), 12)
 
 
 def test_footprints_on_the_corners_keep_their_weight_inside() -> None:
@@ -120,7 +109,7 @@ def test_footprints_on_the_corners_keep_their_weight_inside() -> None:
     loc = np.zeros((len(corners), 3, G, G), np.float32)
     for t, p in enumerate(corners):
         _vote(loc, t, [p, tuple(rng.uniform(20, 236, 2))], rng)
-    _assert_matches_reference(loc, DecoderConfig(peak_threshold=1e-3), len(corners))
+    assert_peaks_match_reference(loc, DecoderConfig(peak_threshold=1e-3), len(corners))
 
 
 def test_the_field_meta_names_the_channels() -> None:
