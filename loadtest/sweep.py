@@ -416,8 +416,8 @@ def machine_info() -> dict[str, Any]:
 def estimate_s(n_models: int, n_points: int, point_s: float, sat_s: float, sat: bool,
                sat_workers: int = 0) -> float:
     """Expected wall time of a sweep (seconds), checked against ``--max-minutes``."""
-    sat_modes = (3 if sat_workers > 1 else 2) if sat else 0
-    starts = 1 + (sat_modes - 1 if sat else 0)
+    sat_modes = (3 if sat_workers > 1 else 2) if sat else 0  # service starts: one per mode
+    starts = max(1, sat_modes)
     runs = n_models * (1 + sat_modes)
     return (n_models * n_points * point_s + sat_modes * n_models * sat_s
             + starts * STARTUP_S + runs * RUN_OVERHEAD_S)

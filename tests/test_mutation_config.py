@@ -63,4 +63,3 @@ def test_equivalent_mutants_are_named_after_core_functions_with_a_reason() -> No
     for name, reason in eq.items():
         assert name.rsplit(".", 1)[0] in mods, name
         assert len(reason) > 20, name
-
