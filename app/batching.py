@@ -27,8 +27,6 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
-import torch
-
 from app import metrics
 from ssp.contracts.predictor import StagedPredictor, WindowInput, WindowOutput
 
@@ -281,18 +279,15 @@ class Batcher:
             t0 = time.perf_counter()
             tensors.append(pred.rasterise([job.items[i] for i in idx]))
             seg_ms.append({"rasterise": (time.perf_counter() - t0) * 1e3})
-        if len(tensors) == 1:
-            occ, sem, lobs = tensors[0]
-        else:
-            occ, sem, lobs = (torch.cat([t[k] for t in tensors]) for k in range(3))
+        inputs = pred.collate(tensors)  # the predictor joins its own tensors
         t1 = time.perf_counter()
-        loc, assoc = pred.forward(occ, sem, lobs)
+        outputs = pred.forward(*inputs)
         t2 = time.perf_counter()
         off = 0
         for (job, _, idx), ms in zip(segments, seg_ms, strict=True):
             t0 = time.perf_counter()
-            outs = pred.decode([job.items[i] for i in idx], loc[off:off + len(idx)],
-                               assoc[off:off + len(idx)])
+            outs = pred.decode([job.items[i] for i in idx],
+                               *pred.split(outputs, off, off + len(idx)))
             ms["decode"] = (time.perf_counter() - t0) * 1e3
             off += len(idx)
             for i, o in zip(idx, outs, strict=True):

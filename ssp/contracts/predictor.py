@@ -151,6 +151,22 @@ class StagedPredictor:
     def decode(self, items: list[WindowInput], *outputs: Any) -> list[WindowOutput]:
         raise NotImplementedError
 
+    def collate(self, parts: list[tuple[Any, ...]]) -> tuple[Any, ...]:
+        """One forward batch's inputs from the ``rasterise`` outputs of its parts (the service's
+        batch worker rasterises each request's windows apart, then joins them here). The
+        predictor knows its tensors, so it is the one that joins them; this default concatenates
+        each tensor along dim 0 (the window, or a packed row, dimension). Predictors whose
+        tensors carry another per-window size (e.g. the agent count) override it."""
+        if len(parts) == 1:
+            return parts[0]
+        return tuple(torch.cat([p[k] for p in parts]) for k in range(len(parts[0])))
+
+    def split(self, outputs: tuple[Any, ...], start: int, stop: int) -> tuple[Any, ...]:
+        """``forward``'s outputs of windows ``start:stop`` of the batch, what ``decode`` takes for
+        those windows; this default slices each output along its first (window) dimension,
+        which suits tensors, arrays and per-window lists alike."""
+        return tuple(o[start:stop] for o in outputs)
+
     def predict(self, items: list[WindowInput]) -> BatchOutput:
         """rasterise -> forward -> decode for a batch of windows (one forward pass)."""
         if not items:

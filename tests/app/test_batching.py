@@ -13,7 +13,7 @@ import torch
 from prometheus_client import REGISTRY
 
 from app.batching import Batcher, QueueFull, on_torch_thread
-from ssp.contracts.predictor import WindowInput
+from ssp.contracts.predictor import StagedPredictor, WindowInput
 from ssp.core.geometry import Window
 from ssp.models.ssp.predictor import FieldPredictor
 
@@ -261,7 +261,7 @@ class _Clock:
         return self.now
 
 
-class _Fake:
+class _Fake(StagedPredictor):
     """A staged model whose windows are numbers: rasterise packs them in a tensor, forward maps
     ``w`` to ``(10 w, w + 0.5)``, decode answers ``(w, 10 w, w + 0.5)`` (so a window decoded
     with another window's slice of the forward shows). ``gate``: rasterise waits for it."""

@@ -69,6 +69,19 @@ def field_metas(manifest: Manifest) -> tuple[FieldMeta, FieldMeta]:
     return out[0], out[1]
 
 
+def pad_agents(tracks: list[torch.Tensor]) -> torch.Tensor:
+    """``[sum B_i, max N_i, T, 2]`` from per-part ``[B_i, N_i, T, 2]`` tracks: each padded with
+    all-NaN agent rows (the read-out's "no agent") and concatenated along the window dim."""
+    n = max(t.shape[1] for t in tracks)
+    out = torch.full((sum(t.shape[0] for t in tracks), n, *tracks[0].shape[2:]), float("nan"),
+                     dtype=tracks[0].dtype)
+    b = 0
+    for t in tracks:
+        out[b:b + t.shape[0], :t.shape[1]] = t
+        b += t.shape[0]
+    return out
+
+
 class TorchScriptPredictor(StagedPredictor):
     """A loaded TorchScript model with its manifest: raster spec, steps, name, calibration."""
 
@@ -168,6 +181,17 @@ class ReadoutPredictor(TorchScriptPredictor):
         for i, it in enumerate(items):
             tracks[i, :len(it.tracks_m)] = it.tracks_px
         return torch.from_numpy(occ), torch.from_numpy(sem), torch.from_numpy(tracks)
+
+    def collate(self, parts: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Join parts of a batch whose windows hold different crowds: occupancy and semantics
+        along the window dimension, ``tracks [B_i, N_i, T, 2]`` padded to the largest ``N`` with
+        all-NaN rows (the network's padding, which no agent reads; ``decode`` keeps each
+        window's first ``len(tracks_m)`` agents)."""
+        if len(parts) == 1:
+            return parts[0]
+        return (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]),
+                pad_agents([p[2] for p in parts]))
 
     def forward(self, occ: torch.Tensor, sem: torch.Tensor, tracks: torch.Tensor
                 ) -> tuple[np.ndarray, np.ndarray]:

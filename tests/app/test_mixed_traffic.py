@@ -1,0 +1,195 @@
+"""Mixed traffic through the real service and its batchers (hypothesis): concurrent requests of
+1-4 scenes x 1-300 agents, 1-8 points, timestamps with gaps and other rates, standing agents,
+scene ids of the store's bundles or none, over the three model kinds the store ships (agent
+read-out, the paper's fields, Social-LSTM).
+
+Every request of an example is held in its model's queue until all are in, so they share
+batches; then every agent must be answered (model, or fallback with its reason; finite, within
+walking reach), and every scene's answer must equal the same request's answer sent alone.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from app_testlib import make_settings
+from fastapi.testclient import TestClient
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from app.limits import MAX_SPEED_M_S
+from app.main import create_app
+
+STORE = Path(__file__).resolve().parents[2] / "model_store"
+MODELS = ["ssp-all", "ssp-i4-eth", "slstm-all"]  # read-out, fields (+ semantics), Social-LSTM
+SCENE_IDS = ["eth", "hotel", "students", "zara"]
+TOL_M = 1e-4
+ROUND_M = 1e-4  # the answer's positions are rounded to 0.1 mm: one step may flip
+# Field models' confidence is the association field's value, printed to 4 decimals: float32
+# convolutions over batches of other sizes move it by ~1e-4, so one rounding step may flip.
+TOL_CONFIDENCE = 3e-4
+TOL_COV = 1e-6  # m^2, plus 1e-4 relative (4 significant digits printed)
+
+
+@pytest.fixture(scope="module")
+def client() -> Iterator[TestClient]:
+    s = make_settings(STORE, load_models=",".join(MODELS), max_agents_per_request=4096)
+    with TestClient(create_app(s), raise_server_exceptions=False) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def centres(client: TestClient) -> dict[str, tuple[float, float]]:
+    """The centre of each scene bundle's window (metres)."""
+    out = {}
+    for sid in SCENE_IDS:
+        w = client.get(f"/v1/scenes/{sid}").json()["window"]
+        half = w["spec"]["size"] * w["spec"]["resolution"] / 2
+        out[sid] = (w["x0"] + half, w["y0"] + half)
+    return out
+
+
+@st.composite
+def agents(draw: st.DrawFn, n: int, centre: tuple[float, float], seed: int) -> list[dict]:
+    """``n`` agents around ``centre``: 1-8 points each, walking or standing, some with
+    timestamps (0.4 s, other rates, gaps)."""
+    rng = np.random.default_rng(seed)
+    points = draw(st.lists(st.integers(1, 8), min_size=n, max_size=n))
+    timing = draw(st.sampled_from(["none", "grid", "gaps", "rate"]))
+    out = []
+    for j, m in enumerate(points):
+        speed = 0.0 if rng.random() < 0.15 else rng.uniform(0.3, 2.0)
+        heading = rng.uniform(0, 2 * math.pi)
+        dt = {"rate": rng.choice([0.1, 0.2, 0.5, 1 / 30])}.get(timing, 0.4)
+        steps = np.arange(m, dtype=float)
+        if timing == "gaps" and m > 2:
+            steps[1:] += np.cumsum(rng.random(m - 1) < 0.3)  # a missing step now and then
+        t = steps * dt
+        start = np.asarray(centre) + rng.uniform(-11.0, 11.0, 2)
+        xy = start + speed * t[:, None] * [math.cos(heading), math.sin(heading)]
+        a: dict[str, Any] = {"id": f"a{j}", "positions": np.round(xy, 3).tolist()}
+        if timing != "none":
+            a["timestamps"] = np.round(100.0 + t, 4).tolist()
+        out.append(a)
+    return out
+
+
+@st.composite
+def requests(draw: st.DrawFn, centres: dict[str, tuple[float, float]]) -> dict:
+    model = draw(st.sampled_from(MODELS))
+    scenes = []
+    for _ in range(draw(st.integers(1, 4))):
+        sid = draw(st.sampled_from([None, *SCENE_IDS]))
+        n = draw(st.one_of(st.integers(1, 8), st.integers(1, 300)))
+        centre = centres[sid] if sid else (draw(st.floats(-200, 200)), draw(st.floats(-200, 200)))
+        scene: dict[str, Any] = {"agents": draw(agents(n, centre, draw(st.integers(0, 2**31))))}
+        if sid:
+            scene["scene_id"] = sid
+        scenes.append(scene)
+    return {"model": model, "scenes": scenes}
+
+
+def post_all_at_once(client: TestClient, bodies: list[dict]) -> list[Any]:
+    """POST every body concurrently while the batchers are held, release them once every job
+    is queued (so they share batches), and return the responses."""
+    registry = client.app.state.registry
+    batchers = [registry.get(m).batcher for m in MODELS]
+    with ExitStack() as held, ThreadPoolExecutor(len(bodies)) as pool:
+        for b in batchers:
+            held.enter_context(b.paused())
+        futs = [pool.submit(client.post, "/predict", json=body) for body in bodies]
+        deadline = time.monotonic() + 60
+        while sum(b.depth for b in batchers) < len(bodies) and time.monotonic() < deadline:
+            if any(f.done() for f in futs):  # refused before the queue: no need to wait
+                break
+            time.sleep(0.005)
+        held.close()  # release
+        return [f.result(timeout=120) for f in futs]
+
+
+def assert_every_agent_answered(body: dict, answer: dict) -> None:
+    """One answer per agent, in order; model or fallback with a reason; finite positions within
+    MAX_SPEED_M_S of the agent's last position."""
+    step_s = answer["model"]["step_s"]
+    for scene_in, scene_out in zip(body["scenes"], answer["scenes"], strict=True):
+        assert [a["id"] for a in scene_out["agents"]] == [a["id"] for a in scene_in["agents"]]
+        for a_in, a_out in zip(scene_in["agents"], scene_out["agents"], strict=True):
+            assert a_out["source"] in ("model", "fallback")
+            assert (a_out["reason"] is not None) == (a_out["source"] == "fallback")
+            pos = np.asarray(a_out["positions"])
+            assert pos.shape == (answer["model"]["pred_steps"], 2)
+            assert np.isfinite(pos).all()
+            reach = np.linalg.norm(pos - a_in["positions"][-1], axis=1)
+            k = np.arange(1, len(pos) + 1)
+            assert (reach <= k * step_s * MAX_SPEED_M_S + 1e-6).all()
+
+
+def assert_same_scenes(got: dict, alone: dict) -> None:
+    for sg, sa in zip(got["scenes"], alone["scenes"], strict=True):
+        assert sg["windows"] == sa["windows"]
+        for ag, aa in zip(sg["agents"], sa["agents"], strict=True):
+            assert (ag["id"], ag["source"], ag["reason"]) == (aa["id"], aa["source"], aa["reason"])
+            np.testing.assert_allclose(ag["positions"], aa["positions"], atol=TOL_M + ROUND_M,
+                                       rtol=0)
+            np.testing.assert_allclose(ag["confidence"], aa["confidence"], atol=TOL_CONFIDENCE,
+                                       rtol=0)
+            if aa["covariance"] is None:
+                assert ag["covariance"] is None
+            else:
+                np.testing.assert_allclose(ag["covariance"], aa["covariance"], atol=TOL_COV,
+                                           rtol=1e-4)
+
+
+def check_mixed(client: TestClient, bodies: list[dict]) -> None:
+    responses = post_all_at_once(client, bodies)
+    for body, r in zip(bodies, responses, strict=True):
+        assert r.status_code == 200, r.text[:500]
+        assert_every_agent_answered(body, r.json())
+    for body, r in zip(bodies, responses, strict=True):
+        alone = client.post("/predict", json=body)
+        assert alone.status_code == 200
+        assert_same_scenes(r.json(), alone.json())
+
+
+def _walker(i: int, x: float, y: float, n: int = 8) -> dict:
+    return {"id": f"w{i}", "positions": [[x + 0.5 * k, y + 0.1 * i] for k in range(n)]}
+
+
+# Kept example: the first failure (scenes of 2 and 3 agents in one request and next to a
+# 1-agent request on the same read-out model, and a one-point agent).
+KEPT = [{"model": "ssp-all", "scenes": [
+            {"agents": [_walker(0, 1.0, 2.0), _walker(1, 3.0, 4.0)]},
+            {"agents": [_walker(0, 9.0, 2.0), _walker(1, 5.0, 5.0), _walker(2, 7.0, 1.0, n=1)]}]},
+        {"model": "ssp-all", "scenes": [{"agents": [_walker(0, -4.0, 0.0)]}]},
+        {"model": "ssp-i4-eth", "scenes": [{"agents": [_walker(0, 0.0, 0.0)]},
+                                           {"agents": [_walker(i, 2.0, 1.0) for i in range(5)]}]},
+        {"model": "slstm-all", "scenes": [{"agents": [_walker(i, 2.0, 1.0) for i in range(4)]},
+                                          {"agents": [_walker(0, 0.0, 0.0, n=3)]}]}]
+
+
+def test_requests_of_different_crowds_in_one_batch_answer_as_alone(client) -> None:
+    check_mixed(client, KEPT)
+
+
+@settings(max_examples=25, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(data=st.data())
+def test_random_mixed_traffic_every_agent_answered_and_as_alone(client, centres, data) -> None:
+    bodies = data.draw(st.lists(requests(centres), min_size=2, max_size=5))
+    check_mixed(client, bodies)
+
+
+def test_an_empty_scene_is_refused_naming_its_field(client) -> None:
+    r = client.post("/predict", json={"scenes": [{"agents": [_walker(0, 0, 0)]},
+                                                 {"agents": []}]})
+    assert r.status_code == 422
+    locs = [e["loc"] for e in r.json()["detail"]]
+    assert ["body", "scenes", 1, "agents"] in locs
