@@ -80,6 +80,19 @@ bench-stages: install
 loadtest: install prometheus-tools
 	$(BIN)/python loadtest/sweep.py --prometheus --sat-workers 2 --update-docs docs/performance.md \
 	  $(LOADTEST_ARGS)
+	$(BIN)/python loadtest/mixed_run.py $(MIXED_ARGS)
+
+# Mixed traffic alone (loadtest/mixed_run.py): 8 users for 60 s, 1-4 scenes of 1-1024 agents
+# per request, a quarter binary /v2, three models; p50/p95/p99 by agent band, errors, answers
+# compared with alone, into docs/performance.md; ~2 min. MIXED_ARGS e.g. --users 6 --duration-s 30
+.PHONY: loadtest-mixed soak
+loadtest-mixed: install
+	$(BIN)/python loadtest/mixed_run.py $(MIXED_ARGS)
+
+# The same mixed traffic for 10 minutes with the server's resident memory sampled (not in CI):
+# 0 errors, growth at most 10 % after the warm-up; into docs/operations.md; ~12 min.
+soak: install
+	$(BIN)/python loadtest/mixed_run.py --duration-s 600 --warmup-s 60 --soak $(MIXED_ARGS)
 
 loadtest-quick: install
 	$(BIN)/python loadtest/sweep.py --quick $(LOADTEST_ARGS)

@@ -192,6 +192,14 @@ def service(store: Path, models: list[str], log_path: Path, ready_timeout_s: flo
             ) -> Iterator[int]:
     """``python -m app`` with ``models`` from ``store`` on a loopback socket bound to port 0
     here and passed as a file descriptor; yields the port once ``/readyz?all=true`` is 200."""
+    with server(store, models, log_path, ready_timeout_s) as (_proc, port):
+        yield port
+
+
+@contextlib.contextmanager
+def server(store: Path, models: list[str], log_path: Path, ready_timeout_s: float = 180.0
+           ) -> Iterator[tuple[subprocess.Popen, int]]:
+    """:func:`service`, yielding the server process too (its pid: the serving process)."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.bind((LOOPBACK, 0))
     sock.listen(128)
@@ -209,7 +217,7 @@ def service(store: Path, models: list[str], log_path: Path, ready_timeout_s: flo
         sock.close()  # the server holds its own copy
         try:
             _wait_ready(proc, port, ready_timeout_s, log_path)
-            yield port
+            yield proc, port
         finally:
             if proc.poll() is None:
                 proc.terminate()

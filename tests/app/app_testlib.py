@@ -17,11 +17,14 @@ from __future__ import annotations
 
 import json
 import re
+import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import httpx
 import numpy as np
 import torch
 
@@ -180,3 +183,47 @@ def start_python_m_app(env: dict[str, str], **popen: object
         proc = subprocess.Popen([sys.executable, "-c", LAUNCH_ON_FD, str(sock.fileno())],
                                 cwd=REPO, env=env, pass_fds=(sock.fileno(),), **popen)
         return proc, int(sock.getsockname()[1])
+
+
+# -- several worker processes (SSP_WORKERS) --------------------------------------------------
+
+def live_worker_pids(mp_dir: Path) -> set[int]:
+    """Pids of the workers with live-gauge files in the multiprocess metrics directory."""
+    return {int(f.stem.rsplit("_", 1)[1]) for f in mp_dir.glob("gauge_livemin_*.db")}
+
+
+def scrape(base: str) -> str:
+    """``/metrics`` over a new connection (so that scrapes reach either worker)."""
+    r = httpx.get(base + "/metrics", headers={"Connection": "close"}, timeout=30)
+    assert r.status_code == 200
+    return r.text
+
+
+def wait_two_ready_workers(proc: subprocess.Popen, base: str, mp_dir: Path,
+                           timeout_s: float = 90.0, exclude: int = -1) -> set[int]:
+    """The pids of two workers once both have set ``ssp_ready`` (``exclude``: a dead one)."""
+    t_end = time.time() + timeout_s
+    while time.time() < t_end:
+        assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
+        try:
+            # The workers whose files are there before the scrape are the ones it read: a
+            # worker that starts while it runs (a replacement) is not in its ssp_ready.
+            before = live_worker_pids(mp_dir) - {exclude}
+            text = scrape(base)  # a scrape also drops the files of dead workers
+            pids = live_worker_pids(mp_dir) - {exclude}
+            if len(pids) == 2 and pids == before and metric_value(text, "ssp_ready") == 1:
+                return pids
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    raise AssertionError("two ready workers not seen in time")
+
+
+def stop_server(proc: subprocess.Popen) -> None:
+    """SIGTERM, then SIGKILL after 30 s."""
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()

@@ -19,7 +19,14 @@ from pathlib import Path
 
 import httpx
 import pytest
-from app_testlib import agent, metric_value, start_python_m_app
+from app_testlib import (
+    agent,
+    metric_value,
+    scrape,
+    start_python_m_app,
+    stop_server,
+    wait_two_ready_workers,
+)
 from prometheus_client import CollectorRegistry, Histogram, generate_latest
 from prometheus_client.mmap_dict import MmapedDict, mmap_key
 
@@ -52,37 +59,6 @@ def _file_values(path: Path) -> dict[tuple[str, tuple], float]:
     return out
 
 
-def _live_pids(mp_dir: Path) -> set[int]:
-    return {int(f.stem.rsplit("_", 1)[1]) for f in mp_dir.glob("gauge_livemin_*.db")}
-
-
-def _scrape(base: str) -> str:
-    # A new connection per call, so that scrapes and requests reach either worker.
-    r = httpx.get(base + "/metrics", headers={"Connection": "close"}, timeout=30)
-    assert r.status_code == 200
-    return r.text
-
-
-def _wait_two_ready_workers(proc: subprocess.Popen, base: str, mp_dir: Path,
-                            timeout_s: float = 90.0, exclude: int = -1) -> set[int]:
-    """The pids of two workers once both have set ``ssp_ready`` (``exclude``: a dead one)."""
-    t_end = time.time() + timeout_s
-    while time.time() < t_end:
-        assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
-        try:
-            # The workers whose files are there before the scrape are the ones it read: a
-            # worker that starts while it runs (a replacement) is not in its ssp_ready.
-            before = _live_pids(mp_dir) - {exclude}
-            text = _scrape(base)  # a scrape also drops the files of dead workers
-            pids = _live_pids(mp_dir) - {exclude}
-            if len(pids) == 2 and pids == before and metric_value(text, "ssp_ready") == 1:
-                return pids
-        except httpx.TransportError:
-            pass
-        time.sleep(0.2)
-    raise AssertionError("two ready workers not seen in time")
-
-
 def _settled(read, want: float, timeout_s: float = 10.0) -> float:
     """``read()`` once it returns ``want``, or its last value after ``timeout_s``: a worker
     counts a request once the answer is sent (:class:`app.middleware.MetricsMiddleware`), so the
@@ -96,15 +72,6 @@ def _settled(read, want: float, timeout_s: float = 10.0) -> float:
 def _post(base: str) -> int:
     r = httpx.post(base + "/predict", json=BODY, headers={"Connection": "close"}, timeout=30)
     return r.status_code
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
 
 
 def test_two_workers_add_up_and_dead_workers_are_marked(model_store: Path,
@@ -123,7 +90,7 @@ def test_two_workers_add_up_and_dead_workers_are_marked(model_store: Path,
     proc, port = start_python_m_app(env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
-        pids = _wait_two_ready_workers(proc, base, mp_dir)
+        pids = wait_two_ready_workers(proc, base, mp_dir)
         assert not list(mp_dir.glob(f"*_{STALE_PID}.db")), "stale files not removed at start"
         with ThreadPoolExecutor(8) as pool:
             codes = list(pool.map(lambda _: _post(base), range(N_REQUESTS)))
@@ -139,7 +106,7 @@ def test_two_workers_add_up_and_dead_workers_are_marked(model_store: Path,
         assert min(per_worker.values()) > 0, per_worker  # both workers answered some
         # Every scrape, whichever worker answers it, shows the sum over both workers.
         for _ in range(4):
-            text = _scrape(base)
+            text = scrape(base)
             assert metric_value(text, "ssp_requests_total", endpoint="/predict",
                                 code="200") == N_REQUESTS, per_worker
             assert metric_value(text, "ssp_request_duration_seconds_count",
@@ -161,9 +128,9 @@ def test_two_workers_add_up_and_dead_workers_are_marked(model_store: Path,
         os.kill(victim, signal.SIGKILL)
         _write_sample(mp_dir / f"gauge_livesum_{victim}.db", "ssp_queue_depth",
                       "ssp_queue_depth", {"model": "ssp-all"}, "", 5)
-        new = _wait_two_ready_workers(proc, base, mp_dir, exclude=victim)
+        new = wait_two_ready_workers(proc, base, mp_dir, exclude=victim)
         assert victim not in new and len(new) == 2
-        text = _scrape(base)
+        text = scrape(base)
         assert not list(mp_dir.glob(f"gauge_live*_{victim}.db"))
         assert metric_value(text, "ssp_queue_depth", model="ssp-all") == 0
         assert metric_value(text, "ssp_queue_capacity", model="ssp-all") == 2 * 64
@@ -171,11 +138,11 @@ def test_two_workers_add_up_and_dead_workers_are_marked(model_store: Path,
         assert metric_value(text, "ssp_requests_total", endpoint="/predict",
                             code="200") == N_REQUESTS
         assert _post(base) == 200
-        assert _settled(lambda: metric_value(_scrape(base), "ssp_requests_total",
+        assert _settled(lambda: metric_value(scrape(base), "ssp_requests_total",
                                              endpoint="/predict", code="200"),
                         N_REQUESTS + 1) == N_REQUESTS + 1
     finally:
-        _stop(proc)
+        stop_server(proc)
     assert proc.returncode == 0, proc.stdout.read().decode() if proc.stdout else ""
 
 
