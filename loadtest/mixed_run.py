@@ -19,8 +19,8 @@ Every answer is counted: 200, 503 with Retry-After (shed), anything else an erro
 the only pass). Latency per request (client side, ms) is reported as p50 / p95 / p99 by the
 band of its total agent count (the service's ``agents`` label). Then ``--samples`` requests
 answered during the run are sent again alone, one at a time, and each answer compared with the
-one it got in the mix: positions within 1e-4 m (binary answers are float32: 1e-4 m + one
-float32 step), the same sources. With ``--soak`` the server's resident memory is sampled every
+one it got in the mix: positions within 1e-4 m plus the answer's own precision (JSON: rounded
+to 0.1 mm, so one more step; binary: float32, one float32 step), the same sources. With ``--soak`` the server's resident memory is sampled every
 5 s; growth is the median of the last minute against the median of the first minute after
 ``--warmup-s`` (requests in the warm-up are not counted either).
 
@@ -62,6 +62,7 @@ import sweep  # noqa: E402
 log = logging.getLogger("mixed_run")
 
 TOL_M = 1e-4
+ROUND_M = 1e-4  # JSON positions are rounded to 0.1 mm: the same value may print one step apart
 MIN_OK_SHARE = 0.95
 MAX_RSS_GROWTH = 0.10
 RSS_EVERY_S = 5.0
@@ -216,8 +217,11 @@ def compare_alone(port: int, pool: list[MixedRequest], kept: dict[int, Sampled]
             got, got_src = answer_arrays(req, s.body, s.headers)
             want, want_src = answer_arrays(req, data, headers)
             diff = float(np.abs(got - want).max()) if got.size else 0.0
-            tol = TOL_M + (float(np.spacing(np.float32(np.abs(want).max())))
-                           if req.kind == "binary" and want.size else 0.0)
+            if req.kind == "binary":
+                tol = TOL_M + (float(np.spacing(np.float32(np.abs(want).max())))
+                               if want.size else 0.0)
+            else:
+                tol = TOL_M + ROUND_M
             worst = max(worst, diff)
             if got.shape != want.shape or diff > tol or got_src != want_src:
                 mismatches.append(f"request {i} ({req.kind}, {req.model}, {req.agents} agents):"
