@@ -9,20 +9,21 @@ written as one list and cut at ``","`` (:func:`_id_texts`), and the ``source`` a
 each agent are one of a few texts, written once per distinct reason (:func:`_tails`). The text is
 the one ``orjson.dumps`` gives for the same list of per-agent dicts of numpy rows
 (``tests/app/test_answer_json.py`` and ``tests/app/test_lean.py`` compare them byte for byte):
-keys ``id``, ``positions``, ``confidence``, ``covariance``, ``source``, ``reason`` in that order.
+keys ``id``, ``positions``, ``confidence``, ``covariance``, ``source``, ``reason`` in that order,
+then ``warnings`` for an agent that has any (:mod:`app.plausibility`). Ids are written as sent:
+a string, or an integer.
 """
 
 from __future__ import annotations
 
 from itertools import chain, repeat
+from typing import Any
 
 import numpy as np
 import orjson
 
 _NUMPY = orjson.OPT_SERIALIZE_NUMPY
-# Between two agents: the end of one object and the start of the next one's id string.
-_NEXT = b'},{"id":"'
-_MODEL_TAIL = b'"model","reason":null' + _NEXT
+_QUOTE = b'"'
 
 
 def _rows3(arr: np.ndarray) -> list[bytes]:
@@ -37,52 +38,68 @@ def _rows2(arr: np.ndarray) -> list[bytes]:
     return text[2:-2].split(b"],[")
 
 
-def _id_texts(ids: list[str]) -> list[bytes]:
-    """Per id, its JSON string without the quotes (``orjson.dumps(id)[1:-1]``), from one
-    ``orjson.dumps`` of the list cut at ``","``: without a backslash in that text no id needed
-    an escape, so none holds a quote and ``","`` only stands between two ids."""
+def _id_texts(ids: list[str | int]) -> tuple[list[bytes], bytes]:
+    """``(texts, quote)``: per id, its JSON text without the ``quote`` around it.
+
+    Strings only: the texts come from one ``orjson.dumps`` of the list cut at ``","`` (without a
+    backslash in that text no id needed an escape, so none holds a quote and ``","`` only stands
+    between two ids), ``quote`` is ``"``. With an integer among them (ids are echoed as sent):
+    one ``orjson.dumps`` per id, quotes included, and ``quote`` is empty."""
+    if set(map(type, ids)) != {str}:
+        return list(map(orjson.dumps, ids)), b""
     text = orjson.dumps(ids)
     if b"\\" in text:
-        return [orjson.dumps(i)[1:-1] for i in ids]
-    return text[2:-2].split(b'","')
+        return [orjson.dumps(i)[1:-1] for i in ids], _QUOTE
+    return text[2:-2].split(b'","'), _QUOTE
 
 
-def _tails(reasons: list[str | None]) -> list[bytes]:
-    """Per agent, the text from its ``source`` value to the opening quote of the next agent's
-    id (to the closing ``]`` of the list for the last one): one text per distinct reason."""
-    texts = {None: _MODEL_TAIL}
+def _tails(reasons: list[str | None], next_: bytes,
+           warnings: list[list[dict[str, Any]]] | None) -> list[bytes]:
+    """Per agent, the text from its ``source`` value to the start of the next agent's id
+    (``next_``; to the closing ``]`` of the list for the last one): one text per distinct
+    reason, and for agents with ``warnings`` their ``"warnings"`` key after ``reason``."""
+    model_tail = b'"model","reason":null' + next_
+    texts = {None: model_tail}
     for r in set(reasons):
         if r is not None:
-            texts[r] = b'"fallback","reason":' + orjson.dumps(r) + _NEXT
+            texts[r] = b'"fallback","reason":' + orjson.dumps(r) + next_
     tails = list(map(texts.__getitem__, reasons))
-    tails[-1] = tails[-1][:-len(_NEXT)] + b"}]"
+    for i, w in enumerate(warnings or ()):
+        if w:
+            tails[i] = tails[i][:-len(next_)] + b',"warnings":' + orjson.dumps(w) + next_
+    tails[-1] = tails[-1][:-len(next_)] + b"}]"
     return tails
 
 
-def agents_json(ids: list[str], positions: np.ndarray, confidence: np.ndarray,
-                covariance: np.ndarray | None, reasons: list[str | None]) -> bytes:
+def agents_json(ids: list[str | int], positions: np.ndarray, confidence: np.ndarray,
+                covariance: np.ndarray | None, reasons: list[str | None],
+                warnings: list[list[dict[str, Any]]] | None = None) -> bytes:
     """The JSON array of the agents of one scene.
 
     Args:
-        ids: ``N >= 1`` agent ids, in request order.
+        ids: ``N >= 1`` agent ids (strings or integers, written as sent), in request order.
         positions: ``[N, T, 2]`` metres (float64, as sent: rounded).
         confidence: ``[N, T]`` in [0, 1].
         covariance: ``[N, T, 3]`` m^2 (float32), or None (``"covariance": null``).
         reasons: per agent, the fallback's reason (``source: "fallback"``) or None
             (``source: "model"``).
+        warnings: None, or per agent a list of ``{"type", "msg"}`` (an empty list writes no
+            ``"warnings"`` key: the agent's text is then what it is without warnings).
     """
     n = len(ids)
     if n == 0:
         return b"[]"
     pos, conf = _rows3(positions), _rows2(confidence)
     cov = None if covariance is None else _rows3(covariance)
-    if not len(pos) == len(conf) == len(reasons) == n or (cov is not None and len(cov) != n):
+    if not len(pos) == len(conf) == len(reasons) == n or (cov is not None and len(cov) != n) \
+            or (warnings is not None and len(warnings) != n):
         raise ValueError(f"agents_json: {n} ids but rows {len(pos)}, {len(conf)}")
-    head = (_id_texts(ids), repeat(b'","positions":[['), pos, repeat(b']],"confidence":['),
-            conf)
+    id_texts, q = _id_texts(ids)
+    next_ = b'},{"id":' + q
+    head = (id_texts, repeat(q + b',"positions":[['), pos, repeat(b']],"confidence":['), conf)
+    tails = _tails(reasons, next_, warnings)
     if cov is None:
-        pieces = zip(*head, repeat(b'],"covariance":null,"source":'), _tails(reasons))
+        pieces = zip(*head, repeat(b'],"covariance":null,"source":'), tails)
     else:
-        pieces = zip(*head, repeat(b'],"covariance":[['), cov, repeat(b']],"source":'),
-                     _tails(reasons))
-    return b"".join(chain((b'[{"id":"',), chain.from_iterable(pieces)))
+        pieces = zip(*head, repeat(b'],"covariance":[['), cov, repeat(b']],"source":'), tails)
+    return b"".join(chain((b'[{"id":' + q,), chain.from_iterable(pieces)))

@@ -15,7 +15,8 @@ The checks, in the order they run (each a set of types, a length or a comparison
   ``scenes`` (a non-empty list); the counts within the :class:`app.limits.Limits`;
 * each scene an object with only ``scene_id`` (as ``model``) and ``agents`` (a non-empty list);
 * each agent an object with ``id`` and ``positions``, optionally ``timestamps``; ids strings of
-  1..200 characters, unique within the scene;
+  1..200 characters or integers within ``+-MAX_INT_ID``, unique within the scene (``7`` and
+  ``"7"`` are one agent);
 * ``positions`` non-empty lists of ``[x, y]`` pairs of JSON numbers (int or float, never a
   string or a boolean), ``|x|, |y| <= MAX_ABS_COORD_M`` metres;
 * ``timestamps`` null or a list as long as ``positions`` of JSON numbers, ``|t| <=
@@ -37,6 +38,7 @@ import orjson
 from app.limits import (
     MAX_ABS_COORD_M,
     MAX_ABS_TIME_S,
+    MAX_INT_ID,
     MAX_NAME_CHARS,
     MIN_TIME_STEP_S,
     Limits,
@@ -47,6 +49,8 @@ from app.schemas import PredictRequest
 _TOP = frozenset({"model", "scenes"})
 _SCENE = frozenset({"scene_id", "agents"})
 _NUMBER = frozenset({int, float})
+_STR = {str}
+_ID_TYPES = frozenset({str, int})
 _LIST = {list}
 _get_id = itemgetter("id")
 _get_positions = itemgetter("positions")
@@ -58,7 +62,7 @@ class LeanScene:
 
     Attributes:
         scene_id: the scene bundle's id, or None.
-        ids: ``N`` agent ids, in request order.
+        ids: ``N`` agent ids as sent (strings or integers), in request order.
         flat: ``[P, 2]`` float64 metres, every agent's points one agent after the other.
         lengths: ``[N]`` int64 points per agent (``>= 1``, summing to ``P``).
         has_t: ``[N]`` bool, agents sent with timestamps.
@@ -66,7 +70,7 @@ class LeanScene:
     """
 
     scene_id: str | None
-    ids: list[str]
+    ids: list[str | int]
     flat: np.ndarray
     lengths: np.ndarray
     has_t: np.ndarray
@@ -105,7 +109,23 @@ def _numbers(values: list[Any], bound: float) -> np.ndarray | None:
     return arr
 
 
-def _agents(agents: list[Any]) -> tuple[list[str], list[Any], list[Any]] | None:
+def _ids_ok(ids: list[Any]) -> bool:
+    """Strings of 1..MAX_NAME_CHARS characters or integers within +-MAX_INT_ID, unique as
+    text (``7`` and ``"7"`` are one agent)."""
+    types = set(map(type, ids))
+    if types == _STR:
+        id_len = list(map(len, ids))
+        return min(id_len) >= 1 and max(id_len) <= MAX_NAME_CHARS and len(set(ids)) == len(ids)
+    if not types <= _ID_TYPES:
+        return False
+    if any(type(i) is int and not -MAX_INT_ID <= i <= MAX_INT_ID for i in ids):
+        return False
+    if any(type(i) is str and not 1 <= len(i) <= MAX_NAME_CHARS for i in ids):
+        return False
+    return len(set(map(str, ids))) == len(ids)
+
+
+def _agents(agents: list[Any]) -> tuple[list[Any], list[Any], list[Any]] | None:
     """``(ids, positions, timestamps)`` of a scene's agents when their objects, keys and ids
     are valid (positions and timestamps not looked into yet)."""
     if set(map(type, agents)) != {dict}:
@@ -120,10 +140,7 @@ def _agents(agents: list[Any]) -> tuple[list[str], list[Any], list[Any]] | None:
     if sum(map(len, agents)) != 2 * len(agents) + sum(map(dict.__contains__, agents,
                                                           repeat("timestamps"))):
         return None
-    if set(map(type, ids)) != {str}:
-        return None
-    id_len = list(map(len, ids))
-    if min(id_len) < 1 or max(id_len) > MAX_NAME_CHARS or len(set(ids)) != len(ids):
+    if not _ids_ok(ids):
         return None
     return ids, positions, list(map(dict.get, agents, repeat("timestamps")))
 

@@ -35,6 +35,7 @@ MAX_SPEED_M_S = 50.0
 MAX_ERRORS = 20
 MAX_ECHO_CHARS = 200
 MAX_NAME_CHARS = 200  # model names, scene ids, agent ids
+MAX_INT_ID = 2**63 - 1  # integer agent ids: within +-MAX_INT_ID (int64)
 
 Loc = tuple[str | int, ...]
 

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import orjson
 
-from app import metrics
+from app import metrics, plausibility
 from app.answer_json import agents_json
 from app.batching import JobResult
 from app.lean import LeanRequest, from_validated
@@ -79,7 +79,7 @@ class ScenePlan:
     """
 
     scene_id: str | None
-    ids: list[str]
+    ids: list[str | int]
     hist: Histories
     windows: list[WindowInput] = field(default_factory=list)
     assign: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
@@ -376,8 +376,9 @@ def response_body(plan: RequestPlan, answers: list[SceneAnswer], result: JobResu
         gt = result.group_timing_ms.get(g, {"rasterise": 0.0, "forward": 0.0, "decode": 0.0})
         scenes_out.append({
             "scene_id": sp.scene_id,
-            "agents": orjson.Fragment(agents_json(sp.ids, ans.positions, ans.confidence,
-                                                  ans.covariance, ans.reasons)),
+            "agents": orjson.Fragment(agents_json(
+                sp.ids, ans.positions, ans.confidence, ans.covariance, ans.reasons,
+                plausibility.agent_warnings(sp.hist.max_speed_m_s))),
             "windows": len(sp.windows),
             "timing_ms": {"rasterise": _r(gt["rasterise"]), "forward": _r(gt["forward"]),
                           "decode": _r(gt["decode"]),

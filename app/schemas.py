@@ -20,9 +20,11 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    PlainValidator,
     Strict,
     TypeAdapter,
     ValidationInfo,
+    WithJsonSchema,
     field_validator,
 )
 from pydantic_core import PydanticCustomError
@@ -31,6 +33,7 @@ from typing_extensions import TypedDict
 from app.limits import (
     MAX_ABS_COORD_M,
     MAX_ABS_TIME_S,
+    MAX_INT_ID,
     MAX_NAME_CHARS,
     MIN_TIME_STEP_S,
     Limits,
@@ -45,13 +48,40 @@ Time = Annotated[float, Strict(),
                  Field(allow_inf_nan=False, ge=-MAX_ABS_TIME_S, le=MAX_ABS_TIME_S)]
 
 
+def check_agent_id(v: Any) -> str | int:
+    """An agent id as sent: a string of 1..MAX_NAME_CHARS characters or a JSON integer within
+    +-MAX_INT_ID (what many trackers send); never a boolean or a float. Echoed unchanged."""
+    if type(v) is str:
+        if not v:
+            raise PydanticCustomError("string_too_short",
+                                      "String should have at least 1 character",
+                                      {"min_length": 1})
+        if len(v) > MAX_NAME_CHARS:
+            raise PydanticCustomError("string_too_long",
+                                      "String should have at most {max_length} characters",
+                                      {"max_length": MAX_NAME_CHARS})
+        return v
+    if type(v) is int and -MAX_INT_ID <= v <= MAX_INT_ID:
+        return v
+    raise PydanticCustomError(
+        "agent_id_type",
+        "an agent id is a string of 1 to {max_length} characters or an integer within "
+        "+-(2**63 - 1); got {kind}", {"max_length": MAX_NAME_CHARS, "kind": type(v).__name__})
+
+
+AgentId = Annotated[str | int, PlainValidator(check_agent_id), WithJsonSchema({
+    "anyOf": [{"type": "string", "minLength": 1, "maxLength": MAX_NAME_CHARS},
+              {"type": "integer", "minimum": -MAX_INT_ID, "maximum": MAX_INT_ID}],
+    "description": "A string or an integer, unique within the scene (7 and \"7\" are the "
+                   "same agent); echoed in the answer exactly as sent."})]
+
+
 class AgentIn(BaseModel):
     """One tracked agent: its observed positions, oldest first, the last one "now"."""
 
     model_config = ConfigDict(extra="forbid")
 
-    id: str = Field(min_length=1, max_length=MAX_NAME_CHARS,
-                    description="Unique within the scene.")
+    id: AgentId
     positions: list[Point] = Field(
         min_length=1, fail_fast=True,
         description="[[x, y], ...] metres, oldest first, the last one 'now'. 1..8 usable points "
@@ -104,12 +134,13 @@ class SceneIn(BaseModel):
     def _unique_ids(cls, v: list[AgentIn]) -> list[AgentIn]:
         seen: dict[str, int] = {}
         for j, a in enumerate(v):
-            if a.id in seen:
+            key = str(a.id)  # 7 and "7" are one agent
+            if key in seen:
                 raise PydanticCustomError(
                     "duplicate_agent_id",
                     "agent id '{id}' appears more than once in the scene (agents {first} and "
-                    "{index})", {"id": a.id, "first": seen[a.id], "index": j})
-            seen[a.id] = j
+                    "{index})", {"id": key, "first": seen[key], "index": j})
+            seen[key] = j
         return v
 
 
@@ -172,10 +203,17 @@ class ModelRef(BaseModel):
     pred_steps: int
 
 
+class WarningOut(BaseModel):
+    """Something implausible about the agent's input, answered all the same."""
+
+    type: Literal["fast_agent", "pixel_like_scene"]
+    msg: str
+
+
 class AgentOut(BaseModel):
     """Prediction for one agent, in the order sent."""
 
-    id: str
+    id: str | int = Field(description="The agent's id exactly as sent (string or integer).")
     positions: list[tuple[float, float]] = Field(description="pred_steps points, metres, "
                                                              "first one step after 'now'.")
     confidence: list[float] = Field(description=(
@@ -188,6 +226,10 @@ class AgentOut(BaseModel):
         "for models without uncertainty."))
     source: Literal["model", "fallback"]
     reason: str | None = Field(None, description="Why the fallback was used.")
+    warnings: list[WarningOut] | None = Field(None, description=(
+        "Present only when the input looks implausible but was answered as sent: an agent "
+        "faster than anyone on foot (fast_agent), a scene whose tracks look like pixels "
+        "(pixel_like_scene). Absent otherwise."))
 
 
 class SceneTiming(BaseModel):

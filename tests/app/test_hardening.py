@@ -110,14 +110,14 @@ def test_100k_agents_with_string_coordinates_are_refused_by_count_before_validat
 def test_a_422_lists_at_most_20_problems(client) -> None:
     """Validation stops at the first invalid agent of a scene and the first invalid point of
     an agent; over all scenes at most 20 problems are listed, then their count."""
-    bad = {"id": 7, "positions": [["1", "2"]] * 8, "timestamps": ["0"] * 8}
+    bad = {"id": 7.5, "positions": [["1", "2"]] * 8, "timestamps": ["0"] * 8}
     one = [{"id": str(i), "positions": [["1", "2"]] * 8} for i in range(1500)]
     detail = _detail(_post(client, {"scenes": [{"agents": one}]}))
     assert [e["loc"] for e in detail] == [["body", "scenes", 0, "agents", 0, "positions", 0, c]
                                           for c in (0, 1)]
     detail = _detail(_post(client, {"scenes": [{"agents": [bad] * 3}] * 30}))
     assert len(detail) == 21
-    assert {e["type"] for e in detail[:20]} == {"string_type", "float_type"}
+    assert {e["type"] for e in detail[:20]} == {"agent_id_type", "float_type"}
     assert all(e["loc"][3:5] == ["agents", 0] for e in detail[:20])
     assert detail[20]["type"] == "too_many_errors"
     assert detail[20]["ctx"]["not_listed"] == 30 * 4 - 20
