@@ -13,10 +13,12 @@ standard library, so it can also be copied next to your own code.
 
 from __future__ import annotations
 
+import http.client
 import json
+import select
+import socket
 import time
-import urllib.error
-import urllib.request
+import urllib.parse
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -25,15 +27,21 @@ __all__ = ["Agent", "AgentPrediction", "Prediction", "SSPClient", "SSPError", "S
            "ScenePrediction"]
 
 Point = tuple[float, float]
+AgentId = str | int
+
+#: How long a request with a body waits for the service's ``100 Continue`` (or its early answer:
+#: a 413 for a body over the limit, a 503 when it is busy) before it sends the body anyway.
+CONTINUE_WAIT_S = 2.0
 
 
 @dataclass
 class Agent:
     """One observed agent: ``positions`` in metres, oldest first (the last one is "now");
     ``timestamps`` in seconds, one per position, strictly increasing (optional: without them
-    the positions are taken 0.4 s apart and the newest 8 are used)."""
+    the positions are taken 0.4 s apart and the newest 8 are used). ``id``: a string or an
+    integer, unique within the scene; the answer carries it back as sent."""
 
-    id: str
+    id: AgentId
     positions: Sequence[Point]
     timestamps: Sequence[float] | None = None
 
@@ -64,14 +72,17 @@ class Scene:
 class AgentPrediction:
     """One agent's future: ``positions`` (metres, the first one step after "now"),
     ``confidence`` per step in [0, 1], ``source`` ``model`` or ``fallback`` with a
-    ``reason``; ``extra`` holds any other field the server sent (e.g. a covariance)."""
+    ``reason``; ``warnings``: ``{"type", "msg"}`` for input that looks implausible (answered
+    all the same; empty when there is nothing to warn about); ``extra`` holds any other field
+    the server sent (e.g. a covariance)."""
 
-    id: str
+    id: AgentId
     positions: list[Point]
     confidence: list[float]
     source: str
     reason: str | None
     extra: dict[str, Any] = field(default_factory=dict)
+    warnings: list[dict[str, str]] = field(default_factory=list)
 
 
 @dataclass
@@ -83,7 +94,7 @@ class ScenePrediction:
     windows: int
     timing_ms: dict[str, float]
 
-    def by_id(self) -> dict[str, AgentPrediction]:
+    def by_id(self) -> dict[AgentId, AgentPrediction]:
         return {a.id: a for a in self.agents}
 
 
@@ -99,12 +110,13 @@ class Prediction:
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> Prediction:
-        known = {"id", "positions", "confidence", "source", "reason"}
+        known = {"id", "positions", "confidence", "source", "reason", "warnings"}
         scenes = [ScenePrediction(
             s.get("scene_id"),
             [AgentPrediction(a["id"], [tuple(p) for p in a["positions"]], a["confidence"],
                              a["source"], a.get("reason"),
-                             {k: v for k, v in a.items() if k not in known})
+                             {k: v for k, v in a.items() if k not in known},
+                             a.get("warnings") or [])
              for a in s["agents"]],
             s.get("windows", 0), s.get("timing_ms", {})) for s in d["scenes"]]
         return cls(d["model"], scenes, d.get("agent_count", 0), d.get("timing_ms", {}))
@@ -146,19 +158,45 @@ class SSPClient:
     def _call(self, method: str, path: str, body: Any = None) -> tuple[bytes, str]:
         data = None if body is None else json.dumps(body).encode()
         for attempt in range(self.retries + 1):
-            req = urllib.request.Request(self.base_url + path, data=data, method=method,
-                                         headers={"content-type": "application/json"})
             try:
-                with urllib.request.urlopen(req, timeout=self.timeout_s) as r:
-                    return r.read(), r.headers.get("content-type", "")
-            except urllib.error.HTTPError as e:
-                err = _error(e)
-                if e.code != 503 or attempt == self.retries:
-                    raise err from None
-                time.sleep(err.retry_after if err.retry_after is not None else 1.0)
-            except urllib.error.URLError as e:
-                raise SSPError(0, f"cannot reach {self.base_url}: {e.reason}") from None
+                status, headers, raw = self._exchange(method, path, data)
+            except (OSError, http.client.HTTPException) as e:
+                why = getattr(e, "reason", None) or e
+                raise SSPError(0, f"cannot reach {self.base_url}: {why}") from None
+            if status < 400:
+                return raw, headers.get("content-type", "")
+            err = _error(status, headers, raw)
+            if status != 503 or attempt == self.retries:
+                raise err
+            time.sleep(err.retry_after if err.retry_after is not None else 1.0)
         raise AssertionError("unreachable")  # pragma: no cover
+
+    def _exchange(self, method: str, path: str, data: bytes | None
+                  ) -> tuple[int, http.client.HTTPMessage, bytes]:
+        """One HTTP exchange on a new connection. A body is sent with ``Expect:
+        100-continue`` and only once the service says ``100 Continue``: an answer it gives
+        before reading the body (413 over the size limit, 503 busy, ...) is read and returned,
+        not lost to a connection the service closed while the body was still being sent."""
+        url = urllib.parse.urlsplit(self.base_url)
+        cls = http.client.HTTPSConnection if url.scheme == "https" else http.client.HTTPConnection
+        conn = cls(url.netloc, timeout=self.timeout_s)
+        try:
+            conn.putrequest(method, url.path + path, skip_accept_encoding=True)
+            conn.putheader("Content-Type", "application/json")
+            if data is not None:
+                conn.putheader("Content-Length", str(len(data)))
+                if url.scheme == "http":
+                    conn.putheader("Expect", "100-continue")
+            conn.endheaders()
+            if data is not None and (url.scheme != "http" or _continue(conn.sock)):
+                try:
+                    conn.send(data)
+                except (BrokenPipeError, ConnectionResetError):
+                    pass  # the service answered and closed early: read its answer below
+            r = conn.getresponse()
+            return r.status, r.headers, r.read()
+        finally:
+            conn.close()
 
     def _json(self, method: str, path: str, body: Any = None) -> Any:
         return json.loads(self._call(method, path, body)[0])
@@ -224,12 +262,34 @@ class SSPClient:
         return Prediction.from_json(self._json("POST", "/predict", body))
 
 
-def _error(e: urllib.error.HTTPError) -> SSPError:
-    raw = e.read()
+def _continue(sock: socket.socket) -> bool:
+    """After a request head with ``Expect: 100-continue``: whether to send the body. True once
+    ``100 Continue`` came (read off the socket) or after :data:`CONTINUE_WAIT_S` without an
+    answer (a server that does not know the header); False when a final answer came first."""
+    deadline = time.monotonic() + CONTINUE_WAIT_S
+    seen = b""
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0 or not select.select([sock], [], [], left)[0]:
+            return True
+        seen = sock.recv(4096, socket.MSG_PEEK)
+        if not seen:
+            return False  # closed: getresponse() says so
+        if not seen.startswith(b"HTTP/1.1 100") and not seen.startswith(b"HTTP/1.0 100") \
+                and len(seen) >= 12:
+            return False
+        end = seen.find(b"\r\n\r\n")
+        if len(seen) >= 12 and end >= 0:
+            sock.recv(end + 4)  # the interim answer, consumed; the final one follows the body
+            return True
+        time.sleep(0.001)  # a partial status line: wait for the rest
+
+
+def _error(status: int, headers: http.client.HTTPMessage, raw: bytes) -> SSPError:
     try:
         body = json.loads(raw)  # {"detail": ...}, or /readyz's {"status", "detail", "models"}
         detail = body["detail"] if set(body) == {"detail"} else body
     except (ValueError, TypeError):
         detail = raw.decode(errors="replace")[:500]
-    retry = e.headers.get("Retry-After")
-    return SSPError(e.code, detail, float(retry) if retry else None)
+    retry = headers.get("Retry-After")
+    return SSPError(status, detail, float(retry) if retry else None)

@@ -30,14 +30,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def server(model_store: Path) -> Iterator[str]:
+def _serve(model_store: Path, **settings: object) -> Iterator[str]:
     """uvicorn in a thread, serving on a socket bound to port 0 here (no port picked, released
     and bound again)."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
-    app = create_app(make_settings(model_store, load_models="*"))
+    app = create_app(make_settings(model_store, **settings))
     srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     t = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)
     t.start()
@@ -47,6 +46,20 @@ def server(model_store: Path) -> Iterator[str]:
     srv.should_exit = True
     t.join(10)
     sock.close()
+
+
+@pytest.fixture(scope="module")
+def server(model_store: Path) -> Iterator[str]:
+    yield from _serve(model_store, load_models="*")
+
+
+SMALL_BODY_BYTES = 64 * 1024
+
+
+@pytest.fixture(scope="module")
+def small_server(model_store: Path) -> Iterator[str]:
+    """A service whose body limit is 64 kB."""
+    yield from _serve(model_store, load_models="ssp-all", max_body_bytes=SMALL_BODY_BYTES)
 
 
 def test_predict_typed(server: str) -> None:
@@ -90,6 +103,33 @@ def test_errors_raise_ssp_error(server: str) -> None:
         closed.bind(("127.0.0.1", 0))  # bound, not listening: connections are refused
         SSPClient(f"http://127.0.0.1:{closed.getsockname()[1]}", timeout_s=2).models()
     assert e.value.status == 0 and "cannot reach" in str(e.value)
+
+
+@pytest.mark.parametrize("agents", [500, 40_000], ids=["100 kB", "8 MB"])
+def test_an_oversized_body_raises_the_services_413(small_server: str, agents: int) -> None:
+    """The service answers 413 from Content-Length, before the body, and closes: the client
+    reads that answer (it sends the body only after 100 Continue) instead of reporting a reset
+    connection."""
+    walkers = [Agent(f"w{i}", [(1.0 + 0.3 * k, 2.0 + i * 1e-3) for k in range(8)])
+               for i in range(agents)]
+    c = SSPClient(small_server, retries=0)
+    for _ in range(3):
+        with pytest.raises(SSPError) as e:
+            c.predict(walkers)
+        assert e.value.status == 413, e.value
+        assert e.value.detail == f"request body exceeds the limit of {SMALL_BODY_BYTES} bytes"
+    small = c.predict(walkers[:3])  # under the limit: the body follows 100 Continue
+    assert [a.id for a in small.scenes[0].agents] == ["w0", "w1", "w2"]
+
+
+def test_integer_ids_and_warnings_through_the_client(server: str) -> None:
+    c = SSPClient(server)
+    fast = Agent(7, [(1.0 + 10.0 * k, 2.0) for k in range(8)])  # 25 m/s
+    pred = c.predict([fast, Agent("b", [(1.0 + 0.3 * k, 5.0) for k in range(8)])])
+    a, b = pred.scenes[0].agents
+    assert (a.id, b.id) == (7, "b")
+    assert [w["type"] for w in a.warnings] == ["fast_agent"] and b.warnings == []
+    assert "warnings" not in a.extra
 
 
 def test_make_up_and_down(tmp_path: Path, model_store: Path) -> None:
