@@ -31,6 +31,18 @@ SUBCOMMANDS: list[tuple[str, str]] = [
 EXIT_USAGE = 2
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with the command's one error convention: a usage mistake of any subcommand
+    prints one ``ssp: error: ...`` line (naming the subcommand and where its help is) and exits
+    with :data:`EXIT_USAGE`, as the errors :func:`main` catches do."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        where = self.prog.removeprefix("ssp").strip()
+        text = f"{where}: {message}" if where else message
+        self.exit(EXIT_USAGE, f"ssp: error: {' '.join(text.split())} (see `{self.prog} "
+                              "--help`)\n")
+
+
 def error_line(exc: BaseException) -> str:
     """The one-line message :func:`main` prints for ``exc`` (file errors name the path)."""
     if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
@@ -65,7 +77,7 @@ def _requested(argv: Sequence[str]) -> str | None:
 
 def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     """The ``ssp`` parser with the subcommand(s) needed to parse ``argv``."""
-    parser = argparse.ArgumentParser(prog="ssp", description="SSP single-shot trajectory "
+    parser = Parser(prog="ssp", description="SSP single-shot trajectory "
                                      "prediction: evaluation, training, export")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings only")

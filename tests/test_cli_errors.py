@@ -96,3 +96,34 @@ def test_scene_tool_missing_data(tmp_path: Path) -> None:
     assert r.returncode == EXIT_USAGE
     (line,) = r.stderr.strip().splitlines()
     assert line.startswith("scene_tool: error: no ETH/UCY data at ")
+
+
+# One convention for every subcommand: a usage mistake (argparse's own) and a refused input
+# (the command's) both print one `ssp: error: ...` line and exit 2.
+USAGE_MISTAKES = [
+    (["eval"], "eval: the following arguments are required: --method"),
+    (["eval", "--method", "model", "--splits", "hotel"], "eval: --method model needs --model"),
+    (["eval", "--method", "cv", "--decoder", "nonsense"], "eval: "),
+    (["eval", "--method", "nope"], "eval: argument --method: invalid choice"),
+    (["train", "--split", "nowhere", "--variant", "i3"], "train: argument --split"),
+    (["train", "--split", "hotel", "--epochs", "many"], "train: argument --epochs"),
+    (["export"], "export: the following arguments are required"),
+    (["export", "best.pt", "out", "--no-such-option"], "unrecognized arguments"),
+    (["scene"], "the following arguments are required"),
+    (["scene", "build"], "scene build: the following arguments are required"),
+    (["no-such-command"], "argument COMMAND: invalid choice"),
+]
+
+
+@pytest.mark.parametrize("argv,needle", USAGE_MISTAKES, ids=[" ".join(a) for a, _ in
+                                                              USAGE_MISTAKES])
+def test_every_subcommand_reports_mistakes_one_way(argv: list[str], needle: str,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    try:
+        code = main(argv)
+    except SystemExit as e:  # argparse's usage errors exit from parse_args
+        code = e.code
+    assert code == EXIT_USAGE
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ssp: error: "), err
+    assert needle in err[0], err[0]

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from ssp.commands.options import add_data_argument
+from ssp.core.errors import UserError
 from ssp.data.ethucy import SPLITS, data_dir
 from ssp.evaluation.benchmark import (
     Method,
@@ -98,11 +99,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 def run_eval(args: argparse.Namespace) -> int:
     """Entry point of ``ssp eval``."""
     if args.method == "model" and not args.model:
-        raise SystemExit("ssp eval: --method model needs --model PATH")
+        raise UserError("eval: --method model needs --model PATH (a model directory, e.g. "
+                        "model_store/ssp-all)")
     try:
         overrides = _parse_overrides(args.decoder)
     except argparse.ArgumentTypeError as e:
-        raise SystemExit(f"ssp eval: {e}") from e
+        raise UserError(f"eval: {e}") from e
     root = data_dir(args.data)
     method = make_method(args.method, args.model, root, overrides, args.batch_size,
                          args.oracle_agents)
