@@ -30,8 +30,15 @@ log = logging.getLogger(__name__)
 
 DESCRIPTION = """\
 SSP single-shot trajectory prediction: POST the observed tracks of every agent of a scene and get
-the next 12 positions (4.8 s at 0.4 s) of all of them from one forward pass. See
-`docs/service.md` for the request format, limits, settings and metrics.
+the next 12 positions (4.8 s at 0.4 s) of all of them from one forward pass.
+
+* `POST /predict`: positions in metres, oldest first; with `scene_id` (`GET /v1/scenes`) in that
+  scene's world frame, without in any metric frame of yours. Agent ids are strings or integers,
+  echoed as sent. The examples of "Try it out" answer as they are.
+* `/v2/...`: the same predictions as tensors (Open Inference Protocol, KServe v2 / Triton HTTP).
+* Errors are JSON: 422 lists each problem's field (`loc`) and reason (`msg`); 404 unknown model
+  or scene; 413 body too large (split the request); 415 not `application/json`; 503 with
+  `Retry-After` while loading or busy. Models and their limits: `GET /v1/models`.
 """
 
 

@@ -144,10 +144,36 @@ class SceneIn(BaseModel):
         return v
 
 
-class PredictRequest(BaseModel):
-    """Body of ``POST /predict``."""
+_ETH_WALKERS = [
+    {"id": "2", "positions": [[8.73, 6.34], [7.94, 6.5], [7.17, 6.62], [6.47, 6.68],
+                              [5.86, 6.82], [5.24, 6.98], [4.87, 7.16], [4.51, 7.58]]},
+    {"id": "3", "positions": [[11.03, 6.84], [10.21, 6.81], [9.36, 6.85], [8.59, 6.85],
+                              [7.78, 6.84], [6.96, 6.84], [6.29, 7.0], [5.62, 7.1]]},
+    {"id": "new", "positions": [[2.0, 3.0]]}]
 
-    model_config = ConfigDict(extra="forbid", protected_namespaces=())
+#: The request bodies shown (and sent by "Try it out") in /docs: each answers 200 from the
+#: shipped models as it is (tests/app/test_openapi_examples.py posts every one).
+PREDICT_EXAMPLES: dict[str, dict[str, Any]] = {
+    "eth": {"summary": "Walkers of the ETH recording in the eth scene's frame",
+            "value": {"scenes": [{"scene_id": "eth", "agents": _ETH_WALKERS}]}},
+    "own_frame": {"summary": "Your own metric frame, integer ids, a named model",
+                  "value": {"model": "ssp-all", "scenes": [{"agents": [
+                      {"id": 7, "positions": [[1.0, 2.0], [1.4, 2.0], [1.8, 2.1], [2.2, 2.1]]},
+                      {"id": 8, "positions": [[4.0, 0.0], [4.0, 0.5], [4.1, 1.0]]}]}]}},
+    "timestamps": {"summary": "A tracker at 10 Hz: timestamps in seconds, resampled to 0.4 s",
+                   "value": {"scenes": [{"agents": [
+                       {"id": "t1", "positions": [[0.0, 0.0], [0.12, 0.01], [0.25, 0.02],
+                                                  [0.37, 0.02], [0.5, 0.03]],
+                        "timestamps": [100.0, 100.1, 100.2, 100.3, 100.4]}]}]}},
+}
+
+
+class PredictRequest(BaseModel):
+    """Body of ``POST /predict``: the observed tracks of every agent of one or more scenes,
+    in metres."""
+
+    model_config = ConfigDict(extra="forbid", protected_namespaces=(), json_schema_extra={
+        "examples": [e["value"] for e in PREDICT_EXAMPLES.values()]})
 
     model: str | None = Field(None, min_length=1, max_length=MAX_NAME_CHARS,
                               description="Model name (GET /v1/models); absent or null: the "

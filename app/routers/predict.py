@@ -14,7 +14,7 @@ from app.batching import JobResult
 from app.dependencies import PredictBodyDep, RegistryDep, ScenesDep, SettingsDep
 from app.middleware import AGENTS_KEY, T0_KEY
 from app.pipeline import PlanError, RequestPlan, build_response, plan_request, serialise_response
-from app.schemas import ErrorBody, PredictResponse, ValidationErrorBody
+from app.schemas import PREDICT_EXAMPLES, ErrorBody, PredictResponse, ValidationErrorBody
 from app.serving import run_plan
 from app.store import ServedModel
 
@@ -38,7 +38,8 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 # the body is parsed by PredictBodyDep (app.lean's arrays; pydantic's PredictRequest for the
 # bodies those checks refuse); PredictRequest is its documented schema
 _BODY_DOC = {"requestBody": {"required": True, "content": {"application/json": {
-    "schema": {"$ref": "#/components/schemas/PredictRequest"}}}}}
+    "schema": {"$ref": "#/components/schemas/PredictRequest"},
+    "examples": PREDICT_EXAMPLES}}}}
 
 
 @router.post("/predict", response_model=PredictResponse, responses=_ERRORS,
@@ -46,7 +47,12 @@ _BODY_DOC = {"requestBody": {"required": True, "content": {"application/json": {
              summary="Predict the next pred_steps positions of every agent")
 async def predict(body: PredictBodyDep, request: Request, registry: RegistryDep,
                   scenes: ScenesDep, settings: SettingsDep) -> Response:
-    """Every agent sent comes back, in the same order (see docs/service.md)."""
+    """Positions are `[x, y]` in metres, oldest first, the last one "now" (without
+    `timestamps` 0.4 s apart, the newest 8 used). Every agent sent comes back, in the same
+    order and with its id as sent, with 12 positions 0.4 s apart, a confidence per step, a
+    covariance per step for calibrated models, `source` (`model` or `fallback`, with a
+    `reason`) and, only for input that looks implausible, `warnings`. Errors name the field
+    and the reason (422 `loc` / `msg`)."""
     t0 = request.scope.get(T0_KEY) or time.perf_counter()
     model = registry.get(body.model)  # limits and queue already checked by PredictBodyDep
     bundles = []

@@ -112,7 +112,10 @@ async def infer(name: str, request: Request, registry: RegistryDep, scenes: Scen
     observed), optional ``valid`` BOOL ``[N, T]`` and ``timestamps`` FP64 ``[N, T]``; request
     parameter ``scene_id``. Outputs ``positions`` FP32 ``[N, 12, 2]``, ``confidence`` FP32
     ``[N, 12]``, ``fallback`` BOOL ``[N]`` and, for calibrated models, ``covariance`` FP32
-    ``[N, 12, 3]`` (see docs/service.md)."""
+    ``[N, 12, 3]``. Row ``i`` of every output is agent ``i`` of the input (the protocol has
+    no agent ids). Binary tensors: Triton's binary tensor data extension
+    (``Inference-Header-Content-Length``). Errors: ``{"error": "..."}`` naming the input or
+    parameter."""
     model = _served(registry, name, request.path_params.get("version"))
     body = await request.body()
     req, plan, timeout_s = await run_in_threadpool(_prepare, body, request.headers, model,
