@@ -40,6 +40,7 @@ from ssp.core.calibration import within_radius
 from ssp.core.geometry import Window
 from ssp.core.tracks import last_two
 
+ANSWER_DECIMALS = 4  # positions (m) and confidence are sent rounded to this many decimals
 REASON_SINGLE = "only one observed position: standing still"
 REASON_SHORT = ("history shorter than one model step: constant velocity from the last two "
                 "points")
@@ -331,8 +332,8 @@ def merge_scene(sp: ScenePlan, outputs: list[WindowOutput], pred: Any) -> SceneA
     if not (np.isfinite(pos).all() and np.isfinite(conf).all()
             and (cov is None or np.isfinite(cov).all())):  # the fallbacks above
         raise RuntimeError("non-finite prediction left after the fallbacks")
-    np.round(pos, 4, out=pos)  # the arrays are this merge's own: rounded in place
-    np.round(np.clip(conf, 0.0, 1.0, out=conf), 4, out=conf)
+    np.round(pos, ANSWER_DECIMALS, out=pos)  # the arrays are this merge's own: in place
+    np.round(np.clip(conf, 0.0, 1.0, out=conf), ANSWER_DECIMALS, out=conf)
     return SceneAnswer(pos, conf, cov.astype(np.float32) if cov is not None else None,
                        fallback, reasons, {k: int(v.sum()) for k, v in kinds.items()})
 

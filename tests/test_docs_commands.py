@@ -12,7 +12,9 @@ document order, in a copy of the clone (links to the repository, with a model st
 so what they write stays there), after the set-up; blocks marked `<!-- doc-test: server -->`
 run against a service started from that copy (the real default model), with its port in place
 of 8000. A `curl` block must not answer an error (`"detail"`), and where a ```json block follows
-it, the answer's trajectories must be the ones printed there.
+it, every key, string and number of the printed answer must be the served one, each number to
+its printed precision, `timing_ms` excepted (`tools/doc_answers.py`, which rewrites those
+blocks: `python tools/doc_answers.py`).
 """
 
 from __future__ import annotations
@@ -29,10 +31,10 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from ssp.data.ethucy import data_dir
+from tools.doc_answers import compare, parse_printed
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md")), REPO / "loadtest" / "README.md"]
@@ -310,14 +312,7 @@ def test_marked_blocks_run_as_printed(doc: Path, clone: Path,
         out = _run(block, clone, port)
         assert out.strip(), f"{block.where()} printed nothing"
         if k + 1 < len(bs) and bs[k + 1].lang == "json" and "curl" in block.text:
-            _same_trajectories(json.loads(out), json.loads(bs[k + 1].text), bs[k + 1])
-
-
-def _same_trajectories(got: dict, printed: dict, where: Block) -> None:
-    """The printed answer's model, agents, sources and positions (to 2 mm) are the real ones."""
-    assert got["model"]["name"] == printed["model"]["name"], where.where()
-    for gs, ps in zip(got["scenes"], printed["scenes"], strict=True):
-        for ga, pa in zip(gs["agents"], ps["agents"], strict=True):
-            assert (ga["id"], ga["source"]) == (pa["id"], pa["source"]), where.where()
-            err = np.abs(np.asarray(ga["positions"]) - np.asarray(pa["positions"])).max()
-            assert err < 2e-3, f"{where.where()}: agent {pa['id']} is {err:.4f} m off"
+            problems = compare(parse_printed(bs[k + 1].text), json.loads(out))
+            assert not problems, (f"{bs[k + 1].where()}: the printed answer is stale "
+                                  f"(python tools/doc_answers.py rewrites it): "
+                                  + "; ".join(problems[:10]))
