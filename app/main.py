@@ -38,7 +38,10 @@ the next 12 positions (4.8 s at 0.4 s) of all of them from one forward pass.
 * `/v2/...`: the same predictions as tensors (Open Inference Protocol, KServe v2 / Triton HTTP).
 * Errors are JSON: 422 lists each problem's field (`loc`) and reason (`msg`); 404 unknown model
   or scene; 413 body too large (split the request); 415 not `application/json`; 503 with
-  `Retry-After` while loading or busy. Models and their limits: `GET /v1/models`.
+  `Retry-After` while loading or busy. Models: `GET /v1/models`; scenes: `GET /v1/scenes`.
+* Limits of this service: {max_scenes} scenes per request, {max_agents_per_scene} agents per
+  scene, {max_agents_per_request} agents per request, {max_windows_per_request} raster windows
+  (25.6 m squares) per request, a body of at most {max_body_bytes} bytes.
 """
 
 
@@ -92,7 +95,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     _configure_logging(settings.log_level)
     # /docs (Swagger UI) and /redoc with their scripts and styles served by the app itself
     # (fastapi-offline's bundle under /static-offline-docs): they work without internet.
-    app = FastAPIOffline(title="ssp-serve", version="0.1.0", description=DESCRIPTION,
+    app = FastAPIOffline(title="ssp-serve", version="0.1.0",
+                         description=DESCRIPTION.format(**settings.model_dump()),
                          lifespan=lifespan)
     app.state.settings = settings
     app.state.registry = ModelRegistry(settings)

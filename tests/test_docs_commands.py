@@ -11,7 +11,9 @@ Blocks marked `<!-- doc-test -->` on the line before the fence are run as printe
 document order, in a copy of the clone (links to the repository, with a model store of its own,
 so what they write stays there), after the set-up; blocks marked `<!-- doc-test: server -->`
 run against a service started from that copy (the real default model), with its port in place
-of 8000. A `curl` block must not answer an error (`"detail"`), and where a ```json block follows
+of 8000; blocks marked `<!-- doc-test: refused -->` likewise, and their `curl` must answer an
+error (an example of one). A `curl` block of a `server` block must not answer an error
+(`"detail"`), and where a ```json block follows
 it, every key, string and number of the printed answer must be the served one, each number to
 its printed precision, `timing_ms` excepted (`tools/doc_answers.py`, which rewrites those
 blocks: `python tools/doc_answers.py`).
@@ -43,6 +45,7 @@ PROGRAMS = {"make", "curl", "ssp", "python", "pytest", "locust", "source", "dock
             "export", "git", "for", "do", "done"}
 FENCE = re.compile(r"^```(\w*)\s*$")
 MARK = re.compile(r"^<!--\s*doc-test(?::\s*(\w+))?\s*-->\s*$")
+SERVED = ("server", "refused")  # the marks whose blocks run against the service
 
 
 @dataclass
@@ -295,7 +298,9 @@ def _run(block: Block, clone: Path, port: int | None) -> str:
         cmd = ["bash", "-c", "set -eo pipefail\nsource .venv/bin/activate\n" + text]
     r = subprocess.run(cmd, cwd=clone, env=env, capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, f"{block.where()} failed ({r.returncode}):\n{r.stdout}\n{r.stderr}"
-    if "curl" in text:
+    if "curl" in text and block.mark == "refused":
+        assert '"detail"' in r.stdout, f"{block.where()} was not refused:\n{r.stdout}"
+    elif "curl" in text:
         assert '"detail"' not in r.stdout, f"{block.where()} answered an error:\n{r.stdout}"
     return r.stdout
 
@@ -308,7 +313,7 @@ def test_marked_blocks_run_as_printed(doc: Path, clone: Path,
     for k, block in enumerate(bs):
         if block.mark is None:
             continue
-        port = request.getfixturevalue("server") if block.mark == "server" else None
+        port = request.getfixturevalue("server") if block.mark in SERVED else None
         out = _run(block, clone, port)
         assert out.strip(), f"{block.where()} printed nothing"
         if k + 1 < len(bs) and bs[k + 1].lang == "json" and "curl" in block.text:

@@ -4,12 +4,13 @@
     python tools/doc_answers.py --check   # only say which ones differ (exit 1 if any)
 
 An answer block is a ```json block right after a block marked ``<!-- doc-test: server -->``
-that runs ``curl``. This starts the service on the repository's ``model_store`` (the default
-model ``ssp-all``, as ``make serve``) on a free port, runs each such command twice (the second
-answer is printed: its timings are the steady state, not the first request's) and writes the
-answer in the docs' layout (:func:`format_answer`): one line per agent, positions and
-``confidence`` as the service sends them, ``covariance`` to :data:`COV_DIGITS` significant
-digits (the service sends float32, e.g. ``0.009421824``).
+(or ``<!-- doc-test: refused -->``, an example of an error answer) that runs ``curl``. This
+starts the service on the repository's ``model_store`` (the default model ``ssp-all``, as
+``make serve``) on a free port, runs each such command twice (the second answer is printed: its
+timings are not the first request's) and writes the answer in the docs' layout
+(:func:`format_answer`): one line per agent, positions and ``confidence`` as the service sends
+them, ``covariance`` to :data:`COV_DIGITS` significant digits (the service sends float32, e.g.
+``0.009421824``).
 
 ``tests/test_docs_commands.py`` runs the same commands against a real server and compares
 every number of each printed answer with the served one (:func:`compare`) to its printed
@@ -41,7 +42,8 @@ COV_DIGITS = 4
 NOT_COMPARED = frozenset({"timing_ms"})
 # the keys whose numbers the service rounds to ANSWER_DECIMALS decimals
 ROUNDED_KEYS = frozenset({"positions", "confidence"})
-MARK = "<!-- doc-test: server -->"
+# a block run against the service that must answer (server) or must be refused (refused)
+MARKS = ("<!-- doc-test: server -->", "<!-- doc-test: refused -->")
 _TAG = "\u00a7"  # wraps a number pre-formatted as text inside json.dumps
 
 
@@ -58,7 +60,7 @@ def answer_blocks(doc: Path) -> list[AnswerBlock]:
     lines = doc.read_text().splitlines()
     out, i = [], 0
     while i < len(lines):
-        if lines[i].strip() != MARK or not lines[i + 1].startswith("```"):
+        if lines[i].strip() not in MARKS or not lines[i + 1].startswith("```"):
             i += 1
             continue
         j = i + 2
@@ -100,7 +102,10 @@ def _rest(d: dict[str, Any], skip: tuple[str, ...]) -> str:
 
 
 def format_answer(ans: dict[str, Any]) -> str:
-    """A ``POST /predict`` answer in the docs' layout (one line per agent)."""
+    """A ``POST /predict`` answer in the docs' layout (one line per agent); an error answer as
+    the service sends it (compact, one line)."""
+    if "scenes" not in ans:
+        return json.dumps(ans, ensure_ascii=False, separators=(",", ":"))
     lines = ["{", f'  "model": {_dumps(ans["model"])},']
     opened = '  "scenes": ['
     for k, s in enumerate(ans["scenes"]):
