@@ -53,3 +53,12 @@ def test_agent_warnings_thresholds() -> None:
     assert w is not None and [len(x) for x in w] == [0, 0, 0, 1]
     w = agent_warnings(np.array([5.0, 6.0, 7.0]))  # all runners: looks like another unit
     assert w is not None and all([x["type"] for x in a] == ["pixel_like_scene"] for a in w)
+
+
+def test_the_docs_give_the_thresholds_of_the_code() -> None:
+    from app_testlib import REPO
+
+    for doc in ("docs/service.md", "docs/client.md"):
+        text = " ".join((REPO / doc).read_text().split())
+        assert f"faster than {WARN_SPEED_M_S:g} m/s" in text, doc
+        assert f"faster than {WARN_SCENE_SPEED_M_S:g} m/s" in text, doc
