@@ -337,6 +337,48 @@ def test_page_helpers_ellipses_errors_and_crowd(server: DemoServer, page: Page) 
 
 
 # last: it restarts the module's server with other settings
+def test_round_trip_is_timed_at_the_wire_and_drawing_stays_on_the_map(server: DemoServer,
+                                                                      page: Page) -> None:
+    """The page's round trip is the browser's own timing of the POST (request sent -> answer
+    received), so it is never below the server's total of the same answer; predicted points
+    beyond the map's window are counted, and the drawing is clipped to the map."""
+    page.goto(f"{server.url}/demo?scene=students&play=0&step=40")
+    page.wait_for_function("window.demoState.answered >= 1")
+    settle(page)
+    with page.expect_response(lambda r: r.url.endswith("/predict")) as resp_info:
+        page.locator("#crowd").fill("1024")
+    answer = resp_info.value.json()
+    page.wait_for_function("window.demoState.last.sent === 1024")
+    last = settle(page)["last"]
+    wire = page.evaluate("""() => { const e = performance.getEntriesByName(
+        new URL('predict', document.baseURI).href, 'resource');
+        const x = e[e.length - 1]; return x.responseEnd - x.requestStart; }""")
+    assert abs(last["clientMs"] - wire) < 0.01
+    assert last["clientMs"] >= answer["timing_ms"]["total"] - 0.5
+    text = page.locator("#timing-info").inner_text()
+    assert f"round trip {last['clientMs']:.1f} ms (request sent → answer received)" in text
+
+
+def test_predictions_beyond_the_map_are_counted_not_drawn_over_its_edge(server: DemoServer,
+                                                                       page: Page) -> None:
+    """An answer whose first agent ends 40 m beyond the window (the service's answer, moved
+    on its way to the page): its 12 points are counted and said, the rest drawn as before."""
+    def moved(route) -> None:
+        resp = route.fetch()
+        body = resp.json()
+        first = body["scenes"][0]["agents"][0]
+        first["positions"] = [[x + 40.0, y] for x, y in first["positions"]]
+        route.fulfill(response=resp, json=body)
+
+    page.route("**/predict", moved)
+    page.goto(f"{server.url}/demo?scene=eth&play=0&step=20")
+    page.wait_for_function("window.demoState.answered >= 1")
+    last = settle(page)["last"]
+    assert last["offMap"] == 12 and last["predicted"] == last["answered"]
+    assert "12 predicted points beyond the map, not drawn" in \
+        page.locator("#cov-info").inner_text()
+
+
 def test_the_page_keeps_working_when_the_service_restarts(server: DemoServer,
                                                           page: Page) -> None:
     page.goto(f"{server.url}/demo?scene=zara&speed=4&timeout_s=2")

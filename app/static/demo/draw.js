@@ -133,8 +133,16 @@ export class SceneView {
       ctx.drawImage(this.map, 0, 0, W, this.canvas.clientHeight);
       ctx.globalAlpha = 1;
     }
-    const counts = { observed: 0, predicted: 0, ellipses: 0, gt: 0, fallbacks: 0 };
+    const counts = { observed: 0, predicted: 0, ellipses: 0, gt: 0, fallbacks: 0, offMap: 0 };
     const k = ellipseScale(opts.ellipse);
+    // everything of the scene is drawn inside the map's square only (the window: canvas pixels
+    // 0..W from the bottom); what lies beyond it is counted in offMap, not drawn over the edge
+    const H = this.canvas.clientHeight;
+    ctx.save();
+    ctx.beginPath();
+    ctx.rect(0, H - W, W, W);
+    ctx.clip();
+    if (answers) counts.offMap = this._offMap(answers);
     const order = agents.map((a, i) => i).sort((i, j) => agents[j].copy - agents[i].copy);
     ctx.lineCap = "round";
     ctx.lineJoin = "round";
@@ -179,9 +187,23 @@ export class SceneView {
       if (!copy) { ctx.strokeStyle = COLORS.outline; ctx.lineWidth = 1; ctx.stroke(); }
       this.points.push({ px: u, py: v, agent: a, answer: ans });
     }
+    ctx.restore();
     this._axes();
     this._scaleBar();
     return counts;
+  }
+
+  // Predicted points (of every answer, all steps) outside the map's window.
+  _offMap(answers) {
+    const { x0, y0 } = this.window;
+    const e = this.extentM;
+    let n = 0;
+    for (const ans of answers) {
+      for (const [x, y] of (ans && ans.positions) || []) {
+        if (!(x >= x0 && x <= x0 + e && y >= y0 && y <= y0 + e)) n++;
+      }
+    }
+    return n;
   }
 
   // The drawn agent nearest to canvas point (u, v) within `radius` px (recorded walkers first).

@@ -13,6 +13,7 @@ import { Replay, crowdAgents, predictBody } from "./replay.js";
 const params = new URLSearchParams(location.search);
 const TIMEOUT_MS = Math.max(0.5, Number(params.get("timeout_s")) || 15) * 1000;
 const STEP_MS = 400; // the recordings' 2.5 Hz
+const PREDICT_URL = "predict";
 const $ = (id) => document.getElementById(id);
 
 const state = {
@@ -92,7 +93,7 @@ async function tick() {
   let answer = null;
   let error = null;
   try {
-    answer = await requestJSON("predict", { method: "POST", body, timeoutMs: TIMEOUT_MS });
+    answer = await requestJSON(PREDICT_URL, { method: "POST", body, timeoutMs: TIMEOUT_MS });
   } catch (e) {
     error = e;
   }
@@ -105,7 +106,7 @@ async function tick() {
   state.answered++;
   clearError();
   try {
-    render(step, agents, answer, performance.now() - t0);
+    render(step, agents, answer, roundTripMs(PREDICT_URL));
   } catch (e) { // an answer this page cannot read: say so rather than stop silently
     state.playing = false;
     updatePlay();
@@ -155,6 +156,19 @@ function redraw() {
   return counts;
 }
 
+// The round trip of the last POST predict as the browser's network stack timed it (Resource
+// Timing: request sent -> last byte of the answer received), so it is measured at the wire as
+// the server's timing_ms.total is (arrival -> answer built) and is always the larger of the
+// two; null when the browser has no entry. Old entries are dropped now and then.
+function roundTripMs(url) {
+  const abs = new URL(url, document.baseURI).href;
+  const entries = performance.getEntriesByName(abs, "resource");
+  const e = entries[entries.length - 1];
+  if (performance.getEntriesByType("resource").length > 200) performance.clearResourceTimings();
+  if (!e || !(e.requestStart > 0) || !(e.responseEnd >= e.requestStart)) return null;
+  return e.responseEnd - e.requestStart;
+}
+
 function render(step, agents, answer, clientMs) {
   const answers = answer.scenes[0].agents;
   shown = { step, agents, answers };
@@ -175,7 +189,10 @@ function render(step, agents, answer, clientMs) {
   const t = answer.timing_ms;
   $("timing-info").textContent = `${answer.agent_count} agents: total ${t.total.toFixed(1)} ms ` +
     `(queue ${t.queue.toFixed(1)}, rasterise ${t.rasterise.toFixed(1)}, forward ` +
-    `${t.forward.toFixed(1)}, decode ${t.decode.toFixed(1)}); round trip ${clientMs.toFixed(0)} ms`;
+    `${t.forward.toFixed(1)}, decode ${t.decode.toFixed(1)})` +
+    (clientMs == null ? "" : `; round trip ${clientMs.toFixed(1)} ms (request sent → answer received)`);
+  const off = state.last.offMap;
+  $("cov-info").textContent += off ? ` · ${off} predicted points beyond the map, not drawn` : "";
   const fb = state.last.fallbacks;
   setStatus(`live · ${answer.model.name} ${answer.model.version} · ${answers.length} agents` +
     (fb ? ` · ${fb} fallback${fb > 1 ? "s" : ""}` : ""), "live");
