@@ -79,3 +79,9 @@ def test_descriptions_stand_alone(shipped: TestClient) -> None:
 
     walk(spec, "")
     assert not found, "descriptions point into the repository: " + "; ".join(found)
+
+
+def test_the_description_gives_this_services_limits(model_store) -> None:
+    app = create_app(make_settings(model_store, max_body_bytes=12345, max_scenes=7))
+    text = " ".join(app.description.split())
+    assert "a body of at most 12345 bytes" in text and "7 scenes per request" in text
