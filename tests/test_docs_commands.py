@@ -233,6 +233,17 @@ def test_the_newcomer_path_is_tested() -> None:
             ("client.md", "server")} <= marked
 
 
+def test_the_client_docs_run_predict_v2_and_errors() -> None:
+    """docs/client.md's examples that the docs test runs cover POST /predict (Python and
+    curl), the Open Inference Protocol with tritonclient, and the errors (a 422, a 413)."""
+    run = "\n".join(b.text for b in ALL_BLOCKS if b.doc.name == "client.md"
+                    and b.mark == "server")
+    for needle in ("client.predict(", "curl -s -X POST localhost:8000/predict",
+                   "import tritonclient.http", "client.infer(", "e.status == 422",
+                   "e.status == 413"):
+        assert needle in run, needle
+
+
 # -- running the marked blocks ------------------------------------------------------------------
 
 def _link_tree(dst: Path) -> None:
