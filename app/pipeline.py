@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import orjson
 
-from app import metrics
+from app import metrics, plausibility
 from app.answer_json import agents_json
 from app.batching import JobResult
 from app.lean import LeanRequest, from_validated
@@ -40,6 +40,7 @@ from ssp.core.calibration import within_radius
 from ssp.core.geometry import Window
 from ssp.core.tracks import last_two
 
+ANSWER_DECIMALS = 4  # positions (m) and confidence are sent rounded to this many decimals
 REASON_SINGLE = "only one observed position: standing still"
 REASON_SHORT = ("history shorter than one model step: constant velocity from the last two "
                 "points")
@@ -79,7 +80,7 @@ class ScenePlan:
     """
 
     scene_id: str | None
-    ids: list[str]
+    ids: list[str | int]
     hist: Histories
     windows: list[WindowInput] = field(default_factory=list)
     assign: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
@@ -331,8 +332,8 @@ def merge_scene(sp: ScenePlan, outputs: list[WindowOutput], pred: Any) -> SceneA
     if not (np.isfinite(pos).all() and np.isfinite(conf).all()
             and (cov is None or np.isfinite(cov).all())):  # the fallbacks above
         raise RuntimeError("non-finite prediction left after the fallbacks")
-    np.round(pos, 4, out=pos)  # the arrays are this merge's own: rounded in place
-    np.round(np.clip(conf, 0.0, 1.0, out=conf), 4, out=conf)
+    np.round(pos, ANSWER_DECIMALS, out=pos)  # the arrays are this merge's own: in place
+    np.round(np.clip(conf, 0.0, 1.0, out=conf), ANSWER_DECIMALS, out=conf)
     return SceneAnswer(pos, conf, cov.astype(np.float32) if cov is not None else None,
                        fallback, reasons, {k: int(v.sum()) for k, v in kinds.items()})
 
@@ -376,8 +377,9 @@ def response_body(plan: RequestPlan, answers: list[SceneAnswer], result: JobResu
         gt = result.group_timing_ms.get(g, {"rasterise": 0.0, "forward": 0.0, "decode": 0.0})
         scenes_out.append({
             "scene_id": sp.scene_id,
-            "agents": orjson.Fragment(agents_json(sp.ids, ans.positions, ans.confidence,
-                                                  ans.covariance, ans.reasons)),
+            "agents": orjson.Fragment(agents_json(
+                sp.ids, ans.positions, ans.confidence, ans.covariance, ans.reasons,
+                plausibility.agent_warnings(sp.hist.max_speed_m_s))),
             "windows": len(sp.windows),
             "timing_ms": {"rasterise": _r(gt["rasterise"]), "forward": _r(gt["forward"]),
                           "decode": _r(gt["decode"]),

@@ -20,9 +20,11 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    PlainValidator,
     Strict,
     TypeAdapter,
     ValidationInfo,
+    WithJsonSchema,
     field_validator,
 )
 from pydantic_core import PydanticCustomError
@@ -31,6 +33,7 @@ from typing_extensions import TypedDict
 from app.limits import (
     MAX_ABS_COORD_M,
     MAX_ABS_TIME_S,
+    MAX_INT_ID,
     MAX_NAME_CHARS,
     MIN_TIME_STEP_S,
     Limits,
@@ -45,13 +48,40 @@ Time = Annotated[float, Strict(),
                  Field(allow_inf_nan=False, ge=-MAX_ABS_TIME_S, le=MAX_ABS_TIME_S)]
 
 
+def check_agent_id(v: Any) -> str | int:
+    """An agent id as sent: a string of 1..MAX_NAME_CHARS characters or a JSON integer within
+    +-MAX_INT_ID (what many trackers send); never a boolean or a float. Echoed unchanged."""
+    if type(v) is str:
+        if not v:
+            raise PydanticCustomError("string_too_short",
+                                      "String should have at least 1 character",
+                                      {"min_length": 1})
+        if len(v) > MAX_NAME_CHARS:
+            raise PydanticCustomError("string_too_long",
+                                      "String should have at most {max_length} characters",
+                                      {"max_length": MAX_NAME_CHARS})
+        return v
+    if type(v) is int and -MAX_INT_ID <= v <= MAX_INT_ID:
+        return v
+    raise PydanticCustomError(
+        "agent_id_type",
+        "an agent id is a string of 1 to {max_length} characters or an integer within "
+        "+-(2**63 - 1); got {kind}", {"max_length": MAX_NAME_CHARS, "kind": type(v).__name__})
+
+
+AgentId = Annotated[str | int, PlainValidator(check_agent_id), WithJsonSchema({
+    "anyOf": [{"type": "string", "minLength": 1, "maxLength": MAX_NAME_CHARS},
+              {"type": "integer", "minimum": -MAX_INT_ID, "maximum": MAX_INT_ID}],
+    "description": "A string or an integer, unique within the scene (7 and \"7\" are the "
+                   "same agent); echoed in the answer exactly as sent."})]
+
+
 class AgentIn(BaseModel):
     """One tracked agent: its observed positions, oldest first, the last one "now"."""
 
     model_config = ConfigDict(extra="forbid")
 
-    id: str = Field(min_length=1, max_length=MAX_NAME_CHARS,
-                    description="Unique within the scene.")
+    id: AgentId
     positions: list[Point] = Field(
         min_length=1, fail_fast=True,
         description="[[x, y], ...] metres, oldest first, the last one 'now'. 1..8 usable points "
@@ -104,19 +134,46 @@ class SceneIn(BaseModel):
     def _unique_ids(cls, v: list[AgentIn]) -> list[AgentIn]:
         seen: dict[str, int] = {}
         for j, a in enumerate(v):
-            if a.id in seen:
+            key = str(a.id)  # 7 and "7" are one agent
+            if key in seen:
                 raise PydanticCustomError(
                     "duplicate_agent_id",
                     "agent id '{id}' appears more than once in the scene (agents {first} and "
-                    "{index})", {"id": a.id, "first": seen[a.id], "index": j})
-            seen[a.id] = j
+                    "{index})", {"id": key, "first": seen[key], "index": j})
+            seen[key] = j
         return v
 
 
-class PredictRequest(BaseModel):
-    """Body of ``POST /predict``."""
+_ETH_WALKERS = [
+    {"id": "2", "positions": [[8.73, 6.34], [7.94, 6.5], [7.17, 6.62], [6.47, 6.68],
+                              [5.86, 6.82], [5.24, 6.98], [4.87, 7.16], [4.51, 7.58]]},
+    {"id": "3", "positions": [[11.03, 6.84], [10.21, 6.81], [9.36, 6.85], [8.59, 6.85],
+                              [7.78, 6.84], [6.96, 6.84], [6.29, 7.0], [5.62, 7.1]]},
+    {"id": "new", "positions": [[2.0, 3.0]]}]
 
-    model_config = ConfigDict(extra="forbid", protected_namespaces=())
+#: The request bodies shown (and sent by "Try it out") in /docs: each answers 200 from the
+#: shipped models as it is (tests/app/test_openapi_examples.py posts every one).
+PREDICT_EXAMPLES: dict[str, dict[str, Any]] = {
+    "eth": {"summary": "Walkers of the ETH recording in the eth scene's frame",
+            "value": {"scenes": [{"scene_id": "eth", "agents": _ETH_WALKERS}]}},
+    "own_frame": {"summary": "Your own metric frame, integer ids, a named model",
+                  "value": {"model": "ssp-all", "scenes": [{"agents": [
+                      {"id": 7, "positions": [[1.0, 2.0], [1.4, 2.0], [1.8, 2.1], [2.2, 2.1]]},
+                      {"id": 8, "positions": [[4.0, 0.0], [4.0, 0.5], [4.1, 1.0]]}]}]}},
+    "timestamps": {"summary": "A tracker at 10 Hz: timestamps in seconds, resampled to 0.4 s",
+                   "value": {"scenes": [{"agents": [
+                       {"id": "t1", "positions": [[0.0, 0.0], [0.12, 0.01], [0.25, 0.02],
+                                                  [0.37, 0.02], [0.5, 0.03]],
+                        "timestamps": [100.0, 100.1, 100.2, 100.3, 100.4]}]}]}},
+}
+
+
+class PredictRequest(BaseModel):
+    """Body of ``POST /predict``: the observed tracks of every agent of one or more scenes,
+    in metres."""
+
+    model_config = ConfigDict(extra="forbid", protected_namespaces=(), json_schema_extra={
+        "examples": [e["value"] for e in PREDICT_EXAMPLES.values()]})
 
     model: str | None = Field(None, min_length=1, max_length=MAX_NAME_CHARS,
                               description="Model name (GET /v1/models); absent or null: the "
@@ -172,10 +229,17 @@ class ModelRef(BaseModel):
     pred_steps: int
 
 
+class WarningOut(BaseModel):
+    """Something implausible about the agent's input, answered all the same."""
+
+    type: Literal["fast_agent", "pixel_like_scene"]
+    msg: str
+
+
 class AgentOut(BaseModel):
     """Prediction for one agent, in the order sent."""
 
-    id: str
+    id: str | int = Field(description="The agent's id exactly as sent (string or integer).")
     positions: list[tuple[float, float]] = Field(description="pred_steps points, metres, "
                                                              "first one step after 'now'.")
     confidence: list[float] = Field(description=(
@@ -188,6 +252,10 @@ class AgentOut(BaseModel):
         "for models without uncertainty."))
     source: Literal["model", "fallback"]
     reason: str | None = Field(None, description="Why the fallback was used.")
+    warnings: list[WarningOut] | None = Field(None, description=(
+        "Present only when the input looks implausible but was answered as sent: an agent "
+        "faster than anyone on foot (fast_agent), a scene whose tracks look like pixels "
+        "(pixel_like_scene). Absent otherwise."))
 
 
 class SceneTiming(BaseModel):

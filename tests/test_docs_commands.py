@@ -11,8 +11,12 @@ Blocks marked `<!-- doc-test -->` on the line before the fence are run as printe
 document order, in a copy of the clone (links to the repository, with a model store of its own,
 so what they write stays there), after the set-up; blocks marked `<!-- doc-test: server -->`
 run against a service started from that copy (the real default model), with its port in place
-of 8000. A `curl` block must not answer an error (`"detail"`), and where a ```json block follows
-it, the answer's trajectories must be the ones printed there.
+of 8000; blocks marked `<!-- doc-test: refused -->` likewise, and their `curl` must answer an
+error (an example of one). A `curl` block of a `server` block must not answer an error
+(`"detail"`), and where a ```json block follows
+it, every key, string and number of the printed answer must be the served one, each number to
+its printed precision, `timing_ms` excepted (`tools/doc_answers.py`, which rewrites those
+blocks: `python tools/doc_answers.py`).
 """
 
 from __future__ import annotations
@@ -29,10 +33,10 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from ssp.data.ethucy import data_dir
+from tools.doc_answers import compare, parse_printed
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md")), REPO / "loadtest" / "README.md"]
@@ -41,6 +45,7 @@ PROGRAMS = {"make", "curl", "ssp", "python", "pytest", "locust", "source", "dock
             "export", "git", "for", "do", "done"}
 FENCE = re.compile(r"^```(\w*)\s*$")
 MARK = re.compile(r"^<!--\s*doc-test(?::\s*(\w+))?\s*-->\s*$")
+SERVED = ("server", "refused")  # the marks whose blocks run against the service
 
 
 @dataclass
@@ -228,6 +233,17 @@ def test_the_newcomer_path_is_tested() -> None:
             ("client.md", "server")} <= marked
 
 
+def test_the_client_docs_run_predict_v2_and_errors() -> None:
+    """docs/client.md's examples that the docs test runs cover POST /predict (Python and
+    curl), the Open Inference Protocol with tritonclient, and the errors (a 422, a 413)."""
+    run = "\n".join(b.text for b in ALL_BLOCKS if b.doc.name == "client.md"
+                    and b.mark == "server")
+    for needle in ("client.predict(", "curl -s -X POST localhost:8000/predict",
+                   "import tritonclient.http", "client.infer(", "e.status == 422",
+                   "e.status == 413"):
+        assert needle in run, needle
+
+
 # -- running the marked blocks ------------------------------------------------------------------
 
 def _link_tree(dst: Path) -> None:
@@ -293,7 +309,9 @@ def _run(block: Block, clone: Path, port: int | None) -> str:
         cmd = ["bash", "-c", "set -eo pipefail\nsource .venv/bin/activate\n" + text]
     r = subprocess.run(cmd, cwd=clone, env=env, capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, f"{block.where()} failed ({r.returncode}):\n{r.stdout}\n{r.stderr}"
-    if "curl" in text:
+    if "curl" in text and block.mark == "refused":
+        assert '"detail"' in r.stdout, f"{block.where()} was not refused:\n{r.stdout}"
+    elif "curl" in text:
         assert '"detail"' not in r.stdout, f"{block.where()} answered an error:\n{r.stdout}"
     return r.stdout
 
@@ -306,18 +324,11 @@ def test_marked_blocks_run_as_printed(doc: Path, clone: Path,
     for k, block in enumerate(bs):
         if block.mark is None:
             continue
-        port = request.getfixturevalue("server") if block.mark == "server" else None
+        port = request.getfixturevalue("server") if block.mark in SERVED else None
         out = _run(block, clone, port)
         assert out.strip(), f"{block.where()} printed nothing"
         if k + 1 < len(bs) and bs[k + 1].lang == "json" and "curl" in block.text:
-            _same_trajectories(json.loads(out), json.loads(bs[k + 1].text), bs[k + 1])
-
-
-def _same_trajectories(got: dict, printed: dict, where: Block) -> None:
-    """The printed answer's model, agents, sources and positions (to 2 mm) are the real ones."""
-    assert got["model"]["name"] == printed["model"]["name"], where.where()
-    for gs, ps in zip(got["scenes"], printed["scenes"], strict=True):
-        for ga, pa in zip(gs["agents"], ps["agents"], strict=True):
-            assert (ga["id"], ga["source"]) == (pa["id"], pa["source"]), where.where()
-            err = np.abs(np.asarray(ga["positions"]) - np.asarray(pa["positions"])).max()
-            assert err < 2e-3, f"{where.where()}: agent {pa['id']} is {err:.4f} m off"
+            problems = compare(parse_printed(bs[k + 1].text), json.loads(out))
+            assert not problems, (f"{bs[k + 1].where()}: the printed answer is stale "
+                                  f"(python tools/doc_answers.py rewrites it): "
+                                  + "; ".join(problems[:10]))
