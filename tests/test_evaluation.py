@@ -146,7 +146,8 @@ def test_cli_table_and_errors(data_root: Path, capsys) -> None:
     assert lines[1].split()[:5] == ["hotel", "301", "1053", "0.256", "0.468"]
     with pytest.raises(SystemExit):
         main(["eval", "--method", "cv", "--splits", "eth,mars"])
-    with pytest.raises(SystemExit):
-        main(["eval", "--method", "model"])  # needs --model
-    with pytest.raises(SystemExit):
-        main(["eval", "--method", "oracle", "--decoder", "nonsense=1"])
+    capsys.readouterr()
+    assert main(["eval", "--method", "model"]) == 2  # needs --model: one line, exit code 2
+    assert capsys.readouterr().err.startswith("ssp: error: eval: --method model needs --model")
+    assert main(["eval", "--method", "oracle", "--decoder", "nonsense=1"]) == 2
+    assert capsys.readouterr().err.startswith("ssp: error: eval: --decoder expects KEY=VALUE")
