@@ -376,7 +376,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         counted = [r for r in records if r.start_s >= args.warmup_s]
         comparison = compare_alone(port, pool, {i: s for i, s in kept.items()})
     summary = {
-        "command": "python loadtest/mixed_run.py " + shlex.join(argv or sys.argv[1:]),
+        "command": f"python loadtest/mixed_run.py {shlex.join(argv or sys.argv[1:])}".strip(),
         "started_utc": started.strftime("%Y-%m-%d %H:%M UTC"), "machine": sweep.machine_info(),
         "models": models, "users": args.users, "duration_s": args.duration_s,
         "warmup_s": args.warmup_s, "pool": len(pool), "max_agents": args.max_agents,
