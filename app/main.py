@@ -12,13 +12,16 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import signal
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi_offline import FastAPIOffline
 
 from app import errors, metrics
+from app.auth import KeyFileError, KeyStore, RateLimiter
 from app.middleware import BodyLimitMiddleware, ConcurrencyLimitMiddleware, MetricsMiddleware
 from app.routers import demo, health, models, predict, scenes, v2
 from app.routers import metrics as metrics_router
@@ -51,12 +54,14 @@ def _configure_logging(level: str) -> None:
         logging.basicConfig(level=level.upper(),
                             format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("app").setLevel(level.upper())
+    logging.getLogger("app.audit").setLevel(logging.INFO)  # whatever the level: the audit
 
 
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     registry: ModelRegistry = app.state.registry
     scene_store: SceneStore = app.state.scenes
+    _reload_keys_on_sighup(app.state.keys)
     await asyncio.to_thread(scene_store.load)
     loader: asyncio.Future | None = None
     if app.state.settings.background_load:
@@ -70,6 +75,25 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
             await loader  # a thread cannot be interrupted; loading finishes first
         registry.close()
         metrics.mark_process_dead(os.getpid(), app.state.settings.prometheus_multiproc_dir)
+
+
+def _reload_keys_on_sighup(keys: KeyStore) -> None:
+    """SIGHUP re-reads the key file (a bad file is logged and the old keys stay). Only where
+    the event loop runs in the main thread (``python -m app``, one worker); with several
+    workers uvicorn's supervisor takes SIGHUP and restarts them, which reads the file too."""
+    if not keys.enabled:
+        return
+
+    def reload() -> None:
+        try:
+            keys.reload()
+        except KeyFileError as e:
+            log.error("SIGHUP: key file not reloaded, the old keys stay: %s", e)
+
+    try:
+        asyncio.get_running_loop().add_signal_handler(signal.SIGHUP, reload)
+    except (RuntimeError, ValueError, NotImplementedError):  # not the main thread (tests)
+        log.debug("SIGHUP handler not installed (not the main thread)")
 
 
 def _document_request_body(app: FastAPI) -> None:
@@ -99,6 +123,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                          description=DESCRIPTION.format(**settings.model_dump()),
                          lifespan=lifespan)
     app.state.settings = settings
+    app.state.keys = KeyStore(settings.api_keys_file)  # KeyFileError: refuses to start
+    app.state.limiter = RateLimiter.parse(settings.rate_limit, settings.max_agents_per_request)
     app.state.registry = ModelRegistry(settings)
     app.state.scenes = SceneStore(app.state.registry.root)
     errors.install(app, settings.retry_after_s)
@@ -113,6 +139,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(ConcurrencyLimitMiddleware, limit=settings.max_concurrency,
                        retry_after_s=settings.retry_after_s)
     app.add_middleware(MetricsMiddleware)
+    origins = [o.strip() for o in settings.cors_origins.split(",") if o.strip()]
+    if origins:  # outermost: preflight requests are answered before any limit
+        app.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["GET", "POST"],
+                           allow_headers=["Authorization", "X-API-Key", "Content-Type",
+                                          "Inference-Header-Content-Length"],
+                           expose_headers=["Retry-After", "Inference-Header-Content-Length"])
     return app
 
 

@@ -80,6 +80,11 @@ BATCH_SCENES = Histogram("ssp_batch_scenes", "Scenes per forward batch.", bucket
 BATCH_WINDOWS = Histogram("ssp_batch_windows", "Raster windows per forward batch.",
                           buckets=BATCH_BUCKETS)
 PREDICTIONS = Counter("ssp_predictions", "Agents answered, by source.", ["source"])
+AUTH_REFUSED = Counter("ssp_auth_refused", "Calls refused for their key: 401 (none or "
+                       "unknown), 403 (scope missing).", ["code"])
+RATE_LIMITED = Counter("ssp_rate_limited", "Calls answered 429, by key name (the names of the "
+                       "key file, 'anonymous', 'other') and limit (requests, agents).",
+                       ["key", "limit"])
 FALLBACKS = Counter("ssp_fallbacks", "Fallback predictions, by reason kind.", ["reason"])
 REQUESTS = Counter("ssp_requests", "HTTP requests by route template and status code.",
                    ["endpoint", "code"])

@@ -81,6 +81,10 @@ HTTP_PROTOCOL = f"{__name__}:HeaderTimeoutProtocol"
 
 def uvicorn_options(s: Settings) -> dict[str, Any]:
     """Keyword arguments of ``uvicorn.run`` for the settings ``s``."""
-    return {"host": s.host, "port": s.port, "workers": s.workers,
-            "log_level": s.log_level.lower(), "http": HTTP_PROTOCOL,
-            "timeout_graceful_shutdown": s.shutdown_timeout_s, "access_log": s.access_log}
+    opts: dict[str, Any] = {"host": s.host, "port": s.port, "workers": s.workers,
+                            "log_level": s.log_level.lower(), "http": HTTP_PROTOCOL,
+                            "timeout_graceful_shutdown": s.shutdown_timeout_s,
+                            "access_log": s.access_log}
+    if s.tls_cert is not None:  # HTTPS: uvicorn's own TLS options
+        opts.update(ssl_certfile=str(s.tls_cert), ssl_keyfile=str(s.tls_key))
+    return opts

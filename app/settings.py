@@ -9,7 +9,7 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import AliasChoices, Field, field_validator
+from pydantic import AliasChoices, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -31,9 +31,27 @@ class Settings(BaseSettings):
     background_load: bool = Field(True, description="Load models after the server starts "
                                                     "(/readyz answers 503 until the default "
                                                     "model is warmed up; the others follow).")
-    allow_reload: bool = Field(True, description="Serve POST /v1/models/reload (pick up new "
-                                                 "or re-exported models and scene bundles "
-                                                 "without a restart).")
+    allow_reload: bool = Field(False, description="Serve POST /v1/models/reload (pick up new "
+                                                  "or re-exported models and scene bundles "
+                                                  "without a restart; with a key file it "
+                                                  "needs the 'admin' scope). Off by default.")
+
+    # -- access -----------------------------------------------------------------------------
+    api_keys_file: Path | None = Field(
+        None, description="Key file: one '<name> <scopes> <sha256 hex of the key>' per line "
+                          "(app.auth). Set: every route but the probes needs a key with its "
+                          "scope. Unset: no keys (as behind a gateway that checks them).")
+    metrics_auth: bool = Field(False, description="GET /metrics needs a key with the 'read' "
+                                                  "scope (with a key file).")
+    rate_limit: str = Field("", description="Per key name: '<requests per second>' or "
+                                            "'<requests per second>,<agents per second>' "
+                                            "(429 with Retry-After beyond); empty: none.")
+    cors_origins: str = Field("", description="Comma-separated origins allowed to call from a "
+                                              "browser (CORS); empty: none (the demo page is "
+                                              "same-origin).")
+    tls_cert: Path | None = Field(None, description="PEM certificate (chain): serve HTTPS "
+                                                    "(python -m app; with SSP_TLS_KEY).")
+    tls_key: Path | None = Field(None, description="PEM private key of SSP_TLS_CERT.")
 
     # -- request limits ---------------------------------------------------------------------
     max_scenes: int = Field(64, ge=1, description="Scenes per request.")
@@ -88,10 +106,25 @@ class Settings(BaseSettings):
     access_log: bool = Field(True, description="uvicorn's per-request access log "
                                                "(python -m app).")
 
-    @field_validator("prometheus_multiproc_dir", mode="before")
+    @field_validator("prometheus_multiproc_dir", "api_keys_file", "tls_cert", "tls_key",
+                     mode="before")
     @classmethod
     def _empty_is_unset(cls, v: object) -> object:
         return None if v == "" else v
+
+    @field_validator("rate_limit")
+    @classmethod
+    def _rate_limit_spec(cls, v: str) -> str:
+        from app.auth import RateLimiter
+
+        RateLimiter.parse(v)  # raises ValueError naming the setting
+        return v
+
+    @model_validator(mode="after")
+    def _tls_pair(self) -> Settings:
+        if (self.tls_key is None) != (self.tls_cert is None):
+            raise ValueError("SSP_TLS_CERT and SSP_TLS_KEY go together: set both or neither")
+        return self
 
     def model_names_to_load(self, available: list[str]) -> list[str]:
         """The models to load, default first, restricted to ``available``."""

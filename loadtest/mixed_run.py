@@ -384,7 +384,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "bands": band_table(counted, pool), "verdict": verdict(counted, comparison),
         "comparison": comparison,
         "rss": rss_growth([(t - (t_start - t0), r) for t, r in rss], args.warmup_s)
-        if args.soak else None}
+        if args.soak else None,
+        "rss_samples_mb": [(round(t - (t_start - t0), 1), round(r / 1e6, 1)) for t, r in rss]}
     if args.soak and summary["rss"] and summary["rss"]["growth"] > MAX_RSS_GROWTH:
         summary["verdict"]["passed"] = False
     with open(out / "requests.csv", "w", newline="") as f:

@@ -17,6 +17,7 @@ import http.client
 import json
 import select
 import socket
+import ssl
 import time
 import urllib.parse
 from collections.abc import Sequence
@@ -143,15 +144,24 @@ class SSPClient:
     Args:
         base_url: e.g. ``http://127.0.0.1:8000``.
         timeout_s: socket timeout of one HTTP call (seconds).
-        retries: how many times a 503 (queue full, model still loading) is retried after its
-            ``Retry-After``; other errors raise :class:`SSPError` at once.
+        retries: how many times a 503 (queue full, model still loading) or a 429 (the key's
+            rate limit) is retried after its ``Retry-After``; other errors raise
+            :class:`SSPError` at once.
+        api_key: sent as ``Authorization: Bearer <key>`` (a service with a key file).
+        ssl_context: for ``https://`` URLs, e.g. ``ssl.create_default_context(cafile=...)``.
     """
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", timeout_s: float = 30.0,
-                 retries: int = 3) -> None:
+                 retries: int = 3, api_key: str | None = None,
+                 ssl_context: ssl.SSLContext | None = None) -> None:
         self.base_url = base_url.rstrip("/")
         self.timeout_s = timeout_s
         self.retries = retries
+        self._api_key = api_key
+        self.ssl_context = ssl_context
+
+    def __repr__(self) -> str:  # never the key
+        return f"SSPClient({self.base_url!r}, key={'set' if self._api_key else 'none'})"
 
     # -- transport ---------------------------------------------------------------------------
 
@@ -166,7 +176,7 @@ class SSPClient:
             if status < 400:
                 return raw, headers.get("content-type", "")
             err = _error(status, headers, raw)
-            if status != 503 or attempt == self.retries:
+            if status not in (429, 503) or attempt == self.retries:
                 raise err
             time.sleep(err.retry_after if err.retry_after is not None else 1.0)
         raise AssertionError("unreachable")  # pragma: no cover
@@ -178,11 +188,16 @@ class SSPClient:
         before reading the body (413 over the size limit, 503 busy, ...) is read and returned,
         not lost to a connection the service closed while the body was still being sent."""
         url = urllib.parse.urlsplit(self.base_url)
-        cls = http.client.HTTPSConnection if url.scheme == "https" else http.client.HTTPConnection
-        conn = cls(url.netloc, timeout=self.timeout_s)
+        if url.scheme == "https":
+            conn: http.client.HTTPConnection = http.client.HTTPSConnection(
+                url.netloc, timeout=self.timeout_s, context=self.ssl_context)
+        else:
+            conn = http.client.HTTPConnection(url.netloc, timeout=self.timeout_s)
         try:
             conn.putrequest(method, url.path + path, skip_accept_encoding=True)
             conn.putheader("Content-Type", "application/json")
+            if self._api_key:
+                conn.putheader("Authorization", f"Bearer {self._api_key}")
             if data is not None:
                 conn.putheader("Content-Length", str(len(data)))
                 if url.scheme == "http":

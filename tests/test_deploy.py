@@ -73,7 +73,7 @@ def test_core_manifests_match_the_kubernetes_schemas(version: str) -> None:
             raise AssertionError(f"{name}: {e}") from e
         kinds.add(doc["kind"])
     assert kinds == {"Deployment", "Service", "PodDisruptionBudget",
-                     "HorizontalPodAutoscaler", "ConfigMap"}
+                     "HorizontalPodAutoscaler", "ConfigMap", "NetworkPolicy"}
 
 
 def test_the_validation_catches_mistakes() -> None:
@@ -149,11 +149,13 @@ def test_deployment_runs_the_image_safely() -> None:
         assert c[probe]["httpGet"]["port"] == c["ports"][0]["name"]
     env = env_of(c)
     assert int(env["PORT"]) == c["ports"][0]["containerPort"]
-    # Writable places on a read-only root: the multiprocess dir and /tmp, both emptyDirs.
+    # Writable places on a read-only root: the multiprocess dir and /tmp, both emptyDirs; the
+    # API keys' Secret mounted read-only.
     volumes = {v["name"]: v for v in pod["volumes"]}
-    mounts = {m["mountPath"]: volumes[m["name"]] for m in c["volumeMounts"]}
-    assert set(mounts) == {"/tmp", env["PROMETHEUS_MULTIPROC_DIR"]}
-    assert all("emptyDir" in v for v in mounts.values())
+    writable = {m["mountPath"]: volumes[m["name"]] for m in c["volumeMounts"]
+                if not m.get("readOnly")}
+    assert set(writable) == {"/tmp", env["PROMETHEUS_MULTIPROC_DIR"]}
+    assert all("emptyDir" in v for v in writable.values())
     for kind in ("requests", "limits"):
         assert {"cpu", "memory"} <= set(c["resources"][kind])
 
@@ -280,3 +282,36 @@ def test_docker_image_runs_the_launcher() -> None:
     text = (REPO / "Dockerfile").read_text()
     assert 'CMD ["python", "-m", "app"]' in text
     assert "PROMETHEUS_MULTIPROC_DIR=" in text and "SSP_WORKERS=" in text
+
+
+def test_api_keys_come_from_the_generated_secret_and_reload_is_off() -> None:
+    from app.auth import parse_key_file
+
+    pod = load("deployment.yaml")["spec"]["template"]["spec"]
+    c, k = container(), load("kustomization.yaml")
+    env = env_of(c)
+    assert env["SSP_ALLOW_RELOAD"] == "false"
+    (gen,) = k["secretGenerator"]
+    assert k["generatorOptions"]["disableNameSuffixHash"]  # in-place updates reach the pods
+    (vol,) = [v for v in pod["volumes"] if "secret" in v]
+    assert vol["secret"]["secretName"] == gen["name"]
+    (mount,) = [m for m in c["volumeMounts"] if m["name"] == vol["name"]]
+    assert mount["readOnly"] and "subPath" not in mount  # subPath mounts are never updated
+    (fname,) = gen["files"]
+    assert env["SSP_API_KEYS_FILE"] == f"{mount['mountPath']}/{fname}"
+    assert parse_key_file((K8S / fname).read_text(), fname) == []  # shipped without keys
+
+
+def test_network_policy_admits_only_the_kustomization_namespaces() -> None:
+    pol, k = load("networkpolicy.yaml"), load("kustomization.yaml")
+    (rule,) = pol["spec"]["ingress"]
+    (src,) = rule["from"]
+    (expr,) = src["namespaceSelector"]["matchExpressions"]
+    (patch,) = [p for p in k["patches"] if p["target"]["kind"] == "NetworkPolicy"]
+    (op,) = yaml.safe_load(patch["patch"])
+    assert op["path"] == "/spec/ingress/0/from/0/namespaceSelector/matchExpressions/0/values"
+    assert expr["key"] == "kubernetes.io/metadata.name" and expr["operator"] == "In"
+    assert op["value"] == expr["values"] and "monitoring" in op["value"]
+    assert pol["spec"]["policyTypes"] == ["Ingress"]
+    assert [p["port"] for p in rule["ports"]] == [c["name"] for c in container()["ports"]]
+    assert pol["spec"]["podSelector"] == {"matchLabels": {"app.kubernetes.io/name": "ssp-serve"}}

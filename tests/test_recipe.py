@@ -63,7 +63,8 @@ def store(tmp_path: Path) -> Path:
 
 def test_train_export_reload_predict(tmp_path: Path, store: Path,
                                      capsys: pytest.CaptureFixture[str]) -> None:
-    settings = Settings(model_store=store, background_load=False, warmup_passes=1)
+    settings = Settings(model_store=store, background_load=False, warmup_passes=1,
+                        allow_reload=True)
     with TestClient(create_app(settings), raise_server_exceptions=False) as service:
         assert service.get("/readyz").json()["models"] == ["ssp-all"]
 
@@ -116,7 +117,8 @@ def test_readout_recipe_serves_covariances(tmp_path: Path, store: Path, short_va
     steps, exported (covariances calibrated on the split's val files, here shortened:
     ``short_val_data``), reloaded, asked by name: every agent comes back with 12 finite
     positions and 12 covariances."""
-    settings = Settings(model_store=store, background_load=False, warmup_passes=1)
+    settings = Settings(model_store=store, background_load=False, warmup_passes=1,
+                        allow_reload=True)
     with TestClient(create_app(settings), raise_server_exceptions=False) as service:
         run = tmp_path / "runs" / "my-hotel"
         assert main(["train", "--readout", "agent", "--split", "hotel", "--variant", "ed",

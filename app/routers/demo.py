@@ -21,6 +21,10 @@ MEDIA_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; cha
                ".css": "text/css; charset=utf-8", ".txt": "text/plain; charset=utf-8"}
 # The page's files change with the service; revalidate instead of caching stale code.
 NO_CACHE = {"Cache-Control": "no-cache"}
+# The page runs the service's own scripts and styles only, and talks to this origin only.
+CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data: blob:; "
+       "connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'; "
+       "form-action 'none'")
 
 router = APIRouter(tags=["demo"])
 
@@ -40,7 +44,8 @@ FILES = _static_files()
 async def demo_page() -> FileResponse:
     if "index.html" not in FILES:  # pragma: no cover
         raise HTTPException(404, "the demo page is not installed")
-    return FileResponse(FILES["index.html"], media_type=MEDIA_TYPES[".html"], headers=NO_CACHE)
+    return FileResponse(FILES["index.html"], media_type=MEDIA_TYPES[".html"],
+                        headers={**NO_CACHE, "Content-Security-Policy": CSP})
 
 
 @router.get("/demo/static/{name}", include_in_schema=False)

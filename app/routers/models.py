@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import asyncio
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, Depends, HTTPException, Request
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.access import audit, require
+from app.auth import KeyFileError
 from app.dependencies import PredictorDep, RegistryDep, ScenesDep, SettingsDep
 from app.store import ServedModel
 
@@ -19,7 +21,7 @@ def _summary(m: ServedModel, default: str) -> dict[str, Any]:
             "default": m.name == default, "queue_depth": m.batcher.depth}
 
 
-@router.get("", summary="Served models")
+@router.get("", summary="Served models", dependencies=[Depends(require("read"))])
 async def list_models(registry: RegistryDep, settings: SettingsDep) -> dict[str, Any]:
     served = [_summary(m, settings.default_model) for m in registry.models.values()]
     return {"default": settings.default_model, "ready": registry.ready,
@@ -39,23 +41,38 @@ class ReloadRequest(BaseModel):
 
 
 @router.post("/reload", summary="Pick up new or re-exported models and scene bundles",
-             responses={403: {"description": "Reloading is off (SSP_ALLOW_RELOAD=false)"},
-                        404: {"description": "A named model is not in the store"}})
+             responses={403: {"description": "Reloading is off (SSP_ALLOW_RELOAD=false), or "
+                                             "the key lacks the 'admin' scope"},
+                        404: {"description": "A named model is not in the store"},
+                        422: {"description": "The key file (re-read first) is malformed"}})
 async def reload_store(request: Request, registry: RegistryDep, scenes: ScenesDep,
-                       settings: SettingsDep, body: ReloadRequest | None = None
-                       ) -> dict[str, Any]:
+                       settings: SettingsDep,
+                       caller: Annotated[str, Depends(require("admin"))],
+                       body: ReloadRequest | None = None) -> dict[str, Any]:
     """Rescan ``SSP_MODEL_STORE``: load the models exported since start-up, load again the
     ones whose ``model.pt`` or ``manifest.json`` changed (the old one answers until the new
-    one is warmed up), drop the ones removed, and re-read ``scenes/``. Answers when done."""
+    one is warmed up), drop the ones removed, and re-read ``scenes/`` and the key file
+    (``SSP_API_KEYS_FILE``). Answers when done."""
     if not settings.allow_reload:
+        audit(request, caller, 403, "reload off")
         raise HTTPException(403, "reloading is off (SSP_ALLOW_RELOAD=false): restart instead")
+    keys = request.app.state.keys
+    if keys.enabled:
+        try:
+            await asyncio.to_thread(keys.reload)
+        except KeyFileError as e:  # the old keys stay in force
+            audit(request, caller, 422, "key file refused")
+            raise HTTPException(422, f"key file not reloaded, the old keys stay: {e}") from None
     names = body.models if body is not None else None
     report = await asyncio.to_thread(registry.reload, names)
     scene_ids = await asyncio.to_thread(scenes.load)
-    return {**report, "models": sorted(registry.models), "scenes": scene_ids}
+    audit(request, caller, 200, f"loaded={report.get('loaded')} removed={report.get('removed')}")
+    return {**report, "models": sorted(registry.models), "scenes": scene_ids,
+            "keys": keys.names}
 
 
 @router.get("/{name}", summary="One model's manifest",
-            responses={404: {"description": "Unknown model"}})
+            responses={404: {"description": "Unknown model"}},
+            dependencies=[Depends(require("read"))])
 async def get_model(model: PredictorDep, settings: SettingsDep) -> dict[str, Any]:
     return {**_summary(model, settings.default_model), "manifest": model.manifest}

@@ -5,11 +5,12 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Depends, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 
+from app.access import charge_agents, require
 from app.batching import JobResult
 from app.dependencies import PredictBodyDep, RegistryDep, ScenesDep, SettingsDep
 from app.middleware import AGENTS_KEY, T0_KEY
@@ -21,6 +22,9 @@ from app.store import ServedModel
 router = APIRouter(tags=["predict"])
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorBody, "description": "No API key or an unknown one (with a key file; "
+                                             "WWW-Authenticate: Bearer)"},
+    403: {"model": ErrorBody, "description": "The key lacks the 'predict' scope"},
     404: {"model": ErrorBody, "description": "Unknown model or scene"},
     408: {"model": ErrorBody, "description": "Body not received within the body timeout"},
     413: {"model": ErrorBody, "description": "Body over the size limit"},
@@ -28,6 +32,7 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
           "description": "Content-Type not application/json, or a Content-Encoding"},
     422: {"model": ValidationErrorBody,
           "description": "Invalid body: each problem's field (loc) and reason (at most 20)"},
+    429: {"model": ErrorBody, "description": "The key's rate limit (see Retry-After)"},
     503: {"model": ErrorBody,
           "description": "Not ready, queue full or too many requests in progress (see "
                          "Retry-After)"},
@@ -43,7 +48,7 @@ _BODY_DOC = {"requestBody": {"required": True, "content": {"application/json": {
 
 
 @router.post("/predict", response_model=PredictResponse, responses=_ERRORS,
-             openapi_extra=_BODY_DOC,
+             openapi_extra=_BODY_DOC, dependencies=[Depends(require("predict"))],
              summary="Predict the next pred_steps positions of every agent")
 async def predict(body: PredictBodyDep, request: Request, registry: RegistryDep,
                   scenes: ScenesDep, settings: SettingsDep) -> Response:
@@ -65,6 +70,7 @@ async def predict(body: PredictBodyDep, request: Request, registry: RegistryDep,
         plan = await run_in_threadpool(plan_request, body, model, bundles, settings)
     except PlanError as e:
         raise RequestValidationError(e.errors) from None
+    charge_agents(request, plan.agent_count)
     result = await run_plan(model, plan, settings.request_timeout_s)
     # Merge and serialise off the event loop (a 1024-agent answer is ~0.4 MB of JSON).
     payload = await run_in_threadpool(_respond, plan, result, model, t0)

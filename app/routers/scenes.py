@@ -4,14 +4,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Depends
 from fastapi.responses import Response
 
+from app.access import require
 from app.dependencies import ScenesDep
 from app.store import map_legend
 from ssp.core.constants import CLASSES
 
-router = APIRouter(prefix="/v1/scenes", tags=["scenes"])
+router = APIRouter(prefix="/v1/scenes", tags=["scenes"], dependencies=[Depends(require("read"))])
 
 
 @router.get("", summary="Scene bundles")

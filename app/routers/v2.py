@@ -12,12 +12,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Depends, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
 from starlette.datastructures import Headers
 
 from app import oip, oip_tracks
+from app.access import charge_agents, require
 from app.batching import JobResult
 from app.dependencies import RegistryDep, ScenesDep, SettingsDep
 from app.middleware import AGENTS_KEY
@@ -28,6 +29,7 @@ from app.settings import Settings
 from app.store import ModelRegistry, SceneNotFound, SceneStore, ServedModel
 
 router = APIRouter(prefix="/v2", tags=["v2 (Open Inference Protocol)"])
+_READ, _PREDICT = Depends(require("read")), Depends(require("predict"))  # /v2/health/*: open
 
 SERVER_NAME = "ssp-serve"
 EXTENSIONS = ["binary_tensor_data", "parameters"]
@@ -38,7 +40,10 @@ _ERR = {"content": {"application/json": {"example": {"error": "..."}}}}
 _ERRORS: dict[int | str, dict[str, Any]] = {
     400: {"description": "Bad tensor, shape, datatype, size or parameter", **_ERR},
     404: {"description": "Unknown model or version", **_ERR},
+    401: {"description": "No API key or an unknown one (with a key file)", **_ERR},
+    403: {"description": "The key lacks the route's scope", **_ERR},
     413: {"description": "Body over the size limit", **_ERR},
+    429: {"description": "The key's rate limit (see Retry-After)", **_ERR},
     503: {"description": "Not ready, or queue full (see Retry-After)", **_ERR},
     504: {"description": "Prediction took longer than the timeout", **_ERR},
 }
@@ -81,21 +86,23 @@ async def ready(registry: RegistryDep, settings: SettingsDep) -> JSONResponse:
                         headers={"Retry-After": str(settings.retry_after_s)})
 
 
-@router.get("", summary="Server metadata")
+@router.get("", summary="Server metadata", dependencies=[_READ])
 async def server_metadata(request: Request) -> dict[str, Any]:
     return {"name": SERVER_NAME, "version": request.app.version, "extensions": EXTENSIONS}
 
 
-@router.get("/models/{name}", summary="Model metadata: inputs and outputs", responses=_ERRORS)
-@router.get("/models/{name}/versions/{version}", responses=_ERRORS,
+@router.get("/models/{name}", summary="Model metadata: inputs and outputs", responses=_ERRORS,
+            dependencies=[_READ])
+@router.get("/models/{name}/versions/{version}", responses=_ERRORS, dependencies=[_READ],
             summary="Model metadata, for the model's version")
 async def model_metadata(name: str, request: Request, registry: RegistryDep) -> dict[str, Any]:
     model = _served(registry, name, request.path_params.get("version"))
     return oip_tracks.model_metadata(model)
 
 
-@router.get("/models/{name}/ready", summary="Model readiness", responses=_ERRORS)
-@router.get("/models/{name}/versions/{version}/ready", responses=_ERRORS,
+@router.get("/models/{name}/ready", summary="Model readiness", responses=_ERRORS,
+            dependencies=[_READ])
+@router.get("/models/{name}/versions/{version}/ready", responses=_ERRORS, dependencies=[_READ],
             summary="Model readiness, for the model's version")
 async def model_ready(name: str, request: Request, registry: RegistryDep) -> dict[str, Any]:
     model = _served(registry, name, request.path_params.get("version"))
@@ -103,9 +110,11 @@ async def model_ready(name: str, request: Request, registry: RegistryDep) -> dic
 
 
 @router.post("/models/{name}/infer", responses=_ERRORS, openapi_extra=_INFER_DOC,
+             dependencies=[_PREDICT],
              summary="Predict every agent of one scene from tensors (JSON or binary)")
 @router.post("/models/{name}/versions/{version}/infer", responses=_ERRORS,
-             openapi_extra=_INFER_DOC, summary="Inference, for the model's version")
+             openapi_extra=_INFER_DOC, dependencies=[_PREDICT],
+             summary="Inference, for the model's version")
 async def infer(name: str, request: Request, registry: RegistryDep, scenes: ScenesDep,
                 settings: SettingsDep) -> Response:
     """Inputs ``positions`` FP32 ``[N, T, 2]`` (T <= obs_steps, oldest first, NaN = not
@@ -120,6 +129,7 @@ async def infer(name: str, request: Request, registry: RegistryDep, scenes: Scen
     body = await request.body()
     req, plan, timeout_s = await run_in_threadpool(_prepare, body, request.headers, model,
                                                    scenes, settings)
+    charge_agents(request, plan.agent_count)
     result = await run_plan(model, plan, timeout_s)
     payload, header_len = await run_in_threadpool(_respond, req, plan, result, model)
     request.scope[AGENTS_KEY] = plan.agent_count

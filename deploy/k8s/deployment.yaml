@@ -72,6 +72,13 @@ spec:
               value: /run/ssp-metrics
             - name: SSP_ACCESS_LOG
               value: "false"
+            # API keys from the Secret ssp-serve-api-keys (kustomization.yaml: api-keys.txt);
+            # an in-place update of the Secret is picked up without a restart
+            # (docs/operations.md, "API keys"). Reloading models over HTTP stays off.
+            - name: SSP_API_KEYS_FILE
+              value: /etc/ssp-serve/keys/api-keys.txt
+            - name: SSP_ALLOW_RELOAD
+              value: "false"
           resources:
             requests:
               cpu: "2"
@@ -117,7 +124,14 @@ spec:
               mountPath: /tmp
             - name: metrics
               mountPath: /run/ssp-metrics
+            - name: api-keys
+              mountPath: /etc/ssp-serve/keys
+              readOnly: true
       volumes:
+        - name: api-keys
+          secret:
+            secretName: ssp-serve-api-keys
+            defaultMode: 0440
         - name: tmp
           emptyDir:
             sizeLimit: 256Mi

@@ -30,6 +30,6 @@ def test_every_setting_is_in_the_table_with_its_default() -> None:
             var = f"SSP_{name.upper()}"
         assert var in rows, f"{var} missing from docs/service.md's settings table"
         default = field.default
-        want = ("unset" if default is None else
+        want = ("unset" if default is None else "(empty)" if default == "" else
                 str(default).lower() if isinstance(default, bool) else str(default))
         assert rows[var] == want, (var, rows[var], want)

@@ -42,7 +42,7 @@ def test_default_model_is_ready_while_the_others_load(model_store: Path, monkeyp
         real(self, name)
 
     monkeypatch.setattr(ModelRegistry, "_load_one", slow_others)
-    settings = make_settings(model_store, background_load=True, load_models="*")
+    settings = make_settings(model_store, background_load=True, load_models="*", allow_reload=True)
     with TestClient(create_app(settings), raise_server_exceptions=False) as c:
         _wait(lambda: c.get("/readyz").status_code == 200)
         assert c.get("/readyz").json()["models"] == ["ssp-all"]
@@ -65,7 +65,7 @@ def test_default_model_is_ready_while_the_others_load(model_store: Path, monkeyp
 def test_reload_picks_up_new_changed_and_removed_models(tmp_path: Path, model_store: Path
                                                         ) -> None:
     store = _store(tmp_path, model_store)
-    with TestClient(create_app(make_settings(store, load_models="*")),
+    with TestClient(create_app(make_settings(store, load_models="*", allow_reload=True)),
                     raise_server_exceptions=False) as c:
         assert c.post("/predict", json={**BODY, "model": "mine"}).status_code == 404
         write_model(store, "mine", SyntheticSSP(2 * DRIFT_CELLS))  # an export while serving
@@ -98,7 +98,7 @@ def test_reload_picks_up_new_changed_and_removed_models(tmp_path: Path, model_st
 def test_reload_with_names_loads_models_outside_ssp_load_models(tmp_path: Path,
                                                                 model_store: Path) -> None:
     store = _store(tmp_path, model_store)
-    with TestClient(create_app(make_settings(store, load_models="ssp-all")),
+    with TestClient(create_app(make_settings(store, load_models="ssp-all", allow_reload=True)),
                     raise_server_exceptions=False) as c:
         write_model(store, "mine", SyntheticSSP(DRIFT_CELLS))
         assert c.post("/v1/models/reload").json()["loaded"] == []  # not selected
@@ -112,7 +112,8 @@ def test_reload_reads_new_scene_bundles_with_a_map_legend(tmp_path: Path, model_
     from ssp.data.scene_def import build
 
     store = _store(tmp_path, model_store)
-    with TestClient(create_app(make_settings(store)), raise_server_exceptions=False) as c:
+    with TestClient(create_app(make_settings(store, allow_reload=True)),
+                    raise_server_exceptions=False) as c:
         assert c.get("/v1/scenes/my-plaza").status_code == 404
         build(Path(__file__).resolve().parents[2] / "examples" / "my_scene.json", store)
         assert "my-plaza" in c.post("/v1/models/reload").json()["scenes"]
@@ -131,7 +132,8 @@ def test_reload_serves_a_default_model_that_was_missing(tmp_path: Path, model_st
                                                         ) -> None:
     store = tmp_path / "store"
     store.mkdir()
-    with TestClient(create_app(make_settings(store)), raise_server_exceptions=False) as c:
+    with TestClient(create_app(make_settings(store, allow_reload=True)),
+                    raise_server_exceptions=False) as c:
         r = c.get("/readyz")
         assert r.status_code == 503 and r.json()["status"] == "error"
         shutil.copytree(model_store / "ssp-all", store / "ssp-all")
@@ -142,6 +144,6 @@ def test_reload_serves_a_default_model_that_was_missing(tmp_path: Path, model_st
 
 
 def test_reload_can_be_switched_off(make_client) -> None:
-    c = make_client(allow_reload=False)
+    c = make_client()  # the default: reloading is off
     r = c.post("/v1/models/reload")
     assert r.status_code == 403 and "SSP_ALLOW_RELOAD" in r.json()["detail"]
