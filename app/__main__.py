@@ -10,10 +10,15 @@ with ``SSP_WORKERS`` > 1 and no directory set one is created under the system te
 workers inherit it through the environment (prometheus-client reads it when it is imported), so
 ``/metrics`` on any worker adds up all of them. This process imports neither ``app.main`` nor
 prometheus-client: a metric created here would be a live process of its own in the directory.
+``SSP_MALLOC_ARENA_MAX`` (2) caps glibc's malloc arenas in this process and its workers: with
+glibc's default (8 per core) the request threads' arenas kept growing the resident memory of
+a long mixed run (docs/operations.md, the soak).
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import logging
 import os
 import tempfile
@@ -26,6 +31,8 @@ from app.settings import Settings
 
 log = logging.getLogger("app.launch")
 
+M_ARENA_MAX = -8  # glibc's mallopt parameter number (malloc.h)
+
 
 def prepare_multiprocess_dir(path: Path) -> int:
     """Create ``path`` if needed and remove the ``*.db`` files left in it (stale samples of
@@ -37,8 +44,23 @@ def prepare_multiprocess_dir(path: Path) -> int:
     return len(stale)
 
 
+def limit_malloc_arenas(n: int) -> bool:
+    """At most ``n`` glibc malloc arenas in this process (``mallopt(M_ARENA_MAX)``, before any
+    thread exists) and in the workers it starts (``MALLOC_ARENA_MAX``, read by glibc when they
+    start); 0 or a libc without mallopt: unchanged. True when this process was set."""
+    if n <= 0:
+        return False
+    os.environ.setdefault("MALLOC_ARENA_MAX", str(n))
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(M_ARENA_MAX, n))
+    except (OSError, AttributeError):
+        return False
+
+
 def main() -> None:
     s = Settings()
+    limit_malloc_arenas(s.malloc_arena_max)
     mp_dir = s.prometheus_multiproc_dir
     if mp_dir is None and s.workers > 1:
         mp_dir = Path(tempfile.mkdtemp(prefix="ssp-prom-"))

@@ -105,6 +105,10 @@ class Settings(BaseSettings):
                                                           "(python -m app).")
     access_log: bool = Field(True, description="uvicorn's per-request access log "
                                                "(python -m app).")
+    malloc_arena_max: int = Field(2, ge=0, description="glibc malloc arenas per process "
+                                  "(python -m app sets it for itself and its workers; 0: "
+                                  "glibc's default, 8 per core): fewer arenas keep the "
+                                  "resident memory of a long run flat (docs/operations.md).")
 
     @field_validator("prometheus_multiproc_dir", "api_keys_file", "tls_cert", "tls_key",
                      mode="before")

@@ -196,3 +196,14 @@ def test_latency_buckets_reach_a_minute() -> None:
     assert metric_value(text, "t_seconds_bucket", le="60.0") == 2
     assert metrics.LATENCY_BUCKETS[-1] >= 60.0
     assert list(metrics.LATENCY_BUCKETS) == sorted(set(metrics.LATENCY_BUCKETS))
+
+
+@pytest.mark.parametrize("n, want", [(2, "True 2"), (0, "False unset")])
+def test_the_launcher_caps_malloc_arenas_for_itself_and_its_workers(n: int, want: str) -> None:
+    code = ("import os; from app.__main__ import limit_malloc_arenas; "
+            f"ok = limit_malloc_arenas({n}); "
+            "print(ok, os.environ.get('MALLOC_ARENA_MAX', 'unset'))")
+    env = {k: v for k, v in os.environ.items() if k != "MALLOC_ARENA_MAX"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         check=True, cwd=Path(__file__).resolve().parents[2])
+    assert out.stdout.strip() == want
