@@ -120,6 +120,25 @@ def _error(request: Request, status: int, message: str,
     return JSONResponse(status_code=status, content={key: message}, headers=headers)
 
 
+def service_error(exc: Exception, registry: Any, scenes: Any) -> tuple[int, str] | None:
+    """``(HTTP status, message)`` of the service's own exceptions, the same for every front
+    end (HTTP here, gRPC in :mod:`app.grpc_front`); None for any other exception."""
+    if isinstance(exc, OIPError):
+        return exc.status, exc.message
+    if isinstance(exc, ModelNotFound):
+        return 404, (f"unknown model {clip(str(exc.args[0]))!r}; "
+                     f"served: {sorted(registry.models)}")
+    if isinstance(exc, SceneNotFound):
+        return 404, f"unknown scene {clip(str(exc.args[0]))!r}; known: {sorted(scenes.scenes)}"
+    if isinstance(exc, NotReady):
+        return 503, f"not ready: {exc}"
+    if isinstance(exc, QueueFull):
+        return 503, f"overloaded, retry later: {exc}"
+    if isinstance(exc, StarletteHTTPException):
+        return exc.status_code, str(exc.detail)
+    return None
+
+
 def install(app: FastAPI, retry_after_s: int) -> None:
     """Register the handlers on ``app``."""
     retry = {"Retry-After": str(retry_after_s)}
@@ -142,25 +161,13 @@ def install(app: FastAPI, retry_after_s: int) -> None:
             return _error(request, exc.status_code, str(exc.detail), exc.headers)
         return await http_exception_handler(request, exc)
 
-    @app.exception_handler(ModelNotFound)
-    async def _model_not_found(request: Request, exc: ModelNotFound) -> JSONResponse:
-        registry = request.app.state.registry
-        return _error(request, 404, f"unknown model {clip(str(exc.args[0]))!r}; "
-                                    f"served: {sorted(registry.models)}")
+    async def _service(request: Request, exc: Exception) -> JSONResponse:
+        status, message = service_error(exc, request.app.state.registry,  # type: ignore[misc]
+                                        request.app.state.scenes)
+        return _error(request, status, message, retry if status == 503 else None)
 
-    @app.exception_handler(SceneNotFound)
-    async def _scene_not_found(request: Request, exc: SceneNotFound) -> JSONResponse:
-        scenes = request.app.state.scenes
-        return _error(request, 404, f"unknown scene {clip(str(exc.args[0]))!r}; "
-                                    f"known: {sorted(scenes.scenes)}")
-
-    @app.exception_handler(NotReady)
-    async def _not_ready(request: Request, exc: NotReady) -> JSONResponse:
-        return _error(request, 503, f"not ready: {exc}", retry)
-
-    @app.exception_handler(QueueFull)
-    async def _queue_full(request: Request, exc: QueueFull) -> JSONResponse:
-        return _error(request, 503, f"overloaded, retry later: {exc}", retry)
+    for kind in (ModelNotFound, SceneNotFound, NotReady, QueueFull):
+        app.add_exception_handler(kind, _service)  # type: ignore[arg-type]
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception) -> JSONResponse:

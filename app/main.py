@@ -22,6 +22,7 @@ from fastapi_offline import FastAPIOffline
 
 from app import errors, metrics
 from app.auth import KeyFileError, KeyStore, RateLimiter
+from app.grpc_front.server import start_grpc, stop_grpc
 from app.middleware import BodyLimitMiddleware, ConcurrencyLimitMiddleware, MetricsMiddleware
 from app.routers import demo, health, models, predict, scenes, v2
 from app.routers import metrics as metrics_router
@@ -68,9 +69,11 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         loader = asyncio.ensure_future(asyncio.to_thread(registry.load_all))
     else:
         await asyncio.to_thread(registry.load_all)
+    grpc_server = await start_grpc(app.state, app.version)
     try:
         yield
     finally:
+        await stop_grpc(grpc_server, app.state.settings.shutdown_timeout_s)
         if loader is not None:
             await loader  # a thread cannot be interrupted; loading finishes first
         registry.close()

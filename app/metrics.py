@@ -80,6 +80,9 @@ BATCH_SCENES = Histogram("ssp_batch_scenes", "Scenes per forward batch.", bucket
 BATCH_WINDOWS = Histogram("ssp_batch_windows", "Raster windows per forward batch.",
                           buckets=BATCH_BUCKETS)
 PREDICTIONS = Counter("ssp_predictions", "Agents answered, by source.", ["source"])
+GRPC_REQUESTS = Counter("ssp_grpc_requests", "gRPC calls by method and the HTTP status of "
+                        "their outcome (200, 400, 401, 403, 404, 429, 500, 503, 504).",
+                        ["method", "code"])
 AUTH_REFUSED = Counter("ssp_auth_refused", "Calls refused for their key: 401 (none or "
                        "unknown), 403 (scope missing).", ["code"])
 RATE_LIMITED = Counter("ssp_rate_limited", "Calls answered 429, by key name (the names of the "

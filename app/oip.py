@@ -240,7 +240,17 @@ def parse_infer_request(body: bytes, header_length: str | None = None) -> InferR
         OIPError: malformed header, unknown datatype, shape/data/size mismatch.
     """
     raw, binary = _split_body(body, header_length)
-    head = _load_header(raw)
+    return request_from_parts(_load_header(raw), binary)
+
+
+def request_from_parts(head: dict[str, Any], binary: memoryview) -> InferRequest:
+    """An inference request from its JSON header (as a dict) and the binary tensor data that
+    its inputs' ``parameters.binary_data_size`` point into, in order: what every front end
+    (the HTTP body, gRPC's ``raw_input_contents``) decodes through.
+
+    Raises:
+        OIPError: as :func:`parse_infer_request`.
+    """
     rid = head.get("id")
     if rid is not None and not isinstance(rid, str):
         raise OIPError("id must be a string")

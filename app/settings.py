@@ -89,6 +89,9 @@ class Settings(BaseSettings):
     port: int = Field(8000, validation_alias=AliasChoices("SSP_PORT", "PORT", "port"),
                       description="Bind port (python -m app).")
     workers: int = Field(1, ge=1, description="uvicorn worker processes (python -m app).")
+    grpc_port: int = Field(8001, ge=0, le=65535, description="Port of the Open Inference "
+                           "Protocol over gRPC (KServe v2 GRPCInferenceService) on SSP_HOST, "
+                           "served by every worker; 0: off.")
     prometheus_multiproc_dir: Path | None = Field(
         None, validation_alias=AliasChoices("PROMETHEUS_MULTIPROC_DIR", "prometheus_multiproc_dir"),
         description="prometheus-client's multiprocess directory (also read by prometheus-client "

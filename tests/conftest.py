@@ -15,6 +15,8 @@ import pytest
 # cores (idle OpenMP threads spin and take CPU from the other processes; measured, issue 16:
 # half the CPU time on the torch-heavy test files). Set before anything imports torch.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# no gRPC port unless a test asks for one (every app a test starts would bind 8001)
+os.environ.setdefault("SSP_GRPC_PORT", "0")
 
 from ssp.data.ethucy import data_dir  # noqa: E402
 

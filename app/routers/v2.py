@@ -21,20 +21,19 @@ from app import oip, oip_tracks
 from app.access import charge_agents, require
 from app.batching import JobResult
 from app.dependencies import RegistryDep, ScenesDep, SettingsDep
+from app.inference import infer_outputs, plan_infer
 from app.middleware import AGENTS_KEY
 from app.oip import OIPError
-from app.pipeline import PlanError, RequestPlan, ScenePlan, merge_request, plan_scenes
+from app.pipeline import RequestPlan
 from app.serving import run_plan
 from app.settings import Settings
-from app.store import ModelRegistry, SceneNotFound, SceneStore, ServedModel
+from app.store import ModelRegistry, SceneStore, ServedModel
 
 router = APIRouter(prefix="/v2", tags=["v2 (Open Inference Protocol)"])
 _READ, _PREDICT = Depends(require("read")), Depends(require("predict"))  # /v2/health/*: open
 
 SERVER_NAME = "ssp-serve"
 EXTENSIONS = ["binary_tensor_data", "parameters"]
-# request-level parameters understood here (binary_data_output is the codec's)
-PARAMETERS = ("scene_id", "binary_data_output", "timeout", "priority")
 
 _ERR = {"content": {"application/json": {"example": {"error": "..."}}}}
 _ERRORS: dict[int | str, dict[str, Any]] = {
@@ -139,32 +138,6 @@ async def infer(name: str, request: Request, registry: RegistryDep, scenes: Scen
                     headers={oip.HEADER_LENGTH: str(header_len)})
 
 
-def _parameters(req: oip.InferRequest, scenes: SceneStore, settings: Settings
-                ) -> tuple[Any, float]:
-    """The scene bundle named by ``scene_id`` (or None) and the timeout in seconds."""
-    unknown = sorted(set(req.parameters) - set(PARAMETERS))
-    if unknown:
-        raise OIPError(f"parameters: unknown request parameter {unknown[0]!r} (known: "
-                       f"{', '.join(PARAMETERS)})")
-    scene_id = req.parameters.get("scene_id")
-    bundle = None
-    if scene_id is not None:
-        if not isinstance(scene_id, str):
-            raise OIPError("parameters.scene_id must be a string")
-        try:
-            bundle = scenes.get(scene_id)
-        except SceneNotFound:
-            raise OIPError(f"parameters.scene_id: unknown scene {scene_id!r}; known: "
-                           f"{sorted(scenes.scenes)}") from None
-    timeout_s = settings.request_timeout_s
-    t_us = req.parameters.get("timeout")
-    if t_us is not None:  # Triton's request timeout, microseconds
-        if not isinstance(t_us, int) or isinstance(t_us, bool) or t_us <= 0:
-            raise OIPError("parameters.timeout must be a positive integer (microseconds)")
-        timeout_s = min(timeout_s, t_us / 1e6)
-    return bundle, timeout_s
-
-
 def _prepare(body: bytes, headers: Headers, model: ServedModel, scenes: SceneStore,
              settings: Settings) -> tuple[oip.InferRequest, RequestPlan, float]:
     """Decode, check and plan the request (off the event loop)."""
@@ -173,24 +146,11 @@ def _prepare(body: bytes, headers: Headers, model: ServedModel, scenes: SceneSto
         raise OIPError(f"Content-Encoding {encoding!r} is not supported; send the body "
                        "uncompressed")
     req = oip.parse_infer_request(body, headers.get(oip.HEADER_LENGTH))
-    oip_tracks.check_outputs(model, req.outputs)
-    bundle, timeout_s = _parameters(req, scenes, settings)
-    pred = model.predictor
-    hist = oip_tracks.histories(req.inputs, pred.obs_steps, pred.step_s,
-                                settings.max_agents_per_scene)
-    sp = ScenePlan(bundle.scene_id if bundle else None, oip_tracks.row_ids(len(hist.tracks_m)),
-                   hist)
-    try:
-        plan = plan_scenes([sp], model, [bundle], settings)
-    except PlanError as e:
-        field = {"scene_id": "parameters.scene_id"}.get(str(e.errors[0]["loc"][-1]),
-                                                        "input 'positions'")
-        raise OIPError(f"{field}: {e}") from None
+    plan, timeout_s = plan_infer(req, model, scenes, settings)
     return req, plan, timeout_s
 
 
 def _respond(req: oip.InferRequest, plan: RequestPlan, result: JobResult, model: ServedModel
              ) -> tuple[bytes, int | None]:
-    (ans,) = merge_request(plan, result, model)
-    outputs = oip_tracks.output_tensors(model, ans, req.outputs, req.binary_output)
+    outputs = infer_outputs(req, plan, result, model)
     return oip.encode_infer_response(model.name, model.predictor.version, req.id, outputs)
