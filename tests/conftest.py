@@ -17,6 +17,10 @@ import pytest
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 # no gRPC port unless a test asks for one (every app a test starts would bind 8001)
 os.environ.setdefault("SSP_GRPC_PORT", "0")
+# the repository's own scripts (tools/, e.g. tools.doc_answers) importable however pytest runs
+_REPO = str(Path(__file__).resolve().parents[1])
+if _REPO not in sys.path:
+    sys.path.insert(0, _REPO)
 
 from ssp.data.ethucy import data_dir  # noqa: E402
 

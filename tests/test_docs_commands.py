@@ -271,7 +271,8 @@ def clone(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def server(clone: Path) -> Iterator[int]:
+def server(clone: Path) -> Iterator[tuple[int, int]]:
+    """The HTTP and gRPC ports of a service of the clone's store (the blocks' 8000 and 8001)."""
     import uvicorn
 
     from app.main import create_app
@@ -282,23 +283,28 @@ def server(clone: Path) -> Iterator[int]:
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
+    with socket.socket() as g:
+        g.bind(("127.0.0.1", 0))
+        grpc_port = g.getsockname()[1]
     settings = Settings(model_store=clone / "model_store", load_models="ssp-all",
-                        warmup_passes=1, background_load=False)
+                        warmup_passes=1, background_load=False, grpc_port=grpc_port,
+                        allow_reload=True)  # the blocks that reload say it needs this
     srv = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port,
                                         log_level="warning"))
     t = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)
     t.start()
     SSPClient(f"http://127.0.0.1:{port}").wait_ready(60)
-    yield port
+    yield port, grpc_port
     srv.should_exit = True
     t.join(10)
     sock.close()
 
 
-def _run(block: Block, clone: Path, port: int | None) -> str:
+def _run(block: Block, clone: Path, ports: tuple[int, int] | None) -> str:
     text = block.text
-    if port is not None:
-        text = re.sub(r"(localhost|127\.0\.0\.1):8000", rf"\g<1>:{port}", text)
+    if ports is not None:
+        text = re.sub(r"(localhost|127\.0\.0\.1):8000", rf"\g<1>:{ports[0]}", text)
+        text = re.sub(r"(localhost|127\.0\.0\.1):8001", rf"\g<1>:{ports[1]}", text)
     env = {"PATH": "/usr/bin:/bin", "HOME": str(clone), "PYTHONPATH": str(REPO),
            "SSP_DATA": str(data_dir()), "OMP_NUM_THREADS": "1"}
     if block.lang == "python":

@@ -53,11 +53,16 @@ spec:
             - name: http
               containerPort: 8000
               protocol: TCP
+            - name: grpc
+              containerPort: 8001
+              protocol: TCP
           env:
             - name: HOST
               value: "0.0.0.0"
             - name: PORT
               value: "8000"
+            - name: SSP_GRPC_PORT
+              value: "8001"
             # Threading rule (docs/operations.md): workers x torch threads = CPU limit, one
             # torch thread per worker.
             - name: SSP_WORKERS
@@ -95,6 +100,9 @@ spec:
             timeoutSeconds: 2
             failureThreshold: 60
           readinessProbe:
+            # the gRPC health of the Open Inference Protocol would need grpc.health.v1; the
+            # HTTP readiness covers the same models and batcher (the gRPC port is checked by
+            # the startup of every worker: it does not start if the port cannot be bound)
             httpGet:
               path: /readyz
               port: http

@@ -23,3 +23,5 @@ spec:
       ports:
         - port: http
           protocol: TCP
+        - port: grpc
+          protocol: TCP

@@ -13,3 +13,8 @@ spec:
       port: 80
       targetPort: http
       protocol: TCP
+    - name: grpc
+      port: 8001
+      targetPort: grpc
+      protocol: TCP
+      appProtocol: kubernetes.io/h2c
