@@ -352,6 +352,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     models = [m for m in args.models.split(",") if m and (args.store / m).is_dir()]
     binary = [m for m in models if not m.startswith("slstm")]
     started = dt.datetime.now(dt.UTC)
+    machine = sweep.machine_info()  # at the start: the commit that runs
     out = args.out or HERE / "results" / (started.strftime("%Y-%m-%d_%H%M%SZ") + "_mixed")
     out.mkdir(parents=True, exist_ok=True)
     pool = build_pool(args.pool, models, binary, args.binary_share, args.max_agents, args.seed)
@@ -377,7 +378,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         comparison = compare_alone(port, pool, {i: s for i, s in kept.items()})
     summary = {
         "command": f"python loadtest/mixed_run.py {shlex.join(argv or sys.argv[1:])}".strip(),
-        "started_utc": started.strftime("%Y-%m-%d %H:%M UTC"), "machine": sweep.machine_info(),
+        "started_utc": started.strftime("%Y-%m-%d %H:%M UTC"), "machine": machine,
         "models": models, "users": args.users, "duration_s": args.duration_s,
         "warmup_s": args.warmup_s, "pool": len(pool), "max_agents": args.max_agents,
         "binary_requests": sum(r.kind == "binary" for r in pool),
