@@ -68,6 +68,8 @@ class JobResult:
     outputs: list[WindowOutput]
     timing_ms: dict[str, float]
     group_timing_ms: dict[int, dict[str, float]]
+    batch_windows: list[int] = field(default_factory=list)  # the size of each batch it rode
+    t_submit: float = 0.0  # time.perf_counter() at submit
 
 
 @dataclass
@@ -82,6 +84,7 @@ class _Job:
     timing: dict[str, float] = field(
         default_factory=lambda: {"rasterise": 0.0, "forward": 0.0, "decode": 0.0})
     group_timing: dict[int, dict[str, float]] = field(default_factory=dict)
+    batch_windows: list[int] = field(default_factory=list)
 
 
 class Batcher:
@@ -184,7 +187,8 @@ class Batcher:
         for g in set(groups):
             job.group_timing[g] = {"rasterise": 0.0, "forward": 0.0, "decode": 0.0}
         if not items:
-            fut.set_result(JobResult([], {"queue": 0.0, **job.timing}, job.group_timing))
+            fut.set_result(JobResult([], {"queue": 0.0, **job.timing}, job.group_timing,
+                                     t_submit=job.t_submit))
             return fut
         with self._cv:
             if len(self._jobs) >= self.queue_size:
@@ -264,6 +268,7 @@ class Batcher:
         for job in jobs:
             if job.t_first_batch is None:
                 job.t_first_batch = t_start
+            job.batch_windows.append(len(batch))
         # Segments: consecutive windows of the same (job, group).
         segments: list[tuple[_Job, int, list[int]]] = []
         for job, i in batch:
@@ -311,5 +316,6 @@ class Batcher:
             if job.remaining == 0 and not job.future.done():
                 queue_ms = ((job.t_first_batch or t_start) - job.t_submit) * 1e3
                 job.future.set_result(JobResult(
-                    list(job.outputs), {"queue": queue_ms, **job.timing}, job.group_timing))
+                    list(job.outputs), {"queue": queue_ms, **job.timing}, job.group_timing,
+                    list(job.batch_windows), job.t_submit))
 

@@ -15,6 +15,7 @@ import os
 import signal
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
@@ -23,12 +24,18 @@ from fastapi_offline import FastAPIOffline
 from app import errors, metrics
 from app.auth import KeyFileError, KeyStore, RateLimiter
 from app.grpc_front.server import start_grpc, stop_grpc
-from app.middleware import BodyLimitMiddleware, ConcurrencyLimitMiddleware, MetricsMiddleware
+from app.middleware import (
+    BodyLimitMiddleware,
+    ConcurrencyLimitMiddleware,
+    MetricsMiddleware,
+    RequestIdMiddleware,
+)
 from app.routers import demo, health, models, predict, scenes, v2
 from app.routers import metrics as metrics_router
 from app.schemas import PredictRequest
 from app.settings import Settings, get_settings
 from app.store import ModelRegistry, SceneStore
+from app.tracing import install_log_record_factory, make_tracer
 
 log = logging.getLogger(__name__)
 
@@ -50,10 +57,11 @@ the next 12 positions (4.8 s at 0.4 s) of all of them from one forward pass.
 
 
 def _configure_logging(level: str) -> None:
+    install_log_record_factory()  # every record carries its request's id
     root = logging.getLogger()
     if not root.handlers:
-        logging.basicConfig(level=level.upper(),
-                            format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        logging.basicConfig(level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: "
+                                                        "%(message)s [%(request_id)s]")
     logging.getLogger("app").setLevel(level.upper())
     logging.getLogger("app.audit").setLevel(logging.INFO)  # whatever the level: the audit
 
@@ -116,8 +124,9 @@ def _document_request_body(app: FastAPI) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """Build the application (nothing is loaded until the lifespan starts)."""
+def create_app(settings: Settings | None = None, span_exporter: Any = None) -> FastAPI:
+    """Build the application (nothing is loaded until the lifespan starts); ``span_exporter``
+    (an OpenTelemetry exporter, e.g. the SDK's in-memory one) traces without an endpoint."""
     settings = settings or get_settings()
     _configure_logging(settings.log_level)
     # /docs (Swagger UI) and /redoc with their scripts and styles served by the app itself
@@ -126,6 +135,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                          description=DESCRIPTION.format(**settings.model_dump()),
                          lifespan=lifespan)
     app.state.settings = settings
+    app.state.tracer = make_tracer(settings.otlp_endpoint, span_exporter)
     app.state.keys = KeyStore(settings.api_keys_file)  # KeyFileError: refuses to start
     app.state.limiter = RateLimiter.parse(settings.rate_limit, settings.max_agents_per_request)
     app.state.registry = ModelRegistry(settings)
@@ -142,6 +152,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(ConcurrencyLimitMiddleware, limit=settings.max_concurrency,
                        retry_after_s=settings.retry_after_s)
     app.add_middleware(MetricsMiddleware)
+    app.add_middleware(RequestIdMiddleware)  # outside the metrics: every answer has an id
     origins = [o.strip() for o in settings.cors_origins.split(",") if o.strip()]
     if origins:  # outermost: preflight requests are answered before any limit
         app.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["GET", "POST"],

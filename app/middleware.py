@@ -16,7 +16,7 @@ from typing import Any
 from starlette.routing import compile_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app import metrics
+from app import metrics, tracing
 from app.errors import is_v2
 
 T0_KEY = "ssp.t0"
@@ -189,3 +189,48 @@ class MetricsMiddleware:
             if endpoint == "/predict" and status == 200 and n:
                 metrics.REQUEST_DURATION.labels(agents=metrics.agents_band(int(n))).observe(
                     time.perf_counter() - t0)
+
+
+class RequestIdMiddleware:
+    """An ``X-Request-ID`` for every request (the caller's, or a new one) in the response and
+    in every log line while it runs (:data:`app.tracing.REQUEST_ID`); with a tracer
+    (``app.state.tracer``), the request's server span, continuing the caller's
+    ``traceparent``, named after the route template once routed (``ssp.span`` in the scope)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1")
+                   for k, v in scope.get("headers", [])}
+        rid = tracing.request_id(headers.get(tracing.REQUEST_ID_HEADER))
+        token = tracing.REQUEST_ID.set(rid)
+        status = 0
+
+        async def send_with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                message["headers"] = [*message.get("headers", []),
+                                      (b"x-request-id", rid.encode())]
+            await send(message)
+
+        app_state = getattr(scope.get("app"), "state", None)
+        tracer = getattr(app_state, "tracer", None)
+        try:
+            with tracing.request_span(tracer, f"{scope['method']} {scope['path']}",
+                                      headers) as span:
+                scope["ssp.span"] = span
+                try:
+                    await self.app(scope, receive, send_with_id)
+                finally:
+                    if span is not None:
+                        route = getattr(scope.get("route"), "path", None)
+                        if route:
+                            span.update_name(f"{scope['method']} {route}")
+                        span.set_attribute("http.response.status_code", status)
+        finally:
+            tracing.REQUEST_ID.reset(token)

@@ -52,6 +52,9 @@ class Settings(BaseSettings):
     tls_cert: Path | None = Field(None, description="PEM certificate (chain): serve HTTPS "
                                                     "(python -m app; with SSP_TLS_KEY).")
     tls_key: Path | None = Field(None, description="PEM private key of SSP_TLS_CERT.")
+    otlp_endpoint: str | None = Field(None, description="OTLP/HTTP traces endpoint, e.g. "
+                                      "http://collector:4318/v1/traces (needs the 'tracing' "
+                                      "extra); unset: no traces.")
 
     # -- request limits ---------------------------------------------------------------------
     max_scenes: int = Field(64, ge=1, description="Scenes per request.")

@@ -18,7 +18,7 @@ import grpc
 from tritonclient.grpc import service_pb2 as pb
 from tritonclient.grpc import service_pb2_grpc as pb_grpc
 
-from app import metrics, oip_tracks
+from app import metrics, oip_tracks, tracing
 from app.auth import AuthError, metric_name, presented_key
 from app.batching import QueueFull
 from app.errors import service_error
@@ -133,6 +133,17 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
 
     async def ModelInfer(self, request: Any, context: Any) -> Any:  # noqa: N802
         t0 = time.perf_counter()
+        md = {k.lower(): v for k, v in context.invocation_metadata() or ()}
+        rid = tracing.request_id(md.get(tracing.REQUEST_ID_HEADER))
+        token = tracing.REQUEST_ID.set(rid)
+        try:
+            await context.send_initial_metadata(((tracing.REQUEST_ID_HEADER, rid),))
+            with tracing.request_span(self.state.tracer, "gRPC ModelInfer", md) as span:
+                return await self._infer(request, context, span, t0)
+        finally:
+            tracing.REQUEST_ID.reset(token)
+
+    async def _infer(self, request: Any, context: Any, span: Any, t0: float) -> Any:
         try:
             name = self._caller(context, "ModelInfer", "predict")
             model = self._model(request.model_name, request.model_version)
@@ -144,11 +155,16 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
             plan, timeout_s = await asyncio.to_thread(plan_infer, req, model, st.scenes,
                                                       st.settings)
             self._limit(name, st.limiter.take_agents(name, plan.agent_count), "agents")
+            t_planned = time.perf_counter()
             result = await run_plan(model, plan, timeout_s)
+            t_merge = time.perf_counter()
             outputs = await asyncio.to_thread(infer_outputs, req, plan, result, model)
+            response = encode_response(model.name, model.predictor.version, req.id, outputs)
         except Exception as e:
             await self._fail(context, "ModelInfer", e)
         metrics.GRPC_REQUESTS.labels(method="ModelInfer", code="200").inc()
-        metrics.REQUEST_DURATION.labels(agents=metrics.agents_band(plan.agent_count)).observe(
-            time.perf_counter() - t0)
-        return encode_response(model.name, model.predictor.version, req.id, outputs)
+        tracing.stage_spans(self.state.tracer, span, t_arrival=t0, t_planned=t_planned,
+                            t_submit=result.t_submit, timing_ms=result.timing_ms,
+                            t_merge=t_merge, t_end=time.perf_counter(), model=model.name,
+                            agents=plan.agent_count, batch_windows=result.batch_windows)
+        return response

@@ -18,6 +18,7 @@ from app.pipeline import PlanError, RequestPlan, build_response, plan_request, s
 from app.schemas import PREDICT_EXAMPLES, ErrorBody, PredictResponse, ValidationErrorBody
 from app.serving import run_plan
 from app.store import ServedModel
+from app.tracing import stage_spans
 
 router = APIRouter(tags=["predict"])
 
@@ -71,10 +72,16 @@ async def predict(body: PredictBodyDep, request: Request, registry: RegistryDep,
     except PlanError as e:
         raise RequestValidationError(e.errors) from None
     charge_agents(request, plan.agent_count)
+    t_planned = time.perf_counter()
     result = await run_plan(model, plan, settings.request_timeout_s)
     # Merge and serialise off the event loop (a 1024-agent answer is ~0.4 MB of JSON).
+    t_merge = time.perf_counter()
     payload = await run_in_threadpool(_respond, plan, result, model, t0)
     request.scope[AGENTS_KEY] = plan.agent_count
+    stage_spans(request.app.state.tracer, request.scope.get("ssp.span"), t_arrival=t0,
+                t_planned=t_planned, t_submit=result.t_submit, timing_ms=result.timing_ms,
+                t_merge=t_merge, t_end=time.perf_counter(), model=model.name,
+                agents=plan.agent_count, batch_windows=result.batch_windows)
     return Response(payload, media_type="application/json")
 
 

@@ -10,6 +10,7 @@ answers under ``/v2/models/{name}/versions/{version}/...`` for the model's versi
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 from fastapi import APIRouter, Depends, Request
@@ -22,12 +23,13 @@ from app.access import charge_agents, require
 from app.batching import JobResult
 from app.dependencies import RegistryDep, ScenesDep, SettingsDep
 from app.inference import infer_outputs, plan_infer
-from app.middleware import AGENTS_KEY
+from app.middleware import AGENTS_KEY, T0_KEY
 from app.oip import OIPError
 from app.pipeline import RequestPlan
 from app.serving import run_plan
 from app.settings import Settings
 from app.store import ModelRegistry, SceneStore, ServedModel
+from app.tracing import stage_spans
 
 router = APIRouter(prefix="/v2", tags=["v2 (Open Inference Protocol)"])
 _READ, _PREDICT = Depends(require("read")), Depends(require("predict"))  # /v2/health/*: open
@@ -129,9 +131,16 @@ async def infer(name: str, request: Request, registry: RegistryDep, scenes: Scen
     req, plan, timeout_s = await run_in_threadpool(_prepare, body, request.headers, model,
                                                    scenes, settings)
     charge_agents(request, plan.agent_count)
+    t_planned = time.perf_counter()
     result = await run_plan(model, plan, timeout_s)
+    t_merge = time.perf_counter()
     payload, header_len = await run_in_threadpool(_respond, req, plan, result, model)
     request.scope[AGENTS_KEY] = plan.agent_count
+    stage_spans(request.app.state.tracer, request.scope.get("ssp.span"),
+                t_arrival=request.scope.get(T0_KEY) or t_planned, t_planned=t_planned,
+                t_submit=result.t_submit, timing_ms=result.timing_ms, t_merge=t_merge,
+                t_end=time.perf_counter(), model=model.name, agents=plan.agent_count,
+                batch_windows=result.batch_windows)
     if header_len is None:
         return Response(payload, media_type=oip.JSON_TYPE)
     return Response(payload, media_type=oip.BINARY_TYPE,
