@@ -16,6 +16,8 @@ Paths:
 * ``SSP JSON``: ``POST /predict`` with ``--ssp``;
 * ``SSP binary``: ``POST /v2/models/{ssp}/infer``, the positions as a binary FP32 tensor and
   every output asked for as binary (the Open Inference Protocol's binary tensor extension);
+* ``SSP gRPC``: ``ModelInfer`` of ``--ssp`` over one gRPC channel (the service's
+  ``SSP_GRPC_PORT``), the positions as ``raw_input_contents``, every output raw;
 * ``Social-LSTM JSON``: ``POST /predict`` with ``--slstm`` (skipped when it is not in the
   store).
 
@@ -24,7 +26,7 @@ window whatever the count; ``loadtest/payloads.py``), the same agents on every p
 a call is client side, from writing the request to having read the whole response (ms). The
 table: p50 per agent count, the added latency ``p50(max) - p50(min)`` and the ratio
 ``p50(max) / p50(min)`` per path, against issue 13's targets (JSON adds at most 8 ms, goal 4;
-binary at most 3 ms, goal 1.5; SSP faster than Social-LSTM from 256 agents up).
+binary and gRPC at most 3 ms, goal 1.5; SSP faster than Social-LSTM from 256 agents up).
 """
 
 from __future__ import annotations
@@ -57,9 +59,11 @@ log = logging.getLogger("added_latency")
 
 POINTS = (1, 16, 64, 256, 1024)
 LOOPBACK = "127.0.0.1"
-SSP_JSON, SSP_BINARY, SLSTM_JSON = "SSP JSON", "SSP binary", "Social-LSTM JSON"
-ORDER = (SSP_JSON, SSP_BINARY, SLSTM_JSON)
-TARGETS_MS = {SSP_JSON: (8.0, 4.0), SSP_BINARY: (3.0, 1.5)}  # (target, goal), issue 13
+SSP_JSON, SSP_BINARY, SSP_GRPC, SLSTM_JSON = ("SSP JSON", "SSP binary", "SSP gRPC",
+                                              "Social-LSTM JSON")
+ORDER = (SSP_JSON, SSP_BINARY, SSP_GRPC, SLSTM_JSON)
+# (target, goal) ms, issues 13 and 25
+TARGETS_MS = {SSP_JSON: (8.0, 4.0), SSP_BINARY: (3.0, 1.5), SSP_GRPC: (3.0, 1.5)}
 # ``python -m app`` (app.__main__.main) serving on the inherited socket argv[1]: only uvicorn's
 # bind is replaced (its ``fd``), the rest is the launcher's (settings, timeouts, metrics dir).
 # The socket is rebuilt with its own family (socket.socket(fileno=...): AF_INET), not with
@@ -75,7 +79,8 @@ _LAUNCH = ("import socket, sys, uvicorn, app.__main__ as launch; fd = int(sys.ar
 class Request:
     """One kind of call: where it goes and its body."""
 
-    path: str  # one of SSP_JSON, SSP_BINARY, SLSTM_JSON
+    path: str  # one of ORDER
+    # url: the HTTP path, or the model name for SSP_GRPC (body: a serialised ModelInferRequest)
     agents: int
     url: str
     body: bytes
@@ -94,10 +99,33 @@ def build_requests(ssp: str, slstm: str | None, points: Sequence[int],
         out.append(Request(SSP_BINARY, n, f"/v2/models/{ssp}/infer", body,
                            {"content-type": "application/octet-stream",
                             "Inference-Header-Content-Length": str(hlen)}))
+        out.append(Request(SSP_GRPC, n, ssp, grpc_infer_body(ssp, n, windows), {}))
         if slstm:
             out.append(Request(SLSTM_JSON, n, "/predict", payloads.encode(
                 payloads.request_body(n, slstm, windows=windows)), js))
     return out
+
+
+def grpc_infer_body(model: str, n: int, windows: tuple[np.ndarray, ...] | None = None) -> bytes:
+    """A serialised ``ModelInferRequest`` with the same ``n`` agents as the other paths
+    (positions FP32 ``[n, 8, 2]`` as ``raw_input_contents``)."""
+    from tritonclient.grpc import service_pb2 as pb
+
+    tracks = np.round(payloads.build_agents(n, windows=windows), 3).astype("<f4")
+    req = pb.ModelInferRequest(model_name=model)
+    req.inputs.add(name="positions", datatype="FP32", shape=list(tracks.shape))
+    req.raw_input_contents.append(tracks.tobytes())
+    return req.SerializeToString()
+
+
+def grpc_call(stub: Any, req: Request) -> float:
+    """One ``ModelInfer`` over ``stub``'s channel: milliseconds to the whole answer."""
+    from tritonclient.grpc import service_pb2 as pb
+
+    msg = pb.ModelInferRequest.FromString(req.body)  # parsed before the clock starts
+    t0 = time.perf_counter()
+    stub.ModelInfer(msg, timeout=120)
+    return (time.perf_counter() - t0) * 1e3
 
 
 def call(conn: http.client.HTTPConnection, req: Request) -> float:
@@ -118,22 +146,33 @@ def call(conn: http.client.HTTPConnection, req: Request) -> float:
 
 
 def measure(host: str, port: int, requests: list[Request], calls: int, warmup: int,
-            seed: int = 0) -> dict[str, dict[int, list[float]]]:
+            seed: int = 0, grpc_port: int = 0) -> dict[str, dict[int, list[float]]]:
     """``warmup + calls`` rounds, each request once per round in a shuffled order; the times
-    (ms) of the counted rounds, per path and agent count."""
+    (ms) of the counted rounds, per path and agent count (gRPC over one channel to
+    ``grpc_port``, held like the HTTP connection)."""
     rng = random.Random(seed)
     times: dict[str, dict[int, list[float]]] = {}
     conn = http.client.HTTPConnection(host, port, timeout=120)
+    stub = channel = None
+    if grpc_port:
+        import grpc
+        from tritonclient.grpc import service_pb2_grpc as pb_grpc
+
+        channel = grpc.insecure_channel(f"{host}:{grpc_port}", options=[
+            ("grpc.max_receive_message_length", 64 * 2**20)])
+        stub = pb_grpc.GRPCInferenceServiceStub(channel)
     try:
         for r in range(warmup + calls):
-            order = list(requests)
+            order = [q for q in requests if q.path != SSP_GRPC or stub is not None]
             rng.shuffle(order)
             for req in order:
-                ms = call(conn, req)
+                ms = grpc_call(stub, req) if req.path == SSP_GRPC else call(conn, req)
                 if r >= warmup:
                     times.setdefault(req.path, {}).setdefault(req.agents, []).append(ms)
     finally:
         conn.close()
+        if channel is not None:
+            channel.close()
     return times
 
 
@@ -197,9 +236,10 @@ def service(store: Path, models: list[str], log_path: Path, ready_timeout_s: flo
 
 
 @contextlib.contextmanager
-def server(store: Path, models: list[str], log_path: Path, ready_timeout_s: float = 180.0
-           ) -> Iterator[tuple[subprocess.Popen, int]]:
-    """:func:`service`, yielding the server process too (its pid: the serving process)."""
+def server(store: Path, models: list[str], log_path: Path, ready_timeout_s: float = 180.0,
+           grpc_port: int = 0) -> Iterator[tuple[subprocess.Popen, int]]:
+    """:func:`service`, yielding the server process too (its pid: the serving process);
+    ``grpc_port`` > 0 also serves gRPC there."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.bind((LOOPBACK, 0))
     sock.listen(128)
@@ -207,7 +247,8 @@ def server(store: Path, models: list[str], log_path: Path, ready_timeout_s: floa
     env = {**os.environ, "SSP_MODEL_STORE": str(store), "SSP_DEFAULT_MODEL": models[0],
            "SSP_LOAD_MODELS": ",".join(models), "SSP_LOG_LEVEL": "warning",
            "SSP_ACCESS_LOG": "false", "SSP_WORKERS": "1", "SSP_HOST": LOOPBACK,
-           "SSP_PORT": str(port), "PYTHONPATH": os.pathsep.join(
+           "SSP_PORT": str(port), "SSP_GRPC_PORT": str(grpc_port),
+           "PYTHONPATH": os.pathsep.join(
                [str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
     env.pop("PROMETHEUS_MULTIPROC_DIR", None)
     with open(log_path, "w") as logf:
@@ -261,8 +302,9 @@ def run(store: Path, ssp: str, slstm: str | None, points: Sequence[int], calls: 
         log.warning("%s not in %s: Social-LSTM skipped", slstm, store)
         slstm = None
     requests = build_requests(ssp, slstm, points, windows)
-    with service(store, [m for m in (ssp, slstm) if m], log_path) as port:
-        times = measure(LOOPBACK, port, requests, calls, warmup)
+    gport = free_port()
+    with server(store, [m for m in (ssp, slstm) if m], log_path, grpc_port=gport) as (_, port):
+        times = measure(LOOPBACK, port, requests, calls, warmup, grpc_port=gport)
     return {**summarise(times), "settings": {"calls": calls, "warmup": warmup,
                                              "points": list(points), "ssp": ssp,
                                              "slstm": slstm}}
@@ -272,7 +314,14 @@ CALL_S = 0.06  # time estimate per call (s), for the sweep's --max-minutes check
 STARTUP_S = 15.0
 
 
-def estimate_s(calls: int, warmup: int = 3, n_points: int = len(POINTS), n_paths: int = 3
+def free_port() -> int:
+    """A loopback port free now (for the gRPC listener, which binds its own)."""
+    with socket.socket() as s:
+        s.bind((LOOPBACK, 0))
+        return int(s.getsockname()[1])
+
+
+def estimate_s(calls: int, warmup: int = 3, n_points: int = len(POINTS), n_paths: int = 4
                ) -> float:
     """Expected wall time (s) of :func:`run`: the service start and every round's calls."""
     return STARTUP_S + (calls + warmup) * n_points * n_paths * CALL_S if calls > 0 else 0.0
@@ -308,7 +357,8 @@ def markdown_section(summary: dict[str, Any]) -> list[str]:
             "a shuffled order (interleaved: machine noise hits every point alike); one scene "
             "of real agents inside a 19 m box (one window); client-side p50, ms. `added` = "
             "p50(1024) - p50(1), `ratio` = p50(1024) / p50(1); `SSP binary` is "
-            f"`POST /v2/models/{st['ssp']}/infer` with binary tensors.", "",
+            f"`POST /v2/models/{st['ssp']}/infer` with binary tensors, `SSP gRPC` its "
+            "`ModelInfer` over one gRPC channel (raw tensors).", "",
             markdown(summary), ""]
 
 

@@ -85,12 +85,19 @@ def test_rounds_are_shuffled_interleaved_and_warmup_is_not_counted(monkeypatch) 
 def test_bodies_carry_the_same_agents_on_every_path(pool) -> None:
     reqs = al.build_requests("ssp-all", "slstm-all", [1, 64], pool)
     assert [(r.path, r.agents) for r in reqs] == [
-        (p, n) for n in (1, 64) for p in (al.SSP_JSON, al.SSP_BINARY, al.SLSTM_JSON)]
-    js, binary, slstm = reqs[3:]
+        (p, n) for n in (1, 64) for p in (al.SSP_JSON, al.SSP_BINARY, al.SSP_GRPC,
+                                          al.SLSTM_JSON)]
+    js, binary, grpc_req, slstm = reqs[4:]
     pos = np.array([a["positions"] for a in orjson.loads(js.body)["scenes"][0]["agents"]])
     hlen = int(binary.headers["Inference-Header-Content-Length"])
     tensor = np.frombuffer(binary.body[hlen:], "<f4").reshape(64, 8, 2)
     np.testing.assert_allclose(tensor, pos, atol=1e-5)
+    from tritonclient.grpc import service_pb2 as pb
+
+    msg = pb.ModelInferRequest.FromString(grpc_req.body)
+    assert msg.model_name == "ssp-all" and list(msg.inputs[0].shape) == [64, 8, 2]
+    np.testing.assert_array_equal(
+        np.frombuffer(msg.raw_input_contents[0], "<f4").reshape(64, 8, 2), tensor)
     assert orjson.loads(slstm.body)["model"] == "slstm-all"
     assert binary.url == "/v2/models/ssp-all/infer"
 
@@ -98,7 +105,7 @@ def test_bodies_carry_the_same_agents_on_every_path(pool) -> None:
 def test_a_short_run_against_python_m_app(model_store: Path, pool, tmp_path: Path) -> None:
     """Three paths (a second synthetic model stands in for Social-LSTM), two counts, 2 calls."""
     s = al.run(model_store, "ssp-all", "ssp-lost", [1, 16], 2, 1, tmp_path / "svc.log", pool)
-    assert set(s["paths"]) == {al.SSP_JSON, al.SSP_BINARY, al.SLSTM_JSON}
+    assert set(s["paths"]) == {al.SSP_JSON, al.SSP_BINARY, al.SSP_GRPC, al.SLSTM_JSON}
     for p in s["paths"].values():
         assert p["calls"] == 2 and set(p["p50_ms"]) == {1, 16}
         assert all(v > 0 for v in p["p50_ms"].values())
@@ -109,7 +116,8 @@ def test_a_short_run_against_python_m_app(model_store: Path, pool, tmp_path: Pat
 def test_a_missing_peer_is_skipped(model_store: Path, pool, tmp_path: Path) -> None:
     s = al.run(model_store, "ssp-all", "slstm-nowhere", [1, 4], 1, 0, tmp_path / "svc.log",
                pool)
-    assert set(s["paths"]) == {al.SSP_JSON, al.SSP_BINARY} and s["settings"]["slstm"] is None
+    assert set(s["paths"]) == {al.SSP_JSON, al.SSP_BINARY, al.SSP_GRPC}
+    assert s["settings"]["slstm"] is None
 
 
 def test_the_sweep_run_picks_the_models_by_kind_and_writes_its_json(
