@@ -35,7 +35,7 @@ ENV SSP_MODEL_STORE=/srv/ssp/model_store \
     SSP_WORKERS=1 \
     SSP_ACCESS_LOG=false \
     PROMETHEUS_MULTIPROC_DIR=/tmp/ssp-metrics
-EXPOSE 8000
+EXPOSE 8000 8001
 
 HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
     CMD python -c "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('PORT', '8000'), timeout=4)"
