@@ -2,8 +2,10 @@
 
 ``--variant i3|i4`` (the SSP field network, :func:`ssp.models.ssp.train.train`), with
 ``--readout agent`` the SSP agent read-out (:func:`ssp.models.ssp.train_readout.train_readout`),
-``--variant slstm`` the Social-LSTM peer (:func:`ssp.models.social_lstm.train.train`). All of
-them run the loop of :mod:`ssp.training.loop`.
+``--readout modes`` the mode head on a frozen agent read-out
+(:func:`ssp.models.ssp.train_modes.train_modes`), ``--variant slstm`` the Social-LSTM peer
+(:func:`ssp.models.social_lstm.train.train`). All of them run the loop of
+:mod:`ssp.training.loop`.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from ssp.models.social_lstm.train import add_slstm_arguments
 from ssp.models.social_lstm.train import train as train_slstm
 from ssp.models.ssp.network import VARIANTS
 from ssp.models.ssp.train import train
+from ssp.models.ssp.train_modes import add_modes_arguments, train_modes
 from ssp.models.ssp.train_readout import train_readout
 
 log = logging.getLogger(__name__)
@@ -26,6 +29,9 @@ log = logging.getLogger(__name__)
 def _run(args: argparse.Namespace) -> int:
     if getattr(args, "readout", "fields") == "agent":
         train_readout(args)
+        return 0
+    if getattr(args, "readout", "fields") == "modes":
+        train_modes(args)
         return 0
     if args.variant == "slstm":
         train_slstm(args)
@@ -69,9 +75,11 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--residual", default="motion", choices=("motion", "field"),
                    help="what the head predicts over the constant-velocity prior: each agent's "
                         "velocity change + confidences (motion), or all field channels (field)")
-    p.add_argument("--readout", default="fields", choices=("fields", "agent"),
+    p.add_argument("--readout", default="fields", choices=("fields", "agent", "modes"),
                    help="fields: the paper's future-motion decoder (fields decoded into tracks); "
-                        "agent: per-agent read-out of the dense features (ssp.models.ssp.readout)")
+                        "agent: per-agent read-out of the dense features (ssp.models.ssp.readout);"
+                        " modes: the K-mode head on a frozen agent read-out (--base, "
+                        "ssp.models.ssp.modes)")
     p.add_argument("--nll-weight", type=float, default=0.1,
                    help="agent read-out: weight of the covariances' Gaussian NLL")
     p.add_argument("--scale-aug", type=float, default=0.0,
@@ -85,4 +93,5 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     add_slstm_arguments(p)
+    add_modes_arguments(p)
     p.set_defaults(func=_run)

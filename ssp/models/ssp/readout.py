@@ -182,7 +182,15 @@ class AgentHead(nn.Module):
     def forward(self, feats: Tensor, tracks: Tensor) -> tuple[Tensor, Tensor]:
         """``feats [B, F, h, w]``, ``tracks [B, N, T, 2]`` px (NaN = missing) ->
         ``(positions [B, N, T_pred, 2] px, covariance [B, N, T_pred, 3] px^2 as (xx, xy, yy))``.
-        Rows whose last step is missing get finite numbers that mean nothing.
+        Rows whose last step is missing get finite numbers that mean nothing."""
+        h, last, speed, cos, sin = self.hidden(feats, tracks)
+        out, mx, my = self.local_out(h, speed)
+        return self.world_out(out, mx, my, last, cos, sin)
+
+    def hidden(self, feats: Tensor, tracks: Tensor
+               ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """The MLP's last hidden layer ``[B, N, H]`` (after its ReLU) and the agents' frames:
+        ``(h, last [B, N, 2] px, speed [B, N, 1] track units, cos [B, N], sin [B, N])``.
 
         The MLP's input is ``[track, mask, speed, context]`` with the context ordered (patch
         point, channel); its first layer is applied in two parts (the agent's own inputs, and
@@ -205,12 +213,21 @@ class AgentHead(nn.Module):
             # h + context @ w^T in one product (the context's transpose is a view)
             h = torch.baddbmm(h, self.sample_context(feats, last, cos, sin).transpose(1, 2),
                               w.t().unsqueeze(0).expand(b, -1, -1))
-        out = self.mlp[4](self.mlp[3](self.mlp[2](self.mlp[1](h))))
-        out = out.view(b, n, self.pred_steps, 5)
-        steps = torch.arange(1, self.pred_steps + 1, dtype=tracks.dtype, device=tracks.device)
-        # the mean in the heading frame: constant velocity along +x plus the learned offset
+        return self.mlp[3](self.mlp[2](self.mlp[1](h))), last, speed, cos, sin
+
+    def local_out(self, h: Tensor, speed: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The output layer on :meth:`hidden`'s ``h``: ``(out [B, N, T_pred, 5], mx, my)``,
+        the mean in the heading frame ``[B, N, T_pred]`` metres (constant velocity along +x
+        plus the learned offset)."""
+        out = self.mlp[4](h)
+        out = out.view(h.shape[0], h.shape[1], self.pred_steps, 5)
+        steps = torch.arange(1, self.pred_steps + 1, dtype=h.dtype, device=h.device)
         mx = out[..., 0] + (speed * self.track_scale_m) * steps  # [B, N, T_pred] metres
-        my = out[..., 1]
+        return out, mx, out[..., 1]
+
+    def world_out(self, out: Tensor, mx: Tensor, my: Tensor, last: Tensor, cos: Tensor,
+                  sin: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`local_out`'s outputs in world pixels: ``(positions, covariance)``."""
         c, s = cos.unsqueeze(-1), sin.unsqueeze(-1)
         inv_px = 1.0 / self.px_m
         pos = torch.stack([last[..., 0:1] + (c * mx - s * my) * inv_px,
