@@ -28,6 +28,7 @@ from ssp.evaluation.benchmark import (
     format_table,
     linear_method,
 )
+from ssp.evaluation.modes_run import largest_difference, measure_modes
 from ssp.models.ssp.decoder import DecoderConfig
 from ssp.models.ssp.oracle import ORACLE_AGENTS, OracleMethod
 from ssp.registry import load_predictor
@@ -89,6 +90,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--batch-size", type=int, default=16, help="windows per forward (model)")
     p.add_argument("--decoder", action="append", default=[], metavar="KEY=VALUE",
                    help="override a DecoderConfig field (oracle, model); repeatable")
+    p.add_argument("--modes", action="store_true",
+                   help="model: score its modes (best-of-K, calibration) on its own split's test "
+                        "files (val files for 'all') and compare with its manifest")
     p.add_argument("--oracle-agents", choices=ORACLE_AGENTS, default="all",
                    help="oracle: decode every agent seen at step 7 (as the service does) or "
                    "only the eval agents")
@@ -106,6 +110,8 @@ def run_eval(args: argparse.Namespace) -> int:
     except argparse.ArgumentTypeError as e:
         raise UserError(f"eval: {e}") from e
     root = data_dir(args.data)
+    if args.modes:
+        return run_modes_eval(args, root)
     method = make_method(args.method, args.model, root, overrides, args.batch_size,
                          args.oracle_agents)
     t0 = time.perf_counter()
@@ -115,4 +121,25 @@ def run_eval(args: argparse.Namespace) -> int:
         sys.stdout.write(json.dumps(results) + "\n")
     else:
         sys.stdout.write(format_table(results) + "\n")
+    return 0
+
+
+def run_modes_eval(args: argparse.Namespace, root: Any) -> int:
+    """``ssp eval --method model --modes``: :func:`ssp.evaluation.modes_run.measure_modes` of
+    the model on its own split, printed as JSON with ``largest_difference`` to the manifest's
+    ``modes.metrics`` (0 when reproduced)."""
+    if args.method != "model":
+        raise UserError("eval: --modes needs --method model")
+    pred = load_predictor(args.model)
+    if not pred.max_modes:
+        raise UserError(f"eval: {args.model} has no modes (its manifest has no 'modes' block)")
+    split = pred.manifest["split"]
+    t0 = time.perf_counter()
+    res = measure_modes(pred, split, root)
+    stored = (pred.manifest["modes"].get("metrics") or {})
+    diff = largest_difference(res, stored) if stored else None
+    log.info("eval modes of %s on %s done in %.1f s", args.model, split,
+             time.perf_counter() - t0)
+    out = {"model": str(args.model), "split": split, **res, "largest_difference": diff}
+    sys.stdout.write(json.dumps(out, indent=None if args.json else 1) + "\n")
     return 0

@@ -1,8 +1,9 @@
 """``ssp export CHECKPOINT [OUT_DIR]``: TorchScript ``model.pt`` + ``manifest.json`` of any model.
 
 The checkpoint's ``meta`` picks the exporter: Social-LSTM (:mod:`ssp.models.social_lstm.export`),
-the SSP agent read-out (``readout: agent``, :func:`ssp.models.ssp.export.export_readout`) or the
-SSP field network (:func:`ssp.models.ssp.export.export`).
+the SSP agent read-out (``readout: agent``, :func:`ssp.models.ssp.export.export_readout`), its
+mode head (``readout: modes``, :func:`ssp.models.ssp.export_modes.export_modes`) or the SSP field
+network (:func:`ssp.models.ssp.export.export`).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from ssp.contracts.manifest import write_manifest
 from ssp.core.errors import UserError
 from ssp.models.social_lstm import export as social_lstm
 from ssp.models.ssp.export import export, export_readout
+from ssp.models.ssp.export_modes import export_modes
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +92,9 @@ def _run(args: argparse.Namespace) -> int:
     if social_lstm.is_slstm_checkpoint(args.checkpoint):
         m = social_lstm.export(args.checkpoint, out, name, args.version,
                                evaluate_metrics=not args.no_metrics, root=args.data)
+    elif meta.get("readout") == "modes":
+        m = export_modes(args.checkpoint, out, name, args.version,
+                         evaluate_metrics=not args.no_metrics, root=args.data)
     elif meta.get("readout") == "agent":
         m = export_readout(args.checkpoint, out, name, args.version,
                            evaluate_metrics=not args.no_metrics, root=args.data)
@@ -99,5 +104,6 @@ def _run(args: argparse.Namespace) -> int:
                    root=args.data)
     m = flag_untrained(out, m)
     print(json.dumps({"name": m["name"], "path": str(out), "untrained": m["untrained"],
-                      "metrics": m.get("metrics")}, indent=1))
+                      "metrics": m.get("metrics"),
+                      "modes": (m.get("modes") or {}).get("metrics")}, indent=1))
     return 0

@@ -41,11 +41,14 @@ class WindowInput:
             column is "now"; NaN where a step is missing. Every agent must have a finite last
             position (the decoder chains from it).
         semantics: ``[5, size, size]`` multi-label scene mask aligned with ``window`` or None.
+        modes: ``K`` weighted modes per agent asked for (0: none, the plain answer); only for
+            predictors with modes (``max_modes``).
     """
 
     window: Window
     tracks_m: np.ndarray
     semantics: np.ndarray | None = None
+    modes: int = 0
 
     @functools.cached_property
     def tracks_px(self) -> np.ndarray:
@@ -63,6 +66,21 @@ class WindowInput:
 
 
 @dataclass
+class ModeSet:
+    """``K`` weighted modes per agent of one window (a mixture of 2-D Gaussians per step).
+
+    Attributes:
+        probability: ``[N, K]``, summing to 1 per agent, most probable first.
+        positions_m: ``[N, K, pred_steps, 2]`` metres.
+        covariance_m2: ``[N, K, pred_steps, 3]`` m^2 as ``(xx, xy, yy)``.
+    """
+
+    probability: np.ndarray
+    positions_m: np.ndarray
+    covariance_m2: np.ndarray
+
+
+@dataclass
 class WindowOutput:
     """Predictions for one window.
 
@@ -74,6 +92,7 @@ class WindowOutput:
         lost_step: ``[N]`` int, first step without association, -1 if none.
         covariance_m2: ``[N, pred_steps, 3]`` calibrated 2-D Gaussian of each position as
             ``(xx, xy, yy)`` in m^2, or None for models without uncertainty.
+        modes: the window's :class:`ModeSet` when its input asked for modes, else None.
     """
 
     positions_m: np.ndarray
@@ -81,6 +100,7 @@ class WindowOutput:
     lost: np.ndarray
     lost_step: np.ndarray
     covariance_m2: np.ndarray | None = None
+    modes: ModeSet | None = None
 
 
 @dataclass
@@ -120,6 +140,8 @@ class StagedPredictor:
 
     # the manifest's ``calibration`` block (:mod:`ssp.core.calibration`), None without uncertainty
     calibration: dict[str, Any] | None = None
+    # the most modes per agent a request may ask for (0: a model without modes)
+    max_modes: int = 0
 
     def describe(self, manifest: Manifest | dict[str, Any]) -> None:
         """Take name, version, steps, raster spec and calibration from the (validated)

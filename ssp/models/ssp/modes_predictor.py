@@ -1,0 +1,100 @@
+"""The agent read-out with modes (:class:`ssp.models.ssp.modes.ModesNet`) as the service and
+``ssp eval`` run it.
+
+A manifest with a ``modes`` block (``readout: agent``) loads as :class:`ModesPredictor`: a
+:class:`ssp.models.ssp.predictor.ReadoutPredictor` whose batches run the plain ``forward`` when
+no window asks for modes (the same call, the same outputs, the same cost as a model without
+modes), and ``forward_modes`` once for the whole batch when any does, with ``K`` the largest any
+window of the batch asked for and the calibration of the manifest (temperature, per-step variance
+factors) applied in torch. A window that asked for fewer modes keeps the first ones (the top
+``k`` of the top ``K`` are the top ``k``), renormalised.
+
+The fallback agents' modes (:meth:`ModesPredictor.fallback_modes`) are the calibrated
+constant-velocity scale mixture of :mod:`ssp.core.mixture`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from ssp.contracts.manifest import Manifest
+from ssp.contracts.predictor import ModeSet, WindowInput, WindowOutput
+from ssp.core.calibration import VAR_FLOOR_M2
+from ssp.core.mixture import cv_modes
+from ssp.models.ssp.predictor import ReadoutPredictor
+
+
+def floor_variances(cov: np.ndarray) -> np.ndarray:
+    """``cov [..., 3]`` with the variances along x and y raised to at least
+    :data:`ssp.core.calibration.VAR_FLOOR_M2` (in place; returned)."""
+    np.maximum(cov[..., 0], VAR_FLOOR_M2, out=cov[..., 0])
+    np.maximum(cov[..., 2], VAR_FLOOR_M2, out=cov[..., 2])
+    return cov
+
+
+class ModesPredictor(ReadoutPredictor):
+    """:class:`ReadoutPredictor` plus ``K`` weighted modes per agent on request (module
+    docstring). ``raw=True`` ignores the manifest's mode calibration (temperature 1, factors 1:
+    what the calibration is fitted on)."""
+
+    def __init__(self, module: torch.jit.ScriptModule, manifest: Manifest | dict[str, Any],
+                 raw: bool = False) -> None:
+        super().__init__(module, manifest)
+        block = self.manifest["modes"]
+        self.max_modes = int(block["components"])
+        cal = {} if raw else (block.get("calibration") or {})
+        self.temperature = float(cal.get("temperature", 1.0))
+        self.scales = torch.tensor(cal.get("scales", [1.0] * self.pred_steps),
+                                   dtype=torch.float32)
+        self.cv_modes_block = block.get("cv_modes")
+
+    def rasterise(self, items: list[WindowInput]) -> tuple[Any, ...]:
+        inputs = super().rasterise(items)
+        k = max(it.modes for it in items)
+        return (*inputs, k) if k else inputs
+
+    def collate(self, parts: list[tuple[Any, ...]]) -> tuple[Any, ...]:
+        k = max(p[3] if len(p) > 3 else 0 for p in parts)
+        joined = super().collate([p[:3] for p in parts])
+        return (*joined, k) if k else joined
+
+    def forward(self, occ: torch.Tensor, sem: torch.Tensor, tracks: torch.Tensor, k: int = 0
+                ) -> tuple[np.ndarray, ...]:
+        if not k:
+            return super().forward(occ, sem, tracks)
+        with torch.inference_mode():
+            pos, cov, prob, mpos, mcov = self.module.forward_modes(
+                occ, sem, tracks, min(int(k), self.max_modes), self.temperature, self.scales)
+        return (pos.double().numpy(), cov.double().numpy(), prob.double().numpy(),
+                mpos.numpy(), mcov.numpy())
+
+    def decode(self, items: list[WindowInput], pos: np.ndarray, cov: np.ndarray,
+               *modes: np.ndarray) -> list[WindowOutput]:
+        outs = super().decode(items, pos, cov)
+        if not modes:
+            return outs
+        prob, mpos, mcov = modes
+        res2 = self.spec.resolution ** 2
+        for i, (it, out) in enumerate(zip(items, outs, strict=True)):
+            k = min(it.modes, prob.shape[-1])
+            if not k:
+                continue
+            n = len(it.tracks_m)
+            p = prob[i, :n, :k]
+            if k < prob.shape[-1]:
+                p = p / p.sum(-1, keepdims=True)
+            c = mcov[i, :n, :k].astype(np.float64) * res2
+            out.modes = ModeSet(p, it.window.pixel_to_world(mpos[i, :n, :k]),
+                                floor_variances(c))
+        return outs
+
+    def fallback_modes(self, positions_m: np.ndarray, cov_m2: np.ndarray, k: int) -> ModeSet:
+        """``k`` modes of fallback agents from their positions ``[N, T, 2]`` and calibrated
+        constant-velocity covariance ``[N, T, 3]`` (:func:`ssp.core.mixture.cv_modes`; ``k``
+        copies of the Gaussian at ``1 / k`` when the manifest has no ``cv_modes`` block)."""
+        block = self.cv_modes_block or {"factors": [1.0] * k, "weights": [1.0 / k] * k}
+        prob, pos, cov = cv_modes(positions_m, cov_m2, block, k)
+        return ModeSet(prob, pos, cov)
