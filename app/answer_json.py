@@ -9,7 +9,8 @@ written as one list and cut at ``","`` (:func:`_id_texts`), and the ``source`` a
 each agent are one of a few texts, written once per distinct reason (:func:`_tails`). The text is
 the one ``orjson.dumps`` gives for the same list of per-agent dicts of numpy rows
 (``tests/app/test_answer_json.py`` and ``tests/app/test_lean.py`` compare them byte for byte):
-keys ``id``, ``positions``, ``confidence``, ``covariance``, ``source``, ``reason`` in that order,
+keys ``id``, ``positions``, ``confidence``, ``covariance``, (``modes`` when asked), ``source``,
+``reason`` in that order,
 then ``warnings`` for an agent that has any (:mod:`app.plausibility`). Ids are written as sent:
 a string, or an integer.
 """
@@ -73,7 +74,8 @@ def _tails(reasons: list[str | None], next_: bytes,
 
 def agents_json(ids: list[str | int], positions: np.ndarray, confidence: np.ndarray,
                 covariance: np.ndarray | None, reasons: list[str | None],
-                warnings: list[list[dict[str, Any]]] | None = None) -> bytes:
+                warnings: list[list[dict[str, Any]]] | None = None,
+                modes: list[bytes] | None = None) -> bytes:
     """The JSON array of the agents of one scene.
 
     Args:
@@ -85,6 +87,8 @@ def agents_json(ids: list[str | int], positions: np.ndarray, confidence: np.ndar
             (``source: "model"``).
         warnings: None, or per agent a list of ``{"type", "msg"}`` (an empty list writes no
             ``"warnings"`` key: the agent's text is then what it is without warnings).
+        modes: None, or per agent the JSON text of its ``modes`` list
+            (:func:`app.modes.modes_json`), written after ``covariance`` (which it needs).
     """
     n = len(ids)
     if n == 0:
@@ -100,6 +104,11 @@ def agents_json(ids: list[str | int], positions: np.ndarray, confidence: np.ndar
     tails = _tails(reasons, next_, warnings)
     if cov is None:
         pieces = zip(*head, repeat(b'],"covariance":null,"source":'), tails)
+    elif modes is not None:
+        if len(modes) != n:
+            raise ValueError(f"agents_json: {n} ids but {len(modes)} modes")
+        pieces = zip(*head, repeat(b'],"covariance":[['), cov, repeat(b']],"modes":'), modes,
+                     repeat(b',"source":'), tails)
     else:
         pieces = zip(*head, repeat(b'],"covariance":[['), cov, repeat(b']],"source":'), tails)
     return b"".join(chain((b'[{"id":' + q,), chain.from_iterable(pieces)))

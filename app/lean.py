@@ -11,8 +11,9 @@ served all the same. ``tests/app/test_lean.py`` checks both directions.
 
 The checks, in the order they run (each a set of types, a length or a comparison over an array):
 
-* the body an object with only ``model`` (absent, null or a 1..200 character string) and
-  ``scenes`` (a non-empty list); the counts within the :class:`app.limits.Limits`;
+* the body an object with only ``model`` (absent, null or a 1..200 character string),
+  ``modes`` (absent, null or an integer 1..MAX_MODES) and ``scenes`` (a non-empty list); the
+  counts within the :class:`app.limits.Limits`;
 * each scene an object with only ``scene_id`` (as ``model``) and ``agents`` (a non-empty list);
 * each agent an object with ``id`` and ``positions``, optionally ``timestamps``; ids strings of
   1..200 characters or integers within ``+-MAX_INT_ID``, unique within the scene (``7`` and
@@ -39,6 +40,7 @@ from app.limits import (
     MAX_ABS_COORD_M,
     MAX_ABS_TIME_S,
     MAX_INT_ID,
+    MAX_MODES,
     MAX_NAME_CHARS,
     MIN_TIME_STEP_S,
     Limits,
@@ -46,7 +48,7 @@ from app.limits import (
 )
 from app.schemas import PredictRequest
 
-_TOP = frozenset({"model", "scenes"})
+_TOP = frozenset({"model", "scenes", "modes"})
 _SCENE = frozenset({"scene_id", "agents"})
 _NUMBER = frozenset({int, float})
 _STR = {str}
@@ -84,6 +86,7 @@ class LeanRequest:
 
     model: str | None
     scenes: list[LeanScene]
+    modes: int | None = None
 
     def counts(self) -> list[int]:
         """Agents per scene."""
@@ -230,8 +233,10 @@ def _parse(raw: bytes, limits: Limits) -> LeanRequest | None:
         return None
     if type(doc) is not dict or not doc.keys() <= _TOP:
         return None
-    model, scenes = doc.get("model"), doc.get("scenes")
+    model, scenes, modes = doc.get("model"), doc.get("scenes"), doc.get("modes")
     if not _name_ok(model) or type(scenes) is not list or not scenes:
+        return None
+    if modes is not None and not (type(modes) is int and 1 <= modes <= MAX_MODES):
         return None
     if set(map(type, scenes)) != {dict}:
         return None
@@ -247,7 +252,7 @@ def _parse(raw: bytes, limits: Limits) -> LeanRequest | None:
         if lean is None:
             return None
         out.append(lean)
-    return LeanRequest(model, out)
+    return LeanRequest(model, out, modes)
 
 
 def from_validated(req: PredictRequest) -> LeanRequest:
@@ -266,4 +271,4 @@ def from_validated(req: PredictRequest) -> LeanRequest:
                  if a.timestamps is not None])
         scenes.append(LeanScene(s.scene_id, [a.id for a in s.agents], flat, lengths, has_t,
                                 times))
-    return LeanRequest(req.model, scenes)
+    return LeanRequest(req.model, scenes, req.modes)

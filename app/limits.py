@@ -13,6 +13,9 @@ Static bounds (documented in docs/service.md, "Limits and bounds"):
   (a unit mistake: millimetres or pixels for metres; ETH/UCY's fastest agent moves 6.5 m/s);
 * every returned position lies within ``k * step_s * MAX_SPEED_M_S`` of the agent's last
   observed position at future step ``k`` (:func:`bound_positions`);
+* ``modes`` (``POST /predict``, ``/v2``'s ``modes`` parameter) is an integer from 1 to
+  :data:`MAX_MODES`, at most the model's own ``max_modes``, and a JSON answer holds at most
+  :data:`MAX_MODE_ROWS` modes in all (``modes`` x agents of the request; :func:`mode_errors`);
 * a 422 lists at most :data:`MAX_ERRORS` problems and echoes no string longer than
   :data:`MAX_ECHO_CHARS` characters.
 
@@ -36,6 +39,8 @@ MAX_ERRORS = 20
 MAX_ECHO_CHARS = 200
 MAX_NAME_CHARS = 200  # model names, scene ids, agent ids
 MAX_INT_ID = 2**63 - 1  # integer agent ids: within +-MAX_INT_ID (int64)
+MAX_MODES = 20  # "modes": K of a request, 1..MAX_MODES
+MAX_MODE_ROWS = 20480  # K x agents of one JSON answer (1024 agents x 20 modes; ~10 MB of JSON)
 
 Loc = tuple[str | int, ...]
 
@@ -157,3 +162,25 @@ def bound_positions(pos: np.ndarray, last: np.ndarray, step_s: float) -> np.ndar
         scale = np.where(over, r / np.maximum(norm, 1e-300), 1.0)
         pos[...] = anchor + d * scale[..., None]
     return pos
+
+
+def mode_errors(modes: int | None, max_modes: int, model: str, agents: int,
+                loc: Loc = ("body", "modes")) -> list[dict[str, Any]]:
+    """The refusals of a request's ``modes`` (``K``) that depend on the model and the agent
+    count: a model without modes, ``K`` above the model's ``max_modes``, ``K x agents`` over
+    :data:`MAX_MODE_ROWS`. None asked: none."""
+    if modes is None:
+        return []
+    if not max_modes:
+        return [error("modes_unsupported", loc, f"model {model!r} has no modes; ask a model "
+                      "whose GET /v1/models/{name} lists max_modes, or leave modes out",
+                      model=model)]
+    if modes > max_modes:
+        return [error("less_than_equal", loc, f"Input should be less than or equal to "
+                      f"{max_modes} (model {model!r} has {max_modes} modes)", le=max_modes)]
+    if modes * agents > MAX_MODE_ROWS:
+        return [error("modes_too_many", loc, f"modes x agents is {modes} x {agents} = "
+                      f"{modes * agents}, over the {MAX_MODE_ROWS} modes one answer may hold; "
+                      "ask fewer modes or send fewer agents per request",
+                      limit=MAX_MODE_ROWS, actual=modes * agents)]
+    return []

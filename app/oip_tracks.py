@@ -31,14 +31,18 @@ from app.tiling import Histories, resample_flat
 POSITIONS, VALID, TIMESTAMPS = "positions", "valid", "timestamps"
 INPUT_TYPES = {POSITIONS: "FP32", VALID: "BOOL", TIMESTAMPS: "FP64"}
 OUTPUTS = ("positions", "confidence", "fallback", "covariance")
+MODE_OUTPUTS = ("mode_probability", "mode_positions", "mode_covariance")
 OUTPUT_TYPES = {"positions": "FP32", "confidence": "FP32", "fallback": "BOOL",
-                "covariance": "FP32"}
+                "covariance": "FP32", "mode_probability": "FP32", "mode_positions": "FP32",
+                "mode_covariance": "FP32"}
 PLATFORM = "ssp-serve"
 
 
-def output_names(model: ServedModel) -> list[str]:
-    """The model's outputs: ``covariance`` only for models with a calibration."""
-    return [o for o in OUTPUTS if o != "covariance" or model.predictor.calibration]
+def output_names(model: ServedModel, modes: bool = False) -> list[str]:
+    """The model's outputs: ``covariance`` only for models with a calibration; the ``mode_*``
+    outputs only for models with modes, and (``modes``) for a request that asked for them."""
+    names = [o for o in OUTPUTS if o != "covariance" or model.predictor.calibration]
+    return names + list(MODE_OUTPUTS) if modes and model.predictor.max_modes else names
 
 
 def model_metadata(model: ServedModel) -> dict[str, Any]:
@@ -46,14 +50,15 @@ def model_metadata(model: ServedModel) -> dict[str, Any]:
     p = model.predictor
     t, k = p.obs_steps, p.pred_steps
     out_shapes = {"positions": [-1, k, 2], "confidence": [-1, k], "fallback": [-1],
-                  "covariance": [-1, k, 3]}
+                  "covariance": [-1, k, 3], "mode_probability": [-1, -1],
+                  "mode_positions": [-1, -1, k, 2], "mode_covariance": [-1, -1, k, 3]}
     return {
         "name": model.name, "versions": [p.version], "platform": PLATFORM,
         "inputs": [{"name": POSITIONS, "datatype": "FP32", "shape": [-1, t, 2]},
                    {"name": VALID, "datatype": "BOOL", "shape": [-1, t]},
                    {"name": TIMESTAMPS, "datatype": "FP64", "shape": [-1, t]}],
         "outputs": [{"name": o, "datatype": OUTPUT_TYPES[o], "shape": out_shapes[o]}
-                    for o in output_names(model)],
+                    for o in output_names(model, modes=True)],
     }
 
 
@@ -175,17 +180,22 @@ def row_ids(n: int) -> list[str]:
     return _ROW_IDS[:n]
 
 
-def check_outputs(model: ServedModel, requested: list[RequestedOutput] | None
-                  ) -> list[RequestedOutput]:
-    """The outputs to send: ``requested``, or all of :func:`output_names` when None.
+def check_outputs(model: ServedModel, requested: list[RequestedOutput] | None,
+                  modes: bool = False) -> list[RequestedOutput]:
+    """The outputs to send: ``requested``, or all of :func:`output_names` when None (with
+    ``modes``, the ``mode_*`` ones too).
 
     Raises:
-        OIPError: an output the model does not have.
+        OIPError: an output the model does not have, or a ``mode_*`` output without the
+            ``modes`` parameter.
     """
-    names = output_names(model)
+    names = output_names(model, modes)
     if requested is None:
         return [RequestedOutput(n) for n in names]
     for r in requested:
+        if r.name in MODE_OUTPUTS and model.predictor.max_modes and not modes:
+            raise OIPError(f"output {r.name!r} needs the request parameter 'modes' (K, 1 to "
+                           f"{model.predictor.max_modes})")
         if r.name not in names:
             raise OIPError(f"unknown output {r.name!r}; model {model.name!r} has "
                            f"{', '.join(names)}")
@@ -197,15 +207,21 @@ def output_tensors(model: ServedModel, ans: SceneAnswer,
                    ) -> list[OutputTensor]:
     """The requested outputs (all of :func:`output_names` when None) of one scene's answer:
     ``positions`` FP32 ``[N, pred_steps, 2]`` m, ``confidence`` FP32 ``[N, pred_steps]``,
-    ``fallback`` BOOL ``[N]``, ``covariance`` FP32 ``[N, pred_steps, 3]`` m^2 (xx, xy, yy).
+    ``fallback`` BOOL ``[N]``, ``covariance`` FP32 ``[N, pred_steps, 3]`` m^2 (xx, xy, yy);
+    with modes, ``mode_probability`` FP32 ``[N, K]``, ``mode_positions`` FP32 ``[N, K,
+    pred_steps, 2]``, ``mode_covariance`` FP32 ``[N, K, pred_steps, 3]``.
 
     Raises:
         OIPError: an output the model does not have.
     """
     arrays = {"positions": ans.positions, "confidence": ans.confidence,
               "fallback": ans.fallback, "covariance": ans.covariance}
+    if ans.modes is not None:
+        arrays.update({"mode_probability": ans.modes.probability,
+                       "mode_positions": ans.modes.positions_m,
+                       "mode_covariance": ans.modes.covariance_m2})
     out = []
-    for r in check_outputs(model, requested):
+    for r in check_outputs(model, requested, ans.modes is not None):
         binary = binary_default if r.binary is None else r.binary
         out.append(OutputTensor(r.name, OUTPUT_TYPES[r.name], arrays[r.name], binary))
     return out

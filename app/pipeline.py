@@ -30,12 +30,13 @@ from app import metrics, plausibility
 from app.answer_json import agents_json
 from app.batching import JobResult
 from app.lean import LeanRequest, from_validated
-from app.limits import MAX_ERRORS, bound_positions, speed_errors, window_error
+from app.limits import MAX_ERRORS, bound_positions, mode_errors, speed_errors, window_error
+from app.modes import merge_modes, mixture_moments, modes_json
 from app.schemas import PredictRequest
 from app.settings import Settings
 from app.store import Scene, ServedModel
 from app.tiling import Histories, TooManyWindows, plan_windows, resample_flat, window_members
-from ssp.contracts.predictor import WindowInput, WindowOutput
+from ssp.contracts.predictor import ModeSet, WindowInput, WindowOutput
 from ssp.core.calibration import within_radius
 from ssp.core.geometry import Window
 from ssp.core.tracks import last_two
@@ -93,6 +94,7 @@ class RequestPlan:
     items: list[WindowInput]
     groups: list[int]
     agent_count: int
+    modes: int = 0
 
 
 @dataclass
@@ -108,7 +110,7 @@ class _Budget:
 
 
 def _scene_windows(sp: ScenePlan, spec: Any, scene: Scene | None, uses_semantics: bool,
-                   margin_m: float, budget: _Budget, index: int) -> None:
+                   margin_m: float, budget: _Budget, index: int, modes: int = 0) -> None:
     last = sp.hist.last_m
     n = len(last)
     assign = np.full(n, -1, np.int64)
@@ -146,7 +148,8 @@ def _scene_windows(sp: ScenePlan, spec: Any, scene: Scene | None, uses_semantics
         members = window_members(window, sp.hist.tracks_m, mine)
         k = int(mine.sum())
         slot[members[:k]] = np.arange(k)
-        sp.windows.append(WindowInput(window, np.take(sp.hist.tracks_m, members, axis=0), sem))
+        sp.windows.append(WindowInput(window, np.take(sp.hist.tracks_m, members, axis=0), sem,
+                                      modes))
     sp.assign, sp.slot = assign, slot
 
 
@@ -168,22 +171,27 @@ def plan_request(req: LeanRequest | PredictRequest, model: ServedModel,
                        resample_flat(s.flat, s.lengths, s.has_t, s.times, pred.step_s,
                                      pred.obs_steps))
              for s in lean.scenes]
-    return plan_scenes(plans, model, scenes, settings)
+    return plan_scenes(plans, model, scenes, settings, lean.modes)
 
 
 def plan_scenes(plans: list[ScenePlan], model: ServedModel, scenes: list[Scene | None],
-                settings: Settings) -> RequestPlan:
+                settings: Settings, modes: int | None = None) -> RequestPlan:
     """Cover each scene (its agents' :class:`Histories` already on the model grid) with
     windows: what ``POST /predict`` and ``POST /v2/models/{name}/infer`` both run.
 
     Args:
         plans: one per scene, without windows yet (filled in place).
         scenes: per scene, its bundle (``scene_id``) or None.
+        modes: ``K`` modes per agent asked for, or None (:func:`app.limits.mode_errors`).
 
     Raises:
-        PlanError: as :func:`plan_request`; ``loc`` is ``("body", "scenes", i, field)``.
+        PlanError: as :func:`plan_request`; ``loc`` is ``("body", "scenes", i, field)``, or
+            ``("body", "modes")`` for modes the model cannot answer.
     """
     pred = model.predictor
+    errs = mode_errors(modes, pred.max_modes, model.name, sum(len(p.ids) for p in plans))
+    if errs:
+        raise PlanError.of(errs)
     too_fast: list[dict[str, Any]] = []
     for i, sp in enumerate(plans):
         too_fast += speed_errors(sp.hist.max_speed_m_s, ("body", "scenes", i, "agents"),
@@ -195,11 +203,11 @@ def plan_scenes(plans: list[ScenePlan], model: ServedModel, scenes: list[Scene |
     budget = _Budget(settings.max_windows_per_request)
     for i, (sp, scene) in enumerate(zip(plans, scenes, strict=True)):
         _scene_windows(sp, pred.spec, scene, model.uses_semantics, settings.window_margin_m,
-                       budget, i)
+                       budget, i, modes or 0)
         items.extend(sp.windows)
         groups.extend([i] * len(sp.windows))
         metrics.SCENE_AGENTS.observe(len(sp.ids))
-    return RequestPlan(plans, items, groups, sum(len(p.ids) for p in plans))
+    return RequestPlan(plans, items, groups, sum(len(p.ids) for p in plans), modes or 0)
 
 
 def serialise_response(out: dict[str, Any]) -> bytes:
@@ -241,6 +249,7 @@ class SceneAnswer:
         fallback: ``[N]`` bool, agents answered by a fallback.
         reasons: per agent, the fallback's reason text or None.
         kinds: agents per fallback kind (:data:`app.metrics.FALLBACK_REASONS`).
+        modes: the agents' modes when asked (:mod:`app.modes`), else None.
     """
 
     positions: np.ndarray
@@ -249,6 +258,7 @@ class SceneAnswer:
     fallback: np.ndarray
     reasons: list[str | None]
     kinds: dict[str, int]
+    modes: ModeSet | None = None
 
 
 def _gather(sp: ScenePlan, outputs: list[WindowOutput], t_steps: int, with_cov: bool
@@ -295,9 +305,10 @@ def _reasons(n: int, t_steps: int, kinds: dict[str, np.ndarray], lost_step: np.n
     return reasons
 
 
-def merge_scene(sp: ScenePlan, outputs: list[WindowOutput], pred: Any) -> SceneAnswer:
+def merge_scene(sp: ScenePlan, outputs: list[WindowOutput], pred: Any, modes: int = 0
+                ) -> SceneAnswer:
     """The outputs of a scene's windows, back in request order, with the fallbacks applied
-    (see the module docstring)."""
+    (see the module docstring); with ``modes``, the agents' modes too (:mod:`app.modes`)."""
     t_steps = pred.pred_steps
     steps = np.arange(1, t_steps + 1, dtype=np.float64)[None, :, None]
     n = len(sp.ids)
@@ -326,6 +337,10 @@ def merge_scene(sp: ScenePlan, outputs: list[WindowOutput], pred: Any) -> SceneA
     fallback = single | non_finite | chain_lost
     if cov is not None:
         _fallback_covariance(pred, sp.hist.tracks_m, fallback, cov, conf)
+    ms = None
+    if modes and cov is not None:
+        ms = merge_modes(sp.assign, sp.slot, outputs, pred, modes, pos, cov, fallback, last)
+        cov, conf = mixture_moments(ms, pos)
     kinds = {"single_point": still, "short_history": short, "non_finite": non_finite,
              "chain_lost": chain_lost}
     reasons = _reasons(n, t_steps, kinds, lost_step) if fallback.any() else [None] * n
@@ -335,7 +350,7 @@ def merge_scene(sp: ScenePlan, outputs: list[WindowOutput], pred: Any) -> SceneA
     np.round(pos, ANSWER_DECIMALS, out=pos)  # the arrays are this merge's own: in place
     np.round(np.clip(conf, 0.0, 1.0, out=conf), ANSWER_DECIMALS, out=conf)
     return SceneAnswer(pos, conf, cov.astype(np.float32) if cov is not None else None,
-                       fallback, reasons, {k: int(v.sum()) for k, v in kinds.items()})
+                       fallback, reasons, {k: int(v.sum()) for k, v in kinds.items()}, ms)
 
 
 def merge_request(plan: RequestPlan, result: JobResult, model: ServedModel
@@ -346,7 +361,7 @@ def merge_request(plan: RequestPlan, result: JobResult, model: ServedModel
     off = 0
     for sp in plan.scenes:
         answers.append(merge_scene(sp, result.outputs[off:off + len(sp.windows)],
-                                   model.predictor))
+                                   model.predictor, plan.modes))
         off += len(sp.windows)
     fallbacks = sum(int(a.fallback.sum()) for a in answers)
     counts = {"model": plan.agent_count - fallbacks, "fallback": fallbacks}
@@ -379,7 +394,8 @@ def response_body(plan: RequestPlan, answers: list[SceneAnswer], result: JobResu
             "scene_id": sp.scene_id,
             "agents": orjson.Fragment(agents_json(
                 sp.ids, ans.positions, ans.confidence, ans.covariance, ans.reasons,
-                plausibility.agent_warnings(sp.hist.max_speed_m_s))),
+                plausibility.agent_warnings(sp.hist.max_speed_m_s),
+                modes_json(ans.modes) if ans.modes is not None else None)),
             "windows": len(sp.windows),
             "timing_ms": {"rasterise": _r(gt["rasterise"]), "forward": _r(gt["forward"]),
                           "decode": _r(gt["decode"]),

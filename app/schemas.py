@@ -34,6 +34,8 @@ from app.limits import (
     MAX_ABS_COORD_M,
     MAX_ABS_TIME_S,
     MAX_INT_ID,
+    MAX_MODE_ROWS,
+    MAX_MODES,
     MAX_NAME_CHARS,
     MIN_TIME_STEP_S,
     Limits,
@@ -180,6 +182,12 @@ class PredictRequest(BaseModel):
                                           "service's default model (an empty string is "
                                           "refused).")
     scenes: list[SceneIn] = Field(min_length=1)
+    modes: Annotated[int, Strict()] | None = Field(
+        None, ge=1, le=MAX_MODES,
+        description=f"K: answer every agent with K weighted modes as well (1..{MAX_MODES}, at "
+                    "most the model's max_modes; GET /v1/models/{name}). Only for models with "
+                    f"modes; K x agents of the request at most {MAX_MODE_ROWS}. Absent or null: "
+                    "the answer without modes.")
 
 
 class _AgentShape(TypedDict, total=False):
@@ -194,6 +202,7 @@ class _SceneShape(TypedDict):
 class _RequestShape(TypedDict):
     __pydantic_config__ = ConfigDict(extra="ignore")  # type: ignore[misc]
     model: NotRequired[Any]
+    modes: NotRequired[Any]
     scenes: Annotated[list[_SceneShape], Field(fail_fast=True)]
 
 
@@ -236,6 +245,17 @@ class WarningOut(BaseModel):
     msg: str
 
 
+class ModeOut(BaseModel):
+    """One of an agent's K weighted modes: a trajectory and its per-step 2-D Gaussians."""
+
+    probability: float = Field(description="The mode's probability; an agent's modes sum to 1 "
+                                           "and come most probable first.")
+    positions: list[tuple[float, float]] = Field(description="pred_steps points, metres.")
+    covariance: list[tuple[float, float, float]] = Field(description=(
+        "Per step, the mode's 2-D Gaussian as (sxx, sxy, syy) in m^2 (calibrated on the "
+        "model's validation files)."))
+
+
 class AgentOut(BaseModel):
     """Prediction for one agent, in the order sent."""
 
@@ -250,6 +270,12 @@ class AgentOut(BaseModel):
         "Per step, the 2-D Gaussian of the position as (sxx, sxy, syy) in m^2, calibrated on "
         "the model's validation files (fallbacks: the calibrated constant-velocity one); null "
         "for models without uncertainty."))
+    modes: list[ModeOut] | None = Field(None, description=(
+        "Only when the request asked for modes (\"modes\": K): K weighted modes, most "
+        "probable first, probabilities summing to 1. positions stays the single best "
+        "estimate; covariance is then the mixture's second moment about positions and "
+        "confidence its probability within 0.5 m (docs/service.md, \"Modes\"). Fallback "
+        "agents get K modes of the calibrated constant-velocity scale mixture."))
     source: Literal["model", "fallback"]
     reason: str | None = Field(None, description="Why the fallback was used.")
     warnings: list[WarningOut] | None = Field(None, description=(

@@ -16,7 +16,8 @@ router = APIRouter(prefix="/v1/models", tags=["models"])
 
 def _summary(m: ServedModel, default: str) -> dict[str, Any]:
     return {**m.ref(), "variant": m.manifest.get("variant"), "uses_semantics": m.uses_semantics,
-            "default": m.name == default, "queue_depth": m.batcher.depth}
+            "default": m.name == default, "queue_depth": m.batcher.depth,
+            "max_modes": m.predictor.max_modes}
 
 
 @router.get("", summary="Served models")

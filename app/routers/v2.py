@@ -20,6 +20,7 @@ from starlette.datastructures import Headers
 from app import oip, oip_tracks
 from app.batching import JobResult
 from app.dependencies import RegistryDep, ScenesDep, SettingsDep
+from app.limits import MAX_MODES
 from app.middleware import AGENTS_KEY
 from app.oip import OIPError
 from app.pipeline import PlanError, RequestPlan, ScenePlan, merge_request, plan_scenes
@@ -32,7 +33,7 @@ router = APIRouter(prefix="/v2", tags=["v2 (Open Inference Protocol)"])
 SERVER_NAME = "ssp-serve"
 EXTENSIONS = ["binary_tensor_data", "parameters"]
 # request-level parameters understood here (binary_data_output is the codec's)
-PARAMETERS = ("scene_id", "binary_data_output", "timeout", "priority")
+PARAMETERS = ("scene_id", "binary_data_output", "timeout", "priority", "modes")
 
 _ERR = {"content": {"application/json": {"example": {"error": "..."}}}}
 _ERRORS: dict[int | str, dict[str, Any]] = {
@@ -112,8 +113,10 @@ async def infer(name: str, request: Request, registry: RegistryDep, scenes: Scen
     observed), optional ``valid`` BOOL ``[N, T]`` and ``timestamps`` FP64 ``[N, T]``; request
     parameter ``scene_id``. Outputs ``positions`` FP32 ``[N, 12, 2]``, ``confidence`` FP32
     ``[N, 12]``, ``fallback`` BOOL ``[N]`` and, for calibrated models, ``covariance`` FP32
-    ``[N, 12, 3]``. Row ``i`` of every output is agent ``i`` of the input (the protocol has
-    no agent ids). Binary tensors: Triton's binary tensor data extension
+    ``[N, 12, 3]``; with the request parameter ``modes`` (K, models with modes) also
+    ``mode_probability`` FP32 ``[N, K]``, ``mode_positions`` FP32 ``[N, K, 12, 2]`` and
+    ``mode_covariance`` FP32 ``[N, K, 12, 3]``. Row ``i`` of every output is agent ``i`` of
+    the input (the protocol has no agent ids). Binary tensors: Triton's binary tensor data extension
     (``Inference-Header-Content-Length``). Errors: ``{"error": "..."}`` naming the input or
     parameter."""
     model = _served(registry, name, request.path_params.get("version"))
@@ -127,6 +130,15 @@ async def infer(name: str, request: Request, registry: RegistryDep, scenes: Scen
         return Response(payload, media_type=oip.JSON_TYPE)
     return Response(payload, media_type=oip.BINARY_TYPE,
                     headers={oip.HEADER_LENGTH: str(header_len)})
+
+
+def _modes(req: oip.InferRequest) -> int | None:
+    """The ``modes`` request parameter (K), or None."""
+    k = req.parameters.get("modes")
+    if k is not None and (not isinstance(k, int) or isinstance(k, bool)
+                          or not 1 <= k <= MAX_MODES):
+        raise OIPError(f"parameters.modes must be an integer from 1 to {MAX_MODES}, got {k!r}")
+    return k
 
 
 def _parameters(req: oip.InferRequest, scenes: SceneStore, settings: Settings
@@ -163,18 +175,19 @@ def _prepare(body: bytes, headers: Headers, model: ServedModel, scenes: SceneSto
         raise OIPError(f"Content-Encoding {encoding!r} is not supported; send the body "
                        "uncompressed")
     req = oip.parse_infer_request(body, headers.get(oip.HEADER_LENGTH))
-    oip_tracks.check_outputs(model, req.outputs)
     bundle, timeout_s = _parameters(req, scenes, settings)
+    modes = _modes(req)
+    oip_tracks.check_outputs(model, req.outputs, bool(modes))
     pred = model.predictor
     hist = oip_tracks.histories(req.inputs, pred.obs_steps, pred.step_s,
                                 settings.max_agents_per_scene)
     sp = ScenePlan(bundle.scene_id if bundle else None, oip_tracks.row_ids(len(hist.tracks_m)),
                    hist)
     try:
-        plan = plan_scenes([sp], model, [bundle], settings)
+        plan = plan_scenes([sp], model, [bundle], settings, modes)
     except PlanError as e:
-        field = {"scene_id": "parameters.scene_id"}.get(str(e.errors[0]["loc"][-1]),
-                                                        "input 'positions'")
+        field = {"scene_id": "parameters.scene_id", "modes": "parameters.modes"}.get(
+            str(e.errors[0]["loc"][-1]), "input 'positions'")
         raise OIPError(f"{field}: {e}") from None
     return req, plan, timeout_s
 
