@@ -20,9 +20,10 @@ the only pass). Latency per request (client side, ms) is reported as p50 / p95 /
 band of its total agent count (the service's ``agents`` label). Then ``--samples`` requests
 answered during the run are sent again alone, one at a time, and each answer compared with the
 one it got in the mix: positions within 1e-4 m plus the answer's own precision (JSON: rounded
-to 0.1 mm, so one more step; binary: float32, one float32 step), the same sources. With ``--soak`` the server's resident memory is sampled every
-5 s; growth is the median of the last minute against the median of the first minute after
-``--warmup-s`` (requests in the warm-up are not counted either).
+to 0.1 mm, so one more step; binary: float32, one float32 step), the same sources. With
+``--soak`` the server's resident memory is sampled every 5 s; growth is the median of the
+last minute against the median of the first minute after ``--warmup-s`` (requests in the
+warm-up are not counted either).
 
 Results go to ``loadtest/results/<UTC date_time>_mixed/`` (``summary.json``, ``summary.md``,
 ``requests.csv``: one row per request, no bodies) and, unless ``--no-docs``, replace the
