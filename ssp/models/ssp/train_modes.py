@@ -9,8 +9,9 @@ files go through the frozen pass, and each predicted agent's last hidden layer, 
 mean and heading-frame future are kept (``features.pt`` in the run directory; a resumed run
 reuses it). The head then trains on those rows alone (seconds per epoch).
 
-Initialisation: the basis is the first ``R`` principal directions of the train agents' offsets
-(future minus the read-out's mean, heading frame), the components' biases k-means centres of
+Initialisation: the basis is the first ``R`` (uncentred) principal directions of the train
+agents' offsets
+(future minus the read-out's mean, heading frame), the components' biases k-means(++) centres of
 those offsets (logit biases their log shares), so the untrained head already spans the common
 futures. Loss per agent, metres: winner-takes-all on the components' ADE over the agent's listed
 future steps (relaxed: the others share ``WTA_EPS`` of the weight), plus ``nll_weight`` x the
@@ -123,13 +124,12 @@ def initialise(head: ModeHead, train: dict[str, torch.Tensor], seed: int) -> Non
     """PCA basis and k-means components of the train offsets (module docstring)."""
     full = torch.isfinite(train["gt"]).all(-1).all(-1)
     off = (train["gt"][full] - train["mean"][full]).reshape(int(full.sum()), -1).double()
-    u, s, vt = torch.linalg.svd(off - off.mean(0), full_matrices=False)
+    _, s, vt = torch.linalg.svd(off, full_matrices=False)  # uncentred: the span holds the mean
     r, m = head.r, head.m
     scale = s[:r] / math.sqrt(len(off))
     basis = vt[:r] * scale.unsqueeze(-1)  # coefficients of unit variance
     coef = (off @ vt[:r].T) / scale
-    g = torch.Generator().manual_seed(seed)
-    centres = coef[torch.randperm(len(coef), generator=g)[:m]].clone()
+    centres = kmeans_pp(coef, m, seed)
     for _ in range(KMEANS_ITERS):
         assign = torch.cdist(coef, centres).argmin(1)
         for j in range(m):
@@ -141,11 +141,25 @@ def initialise(head: ModeHead, train: dict[str, torch.Tensor], seed: int) -> Non
     rms = resid.pow(2).mean(0).sqrt().clamp(min=0.02)
     with torch.no_grad():
         head.basis.copy_(basis.float())
+        head.proj.weight.zero_()  # the untrained head: the same components for every agent
         b = head.proj.bias
         b[:m] = share.log().float()
         b[m:m + m * r] = centres.float().flatten()
         b[m + m * r:] = 0.0
         head.log_sigma.copy_(rms.log().float())
+
+
+def kmeans_pp(x: torch.Tensor, m: int, seed: int) -> torch.Tensor:
+    """``m`` k-means++ seeds among the rows of ``x`` (each drawn with probability proportional
+    to its squared distance to the nearest seed so far)."""
+    g = torch.Generator().manual_seed(seed)
+    idx = [int(torch.randint(len(x), (1,), generator=g))]
+    d2 = (x - x[idx[0]]).pow(2).sum(-1)
+    for _ in range(1, m):
+        w = d2 if float(d2.sum()) > 0 else torch.ones_like(d2)
+        idx.append(int(torch.multinomial(w, 1, generator=g)))
+        d2 = torch.minimum(d2, (x - x[idx[-1]]).pow(2).sum(-1))
+    return x[idx].clone()
 
 
 def mode_loss(head: ModeHead, rows: dict[str, torch.Tensor], nll_weight: float,
