@@ -80,9 +80,9 @@ def _reference(net: ModesNet, args: tuple[torch.Tensor, ...], k: int, temp: floa
     px = head.px_m
     wx = last.double().numpy()[:, :, None, None, 0] + (c * mean[..., 0] - s * mean[..., 1]) / px
     wy = last.double().numpy()[:, :, None, None, 1] + (s * mean[..., 0] + c * mean[..., 1]) / px
-    xx = (c * c * sa2 + s * s * sc2) / px**2
-    xy = c * s * (sa2 - sc2) / px**2
-    yy = (s * s * sa2 + c * c * sc2) / px**2
+    xx = np.maximum(c * c * sa2 + s * s * sc2, 1e-4)  # m^2, floored
+    xy = c * s * (sa2 - sc2)
+    yy = np.maximum(s * s * sa2 + c * c * sc2, 1e-4)
     return prob, np.stack([wx, wy], -1), np.stack([xx, xy, yy], -1)
 
 

@@ -41,7 +41,7 @@ def _net() -> ModesNet:
         mh.proj.weight.zero_()
         mh.proj.bias.zero_()
         mh.proj.bias[:3] = torch.tensor([2.0, 1.0, 0.0])  # logits
-        mh.proj.bias[3:6] = torch.tensor([-1.0, 0.0, 1.0])  # the basis' coefficient
+        mh.proj.bias[3::3] = torch.tensor([-1.0, 0.0, 1.0])  # each mode's one coefficient
         mh.basis.zero_()
         mh.basis[0, 1::2] = 0.1 * torch.arange(1, 13, dtype=torch.float32)  # across, 0.1 k
         mh.log_sigma.fill_(math.log(0.2))

@@ -22,17 +22,8 @@ import torch
 
 from ssp.contracts.manifest import Manifest
 from ssp.contracts.predictor import ModeSet, WindowInput, WindowOutput
-from ssp.core.calibration import VAR_FLOOR_M2
 from ssp.core.mixture import cv_modes
 from ssp.models.ssp.predictor import ReadoutPredictor
-
-
-def floor_variances(cov: np.ndarray) -> np.ndarray:
-    """``cov [..., 3]`` with the variances along x and y raised to at least
-    :data:`ssp.core.calibration.VAR_FLOOR_M2` (in place; returned)."""
-    np.maximum(cov[..., 0], VAR_FLOOR_M2, out=cov[..., 0])
-    np.maximum(cov[..., 2], VAR_FLOOR_M2, out=cov[..., 2])
-    return cov
 
 
 class ModesPredictor(ReadoutPredictor):
@@ -77,7 +68,6 @@ class ModesPredictor(ReadoutPredictor):
         if not modes:
             return outs
         prob, mpos, mcov = modes
-        res2 = self.spec.resolution ** 2
         for i, (it, out) in enumerate(zip(items, outs, strict=True)):
             k = min(it.modes, prob.shape[-1])
             if not k:
@@ -86,9 +76,8 @@ class ModesPredictor(ReadoutPredictor):
             p = prob[i, :n, :k]
             if k < prob.shape[-1]:
                 p = p / p.sum(-1, keepdims=True)
-            c = mcov[i, :n, :k].astype(np.float64) * res2
-            out.modes = ModeSet(p, it.window.pixel_to_world(mpos[i, :n, :k]),
-                                floor_variances(c))
+            # covariances: float32 m^2 from the module, floored there
+            out.modes = ModeSet(p, it.window.pixel_to_world(mpos[i, :n, :k]), mcov[i, :n, :k])
         return outs
 
     def fallback_modes(self, positions_m: np.ndarray, cov_m2: np.ndarray, k: int) -> ModeSet:

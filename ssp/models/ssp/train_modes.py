@@ -144,8 +144,9 @@ def initialise(head: ModeHead, train: dict[str, torch.Tensor], seed: int) -> Non
         head.proj.weight.zero_()  # the untrained head: the same components for every agent
         b = head.proj.bias
         b[:m] = share.log().float()
-        b[m:m + m * r] = centres.float().flatten()
-        b[m + m * r:] = 0.0
+        par = b[m:].view(m, r + 2)  # ModeHead.split's layout
+        par[:, :r] = centres.float()
+        par[:, r:] = 0.0
         head.log_sigma.copy_(rms.log().float())
 
 
@@ -266,7 +267,7 @@ def add_modes_arguments(p: argparse.ArgumentParser) -> None:
                    help="modes: the exported agent read-out model whose trunk and read-out "
                         "are frozen (e.g. model_store/ssp-eth)")
     p.add_argument("--components", type=int, default=20, help="modes: mixture components")
-    p.add_argument("--rank", type=int, default=10, help="modes: basis trajectories")
+    p.add_argument("--rank", type=int, default=8, help="modes: basis trajectories")
     p.add_argument("--aug-passes", type=int, default=2,
                    help="modes: passes over the train windows for the features (the first "
                         "without augmentation)")
