@@ -34,11 +34,19 @@ _NUMPY = orjson.OPT_SERIALIZE_NUMPY
 
 def gather_modes(assign: np.ndarray, slot: np.ndarray, outputs: list[WindowOutput], k: int,
                  t_steps: int) -> ModeSet:
-    """The windows' modes in request order (NaN rows for agents no window gave modes)."""
+    """The windows' modes in request order, in arrays of this answer's own (probabilities and
+    positions float64, covariances float32; NaN rows for agents no window gave modes). A scene
+    of one window whose rows are the agents in order takes that window's arrays (the
+    positions are the predictor's fresh ones; the rest is copied)."""
     n = len(assign)
+    one = outputs[0].modes if len(outputs) == 1 else None
+    if one is not None and len(one.probability) == n and (slot == np.arange(n)).all():
+        return ModeSet(one.probability.astype(np.float64),
+                       np.asarray(one.positions_m, np.float64),
+                       one.covariance_m2.astype(np.float32))
     prob = np.full((n, k), np.nan)
     pos = np.full((n, k, t_steps, 2), np.nan)
-    cov = np.full((n, k, t_steps, 3), np.nan)
+    cov = np.full((n, k, t_steps, 3), np.nan, np.float32)
     for w, out in enumerate(outputs):
         if out.modes is None:
             continue
@@ -57,8 +65,9 @@ def merge_modes(assign: np.ndarray, slot: np.ndarray, outputs: list[WindowOutput
     merged top-level answer (fallbacks included), ``last [N, 2]`` the agents' last positions."""
     t_steps = positions.shape[1]
     ms = gather_modes(assign, slot, outputs, k, t_steps)
-    flat = lambda a: a.reshape(len(a), -1)  # noqa: E731
-    ok = (np.isfinite(flat(ms.positions_m)).all(1) & np.isfinite(flat(ms.covariance_m2)).all(1)
+    n = len(positions)
+    ok = (np.isfinite(ms.positions_m.reshape(n, -1)).all(1)
+          & np.isfinite(ms.covariance_m2.reshape(n, -1)).all(1)
           & np.isfinite(ms.probability).all(1))
     fill = fallback | ~ok
     if fill.any():
@@ -66,24 +75,24 @@ def merge_modes(assign: np.ndarray, slot: np.ndarray, outputs: list[WindowOutput
         ms.probability[fill] = fb.probability
         ms.positions_m[fill] = fb.positions_m
         ms.covariance_m2[fill] = fb.covariance_m2
-    n = len(positions)
     mpos = ms.positions_m.reshape(n * k, t_steps, 2)
     bound_positions(mpos, np.repeat(last, k, axis=0), pred.step_s)
     np.round(ms.positions_m, POS_DECIMALS, out=ms.positions_m)
     p = np.round(ms.probability, PROB_DECIMALS)
     p[:, 0] = np.round(1.0 - p[:, 1:].sum(1), PROB_DECIMALS)
-    return ModeSet(p, ms.positions_m, ms.covariance_m2.astype(np.float32))
+    return ModeSet(p, ms.positions_m, ms.covariance_m2)
 
 
 def mixture_moments(ms: ModeSet, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(covariance [N, T, 3], confidence [N, T])`` of the top-level answer with modes: the
     mixture's second moment about ``positions`` and its :func:`within_radius`."""
-    p = ms.probability[:, :, None]
+    p = ms.probability
     d = ms.positions_m - positions[:, None]
-    c = ms.covariance_m2.astype(np.float64)
-    xx = (p * (c[..., 0] + d[..., 0] * d[..., 0])).sum(1)
-    xy = (p * (c[..., 1] + d[..., 0] * d[..., 1])).sum(1)
-    yy = (p * (c[..., 2] + d[..., 1] * d[..., 1])).sum(1)
+    c = ms.covariance_m2
+    dx, dy = d[..., 0], d[..., 1]
+    xx = np.einsum("nk,nkt->nt", p, c[..., 0] + dx * dx)
+    xy = np.einsum("nk,nkt->nt", p, c[..., 1] + dx * dy)
+    yy = np.einsum("nk,nkt->nt", p, c[..., 2] + dy * dy)
     cov = np.stack([xx, xy, yy], -1)
     return cov, within_radius(cov)
 

@@ -155,19 +155,17 @@ class ModesNet(ReadoutNet):
         b, n, r, t = h.shape[0], h.shape[1], mh.r, mh.pred_steps
         par = par.gather(2, idx.unsqueeze(-1).expand(b, n, k, r + 2))
         inv_px = 1.0 / head.px_m
-        c = (cos * inv_px).view(b, n, 1, 1)
-        s = (sin * inv_px).view(b, n, 1, 1)
-        a = par[..., :r]
-        rot = torch.cat([a * c, a * s], dim=-1)  # [B, N, k, 2R]
+        cs = torch.stack([cos, sin], dim=-1).view(b, n, 1, 2, 1) * inv_px
+        rot = (par[..., :r].unsqueeze(-2) * cs).view(b, n, k, 2 * r)  # [c a, s a]
         mpos = torch.matmul(rot, mh.world_basis()).view(b, n, k, t, 2) + pos.unsqueeze(2)
-        # log variances (along, across) [B, N, k, 2, T]: 2 (base + u), clamped, + log scales
+        # variances (along, across) [B, N, k, 2, T]: exp(2 clamp(base + u) + log scales)
         ls = (2.0 * mh.log_sigma.t()) + 2.0 * par[..., r:].unsqueeze(-1)
-        var = torch.exp(ls.clamp(2.0 * mh.lo, 2.0 * mh.hi) + torch.log(scales))
+        var = ls.clamp_(2.0 * mh.lo, 2.0 * mh.hi).add_(torch.log(scales)).exp_()
         aa, cc = var[..., 0, :], var[..., 1, :]  # [B, N, k, T]
         d = aa - cc
         c2 = (cos * cos).view(b, n, 1, 1)
-        xx = cc + d * c2
-        mcov = torch.stack([xx, d * (cos * sin).view(b, n, 1, 1), aa + cc - xx], dim=-1)
+        mcov = torch.stack([torch.addcmul(cc, d, c2), d * (cos * sin).view(b, n, 1, 1),
+                            torch.addcmul(aa, d, c2, value=-1.0)], dim=-1)
         floor = self.var_floor
         mcov[..., 0].clamp_(min=floor)
         mcov[..., 2].clamp_(min=floor)

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -86,7 +87,10 @@ def compute_rows(net: ReadoutNet, windows: list[SceneWindow], masks: dict[str, n
                  rng: np.random.Generator | None, scale_aug: float) -> dict[str, torch.Tensor]:
     """:func:`head_rows` over ``windows`` (augmented when ``rng`` is given), concatenated."""
     parts: list[dict[str, torch.Tensor]] = []
+    t0 = time.time()
     for i in range(0, len(windows), FEATURE_BATCH):
+        if i and i % (FEATURE_BATCH * 50) == 0:
+            log.info("features: %d/%d windows, %.1f s", i, len(windows), time.time() - t0)
         chunk = windows[i:i + FEATURE_BATCH]
         if rng is None:
             samples = [make_track_sample(w, masks) for w in chunk]
