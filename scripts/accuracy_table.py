@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import ablation_table  # noqa: E402  (scripts/ablation_table.py)
 import calibration_families  # noqa: E402  (scripts/calibration_families.py)
 import calibration_tails  # noqa: E402  (scripts/calibration_tails.py)
+import modes_table  # noqa: E402  (scripts/modes_table.py)
 
 ROOT = Path(__file__).resolve().parent.parent
 MODELS = (("agent", "SSP agent read-out (I3)", "ssp-{}"),
@@ -187,6 +188,44 @@ def main() -> None:
     if ablation_table.JSON.is_file():
         print("\n" + ablation_table.markdown(json.loads(ablation_table.JSON.read_text()),
                                              rows["cv"]))
+    if modes_table.JSON.is_file():
+        print_modes(json.loads(modes_table.JSON.read_text()))
+
+
+MODES_DESIGN = """
+## <a id="modes"></a>Modes: K weighted futures per agent (issue 30)
+
+Numbers from `python scripts/modes_table.py` (docs/modes.json, docs/modes_reliability.png),
+which reads each manifest's `modes.metrics`: `ssp export` measured them on the split's test files
+(the val files for `ssp-all`) with the code of `ssp eval --method model --model
+model_store/ssp-<split> --modes`, which measures them again and prints the largest difference.
+Protocol: every agent present in all 20 frames; best of K = the minimum over one agent's K most
+probable modes, averaged over agents. Published rows are best of 20 as their papers report them.
+
+**Design.** The same single pass: the mode head is one linear layer on the read-out MLP's last
+hidden layer (128 -> 20 x (1 logit + 8 coefficients + 2 log-scales)), so the dense trunk and the
+read-out run once and unchanged (`ssp/models/ssp/modes.py`). A component's mean is the read-out's
+own mean plus a combination of 8 learned basis trajectories (heading frame); its Gaussian is
+axis-aligned in the heading frame, `log sigma(t) = base(t) + u` along and across. Training
+(`ssp train --readout modes --base model_store/ssp-<split>`, `scripts/train_modes.sh`,
+`ssp/models/ssp/train_modes.py`): trunk and read-out frozen, so their outputs are computed once
+(the train windows as they are and once more under a random square symmetry and scale); the
+basis starts as the first principal directions of the train offsets and the components as their
+k-means++ centres; the loss is winner-takes-all on the components' ADE (relaxed, 5 % to the
+others) + 0.1 x the mixture negative log-likelihood with the means detached (it trains the
+variances and the logits) + the cross entropy of the logits to the winner; model selection on
+val minADE20. Calibration on the split's val files at export: a temperature of the logits (lowest
+mean top-mode ECE at 6 and 20 modes) and a variance factor per step (the HDR coverage closest to
+0.1 .. 0.9 on average); the top-level `positions` stay the read-out's (its rows below are the
+single best estimate's ADE / FDE, identical to the table above).
+"""
+
+
+def print_modes(data: dict) -> None:
+    """The modes section (scripts/modes_table.py)."""
+    print(MODES_DESIGN)
+    print(modes_table.markdown(data))
+    print("\n![Top-mode reliability and HDR coverage, test splits](modes_reliability.png)")
 
 
 if __name__ == "__main__":

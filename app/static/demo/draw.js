@@ -4,7 +4,7 @@
 const COLORS = {
   obs: "#ffffff", obsCopy: "rgba(255,255,255,0.35)", pred: "#ff4fb3",
   predCopy: "rgba(255,79,179,0.45)", fb: "#ff9f1a", gt: "#ffe14d", outline: "rgba(0,0,0,0.7)",
-  ellFill: "rgba(255,79,179,0.13)", ellLine: "rgba(255,79,179,0.55)",
+  ellFill: "rgba(255,79,179,0.13)", ellLine: "rgba(255,79,179,0.55)", mode: "#4fd8ff",
 };
 export const ELLIPSE_STEPS = [3, 7, 11]; // 1.6, 3.2 and 4.8 s ahead (0-based step index)
 const MAP_ALPHA = 0.62;
@@ -133,7 +133,8 @@ export class SceneView {
       ctx.drawImage(this.map, 0, 0, W, this.canvas.clientHeight);
       ctx.globalAlpha = 1;
     }
-    const counts = { observed: 0, predicted: 0, ellipses: 0, gt: 0, fallbacks: 0, offMap: 0 };
+    const counts = { observed: 0, predicted: 0, ellipses: 0, gt: 0, fallbacks: 0, offMap: 0,
+      modes: 0 };
     const k = ellipseScale(opts.ellipse);
     // everything of the scene is drawn inside the map's square only (the window: canvas pixels
     // 0..W from the bottom); what lies beyond it is counted in offMap, not drawn over the edge
@@ -158,6 +159,20 @@ export class SceneView {
           if (ans.covariance[s]) { this._ellipse(ans.positions[s], ans.covariance[s], k); counts.ellipses++; }
         }
       }
+    }
+    // modes (when asked): each mode's path, its opacity its probability, under the tracks
+    if (answers) {
+      for (const i of order) {
+        const ans = answers[i];
+        if (!ans || !ans.modes) continue;
+        const now = agents[i].positions[agents[i].positions.length - 1];
+        for (const m of ans.modes) {
+          ctx.globalAlpha = Math.max(0.08, Math.min(1, m.probability));
+          this._path([now, ...m.positions], COLORS.mode, 1.5);
+          counts.modes++;
+        }
+      }
+      ctx.globalAlpha = 1;
     }
     this.points = [];
     for (const i of order) {

@@ -25,6 +25,7 @@ const state = {
   timings: [], // the chart's samples: [{agents, total}]
   sent: null, // the last request: {step, scene, model, agents, ids}
   last: null, // the last answer drawn (see render)
+  maxModes: {}, // model name -> max_modes (GET /v1/models)
 };
 window.demoState = state;
 
@@ -86,7 +87,7 @@ async function tick() {
   const step = state.step;
   const t0 = performance.now();
   const agents = agentsAt(step);
-  const body = predictBody(replay.sceneId, state.model, agents);
+  const body = predictBody(replay.sceneId, state.model, agents, modesAsked());
   state.sent = { step, scene: replay.sceneId, model: state.model, agents: agents.length,
     ids: agents.map((a) => a.id) };
   state.requests++;
@@ -142,6 +143,13 @@ function onFailure(error) {
 
 function drawOpts() {
   return { showGT: $("show-gt").checked, ellipse: $("ellipse").value };
+}
+
+// K modes to ask for: the select's value when the chosen model has modes (max_modes), else 0.
+function modesAsked() {
+  const k = Number($("modes").value) || 0;
+  const max = state.maxModes ? state.maxModes[state.model] || 0 : 0;
+  return Math.min(k, max);
 }
 
 function redraw() {
@@ -265,6 +273,7 @@ function fillModels(list) {
   }
   sel.value = want;
   state.model = sel.value || null;
+  state.maxModes = Object.fromEntries(list.models.map((m) => [m.name, m.max_modes || 0]));
 }
 
 async function refreshModels() {
@@ -377,6 +386,7 @@ function wire() {
   });
   $("show-gt").addEventListener("change", redraw);
   $("ellipse").addEventListener("change", redraw);
+  $("modes").addEventListener("change", invalidate);
   $("error-close").addEventListener("click", () => { $("error").hidden = true; });
   $("scene").addEventListener("mousemove", onHover);
   $("scene").addEventListener("mouseleave", () => { $("tooltip").hidden = true; });
@@ -386,6 +396,7 @@ function applyParams() {
   $("crowd").value = String(state.crowd);
   if (params.get("gt") === "1") $("show-gt").checked = true;
   if (params.get("ellipse")) $("ellipse").value = params.get("ellipse");
+  if (params.get("modes")) $("modes").value = params.get("modes");
   const sp = $("speed");
   if ([...sp.options].some((o) => Number(o.value) === state.speed)) sp.value = String(state.speed);
   updatePlay();

@@ -90,10 +90,11 @@ export function crowdAgents(replay, step, target) {
 }
 
 // The body of POST /predict for these agents.
-export function predictBody(sceneId, model, agents) {
+export function predictBody(sceneId, model, agents, modes = 0) {
   const body = {
     scenes: [{ scene_id: sceneId, agents: agents.map((a) => ({ id: a.id, positions: a.positions })) }],
   };
   if (model) body.model = model;
+  if (modes > 0) body.modes = modes; // K weighted modes per agent (models with max_modes)
   return body;
 }
