@@ -22,6 +22,7 @@ import torch
 
 from ssp.contracts.manifest import Manifest
 from ssp.contracts.predictor import ModeSet, WindowInput, WindowOutput
+from ssp.core.geometry import Window
 from ssp.core.mixture import cv_modes
 from ssp.models.ssp.predictor import ReadoutPredictor
 
@@ -41,6 +42,16 @@ class ModesPredictor(ReadoutPredictor):
         self.scales = torch.tensor(cal.get("scales", [1.0] * self.pred_steps),
                                    dtype=torch.float32)
         self.cv_modes_block = block.get("cv_modes")
+
+    def warmup(self, n: int = 2) -> None:
+        """The plain forward's warm-up, then ``forward_modes``' (TorchScript profiles each
+        method on its first calls)."""
+        super().warmup(n)
+        w = Window(0.0, 0.0, self.spec)
+        item = WindowInput(w, np.full((1, self.obs_steps, 2), self.spec.extent_m / 2),
+                           modes=self.max_modes)
+        for _ in range(n):
+            self.predict([item])
 
     def rasterise(self, items: list[WindowInput]) -> tuple[Any, ...]:
         inputs = super().rasterise(items)
