@@ -14,8 +14,9 @@ Static bounds (documented in docs/service.md, "Limits and bounds"):
 * every returned position lies within ``k * step_s * MAX_SPEED_M_S`` of the agent's last
   observed position at future step ``k`` (:func:`bound_positions`);
 * ``modes`` (``POST /predict``, ``/v2``'s ``modes`` parameter) is an integer from 1 to
-  :data:`MAX_MODES`, at most the model's own ``max_modes``, and a JSON answer holds at most
-  :data:`MAX_MODE_ROWS` modes in all (``modes`` x agents of the request; :func:`mode_errors`);
+  :data:`MAX_MODES`, at most the model's own ``max_modes``, and a ``POST /predict`` answer
+  holds at most :data:`MAX_MODE_ROWS` modes in all (``modes`` x agents of the request;
+  :func:`mode_errors`; ``/v2`` is not capped: its binary tensors carry any count);
 * a 422 lists at most :data:`MAX_ERRORS` problems and echoes no string longer than
   :data:`MAX_ECHO_CHARS` characters.
 
@@ -165,10 +166,11 @@ def bound_positions(pos: np.ndarray, last: np.ndarray, step_s: float) -> np.ndar
 
 
 def mode_errors(modes: int | None, max_modes: int, model: str, agents: int,
-                loc: Loc = ("body", "modes")) -> list[dict[str, Any]]:
+                json_answer: bool = True, loc: Loc = ("body", "modes")) -> list[dict[str, Any]]:
     """The refusals of a request's ``modes`` (``K``) that depend on the model and the agent
-    count: a model without modes, ``K`` above the model's ``max_modes``, ``K x agents`` over
-    :data:`MAX_MODE_ROWS`. None asked: none."""
+    count: a model without modes, ``K`` above the model's ``max_modes``, and for a JSON answer
+    (``json_answer``: ``POST /predict``) ``K x agents`` over :data:`MAX_MODE_ROWS`. None asked:
+    none."""
     if modes is None:
         return []
     if not max_modes:
@@ -178,7 +180,7 @@ def mode_errors(modes: int | None, max_modes: int, model: str, agents: int,
     if modes > max_modes:
         return [error("less_than_equal", loc, f"Input should be less than or equal to "
                       f"{max_modes} (model {model!r} has {max_modes} modes)", le=max_modes)]
-    if modes * agents > MAX_MODE_ROWS:
+    if json_answer and modes * agents > MAX_MODE_ROWS:
         return [error("modes_too_many", loc, f"modes x agents is {modes} x {agents} = "
                       f"{modes * agents}, over the {MAX_MODE_ROWS} modes one answer may hold; "
                       "ask fewer modes or send fewer agents per request",

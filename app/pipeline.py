@@ -171,25 +171,28 @@ def plan_request(req: LeanRequest | PredictRequest, model: ServedModel,
                        resample_flat(s.flat, s.lengths, s.has_t, s.times, pred.step_s,
                                      pred.obs_steps))
              for s in lean.scenes]
-    return plan_scenes(plans, model, scenes, settings, lean.modes)
+    return plan_scenes(plans, model, scenes, settings, lean.modes, json_answer=True)
 
 
 def plan_scenes(plans: list[ScenePlan], model: ServedModel, scenes: list[Scene | None],
-                settings: Settings, modes: int | None = None) -> RequestPlan:
+                settings: Settings, modes: int | None = None, json_answer: bool = False
+                ) -> RequestPlan:
     """Cover each scene (its agents' :class:`Histories` already on the model grid) with
     windows: what ``POST /predict`` and ``POST /v2/models/{name}/infer`` both run.
 
     Args:
         plans: one per scene, without windows yet (filled in place).
         scenes: per scene, its bundle (``scene_id``) or None.
-        modes: ``K`` modes per agent asked for, or None (:func:`app.limits.mode_errors`).
+        modes: ``K`` modes per agent asked for, or None (:func:`app.limits.mode_errors`;
+            ``json_answer``: a ``POST /predict`` answer, whose modes are capped).
 
     Raises:
         PlanError: as :func:`plan_request`; ``loc`` is ``("body", "scenes", i, field)``, or
             ``("body", "modes")`` for modes the model cannot answer.
     """
     pred = model.predictor
-    errs = mode_errors(modes, pred.max_modes, model.name, sum(len(p.ids) for p in plans))
+    errs = mode_errors(modes, pred.max_modes, model.name, sum(len(p.ids) for p in plans),
+                       json_answer)
     if errs:
         raise PlanError.of(errs)
     too_fast: list[dict[str, Any]] = []

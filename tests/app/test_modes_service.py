@@ -216,3 +216,11 @@ def test_v2_bad_modes_are_a_400(client: TestClient, params: dict, outputs: list[
     r = _infer(client, params, outputs, model)
     assert r.status_code == 400, r.text
     assert needle in r.json()["error"]
+
+
+def test_v2_is_not_capped(client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
+    import app.limits
+
+    monkeypatch.setattr(app.limits, "MAX_MODE_ROWS", 1)
+    assert _infer(client, {"modes": 3}).status_code == 200  # 2 agents x 3 modes, binary-able
+    assert client.post("/predict", json=_body(modes=1)).status_code == 422
