@@ -209,7 +209,8 @@ own mean plus a combination of 8 learned basis trajectories (heading frame); its
 axis-aligned in the heading frame, `log sigma(t) = base(t) + u` along and across. Training
 (`ssp train --readout modes --base model_store/ssp-<split>`, `scripts/train_modes.sh`,
 `ssp/models/ssp/train_modes.py`): trunk and read-out frozen, so their outputs are computed once
-(the train windows as they are and once more under a random square symmetry and scale); the
+(every train window once, as it is: `--aug-passes 1`; 5 minutes of head training per split,
+one thread, budgets and commands in each manifest's `modes.training`); the
 basis starts as the first principal directions of the train offsets and the components as their
 k-means++ centres; the loss is winner-takes-all on the components' ADE (relaxed, 5 % to the
 others) + 0.1 x the mixture negative log-likelihood with the means detached (it trains the

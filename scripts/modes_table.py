@@ -1,6 +1,7 @@
 """The modes' tables (docs/accuracy.md, "Modes") from the manifests, and the reliability plot.
 
-    .venv/bin/python scripts/modes_table.py   # docs/modes.json, docs/modes_reliability.png
+    .venv/bin/python scripts/modes_table.py [--readme]
+    # docs/modes.json, docs/modes_reliability.png; --readme: README.md's best-of-K table too
 
 Every number is the ``modes.metrics`` that ``ssp export`` measured into ``model_store/ssp-<split>``
 (the split's test files; the val files for ``ssp-all``) with the code of ``ssp eval --method
@@ -168,11 +169,29 @@ def plot(data: dict[str, Any]) -> None:
     fig.savefig(PNG, dpi=90)
 
 
+README_BEGIN, README_END = "<!-- modes-table -->", "<!-- /modes-table -->"
+
+
+def update_readme(data: dict[str, Any]) -> None:
+    """README.md's block between :data:`README_BEGIN` and :data:`README_END`: the best-of-K
+    table (the first table of :func:`markdown`)."""
+    readme = ROOT / "README.md"
+    text = readme.read_text()
+    head, rest = text.split(README_BEGIN, 1)
+    _, tail = rest.split(README_END, 1)
+    table = markdown(data).split("\n\n", 1)[0]
+    readme.write_text(f"{head}{README_BEGIN}\n{table}\n{README_END}{tail}")
+
+
 def main() -> None:
+    import sys
+
     data = collect()
     JSON.write_text(json.dumps(data, indent=1) + "\n")
     if all(s in data for s in SPLITS):
         plot(data)
+    if "--readme" in sys.argv[1:]:
+        update_readme(data)
     print(markdown(data))
 
 

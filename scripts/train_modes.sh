@@ -6,7 +6,7 @@
 # training log copied to model_store/ssp-<split>/logs/modes/. Two chains at a time on the 2-core
 # machine, one thread each; every run is resumable (--resume continues runs/modes-<split>/last.pt).
 # Usage: scripts/train_modes.sh [split ...]   (default: all six, as two chains)
-#   MINUTES (8, or the number in runs/modes.minutes when that file exists) per run,
+#   MINUTES (5, or the number in runs/modes.minutes when that file exists) per run,
 #   PYTHON (.venv/bin/python), SEED (0), EXTRA (more `ssp train` flags)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,7 +17,7 @@ train() {  # split
   local out="runs/modes-$1" base="model_store/ssp-$1" minutes
   minutes=$(cat runs/modes.minutes 2>/dev/null || echo "${MINUTES:-8}")
   env PYTHONPATH=. "$PYTHON" -m ssp.cli train --readout modes --split "$1" --base "$base" \
-    --seed "$SEED" --components 20 --rank 8 --aug-passes 2 --scale-aug 0.15 --epochs 60 \
+    --seed "$SEED" --components 20 --rank 8 --aug-passes 1 --scale-aug 0.15 --epochs 60 \
     --batch-size 512 --lr 1e-3 --lr-step 15 --lr-gamma 0.5 --nll-weight 0.1 --ce-weight 1.0 \
     --threads 1 --max-minutes "$minutes" --no-progress --resume --out "$out" ${EXTRA:-} \
     > "$out.out" 2>&1

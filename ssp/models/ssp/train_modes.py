@@ -272,7 +272,7 @@ def add_modes_arguments(p: argparse.ArgumentParser) -> None:
                         "are frozen (e.g. model_store/ssp-eth)")
     p.add_argument("--components", type=int, default=20, help="modes: mixture components")
     p.add_argument("--rank", type=int, default=8, help="modes: basis trajectories")
-    p.add_argument("--aug-passes", type=int, default=2,
+    p.add_argument("--aug-passes", type=int, default=1,
                    help="modes: passes over the train windows for the features (the first "
                         "without augmentation)")
     p.add_argument("--ce-weight", type=float, default=1.0,
