@@ -120,12 +120,25 @@ def measure(pred: ModesPredictor, repeats: int) -> list[dict[str, object]]:
     return rows
 
 
+def markdown(rows: list[dict[str, object]], title: str) -> str:
+    """The rows as a markdown table, each with its difference to the same part without
+    modes."""
+    lines = [title, "", "| part | modes | ms | + ms over no modes |", "|---|---|---|---|"]
+    base = {r["part"]: float(r["ms"]) for r in rows if r["modes"] == "K=0"}  # type: ignore
+    for r in rows:
+        ms = float(r["ms"])  # type: ignore[arg-type]
+        lines.append(f"| {r['part']} | {r['modes']} | {ms:.2f} | {ms - base[r['part']]:+.2f} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=None, help="a model directory with modes")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
+    ap.add_argument("--update-docs", default=None, metavar="FILE",
+                    help="write the table between FILE's <!-- modes-cost --> markers")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     pred = _predictor(args.model)
@@ -134,19 +147,20 @@ def main() -> None:
                f"torch {torch.__version__}")
     for r in rows:
         print(json.dumps({"model": pred.name, "agents": AGENTS, **r}))
-    print(f"\n{pred.name}, {AGENTS} agents in one window, {machine}\n")
-    print("| part | modes | ms | + ms over no modes |")
-    print("|---|---|---|---|")
-    base = {r["part"]: r["ms"] for r in rows if r["modes"] == "K=0"}
-    for r in rows:
-        print(f"| {r['part']} | {r['modes']} | {r['ms']:.2f} | "
-              f"{float(r['ms']) - float(base[r['part']]):+.2f} |")  # type: ignore[arg-type]
+    utc = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M")
+    table = markdown(rows, f"{pred.name}, {AGENTS} agents in one window, {machine}, {utc} UTC")
+    print("\n" + table)
+    if args.update_docs:
+        doc = Path(args.update_docs)
+        head, rest = doc.read_text().split("<!-- modes-cost -->", 1)
+        _, tail = rest.split("<!-- /modes-cost -->", 1)
+        doc.write_text(f"{head}<!-- modes-cost -->\n{table}\n<!-- /modes-cost -->{tail}")
     if args.out:
         Path(args.out).write_text(json.dumps({
             "command": "python bench/bench_modes.py " + " ".join(sys.argv[1:]),
             "model": pred.name, "agents": AGENTS, "machine": machine,
             "cpu": platform.processor() or platform.machine(),
-            "utc": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M"), "rows": rows},
+            "utc": utc, "rows": rows},
             indent=1) + "\n")
 
 
