@@ -122,8 +122,11 @@ async def infer(name: str, request: Request, registry: RegistryDep, scenes: Scen
     observed), optional ``valid`` BOOL ``[N, T]`` and ``timestamps`` FP64 ``[N, T]``; request
     parameter ``scene_id``. Outputs ``positions`` FP32 ``[N, 12, 2]``, ``confidence`` FP32
     ``[N, 12]``, ``fallback`` BOOL ``[N]`` and, for calibrated models, ``covariance`` FP32
-    ``[N, 12, 3]``. Row ``i`` of every output is agent ``i`` of the input (the protocol has
-    no agent ids). Binary tensors: Triton's binary tensor data extension
+    ``[N, 12, 3]``; with the request parameter ``modes`` (K, models with modes) also
+    ``mode_probability`` FP32 ``[N, K]``, ``mode_positions`` FP32 ``[N, K, 12, 2]`` and
+    ``mode_covariance`` FP32 ``[N, K, 12, 3]``. Row ``i`` of every output is agent ``i`` of
+    the input (the protocol has no agent ids). Binary tensors: Triton's binary tensor data
+    extension
     (``Inference-Header-Content-Length``). Errors: ``{"error": "..."}`` naming the input or
     parameter."""
     model = _served(registry, name, request.path_params.get("version"))
