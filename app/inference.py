@@ -11,13 +11,14 @@ from typing import Any
 
 from app import oip_tracks
 from app.batching import JobResult
+from app.limits import MAX_MODES
 from app.oip import InferRequest, OIPError, OutputTensor
 from app.pipeline import PlanError, RequestPlan, ScenePlan, merge_request, plan_scenes
 from app.settings import Settings
 from app.store import SceneNotFound, SceneStore, ServedModel
 
 # request-level parameters understood here (binary_data_output is the codec's)
-PARAMETERS = ("scene_id", "binary_data_output", "timeout", "priority")
+PARAMETERS = ("scene_id", "binary_data_output", "timeout", "priority", "modes")
 
 
 def request_parameters(req: InferRequest, scenes: SceneStore, settings: Settings
@@ -46,6 +47,19 @@ def request_parameters(req: InferRequest, scenes: SceneStore, settings: Settings
     return bundle, timeout_s
 
 
+def request_modes(req: InferRequest) -> int | None:
+    """The ``modes`` request parameter (K), or None.
+
+    Raises:
+        OIPError: not an integer from 1 to :data:`app.limits.MAX_MODES`.
+    """
+    k = req.parameters.get("modes")
+    if k is not None and (not isinstance(k, int) or isinstance(k, bool)
+                          or not 1 <= k <= MAX_MODES):
+        raise OIPError(f"parameters.modes must be an integer from 1 to {MAX_MODES}, got {k!r}")
+    return k
+
+
 def plan_infer(req: InferRequest, model: ServedModel, scenes: SceneStore, settings: Settings
                ) -> tuple[RequestPlan, float]:
     """Check the request's outputs and parameters and plan its one scene: ``(plan, timeout
@@ -55,18 +69,19 @@ def plan_infer(req: InferRequest, model: ServedModel, scenes: SceneStore, settin
         OIPError: an unknown output or parameter, bad tensors, an unknown scene, a plan the
             service refuses (too fast, too many windows), naming the input or parameter.
     """
-    oip_tracks.check_outputs(model, req.outputs)
     bundle, timeout_s = request_parameters(req, scenes, settings)
+    modes = request_modes(req)
+    oip_tracks.check_outputs(model, req.outputs, bool(modes))
     pred = model.predictor
     hist = oip_tracks.histories(req.inputs, pred.obs_steps, pred.step_s,
                                 settings.max_agents_per_scene)
     sp = ScenePlan(bundle.scene_id if bundle else None, oip_tracks.row_ids(len(hist.tracks_m)),
                    hist)
     try:
-        plan = plan_scenes([sp], model, [bundle], settings)
+        plan = plan_scenes([sp], model, [bundle], settings, modes)
     except PlanError as e:
-        field = {"scene_id": "parameters.scene_id"}.get(str(e.errors[0]["loc"][-1]),
-                                                        "input 'positions'")
+        field = {"scene_id": "parameters.scene_id", "modes": "parameters.modes"}.get(
+            str(e.errors[0]["loc"][-1]), "input 'positions'")
         raise OIPError(f"{field}: {e}") from None
     return plan, timeout_s
 
