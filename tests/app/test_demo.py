@@ -139,7 +139,9 @@ def browser() -> Iterator[Browser]:
 
 @pytest.fixture
 def page(browser: Browser) -> Iterator[Page]:
-    ctx = browser.new_context(viewport={"width": 1200, "height": 860})
+    # bypass_csp: the tests read the page's state with string predicates (eval), which the
+    # page's Content-Security-Policy refuses; test_the_page_runs_under_its_own_csp runs without
+    ctx = browser.new_context(viewport={"width": 1200, "height": 860}, bypass_csp=True)
     pg = ctx.new_page()
     pg.set_default_timeout(WAIT_MS)
     errors: list[str] = []
@@ -159,6 +161,26 @@ def settle(pg: Page) -> dict:
         pg.click("#play")
     pg.wait_for_function("!window.demoState.playing && !window.demoState.inFlight")
     return state(pg)
+
+
+def test_the_page_runs_under_its_own_csp(server: DemoServer, browser: Browser) -> None:
+    """The Content-Security-Policy of /demo enforced: the page loads its scripts, plays and
+    predicts, and the browser reports no violation."""
+    ctx = browser.new_context(viewport={"width": 1200, "height": 860})
+    pg = ctx.new_page()
+    problems: list[str] = []
+    pg.on("pageerror", lambda e: problems.append(str(e)))
+    pg.on("console", lambda m: problems.append(m.text)
+          if m.type == "error" and "Content Security Policy" in m.text else None)
+    try:
+        with pg.expect_response(lambda r: r.url.endswith("/predict") and r.status == 200,
+                                timeout=WAIT_MS):
+            resp = pg.goto(f"{server.url}/demo?scene=eth&speed=4")
+        assert "script-src 'self'" in resp.headers["content-security-policy"]
+        pg.wait_for_timeout(500)
+    finally:
+        ctx.close()
+    assert not problems, problems
 
 
 def test_page_plays_a_scene_and_predicts_every_recorded_agent(server: DemoServer,
