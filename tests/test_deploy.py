@@ -143,10 +143,11 @@ def test_deployment_runs_the_image_safely() -> None:
     sc = c["securityContext"]
     assert sc["readOnlyRootFilesystem"] and not sc["allowPrivilegeEscalation"]
     assert sc["capabilities"]["drop"] == ["ALL"]
-    for probe, path in (("startupProbe", "/readyz"), ("readinessProbe", "/readyz"),
-                        ("livenessProbe", "/healthz")):
+    for probe, path in (("startupProbe", "/readyz"), ("livenessProbe", "/healthz")):
         assert c[probe]["httpGet"]["path"] == path
         assert c[probe]["httpGet"]["port"] == c["ports"][0]["name"]
+    ports = {p["name"]: p["containerPort"] for p in c["ports"]}
+    assert c["readinessProbe"]["grpc"]["port"] == ports["grpc"] == int(env_of(c)["SSP_GRPC_PORT"])
     env = env_of(c)
     assert int(env["PORT"]) == c["ports"][0]["containerPort"]
     # Writable places on a read-only root: the multiprocess dir and /tmp, both emptyDirs; the

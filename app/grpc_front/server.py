@@ -11,6 +11,7 @@ from typing import Any
 import grpc
 from tritonclient.grpc import service_pb2_grpc as pb_grpc
 
+from app.grpc_front.health import health_handler
 from app.grpc_front.servicer import InferenceServicer
 
 log = logging.getLogger(__name__)
@@ -33,6 +34,7 @@ async def start_grpc(state: Any, version: str) -> Any | None:
                                       ("grpc.max_receive_message_length", limit),
                                       ("grpc.max_send_message_length", 4 * limit)])
     pb_grpc.add_GRPCInferenceServiceServicer_to_server(InferenceServicer(state, version), server)
+    server.add_generic_rpc_handlers((health_handler(state),))
     address = f"{s.host}:{s.grpc_port}"
     if s.tls_cert is not None:  # the HTTPS certificate serves gRPC too
         creds = grpc.ssl_server_credentials([(s.tls_key.read_bytes(), s.tls_cert.read_bytes())])

@@ -100,12 +100,10 @@ spec:
             timeoutSeconds: 2
             failureThreshold: 60
           readinessProbe:
-            # the gRPC health of the Open Inference Protocol would need grpc.health.v1; the
-            # HTTP readiness covers the same models and batcher (the gRPC port is checked by
-            # the startup of every worker: it does not start if the port cannot be bound)
-            httpGet:
-              path: /readyz
-              port: http
+            # the standard gRPC health service (grpc.health.v1.Health/Check, SERVING as
+            # /readyz is 200): ready means both protocols answer
+            grpc:
+              port: 8001
             periodSeconds: 5
             timeoutSeconds: 2
             failureThreshold: 2

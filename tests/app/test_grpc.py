@@ -218,3 +218,20 @@ def test_every_worker_serves_grpc(model_store, tmp_path) -> None:
         assert len(counts) == 2 and sum(counts.values()) == 40, counts
     finally:
         stop_server(proc)
+
+
+def test_the_standard_health_check_answers_serving(server) -> None:
+    """What a Kubernetes ``grpc`` probe calls: grpc.health.v1.Health/Check."""
+    import grpc
+
+    from app.grpc_front.health import SERVING, decode_service, encode_status
+
+    with grpc.insecure_channel(server[1]) as ch:
+        check = ch.unary_unary("/grpc.health.v1.Health/Check")
+        assert check(b"", timeout=10) == encode_status(SERVING) == b"\x08\x01"
+        named = b"\x0a" + bytes([30]) + b"inference.GRPCInferenceService"
+        assert check(named, timeout=10) == b"\x08\x01"
+        with pytest.raises(grpc.RpcError) as e:
+            check(b"\x0a\x03foo", timeout=10)
+        assert e.value.code() == grpc.StatusCode.NOT_FOUND
+    assert decode_service(b"\x0a\x03foo") == "foo" and decode_service(b"") == ""
