@@ -51,7 +51,8 @@ def data_root() -> Path:
 # keeps its place after them, in the usual order.
 LONG_FILES = (
     "app/test_mixed_traffic.py", "app/test_worker_faults.py", "app/test_openapi_fuzz.py",
-    "app/test_access_server.py", "test_mixed_run.py", "app/test_batching_crowds.py",
+    "app/test_access_server.py", "app/test_grpc.py", "test_mixed_run.py",
+    "app/test_batching_crowds.py",
     "app/test_added_latency.py", "app/test_demo.py", "app/test_hardening_server.py",
     "test_monitoring.py", "app/test_workers.py", "test_bench_contention.py", "app/test_client.py",
     "test_social_lstm.py", "app/test_server.py", "test_recipe.py", "test_cli_errors.py",
