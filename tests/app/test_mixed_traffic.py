@@ -25,7 +25,7 @@ from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.limits import MAX_SPEED_M_S
+from app.limits import MAX_MODE_ROWS, MAX_SPEED_M_S
 from app.main import create_app
 
 STORE = Path(__file__).resolve().parents[2] / "model_store"
@@ -48,6 +48,13 @@ def client() -> Iterator[TestClient]:
     s = make_settings(STORE, load_models=",".join(MODELS), max_agents_per_request=4096)
     with TestClient(create_app(s), raise_server_exceptions=False) as c:
         yield c
+
+
+@pytest.fixture(scope="module")
+def max_modes(client: TestClient) -> dict[str, int]:
+    """Per model, the most modes it answers (0: none)."""
+    return {m["name"]: int(m.get("max_modes") or 0)
+            for m in client.get("/v1/models").json()["models"]}
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +94,10 @@ def agents(draw: st.DrawFn, n: int, centre: tuple[float, float], seed: int) -> l
 
 
 @st.composite
-def requests(draw: st.DrawFn, centres: dict[str, tuple[float, float]]) -> dict:
+def requests(draw: st.DrawFn, centres: dict[str, tuple[float, float]],
+             max_modes: dict[str, int] | None = None) -> dict:
+    """A /predict body; for a model with modes, half the time with ``"modes": K`` (K x
+    agents within the service's cap)."""
     model = draw(st.sampled_from(MODELS))
     scenes = []
     for _ in range(draw(st.integers(1, 4))):
@@ -98,7 +108,12 @@ def requests(draw: st.DrawFn, centres: dict[str, tuple[float, float]]) -> dict:
         if sid:
             scene["scene_id"] = sid
         scenes.append(scene)
-    return {"model": model, "scenes": scenes}
+    body: dict[str, Any] = {"model": model, "scenes": scenes}
+    k_max = (max_modes or {}).get(model, 0)
+    agents_n = sum(len(sc["agents"]) for sc in scenes)
+    if k_max and draw(st.booleans()):
+        body["modes"] = draw(st.integers(1, max(1, min(k_max, MAX_MODE_ROWS // agents_n))))
+    return body
 
 
 def post_all_at_once(client: TestClient, bodies: list[dict]) -> list[Any]:
@@ -145,6 +160,11 @@ def assert_same_scenes(got: dict, alone: dict) -> None:
                                        rtol=0)
             np.testing.assert_allclose(ag["confidence"], aa["confidence"], atol=TOL_CONFIDENCE,
                                        rtol=0)
+            assert ("modes" in ag) == ("modes" in aa)
+            for mg, ma in zip(ag.get("modes", []), aa.get("modes", []), strict=True):
+                np.testing.assert_allclose(mg["probability"], ma["probability"], atol=2e-3)
+                np.testing.assert_allclose(mg["positions"], ma["positions"],
+                                           atol=TOL_M + ROUND_M, rtol=0)
             if aa["covariance"] is None:
                 assert ag["covariance"] is None
             else:
@@ -186,8 +206,9 @@ def test_requests_of_different_crowds_in_one_batch_answer_as_alone(client) -> No
 @settings(max_examples=25, deadline=None, derandomize=True, database=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(data=st.data())
-def test_random_mixed_traffic_every_agent_answered_and_as_alone(client, centres, data) -> None:
-    bodies = data.draw(st.lists(requests(centres), min_size=2, max_size=5))
+def test_random_mixed_traffic_every_agent_answered_and_as_alone(client, centres, max_modes,
+                                                                data) -> None:
+    bodies = data.draw(st.lists(requests(centres, max_modes), min_size=2, max_size=5))
     check_mixed(client, bodies)
 
 
