@@ -274,7 +274,7 @@ class AgentOut(BaseModel):
         "Only when the request asked for modes (\"modes\": K): K weighted modes, most "
         "probable first, probabilities summing to 1. positions stays the single best "
         "estimate; covariance is then the mixture's second moment about positions and "
-        "confidence its probability within 0.5 m (docs/service.md, \"Modes\"). Fallback "
+        "confidence its probability within 0.5 m of positions. Fallback "
         "agents get K modes of the calibrated constant-velocity scale mixture."))
     source: Literal["model", "fallback"]
     reason: str | None = Field(None, description="Why the fallback was used.")

@@ -15,7 +15,7 @@ from pathlib import Path
 from ssp.contracts.manifest import Manifest
 from ssp.contracts.predictor import StagedPredictor
 from ssp.models.social_lstm.predictor import TrackPredictor
-from ssp.models.ssp.predictor import load_ssp_model
+from ssp.models.ssp.loading import load_ssp_model
 
 #: ``manifest.kind`` -> the loader of that model package (one entry per kind of
 #: :data:`ssp.contracts.manifest.KINDS`).

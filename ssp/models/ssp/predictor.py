@@ -212,18 +212,3 @@ class ReadoutPredictor(TorchScriptPredictor):
                 confidence=within_radius(c),
                 lost=np.zeros(n, bool), lost_step=np.full(n, -1, np.int64), covariance_m2=c))
         return outs
-
-
-def load_ssp_model(path: str | Path) -> FieldPredictor | ReadoutPredictor:
-    """An SSP model directory (or its model.pt) as the predictor its manifest asks for:
-    :class:`ReadoutPredictor` with ``readout: agent`` (its subclass
-    :class:`ssp.models.ssp.modes_predictor.ModesPredictor` when the manifest has a ``modes``
-    block), else :class:`FieldPredictor`."""
-    module, meta = load_torchscript(path)
-    if meta.readout == "agent" and meta.raw.get("modes"):
-        from ssp.models.ssp.modes_predictor import ModesPredictor
-
-        return ModesPredictor(module, meta)
-    if meta.readout == "agent":
-        return ReadoutPredictor(module, meta)
-    return FieldPredictor(module, meta)
