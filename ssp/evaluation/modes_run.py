@@ -5,7 +5,9 @@ calibrates and scores, and what ``ssp eval --method model --modes`` re-measures.
 with ``modes=k`` (batches of windows, as :class:`ssp.evaluation.benchmark.ModelMethod`) and keeps
 the protocol agents' mode sets, the read-out's own positions and covariances, the truth and the
 interaction flags; :func:`measure_modes` scores them (:func:`ssp.evaluation.multimodal.
-mode_metrics`) on a split's test files, or the val files for ``all``.
+mode_metrics`) on a split's test files, or the val files for ``all``; the 6-mode scores with
+the probabilities served for 6 modes (the predictor's :func:`ssp.evaluation.multimodal.retemper`
+of the ``max_modes`` answer).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from ssp.data.ethucy import data_dir, view_window
 from ssp.data.semantics import load_view_mask
 from ssp.data.windows import SceneWindow, load_windows, windows_for_split
 from ssp.evaluation.benchmark import interacting
-from ssp.evaluation.multimodal import mode_metrics
+from ssp.evaluation.multimodal import mode_metrics, retemper
 
 KEYS = ("prob", "pos", "cov", "gt", "top", "top_cov", "interact", "obs")
 
@@ -74,7 +76,10 @@ def measure_modes(predictor: StagedPredictor, split: str, root: str | Path | Non
     best-of-k of :data:`ssp.evaluation.multimodal.REPORT_K` is a prefix of them)."""
     part, windows = split_windows(split, root)
     d = collect_modes(predictor, windows, predictor.max_modes, root)
-    res = mode_metrics(d["prob"], d["pos"], d["cov"], d["gt"], d["interact"])
+    temps = getattr(predictor, "temperatures", None)
+    k6 = min(6, predictor.max_modes)
+    prob6 = (retemper(d["prob"], temps[-1], temps[k6 - 1], k6) if temps else None)
+    res = mode_metrics(d["prob"], d["pos"], d["cov"], d["gt"], d["interact"], prob6)
     err = np.linalg.norm(d["top"] - d["gt"], axis=-1)
     res["top_level_ade"], res["top_level_fde"] = float(err.mean()), float(err[:, -1].mean())
     return {part: res}

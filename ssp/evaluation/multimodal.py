@@ -15,10 +15,12 @@ T, 2]`` and ``cov [A, K, T, 3]`` (``(xx, xy, yy)`` m^2): per agent and step a mi
   :func:`hdr_coverage` at ``p`` is the share of points with ``u <= p`` (``p`` when calibrated).
 * :func:`top_mode_ece`: expected calibration error of the top mode's probability against how
   often it is the closest mode (smallest ADE) among the ``k``, 10 equal-width bins.
-* :func:`fit_mode_calibration`: on val, the temperature of the logits (lowest mean ECE at 6 and
-  20 modes, :data:`TEMPERATURES`) and per-step variance factors (:data:`SCALE_GRID`, the factor
-  whose HDR coverage is closest to the levels 0.1 .. 0.9 on average, on a fixed subset of
-  :data:`FIT_AGENTS` val agents with :data:`FIT_SAMPLES` draws per point).
+* :func:`fit_mode_calibration`: on val, a temperature of the logits for every ``K`` (the lowest
+  top-mode ECE of the ``K`` most probable modes, :data:`TEMPERATURES`; :func:`retemper` gives a
+  smaller ``K``'s probabilities from a larger one's) and per-step variance factors
+  (:data:`SCALE_GRID`, the factor whose HDR coverage is closest to the levels 0.1 .. 0.9 on
+  average, on a fixed subset of :data:`FIT_AGENTS` val agents with :data:`FIT_SAMPLES` draws
+  per point).
 """
 
 from __future__ import annotations
@@ -33,8 +35,8 @@ from torch import Tensor
 LEVELS = tuple(round(0.1 * i, 1) for i in range(1, 10))
 TEMPERATURES = tuple(float(t) for t in np.round(np.exp(np.linspace(np.log(0.3), np.log(4.0),
                                                                    27)), 4))
-SCALE_GRID = tuple(float(s) for s in np.round(np.exp(np.linspace(np.log(0.25), np.log(8.0),
-                                                                 21)), 4))
+SCALE_GRID = tuple(float(s) for s in np.round(np.exp(np.linspace(np.log(0.0625), np.log(8.0),
+                                                                 22)), 4))
 HDR_SAMPLES = 256
 FIT_AGENTS, FIT_SAMPLES = 2000, 128  # the scale fit's val subset and draws per point
 ECE_BINS = 10
@@ -158,20 +160,28 @@ def temper(prob: np.ndarray, temperature: float) -> np.ndarray:
     return e / e.sum(-1, keepdims=True)
 
 
+def retemper(prob: np.ndarray, t_from: float, t_to: float, k: int) -> np.ndarray:
+    """The first ``k`` of probabilities ``prob [.., K]`` made with temperature ``t_from`` as
+    temperature ``t_to`` makes them, renormalised over the ``k`` (``softmax(log p t_from /
+    t_to)``: the logits' constant cancels)."""
+    lg = np.log(np.maximum(prob[..., :k], 1e-300)) * (t_from / t_to)
+    lg -= lg.max(-1, keepdims=True)
+    e = np.exp(lg)
+    return e / e.sum(-1, keepdims=True)
+
+
 def fit_mode_calibration(prob: np.ndarray, pos: np.ndarray, cov: np.ndarray, gt: np.ndarray
                          ) -> dict[str, Any]:
     """The calibration block fitted on val from the raw (temperature 1, factors 1) mode sets of
-    all ``M`` components: ``{"temperature", "scales" [T], "fitted_on_agents"}`` (module
-    docstring)."""
+    all ``M`` components: ``{"temperature" (that of all M), "temperatures" [M] (that of K
+    modes at K - 1), "scales" [T], "fitted_on_agents"}`` (module docstring)."""
     k_all = prob.shape[1]
-    ks = sorted({min(6, k_all), k_all})
-    closest = {k: closest_mode(pos, gt, k) for k in ks}
-
-    def ece_at(t: float) -> float:
-        p = temper(prob, t)
-        return float(np.mean([top_mode_ece(p, closest[k], k)[0] for k in ks]))
-
-    temperature = min(TEMPERATURES, key=ece_at)
+    temps = [1.0]  # one mode: its probability is 1 whatever the temperature
+    for k in range(2, k_all + 1):
+        closest = closest_mode(pos, gt, k)
+        temps.append(min(TEMPERATURES, key=lambda t, c=closest, k=k: top_mode_ece(
+            retemper(prob, 1.0, t, k), c, k)[0]))
+    temperature = temps[-1]
     p = temper(prob, temperature)
     sub = np.random.default_rng(0).permutation(len(gt))[:FIT_AGENTS]
     t_steps = gt.shape[1]
@@ -182,16 +192,19 @@ def fit_mode_calibration(prob: np.ndarray, pos: np.ndarray, cov: np.ndarray, gt:
             err[i, t] = np.mean([abs(c - lv) for c, lv in zip(hdr_coverage(u[:, t]), LEVELS,
                                                               strict=True)])
     scales = [float(SCALE_GRID[int(np.argmin(err[:, t]))]) for t in range(t_steps)]
-    return {"temperature": float(temperature), "scales": scales,
-            "fitted_on_agents": int(len(gt))}
+    return {"temperature": float(temperature), "temperatures": [float(t) for t in temps],
+            "scales": scales, "fitted_on_agents": int(len(gt))}
 
 
 def mode_metrics(prob: np.ndarray, pos: np.ndarray, cov: np.ndarray, gt: np.ndarray,
-                 interact: np.ndarray | None = None) -> dict[str, Any]:
+                 interact: np.ndarray | None = None, prob6: np.ndarray | None = None
+                 ) -> dict[str, Any]:
     """Every score of a mode set (module docstring): best-of-k for :data:`REPORT_K` (whole set
     and the ``interact`` subset), brier-minFDE6, miss rates of minFDE6, mixture NLL, HDR
     coverage at :data:`LEVELS` (overall, and at 0.5 / 0.9), top-mode ECE at 6 and at all
-    ``K`` modes with its reliability rows."""
+    ``K`` modes with its reliability rows. ``prob6``: the probabilities served for 6 modes
+    (their own temperature) for brier-minFDE6 and the ECE at 6; default the first 6 of
+    ``prob`` renormalised."""
     k_all = prob.shape[1]
     res: dict[str, Any] = {"agents": int(len(gt)), "modes": int(k_all)}
     for k in REPORT_K:
@@ -204,7 +217,8 @@ def mode_metrics(prob: np.ndarray, pos: np.ndarray, cov: np.ndarray, gt: np.ndar
             res[f"min_fde_{k}_interact"] = float(fde[interact].mean())
     k6 = min(6, k_all)
     _, fde6 = best_of(pos, gt, k6)
-    res["brier_min_fde_6"] = float(brier_fde(prob, pos, gt, k6).mean())
+    p6 = prob[:, :k6] if prob6 is None else prob6
+    res["brier_min_fde_6"] = float(brier_fde(p6, pos, gt, k6).mean())
     for m in MISS_M:
         res[f"miss_rate_6_{m:g}m"] = float((fde6 > m).mean())
     res["nll"] = float(mixture_nll(prob, pos, cov, gt).mean())
@@ -212,7 +226,7 @@ def mode_metrics(prob: np.ndarray, pos: np.ndarray, cov: np.ndarray, gt: np.ndar
     res["hdr_levels"] = list(LEVELS)
     res["hdr_coverage"] = hdr_coverage(u)
     for k in sorted({k6, k_all}):
-        ece, rows = top_mode_ece(prob, closest_mode(pos, gt, k), k)
+        ece, rows = top_mode_ece(p6 if k == k6 else prob, closest_mode(pos, gt, k), k)
         res[f"top_mode_ece_{k}"] = ece
         res[f"reliability_{k}"] = rows
     return res

@@ -7,7 +7,8 @@ modes is the base's, to the bit). The manifest is the base's (its calibration an
 valid: the same function) with a ``modes`` block:
 
 * ``components``, ``rank``: the head; ``training``: the run's command, epoch, val scores;
-* ``calibration``: temperature and per-step variance factors fitted on the split's val files
+* ``calibration``: a temperature per ``K`` and per-step variance factors fitted on the split's
+  val files
   (:func:`ssp.evaluation.multimodal.fit_mode_calibration`) from the raw modes of every val
   protocol window; ``val_raw`` / ``val``: the val scores before and after;
 * ``cv_modes``: the fallbacks' constant-velocity scale mixture, fitted on the same val agents
@@ -34,7 +35,7 @@ from ssp.core.mixture import fit_cv_mixture
 from ssp.data.ethucy import data_dir
 from ssp.data.windows import load_windows
 from ssp.evaluation.modes_run import collect_modes, measure_modes
-from ssp.evaluation.multimodal import fit_mode_calibration, mode_metrics, temper
+from ssp.evaluation.multimodal import fit_mode_calibration, mode_metrics, retemper, temper
 from ssp.models.ssp.modes import ModesConfig, ModesNet
 from ssp.models.ssp.modes_predictor import ModesPredictor
 from ssp.models.ssp.network import NetConfig
@@ -135,8 +136,10 @@ def calibrate(out: Path, manifest: dict[str, Any], split: str, root: str | Path 
     block["val_raw"] = slim(mode_metrics(d["prob"], d["pos"], d["cov"], d["gt"],
                                          d["interact"]))
     scales = torch.tensor(cal["scales"], dtype=torch.float64).view(1, 1, -1, 1).numpy()
-    block["val"] = slim(mode_metrics(temper(d["prob"], cal["temperature"]), d["pos"],
-                                     d["cov"] * scales, d["gt"], d["interact"]))
+    t = cal["temperatures"]
+    block["val"] = slim(mode_metrics(temper(d["prob"], t[-1]), d["pos"], d["cov"] * scales,
+                                     d["gt"], d["interact"],
+                                     retemper(d["prob"], 1.0, t[min(6, len(t)) - 1], 6)))
     block["calibration"] = cal
     block["cv_modes"] = fit_cv_mixture(d["obs"], d["gt"], manifest["calibration"]["cv"],
                                        manifest["pred_steps"])

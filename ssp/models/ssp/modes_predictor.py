@@ -7,7 +7,8 @@ no window asks for modes (the same call, the same outputs, the same cost as a mo
 modes), and ``forward_modes`` once for the whole batch when any does, with ``K`` the largest any
 window of the batch asked for and the calibration of the manifest (temperature, per-step variance
 factors) applied in torch. A window that asked for fewer modes keeps the first ones (the top
-``k`` of the top ``K`` are the top ``k``), renormalised.
+``k`` of the top ``K`` are the top ``k``), their probabilities those of ``k`` modes (each ``K``
+has its own temperature, :func:`ssp.evaluation.multimodal.retemper`).
 
 The fallback agents' modes (:meth:`ModesPredictor.fallback_modes`) are the calibrated
 constant-velocity scale mixture of :mod:`ssp.core.mixture`.
@@ -24,6 +25,7 @@ from ssp.contracts.manifest import Manifest
 from ssp.contracts.predictor import ModeSet, WindowInput, WindowOutput
 from ssp.core.geometry import Window
 from ssp.core.mixture import cv_modes
+from ssp.evaluation.multimodal import retemper
 from ssp.models.ssp.predictor import ReadoutPredictor
 
 
@@ -39,6 +41,9 @@ class ModesPredictor(ReadoutPredictor):
         self.max_modes = int(block["components"])
         cal = {} if raw else (block.get("calibration") or {})
         self.temperature = float(cal.get("temperature", 1.0))
+        # the temperature of K modes at K - 1 (one per K; older blocks: the one for all)
+        self.temperatures = [float(t) for t in cal.get("temperatures",
+                                                        [self.temperature] * self.max_modes)]
         self.scales = torch.tensor(cal.get("scales", [1.0] * self.pred_steps),
                                    dtype=torch.float32)
         self.cv_modes_block = block.get("cv_modes")
@@ -67,9 +72,10 @@ class ModesPredictor(ReadoutPredictor):
                 ) -> tuple[np.ndarray, ...]:
         if not k:
             return super().forward(occ, sem, tracks)
+        k = min(int(k), self.max_modes)
         with torch.inference_mode():
             pos, cov, prob, mpos, mcov = self.module.forward_modes(
-                occ, sem, tracks, min(int(k), self.max_modes), self.temperature, self.scales)
+                occ, sem, tracks, k, self.temperatures[k - 1], self.scales)
         return (pos.double().numpy(), cov.double().numpy(), prob.double().numpy(),
                 mpos.numpy(), mcov.numpy())
 
@@ -85,8 +91,9 @@ class ModesPredictor(ReadoutPredictor):
                 continue
             n = len(it.tracks_m)
             p = prob[i, :n, :k]
-            if k < prob.shape[-1]:
-                p = p / p.sum(-1, keepdims=True)
+            big = prob.shape[-1]
+            if k < big:  # the first k of the batch's K, with the temperature of k modes
+                p = retemper(p, self.temperatures[big - 1], self.temperatures[k - 1], k)
             # covariances: float32 m^2 from the module, floored there
             out.modes = ModeSet(p, it.window.pixel_to_world(mpos[i, :n, :k]), mcov[i, :n, :k])
         return outs
