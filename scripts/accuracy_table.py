@@ -209,15 +209,17 @@ own mean plus a combination of 8 learned basis trajectories (heading frame); its
 axis-aligned in the heading frame, `log sigma(t) = base(t) + u` along and across. Training
 (`ssp train --readout modes --base model_store/ssp-<split>`, `scripts/train_modes.sh`,
 `ssp/models/ssp/train_modes.py`): trunk and read-out frozen, so their outputs are computed once
-(every train window once, as it is: `--aug-passes 1`; 5 minutes of head training per split,
-one thread, budgets and commands in each manifest's `modes.training`); the
+(every train window once, as it is: `--aug-passes 1`; head training budgets of 5 minutes for
+eth, hotel, univ, zara1 and 3 for zara2 and all, one thread, the commands in each manifest's
+`modes.training`; the val minADE20 is flat after a few epochs, `logs/modes/history.json`); the
 basis starts as the first principal directions of the train offsets and the components as their
 k-means++ centres; the loss is winner-takes-all on the components' ADE (relaxed, 5 % to the
 others) + 0.1 x the mixture negative log-likelihood with the means detached (it trains the
 variances and the logits) + the cross entropy of the logits to the winner; model selection on
-val minADE20. Calibration on the split's val files at export: a temperature of the logits (lowest
-mean top-mode ECE at 6 and 20 modes) and a variance factor per step (the HDR coverage closest to
-0.1 .. 0.9 on average); the top-level `positions` stay the read-out's (its rows below are the
+val minADE20. Calibration on the split's val files at export: a temperature of the logits per K
+(the lowest top-mode ECE of the K most probable modes; eth's and hotel's first export had one for
+all K and were exported again) and a variance factor per step (the HDR coverage of all 20
+closest to 0.1 .. 0.9 on average); the top-level `positions` stay the read-out's (its rows below are the
 single best estimate's ADE / FDE, identical to the table above).
 """
 

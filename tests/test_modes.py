@@ -112,7 +112,8 @@ def _manifest(components: int) -> dict:
                 "along": [0.01] * 12, "across": [0.01] * 12, "still": [0.01] * 12,
                 "scales": [1.0] * 12}},
             "modes": {"components": components, "calibration": {
-                "temperature": 1.3, "scales": [1.5] * 12}}}
+                "temperature": 1.3, "scales": [1.5] * 12,
+                "temperatures": [1.0 + 0.2 * k for k in range(components)]}}}
 
 
 def _items(modes: list[int]) -> list[WindowInput]:
@@ -156,6 +157,18 @@ def test_predictor_mixed_batches_equal_each_window_alone() -> None:
         np.testing.assert_array_equal(a.positions_m, b.positions_m)
         np.testing.assert_array_equal(a.covariance_m2, b.covariance_m2)
         np.testing.assert_array_equal(a.confidence, b.confidence)
+
+
+def test_retemper_is_the_smaller_k_at_its_own_temperature() -> None:
+    logits = np.array([[2.0, 1.0, 0.5, -1.0], [0.0, 0.3, -0.2, 0.1]])
+
+    def soft(t: float, k: int) -> np.ndarray:
+        lg = np.sort(logits, -1)[:, ::-1][:, :k] / t
+        e = np.exp(lg - lg.max(-1, keepdims=True))
+        return e / e.sum(-1, keepdims=True)
+
+    np.testing.assert_allclose(mm.retemper(soft(1.7, 4), 1.7, 0.6, 2), soft(0.6, 2))
+    np.testing.assert_allclose(mm.retemper(soft(1.0, 4), 1.0, 1.0, 4), soft(1.0, 4))
 
 
 def test_cv_modes_and_the_fitted_scale_mixture() -> None:
