@@ -162,6 +162,8 @@ PREDICT_EXAMPLES: dict[str, dict[str, Any]] = {
                   "value": {"model": "ssp-all", "scenes": [{"agents": [
                       {"id": 7, "positions": [[1.0, 2.0], [1.4, 2.0], [1.8, 2.1], [2.2, 2.1]]},
                       {"id": 8, "positions": [[4.0, 0.0], [4.0, 0.5], [4.1, 1.0]]}]}]}},
+    "modes": {"summary": "Six weighted modes per agent (models with modes: max_modes)",
+              "value": {"modes": 6, "scenes": [{"scene_id": "eth", "agents": _ETH_WALKERS}]}},
     "timestamps": {"summary": "A tracker at 10 Hz: timestamps in seconds, resampled to 0.4 s",
                    "value": {"scenes": [{"agents": [
                        {"id": "t1", "positions": [[0.0, 0.0], [0.12, 0.01], [0.25, 0.02],
