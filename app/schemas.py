@@ -276,8 +276,9 @@ class AgentOut(BaseModel):
         "Only when the request asked for modes (\"modes\": K): K weighted modes, most "
         "probable first, probabilities summing to 1. positions stays the single best "
         "estimate; covariance is then the mixture's second moment about positions and "
-        "confidence its probability within 0.5 m (docs/service.md, \"Modes\"). Fallback "
-        "agents get K modes of the calibrated constant-velocity scale mixture."))
+        "confidence its probability within 0.5 m. Fallback agents get K modes of the "
+        "calibrated constant-velocity scale mixture (same positions, the covariance times "
+        "fitted factors)."))
     source: Literal["model", "fallback"]
     reason: str | None = Field(None, description="Why the fallback was used.")
     warnings: list[WarningOut] | None = Field(None, description=(
