@@ -219,8 +219,10 @@ variances and the logits) + the cross entropy of the logits to the winner; model
 val minADE20. Calibration on the split's val files at export: a temperature of the logits per K
 (the lowest top-mode ECE of the K most probable modes; eth's and hotel's first export had one for
 all K and were exported again) and a variance factor per step (the HDR coverage of all 20
-closest to 0.1 .. 0.9 on average); the top-level `positions` stay the read-out's (its rows below are the
-single best estimate's ADE / FDE, identical to the table above).
+closest to 0.1 .. 0.9 on average); the top-level `positions` stay the read-out's (its rows
+below are the single best estimate's ADE / FDE, identical to the table above). `ssp eval
+--modes` reproduces a manifest's numbers to float32 rounding (ssp-eth: largest difference
+2.2e-7 on 2026-12-23).
 """
 
 
