@@ -191,10 +191,11 @@ def plan_scenes(plans: list[ScenePlan], model: ServedModel, scenes: list[Scene |
             ``("body", "modes")`` for modes the model cannot answer.
     """
     pred = model.predictor
-    errs = mode_errors(modes, pred.max_modes, model.name, sum(len(p.ids) for p in plans),
-                       json_answer)
-    if errs:
-        raise PlanError.of(errs)
+    if modes is not None:
+        errs = mode_errors(modes, getattr(pred, "max_modes", 0), model.name,
+                           sum(len(p.ids) for p in plans), json_answer)
+        if errs:
+            raise PlanError.of(errs)
     too_fast: list[dict[str, Any]] = []
     for i, sp in enumerate(plans):
         too_fast += speed_errors(sp.hist.max_speed_m_s, ("body", "scenes", i, "agents"),

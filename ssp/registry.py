@@ -2,7 +2,8 @@
 
 ``manifest.kind`` (validated by :class:`ssp.contracts.manifest.Manifest`) picks the class:
 ``ssp`` -> :class:`ssp.models.ssp.predictor.FieldPredictor`, or
-:class:`ssp.models.ssp.predictor.ReadoutPredictor` with ``readout: agent``; ``social-lstm`` ->
+:class:`ssp.models.ssp.predictor.ReadoutPredictor` with ``readout: agent`` (its subclass
+:class:`ssp.models.ssp.modes_predictor.ModesPredictor` with a ``modes`` block); ``social-lstm`` ->
 :class:`ssp.models.social_lstm.predictor.TrackPredictor`. All of them are
 :class:`ssp.contracts.predictor.StagedPredictor`s (same ``load/predict/warmup`` interface).
 """
@@ -15,12 +16,12 @@ from pathlib import Path
 from ssp.contracts.manifest import Manifest
 from ssp.contracts.predictor import StagedPredictor
 from ssp.models.social_lstm.predictor import TrackPredictor
-from ssp.models.ssp.predictor import load_ssp_model
+from ssp.models.ssp.modes_predictor import load_ssp_predictor
 
 #: ``manifest.kind`` -> the loader of that model package (one entry per kind of
 #: :data:`ssp.contracts.manifest.KINDS`).
 LOADERS: dict[str, Callable[[str | Path], StagedPredictor]] = {
-    "ssp": load_ssp_model,
+    "ssp": load_ssp_predictor,
     "social-lstm": TrackPredictor.load,
 }
 

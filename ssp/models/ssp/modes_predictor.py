@@ -16,6 +16,7 @@ constant-velocity scale mixture of :mod:`ssp.core.mixture`.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -26,7 +27,7 @@ from ssp.contracts.predictor import ModeSet, WindowInput, WindowOutput
 from ssp.core.geometry import Window
 from ssp.core.mixture import cv_modes
 from ssp.evaluation.multimodal import retemper
-from ssp.models.ssp.predictor import ReadoutPredictor
+from ssp.models.ssp.predictor import FieldPredictor, ReadoutPredictor, load_ssp_model
 
 
 class ModesPredictor(ReadoutPredictor):
@@ -105,3 +106,12 @@ class ModesPredictor(ReadoutPredictor):
         block = self.cv_modes_block or {"factors": [1.0] * k, "weights": [1.0 / k] * k}
         prob, pos, cov = cv_modes(positions_m, cov_m2, block, k)
         return ModeSet(prob, pos, cov)
+
+
+def load_ssp_predictor(path: str | Path) -> FieldPredictor | ReadoutPredictor:
+    """:func:`ssp.models.ssp.predictor.load_ssp_model`, with a read-out model whose manifest has
+    a ``modes`` block as :class:`ModesPredictor` (the registry's loader of kind ``ssp``)."""
+    pred = load_ssp_model(path)
+    if isinstance(pred, ReadoutPredictor) and pred.manifest.get("modes"):
+        return ModesPredictor(pred.module, pred.meta)
+    return pred

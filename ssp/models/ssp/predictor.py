@@ -216,14 +216,10 @@ class ReadoutPredictor(TorchScriptPredictor):
 
 def load_ssp_model(path: str | Path) -> FieldPredictor | ReadoutPredictor:
     """An SSP model directory (or its model.pt) as the predictor its manifest asks for:
-    :class:`ReadoutPredictor` with ``readout: agent`` (its subclass
-    :class:`ssp.models.ssp.modes_predictor.ModesPredictor` when the manifest has a ``modes``
-    block), else :class:`FieldPredictor`."""
+    :class:`ReadoutPredictor` with ``readout: agent``, else :class:`FieldPredictor` (with a
+    ``modes`` block, :func:`ssp.models.ssp.modes_predictor.load_ssp_predictor` makes the
+    former a :class:`ssp.models.ssp.modes_predictor.ModesPredictor`)."""
     module, meta = load_torchscript(path)
-    if meta.readout == "agent" and meta.raw.get("modes"):
-        from ssp.models.ssp.modes_predictor import ModesPredictor
-
-        return ModesPredictor(module, meta)
     if meta.readout == "agent":
         return ReadoutPredictor(module, meta)
     return FieldPredictor(module, meta)
