@@ -212,3 +212,14 @@ class ReadoutPredictor(TorchScriptPredictor):
                 confidence=within_radius(c),
                 lost=np.zeros(n, bool), lost_step=np.full(n, -1, np.int64), covariance_m2=c))
         return outs
+
+
+def load_ssp_model(path: str | Path) -> FieldPredictor | ReadoutPredictor:
+    """An SSP model directory (or its model.pt) as the predictor its manifest asks for:
+    :class:`ReadoutPredictor` with ``readout: agent``, else :class:`FieldPredictor` (with a
+    ``modes`` block, :func:`ssp.models.ssp.modes_predictor.load_ssp_predictor` makes the
+    former a :class:`ssp.models.ssp.modes_predictor.ModesPredictor`)."""
+    module, meta = load_torchscript(path)
+    if meta.readout == "agent":
+        return ReadoutPredictor(module, meta)
+    return FieldPredictor(module, meta)
