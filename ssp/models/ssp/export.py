@@ -29,8 +29,8 @@ from ssp.data.windows import load_windows
 from ssp.evaluation.benchmark import measure_metrics
 from ssp.models.ssp.decoder import DecoderConfig
 from ssp.models.ssp.fields import ASSOCIATION, LOCALIZATION, FieldMeta
-from ssp.models.ssp.predictor import load_ssp_model
 from ssp.models.ssp.network import NetConfig, SSPNet
+from ssp.models.ssp.predictor import load_ssp_model
 from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet
 from ssp.models.ssp.train import evaluate_decoders, view_masks
 from ssp.models.ssp.train_readout import modelled_errors
