@@ -44,11 +44,14 @@ class KeyFileError(ValueError):
 
 
 class AuthError(Exception):
-    """A refused call: ``status`` 401 (no or unknown key) or 403 (scope missing)."""
+    """A refused call: ``status`` 401 (no or unknown key), 403 (scope missing) or 429 (the
+    caller's rate limit; ``retry_after_s`` then says when to come back)."""
 
-    def __init__(self, status: int, message: str, name: str | None = None) -> None:
+    def __init__(self, status: int, message: str, name: str | None = None,
+                 retry_after_s: int | None = None) -> None:
         super().__init__(message)
         self.status, self.message, self.name = status, message, name
+        self.retry_after_s = retry_after_s
 
 
 @dataclass(frozen=True)
@@ -278,6 +281,40 @@ class RateLimiter:
         """0.0 if ``name`` may have ``n`` more agents predicted now, else the seconds to wait."""
         return self._take(name, "agents", self.agents_per_s,
                           max(float(self.min_agent_burst), self.agents_per_s), float(n))
+
+
+def rate_limited(name: str, limit: str, wait_s: float, keys: KeyStore) -> AuthError:
+    """The 429 of caller ``name`` over its ``limit`` bucket, counted by key name."""
+    from app import metrics  # lazily: app.settings imports this module in the launcher,
+    # which must not import prometheus-client (app/__main__.py)
+
+    metrics.RATE_LIMITED.labels(key=metric_name(name, keys.names), limit=limit).inc()
+    retry = max(1, math.ceil(wait_s))
+    return AuthError(429, f"rate limit of {name!r} reached ({limit} per second): retry in "
+                          f"{retry} s", name, retry)
+
+
+def admit(keys: KeyStore, limiter: RateLimiter, key: str | None, scope: str, where: str
+          ) -> str:
+    """The caller's name if ``key`` may use ``scope`` now, one request taken from its bucket;
+    a refusal is counted and, for 401 / 403, written to the audit log (``where``: the method
+    and route, or the gRPC method). What every front end calls.
+
+    Raises:
+        AuthError: 401, 403 or 429.
+    """
+    from app import metrics
+
+    try:
+        name = keys.authorize(key, scope)
+    except AuthError as e:
+        metrics.AUTH_REFUSED.labels(code=str(e.status)).inc()
+        audit_log.info("key=%s %s status=%d scope=%s", e.name or "-", where, e.status, scope)
+        raise
+    wait = limiter.take_request(name)
+    if wait > 0:
+        raise rate_limited(name, "requests", wait, keys)
+    return name
 
 
 def metric_name(name: str, known: list[str]) -> str:

@@ -15,10 +15,21 @@ from app.limits import MAX_MODES
 from app.oip import InferRequest, OIPError, OutputTensor
 from app.pipeline import PlanError, RequestPlan, ScenePlan, merge_request, plan_scenes
 from app.settings import Settings
-from app.store import SceneNotFound, SceneStore, ServedModel
+from app.store import ModelRegistry, SceneNotFound, SceneStore, ServedModel
 
+SERVER_NAME = "ssp-serve"  # the protocol's server metadata, on every front end
+EXTENSIONS = ["binary_tensor_data", "parameters"]
 # request-level parameters understood here (binary_data_output is the codec's)
 PARAMETERS = ("scene_id", "binary_data_output", "timeout", "priority", "modes")
+
+
+def served_model(registry: ModelRegistry, name: str, version: str | None) -> ServedModel:
+    """The served model (ModelNotFound -> 404, NotReady -> 503); 404 for another version."""
+    model = registry.get(name)
+    if version is not None and version != model.predictor.version:
+        raise OIPError(f"model {name!r} has no version {version!r}; served: "
+                       f"{model.predictor.version!r}", status=404)
+    return model
 
 
 def request_parameters(req: InferRequest, scenes: SceneStore, settings: Settings

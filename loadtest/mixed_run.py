@@ -317,15 +317,6 @@ def markdown(summary: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def update_block(path: Path, name: str, md: str) -> None:
-    begin, end = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
-    text = path.read_text()
-    i, j = text.find(begin), text.find(end)
-    if i < 0 or j < i:
-        raise ValueError(f"{path} has no {begin} ... {end} block")
-    path.write_text(text[: i + len(begin)] + "\n" + md.rstrip() + "\n" + text[j:])
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--store", type=Path, default=REPO / "model_store")
@@ -402,9 +393,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(md)
     if not args.no_docs:
         if args.soak:
-            update_block(REPO / "docs" / "operations.md", "soak", md)
+            sweep.update_docs(REPO / "docs" / "operations.md", md, "soak")
         else:
-            update_block(REPO / "docs" / "performance.md", "mixed", md)
+            sweep.update_docs(REPO / "docs" / "performance.md", md, "mixed")
     return 0 if summary["verdict"]["passed"] else 1
 
 

@@ -658,13 +658,15 @@ def render_summary(summary: dict[str, Any], tables: dict[str, dict[int, PointSta
     return "\n".join(lines)
 
 
-def update_docs(path: Path, md: str) -> None:
-    """Replace the text between the loadtest markers of ``path`` with ``md``."""
+def update_docs(path: Path, md: str, block: str = "loadtest") -> None:
+    """Replace the text between the ``<!-- {block}:begin -->`` and ``<!-- {block}:end -->``
+    markers of ``path`` with ``md``."""
+    begin, end = f"<!-- {block}:begin -->", f"<!-- {block}:end -->"
     text = path.read_text()
-    i, j = text.find(BEGIN), text.find(END)
+    i, j = text.find(begin), text.find(end)
     if i < 0 or j < i:
-        raise ValueError(f"{path} has no {BEGIN} ... {END} block")
-    path.write_text(text[: i + len(BEGIN)] + "\n" + md.rstrip() + "\n" + text[j:])
+        raise ValueError(f"{path} has no {begin} ... {end} block")
+    path.write_text(text[: i + len(begin)] + "\n" + md.rstrip() + "\n" + text[j:])
     log.info("updated %s", path)
 
 

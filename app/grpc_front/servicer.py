@@ -19,20 +19,15 @@ from tritonclient.grpc import service_pb2 as pb
 from tritonclient.grpc import service_pb2_grpc as pb_grpc
 
 from app import metrics, oip_tracks, tracing
-from app.auth import AuthError, metric_name, presented_key
+from app.auth import AuthError, admit, presented_key, rate_limited
 from app.batching import QueueFull
 from app.errors import service_error
 from app.grpc_front.codec import decode_request, encode_response
-from app.inference import infer_outputs, plan_infer
-from app.oip import OIPError
+from app.inference import EXTENSIONS, SERVER_NAME, infer_outputs, plan_infer, served_model
 from app.serving import run_plan
 from app.store import NotReady
 
 log = logging.getLogger(__name__)
-audit_log = logging.getLogger("app.audit")
-
-SERVER_NAME = "ssp-serve"
-EXTENSIONS = ["binary_tensor_data", "parameters"]
 CODES = {400: grpc.StatusCode.INVALID_ARGUMENT, 401: grpc.StatusCode.UNAUTHENTICATED,
          403: grpc.StatusCode.PERMISSION_DENIED, 404: grpc.StatusCode.NOT_FOUND,
          413: grpc.StatusCode.RESOURCE_EXHAUSTED, 429: grpc.StatusCode.RESOURCE_EXHAUSTED,
@@ -69,28 +64,12 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
         md = {k.lower(): v for k, v in context.invocation_metadata() or ()}
         key = presented_key(md.get("authorization"), md.get("x-api-key"))
         try:
-            name = self.state.keys.authorize(key, scope)
+            return admit(self.state.keys, self.state.limiter, key, scope, f"grpc {method}")
         except AuthError as e:
-            metrics.AUTH_REFUSED.labels(code=str(e.status)).inc()
-            audit_log.info("key=%s grpc %s status=%d scope=%s", e.name or "-", method,
-                           e.status, scope)
             raise _Refused(e.status, e.message) from None
-        self._limit(name, self.state.limiter.take_request(name), "requests")
-        return name
-
-    def _limit(self, name: str, wait_s: float, limit: str) -> None:
-        if wait_s > 0:
-            metrics.RATE_LIMITED.labels(key=metric_name(name, self.state.keys.names),
-                                        limit=limit).inc()
-            raise _Refused(429, f"rate limit of {name!r} reached ({limit} per second): retry "
-                                f"in {max(1, round(wait_s + 0.5))} s")
 
     def _model(self, name: str, version: str) -> Any:
-        model = self.state.registry.get(name)  # ModelNotFound, NotReady
-        if version and version != model.predictor.version:
-            raise OIPError(f"model {name!r} has no version {version!r}; served: "
-                           f"{model.predictor.version!r}", status=404)
-        return model
+        return served_model(self.state.registry, name, version or None)
 
     # -- methods -----------------------------------------------------------------------------
 
@@ -154,7 +133,10 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
             req = await asyncio.to_thread(decode_request, request)
             plan, timeout_s = await asyncio.to_thread(plan_infer, req, model, st.scenes,
                                                       st.settings)
-            self._limit(name, st.limiter.take_agents(name, plan.agent_count), "agents")
+            wait = st.limiter.take_agents(name, plan.agent_count)
+            if wait > 0:
+                e = rate_limited(name, "agents", wait, st.keys)
+                raise _Refused(e.status, e.message)
             t_planned = time.perf_counter()
             result = await run_plan(model, plan, timeout_s)
             t_merge = time.perf_counter()

@@ -22,20 +22,18 @@ from app import oip, oip_tracks
 from app.access import charge_agents, require
 from app.batching import JobResult
 from app.dependencies import RegistryDep, ScenesDep, SettingsDep
-from app.inference import infer_outputs, plan_infer
+from app.inference import EXTENSIONS, SERVER_NAME, infer_outputs, plan_infer, served_model
 from app.middleware import AGENTS_KEY, T0_KEY
 from app.oip import OIPError
 from app.pipeline import RequestPlan
 from app.serving import run_plan
 from app.settings import Settings
-from app.store import ModelRegistry, SceneStore, ServedModel
+from app.store import SceneStore, ServedModel
 from app.tracing import stage_spans
 
 router = APIRouter(prefix="/v2", tags=["v2 (Open Inference Protocol)"])
 _READ, _PREDICT = Depends(require("read")), Depends(require("predict"))  # /v2/health/*: open
 
-SERVER_NAME = "ssp-serve"
-EXTENSIONS = ["binary_tensor_data", "parameters"]
 
 _ERR = {"content": {"application/json": {"example": {"error": "..."}}}}
 _ERRORS: dict[int | str, dict[str, Any]] = {
@@ -63,15 +61,6 @@ _INFER_DOC = {"requestBody": {"required": True, "content": {
         "with parameters.binary_data_size, raw little-endian, in order")}}}}}
 
 
-def _served(registry: ModelRegistry, name: str, version: str | None) -> ServedModel:
-    """The served model (ModelNotFound -> 404, NotReady -> 503); 404 for another version."""
-    model = registry.get(name)
-    if version is not None and version != model.predictor.version:
-        raise OIPError(f"model {name!r} has no version {version!r}; served: "
-                       f"{model.predictor.version!r}", status=404)
-    return model
-
-
 @router.get("/health/live", summary="Liveness (200 while the process answers)")
 async def live() -> dict[str, bool]:
     return {"live": True}
@@ -97,7 +86,7 @@ async def server_metadata(request: Request) -> dict[str, Any]:
 @router.get("/models/{name}/versions/{version}", responses=_ERRORS, dependencies=[_READ],
             summary="Model metadata, for the model's version")
 async def model_metadata(name: str, request: Request, registry: RegistryDep) -> dict[str, Any]:
-    model = _served(registry, name, request.path_params.get("version"))
+    model = served_model(registry, name, request.path_params.get("version"))
     return oip_tracks.model_metadata(model)
 
 
@@ -106,7 +95,7 @@ async def model_metadata(name: str, request: Request, registry: RegistryDep) -> 
 @router.get("/models/{name}/versions/{version}/ready", responses=_ERRORS, dependencies=[_READ],
             summary="Model readiness, for the model's version")
 async def model_ready(name: str, request: Request, registry: RegistryDep) -> dict[str, Any]:
-    model = _served(registry, name, request.path_params.get("version"))
+    model = served_model(registry, name, request.path_params.get("version"))
     return {"name": model.name, "ready": True}
 
 
@@ -129,7 +118,7 @@ async def infer(name: str, request: Request, registry: RegistryDep, scenes: Scen
     extension
     (``Inference-Header-Content-Length``). Errors: ``{"error": "..."}`` naming the input or
     parameter."""
-    model = _served(registry, name, request.path_params.get("version"))
+    model = served_model(registry, name, request.path_params.get("version"))
     body = await request.body()
     req, plan, timeout_s = await run_in_threadpool(_prepare, body, request.headers, model,
                                                    scenes, settings)

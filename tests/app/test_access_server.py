@@ -140,7 +140,9 @@ def test_audit_lines_name_the_key_never_the_key_itself(keyed) -> None:
 def test_sighup_and_reload_read_the_key_file_again(keyed) -> None:
     ops = {"X-API-Key": KEYS["ops"][1]}
     write_keys(keyed.keys, {**KEYS, "late": ("read", "k-late-0a0a")})
-    assert call(keyed, "GET", "/v1/models", None, {"X-API-Key": "k-late-0a0a"}).status_code == 401
+    # SIGHUP's default action ends the process: still serving after it means the handler ran
+    # (the file is also looked at again within 5 s of a change, so the new key alone cannot
+    # tell the two apart)
     keyed.proc.send_signal(signal.SIGHUP)
     for _ in range(50):
         r = call(keyed, "GET", "/v1/models", None, {"X-API-Key": "k-late-0a0a"})
