@@ -10,6 +10,7 @@ walking reach), and every scene's answer must equal the same request's answer se
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Iterator
@@ -32,6 +33,7 @@ STORE = Path(__file__).resolve().parents[2] / "model_store"
 MODELS = ["ssp-all", "ssp-i4-eth", "slstm-all"]  # read-out, fields (+ semantics), Social-LSTM
 SCENE_IDS = ["eth", "hotel", "students", "zara"]
 TOL_M = 1e-4
+V2 = "_binary_v2"  # marks a generated body to be sent as a binary /v2 infer
 ROUND_M = 1e-4  # the answer's positions are rounded to 0.1 mm: one step may flip
 # Confidences and covariances: the float32 network's outputs over batches of other sizes and
 # compositions. The field models' confidence (the association field's value, printed to 4
@@ -113,7 +115,42 @@ def requests(draw: st.DrawFn, centres: dict[str, tuple[float, float]],
     agents_n = sum(len(sc["agents"]) for sc in scenes)
     if k_max and draw(st.booleans()):
         body["modes"] = draw(st.integers(1, max(1, min(k_max, MAX_MODE_ROWS // agents_n))))
+    if draw(st.integers(0, 3)) == 0:  # a quarter on the binary /v2 path: its first scene
+        body = {"model": model, "scenes": scenes[:1], V2: True}
     return body
+
+
+def v2_request(body: dict) -> tuple[str, bytes, dict[str, str]]:
+    """The binary ``/v2`` form of a one-scene body: positions FP32 ``[N, 8, 2]``, NaN before
+    a short track (timestamps left out), ``scene_id`` as a parameter, JSON outputs."""
+    (scene,) = body["scenes"]
+    pos = np.full((len(scene["agents"]), 8, 2), np.nan, "<f4")
+    for i, a in enumerate(scene["agents"]):
+        p = np.asarray(a["positions"][-8:], "<f4")
+        pos[i, 8 - len(p):] = p
+    blob = pos.tobytes()
+    params: dict[str, Any] = {"binary_data_output": False}
+    if scene.get("scene_id"):
+        params["scene_id"] = scene["scene_id"]
+    head = json.dumps({"inputs": [{"name": "positions", "datatype": "FP32",
+                                   "shape": list(pos.shape),
+                                   "parameters": {"binary_data_size": len(blob)}}],
+                       "parameters": params}).encode()
+    return (f"/v2/models/{body['model']}/infer", head + blob,
+            {"content-type": "application/octet-stream",
+             "Inference-Header-Content-Length": str(len(head))})
+
+
+def send(client: TestClient, body: dict) -> Any:
+    """``POST /predict``, or the binary ``/v2`` infer of a body marked for it."""
+    if body.get(V2):
+        url, data, headers = v2_request(body)
+        return client.post(url, content=data, headers=headers)
+    return client.post("/predict", json=body)
+
+
+def v2_outputs(answer: dict) -> dict[str, np.ndarray]:
+    return {o["name"]: np.asarray(o["data"]).reshape(o["shape"]) for o in answer["outputs"]}
 
 
 def post_all_at_once(client: TestClient, bodies: list[dict]) -> list[Any]:
@@ -124,7 +161,7 @@ def post_all_at_once(client: TestClient, bodies: list[dict]) -> list[Any]:
     with ExitStack() as held, ThreadPoolExecutor(len(bodies)) as pool:
         for b in batchers:
             held.enter_context(b.paused())
-        futs = [pool.submit(client.post, "/predict", json=body) for body in bodies]
+        futs = [pool.submit(send, client, body) for body in bodies]
         deadline = time.monotonic() + 60
         while sum(b.depth for b in batchers) < len(bodies) and time.monotonic() < deadline:
             if any(f.done() for f in futs):  # refused before the queue: no need to wait
@@ -168,19 +205,31 @@ def assert_same_scenes(got: dict, alone: dict) -> None:
             if aa["covariance"] is None:
                 assert ag["covariance"] is None
             else:
-                np.testing.assert_allclose(ag["covariance"], aa["covariance"], atol=TOL_COV,
-                                           rtol=TOL_COV_REL)
+                want = np.asarray(aa["covariance"])  # off-diagonals: relative to the variances
+                np.testing.assert_allclose(ag["covariance"], want, rtol=0,
+                                           atol=TOL_COV + TOL_COV_REL * np.abs(want).max())
 
 
 def check_mixed(client: TestClient, bodies: list[dict]) -> None:
     responses = post_all_at_once(client, bodies)
     for body, r in zip(bodies, responses, strict=True):
         assert r.status_code == 200, r.text[:500]
-        assert_every_agent_answered(body, r.json())
+        if body.get(V2):
+            got = v2_outputs(r.json())
+            n = len(body["scenes"][0]["agents"])
+            assert got["positions"].shape == (n, 12, 2) and np.isfinite(got["positions"]).all()
+        else:
+            assert_every_agent_answered(body, r.json())
     for body, r in zip(bodies, responses, strict=True):
-        alone = client.post("/predict", json=body)
+        alone = send(client, body)
         assert alone.status_code == 200
-        assert_same_scenes(r.json(), alone.json())
+        if body.get(V2):  # float32 answers: 1e-4 m and one float32 step at these coordinates
+            got, want = v2_outputs(r.json()), v2_outputs(alone.json())
+            np.testing.assert_allclose(got["positions"], want["positions"], atol=TOL_M + 5e-5,
+                                       rtol=0)
+            np.testing.assert_array_equal(got["fallback"], want["fallback"])
+        else:
+            assert_same_scenes(r.json(), alone.json())
 
 
 def _walker(i: int, x: float, y: float, n: int = 8) -> dict:
