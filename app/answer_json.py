@@ -9,8 +9,8 @@ written as one list and cut at ``","`` (:func:`_id_texts`), and the ``source`` a
 each agent are one of a few texts, written once per distinct reason (:func:`_tails`). The text is
 the one ``orjson.dumps`` gives for the same list of per-agent dicts of numpy rows
 (``tests/app/test_answer_json.py`` and ``tests/app/test_lean.py`` compare them byte for byte):
-keys ``id``, ``positions``, ``confidence``, ``covariance``, (``modes`` when asked), ``source``,
-``reason`` in that order,
+keys ``id``, ``positions``, ``confidence``, ``covariance`` (those the request's ``outputs``
+hold), (``modes`` when asked), ``source``, ``reason`` in that order,
 then ``warnings`` for an agent that has any (:mod:`app.plausibility`). Ids are written as sent:
 a string, or an integer.
 """
@@ -72,43 +72,53 @@ def _tails(reasons: list[str | None], next_: bytes,
     return tails
 
 
-def agents_json(ids: list[str | int], positions: np.ndarray, confidence: np.ndarray,
+def agents_json(ids: list[str | int], positions: np.ndarray, confidence: np.ndarray | None,
                 covariance: np.ndarray | None, reasons: list[str | None],
                 warnings: list[list[dict[str, Any]]] | None = None,
-                modes: list[bytes] | None = None) -> bytes:
+                modes: list[bytes] | None = None, covariance_key: bool = True) -> bytes:
     """The JSON array of the agents of one scene.
 
     Args:
         ids: ``N >= 1`` agent ids (strings or integers, written as sent), in request order.
         positions: ``[N, T, 2]`` metres (float64, as sent: rounded).
-        confidence: ``[N, T]`` in [0, 1].
-        covariance: ``[N, T, 3]`` m^2 (float32), or None (``"covariance": null``).
+        confidence: ``[N, T]`` in [0, 1], or None (no ``"confidence"`` key: not asked for).
+        covariance: ``[N, T, 3]`` m^2 (float32), or None: ``"covariance": null`` (a model
+            without uncertainty), or no ``"covariance"`` key when ``covariance_key`` is False
+            (not asked for).
         reasons: per agent, the fallback's reason (``source: "fallback"``) or None
             (``source: "model"``).
         warnings: None, or per agent a list of ``{"type", "msg"}`` (an empty list writes no
             ``"warnings"`` key: the agent's text is then what it is without warnings).
         modes: None, or per agent the JSON text of its ``modes`` list
-            (:func:`app.modes.modes_json`), written after ``covariance`` (which it needs).
+            (:func:`app.modes.modes_json`), written after ``covariance``.
     """
     n = len(ids)
     if n == 0:
         return b"[]"
-    pos, conf = _rows3(positions), _rows2(confidence)
-    cov = None if covariance is None else _rows3(covariance)
-    if not len(pos) == len(conf) == len(reasons) == n or (cov is not None and len(cov) != n) \
+    rows = {"positions": _rows3(positions),
+            "confidence": None if confidence is None else _rows2(confidence),
+            "covariance": None if covariance is None else _rows3(covariance), "modes": modes}
+    if any(r is not None and len(r) != n for r in rows.values()) or len(reasons) != n \
             or (warnings is not None and len(warnings) != n):
-        raise ValueError(f"agents_json: {n} ids but rows {len(pos)}, {len(conf)}")
+        raise ValueError(f"agents_json: {n} ids but rows "
+                         f"{ {k: len(r) for k, r in rows.items() if r is not None} }")
     id_texts, q = _id_texts(ids)
-    next_ = b'},{"id":' + q
-    head = (id_texts, repeat(q + b',"positions":[['), pos, repeat(b']],"confidence":['), conf)
-    tails = _tails(reasons, next_, warnings)
-    if cov is None:
-        pieces = zip(*head, repeat(b'],"covariance":null,"source":'), tails)
-    elif modes is not None:
-        if len(modes) != n:
-            raise ValueError(f"agents_json: {n} ids but {len(modes)} modes")
-        pieces = zip(*head, repeat(b'],"covariance":[['), cov, repeat(b']],"modes":'), modes,
-                     repeat(b',"source":'), tails)
-    else:
-        pieces = zip(*head, repeat(b'],"covariance":[['), cov, repeat(b']],"source":'), tails)
-    return b"".join(chain((b'[{"id":' + q,), chain.from_iterable(pieces)))
+    # per agent: id, then constant texts alternating with the agent's row of each output
+    cols: list[Any] = [id_texts]
+    const = q + b',"positions":[['
+    cols += [repeat(const), rows["positions"]]
+    const = b"]]"
+    if rows["confidence"] is not None:
+        cols += [repeat(const + b',"confidence":['), rows["confidence"]]
+        const = b"]"
+    if rows["covariance"] is not None:
+        cols += [repeat(const + b',"covariance":[['), rows["covariance"]]
+        const = b"]]"
+    elif covariance_key:
+        const += b',"covariance":null'
+    if modes is not None:
+        cols += [repeat(const + b',"modes":'), modes]
+        const = b""
+    cols += [repeat(const + b',"source":'), _tails(reasons, b'},{"id":' + q, warnings)]
+    return b"".join(chain((b'[{"id":' + q,), chain.from_iterable(
+        zip(*cols, strict=False))))  # the repeats are endless

@@ -16,6 +16,7 @@ from app.oip import InferRequest, OIPError, OutputTensor
 from app.pipeline import PlanError, RequestPlan, ScenePlan, merge_request, plan_scenes
 from app.settings import Settings
 from app.store import ModelRegistry, SceneNotFound, SceneStore, ServedModel
+from ssp.contracts.predictor import ALL_OUTPUTS
 
 SERVER_NAME = "ssp-serve"  # the protocol's server metadata, on every front end
 EXTENSIONS = ["binary_tensor_data", "parameters"]
@@ -89,12 +90,21 @@ def plan_infer(req: InferRequest, model: ServedModel, scenes: SceneStore, settin
     sp = ScenePlan(bundle.scene_id if bundle else None, oip_tracks.row_ids(len(hist.tracks_m)),
                    hist)
     try:
-        plan = plan_scenes([sp], model, [bundle], settings, modes)
+        plan = plan_scenes([sp], model, [bundle], settings, modes,
+                           outputs=_computed_outputs(req))
     except PlanError as e:
         field = {"scene_id": "parameters.scene_id", "modes": "parameters.modes"}.get(
             str(e.errors[0]["loc"][-1]), "input 'positions'")
         raise OIPError(f"{field}: {e}") from None
     return plan, timeout_s
+
+
+def _computed_outputs(req: InferRequest) -> frozenset[str]:
+    """What the predictor computes for the request's outputs: positions always (the fallback
+    flags need them), confidence and covariance when asked for (all when none are named)."""
+    if req.outputs is None:
+        return ALL_OUTPUTS
+    return frozenset({"positions"} | {r.name for r in req.outputs} & ALL_OUTPUTS)
 
 
 def infer_outputs(req: InferRequest, plan: RequestPlan, result: JobResult, model: ServedModel

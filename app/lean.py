@@ -12,7 +12,8 @@ served all the same. ``tests/app/test_lean.py`` checks both directions.
 The checks, in the order they run (each a set of types, a length or a comparison over an array):
 
 * the body an object with only ``model`` (absent, null or a 1..200 character string),
-  ``modes`` (absent, null or an integer 1..MAX_MODES) and ``scenes`` (a non-empty list); the
+  ``modes`` (absent, null or an integer 1..MAX_MODES), ``outputs`` (absent, null or distinct
+  names of ``OUTPUTS`` holding ``positions``) and ``scenes`` (a non-empty list); the
   counts within the :class:`app.limits.Limits`;
 * each scene an object with only ``scene_id`` (as ``model``) and ``agents`` (a non-empty list);
 * each agent an object with ``id`` and ``positions``, optionally ``timestamps``; ids strings of
@@ -47,8 +48,9 @@ from app.limits import (
     count_errors,
 )
 from app.schemas import PredictRequest
+from ssp.contracts.predictor import ALL_OUTPUTS
 
-_TOP = frozenset({"model", "scenes", "modes"})
+_TOP = frozenset({"model", "scenes", "modes", "outputs"})
 _SCENE = frozenset({"scene_id", "agents"})
 _NUMBER = frozenset({int, float})
 _STR = {str}
@@ -87,6 +89,7 @@ class LeanRequest:
     model: str | None
     scenes: list[LeanScene]
     modes: int | None = None
+    outputs: frozenset[str] = ALL_OUTPUTS
 
     def counts(self) -> list[int]:
         """Agents per scene."""
@@ -238,6 +241,9 @@ def _parse(raw: bytes, limits: Limits) -> LeanRequest | None:
         return None
     if modes is not None and not (type(modes) is int and 1 <= modes <= MAX_MODES):
         return None
+    outputs = _outputs(doc.get("outputs"))
+    if outputs is None:
+        return None
     if set(map(type, scenes)) != {dict}:
         return None
     agents = [s.get("agents") for s in scenes]
@@ -252,7 +258,20 @@ def _parse(raw: bytes, limits: Limits) -> LeanRequest | None:
         if lean is None:
             return None
         out.append(lean)
-    return LeanRequest(model, out, modes)
+    return LeanRequest(model, out, modes, outputs)
+
+
+def _outputs(v: Any) -> frozenset[str] | None:
+    """The ``outputs`` asked for: all when absent or null; a list of distinct names of
+    :data:`ssp.contracts.predictor.OUTPUTS` holding ``positions``; None when invalid."""
+    if v is None:
+        return ALL_OUTPUTS
+    if type(v) is not list or set(map(type, v)) != _STR:
+        return None
+    names = frozenset(v)
+    if len(names) != len(v) or not names <= ALL_OUTPUTS or "positions" not in names:
+        return None
+    return names
 
 
 def from_validated(req: PredictRequest) -> LeanRequest:
@@ -271,4 +290,5 @@ def from_validated(req: PredictRequest) -> LeanRequest:
                  if a.timestamps is not None])
         scenes.append(LeanScene(s.scene_id, [a.id for a in s.agents], flat, lengths, has_t,
                                 times))
-    return LeanRequest(req.model, scenes, req.modes)
+    return LeanRequest(req.model, scenes, req.modes,
+                       ALL_OUTPUTS if req.outputs is None else frozenset(req.outputs))

@@ -190,6 +190,24 @@ class PredictRequest(BaseModel):
                     "most the model's max_modes; GET /v1/models/{name}). Only for models with "
                     f"modes; K x agents of the request at most {MAX_MODE_ROWS}. Absent or null: "
                     "the answer without modes.")
+    outputs: list[Literal["positions", "confidence", "covariance"]] | None = Field(
+        None, description=(
+            "What each agent's answer holds: any of positions, confidence and covariance, "
+            "positions always among them, each once, in any order (the answer keeps its own "
+            "order). Outputs not asked for are neither computed nor sent. Absent or null: all "
+            "three."))
+
+    @field_validator("outputs")
+    @classmethod
+    def _outputs_hold_positions(cls, v: list[str] | None) -> list[str] | None:
+        if v is None:
+            return v
+        twice = sorted({o for o in v if v.count(o) > 1})
+        if twice:
+            raise ValueError(f"{', '.join(map(repr, twice))} is requested more than once")
+        if "positions" not in v:
+            raise ValueError("outputs must hold 'positions'")
+        return v
 
 
 class _AgentShape(TypedDict, total=False):
@@ -205,6 +223,7 @@ class _RequestShape(TypedDict):
     __pydantic_config__ = ConfigDict(extra="ignore")  # type: ignore[misc]
     model: NotRequired[Any]
     modes: NotRequired[Any]
+    outputs: NotRequired[Any]
     scenes: Annotated[list[_SceneShape], Field(fail_fast=True)]
 
 
@@ -264,14 +283,15 @@ class AgentOut(BaseModel):
     id: str | int = Field(description="The agent's id exactly as sent (string or integer).")
     positions: list[tuple[float, float]] = Field(description="pred_steps points, metres, "
                                                              "first one step after 'now'.")
-    confidence: list[float] = Field(description=(
-        "Per step, in [0, 1]. Models with uncertainty (a 'covariance'): the probability that "
+    confidence: list[float] | None = Field(None, description=(
+        "Absent when the request's outputs leave it out. Per step, in [0, 1]. Models with "
+        "uncertainty (a 'covariance'): the probability that "
         "the agent is within 0.5 m of the returned position, from the calibrated covariance. "
         "Field models: the association field's value; 0 where extrapolated."))
     covariance: list[tuple[float, float, float]] | None = Field(None, description=(
         "Per step, the 2-D Gaussian of the position as (sxx, sxy, syy) in m^2, calibrated on "
         "the model's validation files (fallbacks: the calibrated constant-velocity one); null "
-        "for models without uncertainty."))
+        "for models without uncertainty; absent when the request's outputs leave it out."))
     modes: list[ModeOut] | None = Field(None, description=(
         "Only when the request asked for modes (\"modes\": K): K weighted modes, most "
         "probable first, probabilities summing to 1. positions stays the single best "

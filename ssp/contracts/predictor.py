@@ -29,6 +29,10 @@ from ssp.core.tracks import last_two
 
 log = logging.getLogger(__name__)
 
+#: What a prediction can hold per agent and step, in the order answers write them: positions
+#: (always computed), a confidence and a 2-D covariance (what :class:`WindowInput` can leave out).
+OUTPUTS = ("positions", "confidence", "covariance")
+ALL_OUTPUTS = frozenset(OUTPUTS)
 
 
 @dataclass
@@ -43,12 +47,16 @@ class WindowInput:
         semantics: ``[5, size, size]`` multi-label scene mask aligned with ``window`` or None.
         modes: ``K`` weighted modes per agent asked for (0: none, the plain answer); only for
             predictors with modes (``max_modes``).
+        outputs: the :data:`OUTPUTS` asked for (``positions`` always among them); a predictor
+            may leave ``confidence`` or ``covariance_m2`` None in the :class:`WindowOutput`
+            when they are not asked (and modes are not), and so not compute them.
     """
 
     window: Window
     tracks_m: np.ndarray
     semantics: np.ndarray | None = None
     modes: int = 0
+    outputs: frozenset[str] = ALL_OUTPUTS
 
     @functools.cached_property
     def tracks_px(self) -> np.ndarray:
@@ -86,17 +94,18 @@ class WindowOutput:
 
     Attributes:
         positions_m: ``[N, pred_steps, 2]`` metres.
-        confidence: ``[N, pred_steps]`` in [0, 1].
+        confidence: ``[N, pred_steps]`` in [0, 1], or None when the input did not ask for it.
         lost: ``[N]`` bool: the decoder could not chain the agent (positions are then a
             constant-velocity continuation from where the chain broke).
         lost_step: ``[N]`` int, first step without association, -1 if none.
         covariance_m2: ``[N, pred_steps, 3]`` calibrated 2-D Gaussian of each position as
-            ``(xx, xy, yy)`` in m^2, or None for models without uncertainty.
+            ``(xx, xy, yy)`` in m^2, or None for models without uncertainty (and when the input
+            asked for neither it nor the confidence).
         modes: the window's :class:`ModeSet` when its input asked for modes, else None.
     """
 
     positions_m: np.ndarray
-    confidence: np.ndarray
+    confidence: np.ndarray | None
     lost: np.ndarray
     lost_step: np.ndarray
     covariance_m2: np.ndarray | None = None

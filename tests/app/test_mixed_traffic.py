@@ -99,7 +99,7 @@ def agents(draw: st.DrawFn, n: int, centre: tuple[float, float], seed: int) -> l
 def requests(draw: st.DrawFn, centres: dict[str, tuple[float, float]],
              max_modes: dict[str, int] | None = None) -> dict:
     """A /predict body; for a model with modes, half the time with ``"modes": K`` (K x
-    agents within the service's cap)."""
+    agents within the service's cap); a third of the bodies with ``outputs``."""
     model = draw(st.sampled_from(MODELS))
     scenes = []
     for _ in range(draw(st.integers(1, 4))):
@@ -115,6 +115,9 @@ def requests(draw: st.DrawFn, centres: dict[str, tuple[float, float]],
     agents_n = sum(len(sc["agents"]) for sc in scenes)
     if k_max and draw(st.booleans()):
         body["modes"] = draw(st.integers(1, max(1, min(k_max, MAX_MODE_ROWS // agents_n))))
+    if draw(st.integers(0, 2)) == 0:  # a third ask for some outputs only, in any order
+        body["outputs"] = draw(st.permutations(["positions", *draw(st.lists(
+            st.sampled_from(["confidence", "covariance"]), unique=True))]))
     if draw(st.integers(0, 3)) == 0:  # a quarter on the binary /v2 path: its first scene
         body = {"model": model, "scenes": scenes[:1], V2: True}
     return body
@@ -175,10 +178,13 @@ def assert_every_agent_answered(body: dict, answer: dict) -> None:
     """One answer per agent, in order; model or fallback with a reason; finite positions within
     MAX_SPEED_M_S of the agent's last position."""
     step_s = answer["model"]["step_s"]
+    asked = body.get("outputs") or ["positions", "confidence", "covariance"]
+    keys = {"id", "source", "reason", *asked} | ({"modes"} if body.get("modes") else set())
     for scene_in, scene_out in zip(body["scenes"], answer["scenes"], strict=True):
         assert [a["id"] for a in scene_out["agents"]] == [a["id"] for a in scene_in["agents"]]
         for a_in, a_out in zip(scene_in["agents"], scene_out["agents"], strict=True):
             assert a_out["source"] in ("model", "fallback")
+            assert set(a_out) - {"warnings"} == keys
             assert (a_out["reason"] is not None) == (a_out["source"] == "fallback")
             pos = np.asarray(a_out["positions"])
             assert pos.shape == (answer["model"]["pred_steps"], 2)
@@ -195,15 +201,17 @@ def assert_same_scenes(got: dict, alone: dict) -> None:
             assert (ag["id"], ag["source"], ag["reason"]) == (aa["id"], aa["source"], aa["reason"])
             np.testing.assert_allclose(ag["positions"], aa["positions"], atol=TOL_M + ROUND_M,
                                        rtol=0)
-            np.testing.assert_allclose(ag["confidence"], aa["confidence"], atol=TOL_CONFIDENCE,
-                                       rtol=0)
+            assert set(ag) == set(aa)
+            if "confidence" in aa:
+                np.testing.assert_allclose(ag["confidence"], aa["confidence"],
+                                           atol=TOL_CONFIDENCE, rtol=0)
             assert ("modes" in ag) == ("modes" in aa)
             for mg, ma in zip(ag.get("modes", []), aa.get("modes", []), strict=True):
                 np.testing.assert_allclose(mg["probability"], ma["probability"], atol=2e-3)
                 np.testing.assert_allclose(mg["positions"], ma["positions"],
                                            atol=TOL_M + ROUND_M, rtol=0)
-            if aa["covariance"] is None:
-                assert ag["covariance"] is None
+            if aa.get("covariance") is None:
+                assert ag.get("covariance") is None
             else:
                 want = np.asarray(aa["covariance"])  # off-diagonals: relative to the variances
                 np.testing.assert_allclose(ag["covariance"], want, rtol=0,

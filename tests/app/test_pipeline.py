@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from prometheus_client import REGISTRY
 
-from app import pipeline
+from app import plan as planning
 from app.lean import from_validated
 from app.limits import MAX_ERRORS, error
 from app.pipeline import PlanError, ScenePlan, plan_request, plan_scenes
@@ -325,7 +325,7 @@ def test_plan_request_resamples_each_agent_onto_the_models_grid() -> None:
 
 
 def test_budget_left_is_the_limit_less_the_windows_used() -> None:
-    b = pipeline._Budget(5)
+    b = planning._Budget(5)
     assert (b.used, b.left) == (0, 5)
     b.used = 2
     assert b.left == 3

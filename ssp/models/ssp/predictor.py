@@ -33,6 +33,8 @@ from ssp.models.ssp.decoder import STATUS_LOST, DecoderConfig, decode
 from ssp.models.ssp.fields import ASSOCIATION, LOCALIZATION, FieldMeta, encode_observation
 from ssp.models.ssp.raster import rasterize
 
+_UNCERTAINTY = frozenset({"confidence", "covariance"})  # what the covariance is needed for
+
 log = logging.getLogger(__name__)
 
 
@@ -206,10 +208,14 @@ class ReadoutPredictor(TorchScriptPredictor):
         outs: list[WindowOutput] = []
         for i, it in enumerate(items):
             n = len(it.tracks_m)
-            c = model_covariance(cov[i, :n] * res2, it.tracks_m, block)
+            # the calibrated covariance only when it, the confidence or modes are asked for
+            c = conf = None
+            if it.modes or not it.outputs.isdisjoint(_UNCERTAINTY):
+                c = model_covariance(cov[i, :n] * res2, it.tracks_m, block)
+                if it.modes or "confidence" in it.outputs:
+                    conf = within_radius(c)
             outs.append(WindowOutput(
-                positions_m=it.window.pixel_to_world(pos[i, :n]),
-                confidence=within_radius(c),
+                positions_m=it.window.pixel_to_world(pos[i, :n]), confidence=conf,
                 lost=np.zeros(n, bool), lost_step=np.full(n, -1, np.int64), covariance_m2=c))
         return outs
 
