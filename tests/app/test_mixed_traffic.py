@@ -1,7 +1,8 @@
 """Mixed traffic through the real service and its batchers (hypothesis): concurrent requests of
-1-4 scenes x 1-300 agents, 1-8 points, timestamps with gaps and other rates, standing agents,
-scene ids of the store's bundles or none, over the three model kinds the store ships (agent
-read-out, the paper's fields, Social-LSTM).
+1-4 scenes x 1-300 agents (JSON /predict, some with only some outputs; a quarter as one-scene
+infers over binary /v2 or gRPC), 1-8 points, timestamps with gaps and other rates, standing
+agents, scene ids of the store's bundles or none, over the three model kinds the store ships
+(agent read-out, the paper's fields, Social-LSTM).
 
 Every request of an example is held in its model's queue until all are in, so they share
 batches; then every agent must be answered (model, or fallback with its reason; finite, within
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import socket
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -33,7 +35,7 @@ STORE = Path(__file__).resolve().parents[2] / "model_store"
 MODELS = ["ssp-all", "ssp-i4-eth", "slstm-all"]  # read-out, fields (+ semantics), Social-LSTM
 SCENE_IDS = ["eth", "hotel", "students", "zara"]
 TOL_M = 1e-4
-V2 = "_binary_v2"  # marks a generated body to be sent as a binary /v2 infer
+V2 = "_binary_v2"  # marks a generated body to be sent as an infer: "http" (binary /v2) or "grpc"
 ROUND_M = 1e-4  # the answer's positions are rounded to 0.1 mm: one step may flip
 # Confidences and covariances: the float32 network's outputs over batches of other sizes and
 # compositions. The field models' confidence (the association field's value, printed to 4
@@ -47,7 +49,11 @@ TOL_COV = 1e-6  # m^2, absolute, beside TOL_COV_REL
 
 @pytest.fixture(scope="module")
 def client() -> Iterator[TestClient]:
-    s = make_settings(STORE, load_models=",".join(MODELS), max_agents_per_request=4096)
+    with socket.socket() as sock:  # gRPC served by the same app, in the client's event loop
+        sock.bind(("127.0.0.1", 0))
+        grpc_port = sock.getsockname()[1]
+    s = make_settings(STORE, load_models=",".join(MODELS), max_agents_per_request=4096,
+                      grpc_port=grpc_port)
     with TestClient(create_app(s), raise_server_exceptions=False) as c:
         yield c
 
@@ -118,8 +124,10 @@ def requests(draw: st.DrawFn, centres: dict[str, tuple[float, float]],
     if draw(st.integers(0, 2)) == 0:  # a third ask for some outputs only, in any order
         body["outputs"] = draw(st.permutations(["positions", *draw(st.lists(
             st.sampled_from(["confidence", "covariance"]), unique=True))]))
-    if draw(st.integers(0, 3)) == 0:  # a quarter on the binary /v2 path: its first scene
-        body = {"model": model, "scenes": scenes[:1], V2: True}
+    if draw(st.integers(0, 3)) == 0:  # a quarter as one infer of the first scene: binary
+        # /v2 over HTTP or ModelInfer over gRPC (raw tensors), into the same batches
+        body = {"model": model, "scenes": scenes[:1], V2: draw(st.sampled_from(["http",
+                                                                                "grpc"]))}
     return body
 
 
@@ -144,8 +152,43 @@ def v2_request(body: dict) -> tuple[str, bytes, dict[str, str]]:
              "Inference-Header-Content-Length": str(len(head))})
 
 
+class GrpcAnswer:
+    """A ``ModelInfer`` result in the shape of a ``/v2`` JSON answer (``outputs``)."""
+
+    status_code = 200
+    text = ""
+
+    def __init__(self, result: Any) -> None:
+        self.arrays = {o.name: result.as_numpy(o.name) for o in result.get_response().outputs}
+
+    def json(self) -> dict:
+        return {"outputs": [{"name": k, "shape": list(a.shape), "data": a.ravel().tolist()}
+                            for k, a in self.arrays.items()]}
+
+
+def grpc_infer(client: TestClient, body: dict) -> GrpcAnswer:
+    """The body's one scene as ``ModelInfer`` (tritonclient.grpc, a channel of its own):
+    positions FP32 ``[N, 8, 2]`` as raw input contents, ``scene_id`` as a parameter."""
+    import tritonclient.grpc as tg
+
+    (scene,) = body["scenes"]
+    pos = np.full((len(scene["agents"]), 8, 2), np.nan, np.float32)
+    for i, a in enumerate(scene["agents"]):
+        p = np.asarray(a["positions"][-8:], np.float32)
+        pos[i, 8 - len(p):] = p
+    tensor = tg.InferInput("positions", list(pos.shape), "FP32")
+    tensor.set_data_from_numpy(pos)
+    params = {"scene_id": scene["scene_id"]} if scene.get("scene_id") else None
+    target = f"127.0.0.1:{client.app.state.settings.grpc_port}"
+    with tg.InferenceServerClient(target) as c:
+        return GrpcAnswer(c.infer(body["model"], [tensor], parameters=params,
+                                  client_timeout=120))
+
+
 def send(client: TestClient, body: dict) -> Any:
-    """``POST /predict``, or the binary ``/v2`` infer of a body marked for it."""
+    """``POST /predict``, or the binary ``/v2`` or gRPC infer of a body marked for it."""
+    if body.get(V2) == "grpc":
+        return grpc_infer(client, body)
     if body.get(V2):
         url, data, headers = v2_request(body)
         return client.post(url, content=data, headers=headers)
