@@ -9,8 +9,10 @@ port 0, as ``loadtest/added_latency.py``) with ``--models``, builds a seeded poo
 ``--pool`` requests and runs ``--users`` threads, each over its own keep-alive connection,
 sending random requests of the pool back to back for ``--duration-s`` seconds. The pool:
 
-* a ``--binary-share`` (a quarter) of the requests are binary ``POST /v2/models/{m}/infer``
-  (one scene; positions FP32, every output binary) for the SSP models of ``--models``;
+* a ``--binary-share`` (an eighth) of the requests are binary ``POST /v2/models/{m}/infer``
+  (one scene; positions FP32, every output binary) and a ``--grpc-share`` (an eighth) gRPC
+  ``ModelInfer`` calls (one scene; raw tensors, over one channel per user) for the SSP models
+  of ``--models`` (``loadtest/mixed_pool.py``);
 * the rest are ``POST /predict`` for any model of ``--models``, with 1-4 scenes;
 * every scene's agent count is log-uniform in 1..``--max-agents`` (1024): real ETH/UCY tracks
   in a 19 m box (``loadtest/payloads.py``), each scene at its own place.
@@ -20,7 +22,7 @@ the only pass). Latency per request (client side, ms) is reported as p50 / p95 /
 band of its total agent count (the service's ``agents`` label). Then ``--samples`` requests
 answered during the run are sent again alone, one at a time, and each answer compared with the
 one it got in the mix: positions within 1e-4 m plus the answer's own precision (JSON: rounded
-to 0.1 mm, so one more step; binary: float32, one float32 step), the same sources. With
+to 0.1 mm, so one more step; binary and gRPC: float32, one float32 step), the same sources. With
 ``--soak`` the server's resident memory is sampled every 5 s; growth is the median of the last
 minute against the median of the first minute after ``--warmup-s`` (requests in the warm-up
 are not counted either).
@@ -39,7 +41,6 @@ import datetime as dt
 import http.client
 import json
 import logging
-import math
 import random
 import shlex
 import sys
@@ -57,8 +58,8 @@ REPO = HERE.parent
 sys.path[:0] = [str(REPO), str(HERE)]
 
 import added_latency  # noqa: E402
-import payloads  # noqa: E402
 import sweep  # noqa: E402
+from mixed_pool import MixedRequest, Transport, answer_arrays, build_pool  # noqa: E402
 
 log = logging.getLogger("mixed_run")
 
@@ -67,19 +68,6 @@ ROUND_M = 1e-4  # JSON positions are rounded to 0.1 mm: the same value may print
 MIN_OK_SHARE = 0.95
 MAX_RSS_GROWTH = 0.10
 RSS_EVERY_S = 5.0
-
-
-@dataclass
-class MixedRequest:
-    """One request of the pool."""
-
-    kind: str  # "json" or "binary"
-    model: str
-    agents: int  # over all scenes
-    scenes: int
-    url: str
-    body: bytes
-    headers: dict[str, str]
 
 
 @dataclass
@@ -101,54 +89,8 @@ class Sampled:
     headers: dict[str, str] = field(default_factory=dict)
 
 
-def log_uniform(rng: random.Random, hi: int) -> int:
-    """An integer in ``1..hi`` whose logarithm is uniform."""
-    return min(hi, max(1, int(math.exp(rng.uniform(0.0, math.log(hi + 1))))))
-
-
-def build_pool(n: int, models: Sequence[str], binary_models: Sequence[str], binary_share: float,
-               max_agents: int, seed: int, windows: tuple[np.ndarray, ...] | None = None
-               ) -> list[MixedRequest]:
-    """``n`` seeded requests (see the module docstring)."""
-    rng = random.Random(seed)
-    pool: list[MixedRequest] = []
-    for k in range(n):
-        if binary_models and rng.random() < binary_share:
-            model = rng.choice(list(binary_models))
-            agents = log_uniform(rng, max_agents)
-            body, hlen = payloads.binary_infer_body(agents, seed=seed + k, windows=windows)
-            pool.append(MixedRequest("binary", model, agents, 1, f"/v2/models/{model}/infer",
-                                     body, {"content-type": "application/octet-stream",
-                                            "Inference-Header-Content-Length": str(hlen)}))
-            continue
-        model = rng.choice(list(models))
-        scenes = []
-        for s in range(rng.randint(1, 4)):
-            count = log_uniform(rng, max_agents)
-            centre = (rng.uniform(-500, 500), rng.uniform(-500, 500))
-            tracks = payloads.build_agents(count, seed=seed + 7919 * k + s, windows=windows,
-                                           centre=centre)
-            scenes.append({"agents": [{"id": str(i), "positions": p}
-                                      for i, p in enumerate(np.round(tracks, 3).tolist())]})
-        body = payloads.encode({"model": model, "scenes": scenes})
-        pool.append(MixedRequest("json", model, sum(len(s["agents"]) for s in scenes),
-                                 len(scenes), "/predict", body,
-                                 {"content-type": "application/json"}))
-    return pool
-
-
-def send(conn: http.client.HTTPConnection, req: MixedRequest
-         ) -> tuple[int, bool, bytes, dict[str, str]]:
-    """``(status, has Retry-After, body, headers)`` of one call."""
-    conn.request("POST", req.url, body=req.body, headers=req.headers)
-    resp = conn.getresponse()
-    data = resp.read()
-    return (resp.status, resp.getheader("Retry-After") is not None, data,
-            {k.lower(): v for k, v in resp.getheaders()})
-
-
 def run_users(port: int, pool: list[MixedRequest], users: int, duration_s: float, samples: int,
-              seed: int) -> tuple[list[Record], dict[int, Sampled], float]:
+              seed: int, grpc_port: int = 0) -> tuple[list[Record], dict[int, Sampled], float]:
     """``users`` threads sending random pool requests back to back for ``duration_s``; the
     records, the first 200 answer of up to ``samples`` distinct pool requests, and the start
     time (``time.perf_counter``)."""
@@ -160,24 +102,22 @@ def run_users(port: int, pool: list[MixedRequest], users: int, duration_s: float
 
     def user(u: int) -> None:
         rng = random.Random(seed * 1000 + u)
-        conn = http.client.HTTPConnection(added_latency.LOOPBACK, port, timeout=120)
+        link = Transport(added_latency.LOOPBACK, port, grpc_port)
         try:
             while time.perf_counter() < t_end:
                 i = rng.randrange(len(pool))
                 t0 = time.perf_counter()
                 try:
-                    status, retry, data, headers = send(conn, pool[i])
+                    status, retry, data, headers = link.send(pool[i])
                 except (OSError, http.client.HTTPException):
                     status, retry, data, headers = 0, False, b"", {}
-                    conn.close()
-                    conn = http.client.HTTPConnection(added_latency.LOOPBACK, port, timeout=120)
                 ms = (time.perf_counter() - t0) * 1e3
                 with lock:
                     records.append(Record(t0 - t_start, i, ms, status, retry, u))
                     if status == 200 and i not in kept and len(kept) < samples:
                         kept[i] = Sampled(i, data, headers)
         finally:
-            conn.close()
+            link.close()
 
     threads = [threading.Thread(target=user, args=(u,), daemon=True) for u in range(users)]
     for t in threads:
@@ -187,49 +127,33 @@ def run_users(port: int, pool: list[MixedRequest], users: int, duration_s: float
     return records, kept, t_start
 
 
-def answer_arrays(req: MixedRequest, body: bytes, headers: dict[str, str]
-                  ) -> tuple[np.ndarray, list[str]]:
-    """``(positions [A, steps, 2], sources)`` of every agent of an answer, in order."""
-    if req.kind == "json":
-        ans = json.loads(body)
-        agents = [a for s in ans["scenes"] for a in s["agents"]]
-        return np.asarray([a["positions"] for a in agents]), [a["source"] for a in agents]
-    from tritonclient.http import InferResult
-
-    hlen = headers.get("inference-header-content-length")
-    res = InferResult.from_response_body(body, header_length=int(hlen) if hlen else None)
-    fallback = res.as_numpy("fallback")
-    sources = ["fallback" if f else "model" for f in fallback.reshape(-1)]
-    return res.as_numpy("positions").astype(np.float64), sources
-
-
-def compare_alone(port: int, pool: list[MixedRequest], kept: dict[int, Sampled]
-                  ) -> dict[str, Any]:
+def compare_alone(port: int, pool: list[MixedRequest], kept: dict[int, Sampled],
+                  grpc_port: int = 0) -> dict[str, Any]:
     """Send each kept request again alone and compare the answers (see the module doc)."""
     worst, mismatches = 0.0, []
-    conn = http.client.HTTPConnection(added_latency.LOOPBACK, port, timeout=120)
+    link = Transport(added_latency.LOOPBACK, port, grpc_port)
     try:
         for i, s in sorted(kept.items()):
             req = pool[i]
-            status, _, data, headers = send(conn, req)
+            status, _, data, headers = link.send(req)
             if status != 200:
                 mismatches.append(f"request {i}: alone answered {status}")
                 continue
             got, got_src = answer_arrays(req, s.body, s.headers)
             want, want_src = answer_arrays(req, data, headers)
             diff = float(np.abs(got - want).max()) if got.size else 0.0
-            if req.kind == "binary":
+            if req.kind == "json":
+                tol = TOL_M + ROUND_M
+            else:  # float32 answers: one float32 step
                 tol = TOL_M + (float(np.spacing(np.float32(np.abs(want).max())))
                                if want.size else 0.0)
-            else:
-                tol = TOL_M + ROUND_M
             worst = max(worst, diff)
             if got.shape != want.shape or diff > tol or got_src != want_src:
                 mismatches.append(f"request {i} ({req.kind}, {req.model}, {req.agents} agents):"
                                   f" max difference {diff:.3g} m, sources equal: "
                                   f"{got_src == want_src}")
     finally:
-        conn.close()
+        link.close()
     return {"compared": len(kept), "max_difference_m": worst, "mismatches": mismatches}
 
 
@@ -297,7 +221,8 @@ def markdown(summary: dict[str, Any]) -> str:
              f"{m['cores']} cores, torch {m['torch']}, commit {m['git_commit']}. "
              f"{summary['users']} users for {summary['duration_s']:.0f} s over a pool of "
              f"{summary['pool']} requests (models {', '.join(summary['models'])}; "
-             f"{summary['binary_requests']} binary /v2, 1-4 scenes per JSON request, agents "
+             f"{summary['binary_requests']} binary /v2, {summary.get('grpc_requests', 0)} gRPC "
+             "ModelInfer, 1-4 scenes per JSON request, agents "
              f"log-uniform 1-{summary['max_agents']} per scene).", "",
              f"**{v['requests']} requests: {v['ok']} answered 200, {v['shed_503']} shed (503 + "
              f"Retry-After), {v['errors']} errors** ({'passed' if v['passed'] else 'FAILED'}); "
@@ -326,7 +251,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup-s", type=float, default=5.0,
                    help="requests started before this are not counted")
     p.add_argument("--pool", type=int, default=200)
-    p.add_argument("--binary-share", type=float, default=0.25)
+    p.add_argument("--binary-share", type=float, default=0.125,
+                   help="share of binary /v2 infers (one scene each)")
+    p.add_argument("--grpc-share", type=float, default=0.125,
+                   help="share of gRPC ModelInfer calls (one scene each)")
     p.add_argument("--max-agents", type=int, default=1024)
     p.add_argument("--samples", type=int, default=100, help="answers compared with alone")
     p.add_argument("--seed", type=int, default=0)
@@ -346,9 +274,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     machine = sweep.machine_info()  # at the start: the commit that runs
     out = args.out or HERE / "results" / (started.strftime("%Y-%m-%d_%H%M%SZ") + "_mixed")
     out.mkdir(parents=True, exist_ok=True)
-    pool = build_pool(args.pool, models, binary, args.binary_share, args.max_agents, args.seed)
+    pool = build_pool(args.pool, models, binary, (args.binary_share, args.grpc_share),
+                      args.max_agents, args.seed)
     rss: list[tuple[float, int]] = []
-    with added_latency.server(args.store, models, out / "service.log") as (proc, port):
+    gport = added_latency.free_port()
+    with added_latency.server(args.store, models, out / "service.log", grpc_port=gport) as (
+            proc, port):
         stop = threading.Event()
         t0 = time.perf_counter()
 
@@ -363,16 +294,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             sampler.start()
         log.info("%d users for %.0f s, pool of %d", args.users, args.duration_s, len(pool))
         records, kept, t_start = run_users(port, pool, args.users, args.duration_s,
-                                           args.samples, args.seed)
+                                           args.samples, args.seed, gport)
         stop.set()
         counted = [r for r in records if r.start_s >= args.warmup_s]
-        comparison = compare_alone(port, pool, {i: s for i, s in kept.items()})
+        comparison = compare_alone(port, pool, {i: s for i, s in kept.items()}, gport)
     summary = {
         "command": f"python loadtest/mixed_run.py {shlex.join(argv or sys.argv[1:])}".strip(),
         "started_utc": started.strftime("%Y-%m-%d %H:%M UTC"), "machine": machine,
         "models": models, "users": args.users, "duration_s": args.duration_s,
         "warmup_s": args.warmup_s, "pool": len(pool), "max_agents": args.max_agents,
         "binary_requests": sum(r.kind == "binary" for r in pool),
+        "grpc_requests": sum(r.kind == "grpc" for r in pool),
         "bands": band_table(counted, pool), "verdict": verdict(counted, comparison),
         "comparison": comparison,
         "rss": rss_growth([(t - (t_start - t0), r) for t, r in rss], args.warmup_s)

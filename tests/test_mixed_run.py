@@ -14,6 +14,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "loadtest"))
 
+import mixed_pool  # noqa: E402
 import mixed_run  # noqa: E402
 import payloads  # noqa: E402
 
@@ -27,7 +28,7 @@ def windows(data_root: Path) -> tuple[np.ndarray, ...]:
 
 def test_log_uniform_counts_cover_the_range_evenly_in_log() -> None:
     rng = random.Random(0)
-    counts = np.array([mixed_run.log_uniform(rng, 1024) for _ in range(20000)])
+    counts = np.array([mixed_pool.log_uniform(rng, 1024) for _ in range(20000)])
     assert counts.min() == 1 and counts.max() <= 1024
     decades = np.histogram(np.log10(counts), bins=[0, 1, 2, 3.01])[0] / len(counts)
     # log-uniform over 1..1025: about a third per decade (the first gets the rounding)
@@ -35,17 +36,25 @@ def test_log_uniform_counts_cover_the_range_evenly_in_log() -> None:
 
 
 def test_the_pool_mixes_scenes_crowds_protocols_and_models(windows) -> None:
-    pool = mixed_run.build_pool(80, ["ssp-all", "slstm-all"], ["ssp-all"], 0.25, 300, seed=1,
-                                windows=windows)
-    assert len(pool) == 80
+    from tritonclient.grpc import service_pb2 as pb
+
+    pool = mixed_pool.build_pool(120, ["ssp-all", "slstm-all"], ["ssp-all"], (0.125, 0.125),
+                                 300, seed=1, windows=windows)
+    assert len(pool) == 120
     binary = [r for r in pool if r.kind == "binary"]
-    assert 10 <= len(binary) <= 30  # about a quarter
+    grpc = [r for r in pool if r.kind == "grpc"]
+    assert 6 <= len(binary) <= 26 and 6 <= len(grpc) <= 26  # about an eighth each
     assert all(r.model == "ssp-all" and r.scenes == 1 and "/v2/models/" in r.url
                for r in binary)
     for r in binary:
         hlen = int(r.headers["Inference-Header-Content-Length"])
         head = json.loads(r.body[:hlen])
         assert head["inputs"][0]["shape"] == [r.agents, 8, 2]
+    for r in grpc:
+        msg = pb.ModelInferRequest.FromString(r.body)
+        assert msg.model_name == r.model == r.url == "ssp-all" and r.scenes == 1
+        assert list(msg.inputs[0].shape) == [r.agents, 8, 2]
+        assert len(msg.raw_input_contents[0]) == r.agents * 8 * 2 * 4
     for r in pool:
         if r.kind != "json":
             continue
@@ -56,13 +65,13 @@ def test_the_pool_mixes_scenes_crowds_protocols_and_models(windows) -> None:
     json_pool = [r for r in pool if r.kind == "json"]
     assert {r.scenes for r in json_pool} == {1, 2, 3, 4}
     assert {r.model for r in json_pool} == {"ssp-all", "slstm-all"}
-    again = mixed_run.build_pool(80, ["ssp-all", "slstm-all"], ["ssp-all"], 0.25, 300, seed=1,
-                                 windows=windows)
+    again = mixed_pool.build_pool(120, ["ssp-all", "slstm-all"], ["ssp-all"], (0.125, 0.125),
+                                  300, seed=1, windows=windows)
     assert [r.body for r in again] == [r.body for r in pool]  # seeded
 
 
-def _req(agents: int) -> mixed_run.MixedRequest:
-    return mixed_run.MixedRequest("json", "m", agents, 1, "/predict", b"", {})
+def _req(agents: int) -> mixed_pool.MixedRequest:
+    return mixed_pool.MixedRequest("json", "m", agents, 1, "/predict", b"", {})
 
 
 def test_band_table_and_verdict_on_synthetic_records() -> None:
@@ -102,7 +111,8 @@ def test_a_short_real_run_answers_everything_and_matches_alone(tmp_path, data_ro
     out = tmp_path / "run"
     code = mixed_run.main(["--models", "ssp-all,slstm-all", "--users", "2", "--duration-s", "4",
                            "--warmup-s", "0", "--pool", "12", "--max-agents", "64",
-                           "--samples", "6", "--no-docs", "--out", str(out)])
+                           "--binary-share", "0.3", "--grpc-share", "0.3",
+                           "--samples", "12", "--no-docs", "--out", str(out)])
     summary = json.loads((out / "summary.json").read_text())
     v, c = summary["verdict"], summary["comparison"]
     assert code == 0, summary
@@ -110,4 +120,6 @@ def test_a_short_real_run_answers_everything_and_matches_alone(tmp_path, data_ro
     assert c["compared"] >= 1 and c["mismatches"] == [] and c["max_difference_m"] <= 1e-4
     rows = (out / "requests.csv").read_text().splitlines()
     assert len(rows) - 1 == v["requests"]
+    kinds = {row.split(",")[2] for row in rows[1:]}
+    assert kinds == {"json", "binary", "grpc"}, kinds  # every protocol answered 200
     assert "errors" in (out / "summary.md").read_text()
