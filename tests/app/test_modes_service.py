@@ -5,71 +5,24 @@ calibration (temperature, per-step factors) and a CV scale mixture in its manife
 
 from __future__ import annotations
 
-import json
-import math
 from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from app_testlib import agent, make_settings
 from fastapi.testclient import TestClient
+from modes_testlib import CV_BLOCK, SCALES, STEPS, base_net, modes_net, write_net
 
 from app.main import create_app
 from ssp.core.calibration import within_radius
-from ssp.core.geometry import RasterSpec
-from ssp.models.ssp.modes import ModesConfig, ModesNet
-from ssp.models.ssp.network import NetConfig
-from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet
-
-TEMP = 1.0
-SCALES = [1.0 + 0.1 * k for k in range(12)]
-CV_BLOCK = {"along": [0.04 * (k + 1) ** 2 for k in range(12)],
-            "across": [0.01 * (k + 1) ** 2 for k in range(12)],
-            "still": [0.02 * (k + 1) ** 2 for k in range(12)], "scales": [2.0] * 12}
-CV_MODES = {"factors": [0.5, 1.0, 4.0], "weights": [0.3, 0.6, 0.1]}
-STEPS = np.arange(1, 13)
-
-
-def _net() -> ModesNet:
-    torch.manual_seed(0)
-    net = ModesNet(NetConfig(variant="ed", enc_channels=8, dec_channels=8), ReadoutConfig(),
-                   ModesConfig(components=3, rank=1))
-    mh = net.mode_head
-    with torch.no_grad():
-        mh.proj.weight.zero_()
-        mh.proj.bias.zero_()
-        mh.proj.bias[:3] = torch.tensor([2.0, 1.0, 0.0])  # logits
-        mh.proj.bias[3::3] = torch.tensor([-1.0, 0.0, 1.0])  # each mode's one coefficient
-        mh.basis.zero_()
-        mh.basis[0, 1::2] = 0.1 * torch.arange(1, 13, dtype=torch.float32)  # across, 0.1 k
-        mh.log_sigma.fill_(math.log(0.2))
-    return net.eval()
-
-
-def _write(store: Path, name: str, module: torch.nn.Module, modes: bool) -> None:
-    d = store / name
-    d.mkdir(parents=True)
-    torch.jit.script(module).save(str(d / "model.pt"))
-    manifest = {"name": name, "version": "0.0.1-test", "kind": "ssp", "readout": "agent",
-                "variant": "ed", "obs_steps": 8, "pred_steps": 12, "step_s": 0.4,
-                "raster": RasterSpec().to_dict(), "uses_semantics": False,
-                "calibration": {"model_scales": [1.0] * 12, "cv": CV_BLOCK}}
-    if modes:
-        manifest["modes"] = {"components": 3, "rank": 1, "cv_modes": CV_MODES,
-                             "calibration": {"temperature": TEMP, "scales": SCALES}}
-    (d / "manifest.json").write_text(json.dumps(manifest))
 
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     store = tmp_path_factory.mktemp("modes_store")
-    net = _net()
-    base = ReadoutNet(net.cfg, net.readout_cfg)
-    base.load_state_dict({k: v for k, v in net.state_dict().items() if k in base.state_dict()})
-    _write(store, "ssp-modes", net, True)
-    _write(store, "ssp-base", base.eval(), False)
+    net = modes_net()
+    write_net(store, "ssp-modes", net, True)
+    write_net(store, "ssp-base", base_net(net), False)
     app = create_app(make_settings(store, load_models="ssp-modes,ssp-base",
                                    default_model="ssp-modes"))
     with TestClient(app, raise_server_exceptions=False) as c:

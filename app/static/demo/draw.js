@@ -134,7 +134,7 @@ export class SceneView {
       ctx.globalAlpha = 1;
     }
     const counts = { observed: 0, predicted: 0, ellipses: 0, gt: 0, fallbacks: 0, offMap: 0,
-      modes: 0 };
+      modes: 0, modeOpacity: [] };
     const k = ellipseScale(opts.ellipse);
     // everything of the scene is drawn inside the map's square only (the window: canvas pixels
     // 0..W from the bottom); what lies beyond it is counted in offMap, not drawn over the edge
@@ -170,6 +170,7 @@ export class SceneView {
           ctx.globalAlpha = Math.max(0.08, Math.min(1, m.probability));
           this._path([now, ...m.positions], COLORS.mode, 1.5);
           counts.modes++;
+          if (counts.modeOpacity.length < 24) counts.modeOpacity.push(ctx.globalAlpha);
         }
       }
       ctx.globalAlpha = 1;
