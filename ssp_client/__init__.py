@@ -72,14 +72,14 @@ class Scene:
 @dataclass
 class AgentPrediction:
     """One agent's future: ``positions`` (metres, the first one step after "now"),
-    ``confidence`` per step in [0, 1], ``source`` ``model`` or ``fallback`` with a
-    ``reason``; ``warnings``: ``{"type", "msg"}`` for input that looks implausible (answered
-    all the same; empty when there is nothing to warn about); ``extra`` holds any other field
-    the server sent (e.g. a covariance)."""
+    ``confidence`` per step in [0, 1] (None when ``outputs`` left it out), ``source`` ``model``
+    or ``fallback`` with a ``reason``; ``warnings``: ``{"type", "msg"}`` for input that looks
+    implausible (answered all the same; empty when there is nothing to warn about); ``extra``
+    holds any other field the server sent (``covariance``, ``modes``)."""
 
     id: AgentId
     positions: list[Point]
-    confidence: list[float]
+    confidence: list[float] | None
     source: str
     reason: str | None
     extra: dict[str, Any] = field(default_factory=dict)
@@ -114,7 +114,7 @@ class Prediction:
         known = {"id", "positions", "confidence", "source", "reason", "warnings"}
         scenes = [ScenePrediction(
             s.get("scene_id"),
-            [AgentPrediction(a["id"], [tuple(p) for p in a["positions"]], a["confidence"],
+            [AgentPrediction(a["id"], [tuple(p) for p in a["positions"]], a.get("confidence"),
                              a["source"], a.get("reason"),
                              {k: v for k, v in a.items() if k not in known},
                              a.get("warnings") or [])
@@ -264,16 +264,25 @@ class SSPClient:
         return self._call("GET", f"/v1/scenes/{scene_id}/map.png")[0]
 
     def predict(self, agents: Sequence[Agent], scene_id: str | None = None,
-                model: str | None = None) -> Prediction:
+                model: str | None = None, modes: int | None = None,
+                outputs: Sequence[str] | None = None) -> Prediction:
         """``POST /predict`` for one scene (see :meth:`predict_scenes`)."""
-        return self.predict_scenes([Scene(agents, scene_id)], model)
+        return self.predict_scenes([Scene(agents, scene_id)], model, modes, outputs)
 
-    def predict_scenes(self, scenes: Sequence[Scene], model: str | None = None) -> Prediction:
+    def predict_scenes(self, scenes: Sequence[Scene], model: str | None = None,
+                       modes: int | None = None, outputs: Sequence[str] | None = None
+                       ) -> Prediction:
         """``POST /predict``: every agent of every scene, one answer each, in order; ``model``
-        by name (default: the server's ``SSP_DEFAULT_MODEL``)."""
+        by name (default: the server's ``SSP_DEFAULT_MODEL``); ``modes``: K weighted modes per
+        agent (in each agent's ``extra["modes"]``); ``outputs``: what each agent's answer
+        holds (``positions`` and any of ``confidence``, ``covariance``; default all)."""
         body: dict[str, Any] = {"scenes": [s.to_json() for s in scenes]}
         if model is not None:
             body["model"] = model
+        if modes is not None:
+            body["modes"] = modes
+        if outputs is not None:
+            body["outputs"] = list(outputs)
         return Prediction.from_json(self._json("POST", "/predict", body))
 
 

@@ -90,6 +90,21 @@ def test_scene_id_timestamps_and_model_by_name(server: str) -> None:
     assert c.model("ssp-sem")["manifest"]["uses_semantics"] is True
 
 
+def test_outputs_through_the_client(server: str) -> None:
+    c = SSPClient(server)
+    walk = [Agent("a", [(1.0 + 0.3 * k, 2.0) for k in range(8)])]
+    full = c.predict(walk).scenes[0].agents[0]
+    lean = c.predict(walk, outputs=["positions"]).scenes[0].agents[0]
+    assert lean.positions == full.positions and lean.confidence is None and lean.extra == {}
+    assert full.confidence is not None and "covariance" in full.extra
+    with pytest.raises(SSPError) as e:
+        c.predict(walk, outputs=["confidence"])
+    assert e.value.status == 422 and "outputs" in str(e.value)
+    with pytest.raises(SSPError) as e:  # the body carries modes: this model has none
+        c.predict(walk, modes=2)
+    assert e.value.status == 422 and "modes" in str(e.value)
+
+
 def test_errors_raise_ssp_error(server: str) -> None:
     c = SSPClient(server)
     with pytest.raises(SSPError) as e:
