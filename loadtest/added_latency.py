@@ -14,6 +14,8 @@ noise falls on every point alike. The first ``--warmup`` rounds are not counted.
 Paths:
 
 * ``SSP JSON``: ``POST /predict`` with ``--ssp``;
+* ``SSP JSON positions``: the same with ``"outputs": ["positions"]`` (no confidence or
+  covariance computed or sent);
 * ``SSP binary``: ``POST /v2/models/{ssp}/infer``, the positions as a binary FP32 tensor and
   every output asked for as binary (the Open Inference Protocol's binary tensor extension);
 * ``SSP gRPC``: ``ModelInfer`` of ``--ssp`` over one gRPC channel (the service's
@@ -25,7 +27,8 @@ Bodies: one scene of real ETH/UCY agents whose positions lie inside a 19 m box (
 window whatever the count; ``loadtest/payloads.py``), the same agents on every path. The time of
 a call is client side, from writing the request to having read the whole response (ms). The
 table: p50 per agent count, the added latency ``p50(max) - p50(min)`` and the ratio
-``p50(max) / p50(min)`` per path, against issue 13's targets (JSON adds at most 8 ms, goal 4;
+``p50(max) / p50(min)`` per path, against issues 13, 25 and 29 (JSON adds at most 8 ms, goal 4;
+JSON with positions only at most 6 ms;
 binary and gRPC at most 3 ms, goal 1.5; SSP faster than Social-LSTM from 256 agents up).
 """
 
@@ -59,11 +62,12 @@ log = logging.getLogger("added_latency")
 
 POINTS = (1, 16, 64, 256, 1024)
 LOOPBACK = "127.0.0.1"
-SSP_JSON, SSP_BINARY, SSP_GRPC, SLSTM_JSON = ("SSP JSON", "SSP binary", "SSP gRPC",
-                                              "Social-LSTM JSON")
-ORDER = (SSP_JSON, SSP_BINARY, SSP_GRPC, SLSTM_JSON)
-# (target, goal) ms, issues 13 and 25
-TARGETS_MS = {SSP_JSON: (8.0, 4.0), SSP_BINARY: (3.0, 1.5), SSP_GRPC: (3.0, 1.5)}
+SSP_JSON, SSP_JSON_POS, SSP_BINARY, SSP_GRPC, SLSTM_JSON = (
+    "SSP JSON", "SSP JSON positions", "SSP binary", "SSP gRPC", "Social-LSTM JSON")
+ORDER = (SSP_JSON, SSP_JSON_POS, SSP_BINARY, SSP_GRPC, SLSTM_JSON)
+# (target, goal) ms, issues 13, 25 and 29
+TARGETS_MS = {SSP_JSON: (8.0, 4.0), SSP_JSON_POS: (6.0, 3.0), SSP_BINARY: (3.0, 1.5),
+              SSP_GRPC: (3.0, 1.5)}
 # ``python -m app`` (app.__main__.main) serving on the inherited socket argv[1]: only uvicorn's
 # bind is replaced (its ``fd``), the rest is the launcher's (settings, timeouts, metrics dir).
 # The socket is rebuilt with its own family (socket.socket(fileno=...): AF_INET), not with
@@ -93,8 +97,10 @@ def build_requests(ssp: str, slstm: str | None, points: Sequence[int],
     out = []
     for n in points:
         js = {"content-type": "application/json"}
-        out.append(Request(SSP_JSON, n, "/predict",
-                           payloads.encode(payloads.request_body(n, ssp, windows=windows)), js))
+        body_json = payloads.request_body(n, ssp, windows=windows)
+        out.append(Request(SSP_JSON, n, "/predict", payloads.encode(body_json), js))
+        out.append(Request(SSP_JSON_POS, n, "/predict",
+                           payloads.encode({**body_json, "outputs": ["positions"]}), js))
         body, hlen = payloads.binary_infer_body(n, windows=windows)
         out.append(Request(SSP_BINARY, n, f"/v2/models/{ssp}/infer", body,
                            {"content-type": "application/octet-stream",

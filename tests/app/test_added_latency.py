@@ -85,10 +85,12 @@ def test_rounds_are_shuffled_interleaved_and_warmup_is_not_counted(monkeypatch) 
 def test_bodies_carry_the_same_agents_on_every_path(pool) -> None:
     reqs = al.build_requests("ssp-all", "slstm-all", [1, 64], pool)
     assert [(r.path, r.agents) for r in reqs] == [
-        (p, n) for n in (1, 64) for p in (al.SSP_JSON, al.SSP_BINARY, al.SSP_GRPC,
-                                          al.SLSTM_JSON)]
-    js, binary, grpc_req, slstm = reqs[4:]
+        (p, n) for n in (1, 64) for p in (al.SSP_JSON, al.SSP_JSON_POS, al.SSP_BINARY,
+                                          al.SSP_GRPC, al.SLSTM_JSON)]
+    js, js_pos, binary, grpc_req, slstm = reqs[5:]
     pos = np.array([a["positions"] for a in orjson.loads(js.body)["scenes"][0]["agents"]])
+    lean = orjson.loads(js_pos.body)
+    assert lean.pop("outputs") == ["positions"] and lean == orjson.loads(js.body)
     hlen = int(binary.headers["Inference-Header-Content-Length"])
     tensor = np.frombuffer(binary.body[hlen:], "<f4").reshape(64, 8, 2)
     np.testing.assert_allclose(tensor, pos, atol=1e-5)
@@ -105,7 +107,8 @@ def test_bodies_carry_the_same_agents_on_every_path(pool) -> None:
 def test_a_short_run_against_python_m_app(model_store: Path, pool, tmp_path: Path) -> None:
     """Three paths (a second synthetic model stands in for Social-LSTM), two counts, 2 calls."""
     s = al.run(model_store, "ssp-all", "ssp-lost", [1, 16], 2, 1, tmp_path / "svc.log", pool)
-    assert set(s["paths"]) == {al.SSP_JSON, al.SSP_BINARY, al.SSP_GRPC, al.SLSTM_JSON}
+    assert set(s["paths"]) == {al.SSP_JSON, al.SSP_JSON_POS, al.SSP_BINARY, al.SSP_GRPC,
+                               al.SLSTM_JSON}
     for p in s["paths"].values():
         assert p["calls"] == 2 and set(p["p50_ms"]) == {1, 16}
         assert all(v > 0 for v in p["p50_ms"].values())
@@ -116,7 +119,7 @@ def test_a_short_run_against_python_m_app(model_store: Path, pool, tmp_path: Pat
 def test_a_missing_peer_is_skipped(model_store: Path, pool, tmp_path: Path) -> None:
     s = al.run(model_store, "ssp-all", "slstm-nowhere", [1, 4], 1, 0, tmp_path / "svc.log",
                pool)
-    assert set(s["paths"]) == {al.SSP_JSON, al.SSP_BINARY, al.SSP_GRPC}
+    assert set(s["paths"]) == {al.SSP_JSON, al.SSP_JSON_POS, al.SSP_BINARY, al.SSP_GRPC}
     assert s["settings"]["slstm"] is None
 
 
