@@ -39,6 +39,28 @@ prometheus-tools:
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
 	  $$SUDO apt-get install -y -qq --no-install-recommends prometheus >/dev/null; }
 
+# The container image (Dockerfile; docs/operations.md, "The image"). `make image` builds it with
+# docker when a daemon answers, else with podman; without a registry for base images the base is
+# made from Debian's packages first (scripts/image_base.sh, cached). `make image-test` runs it as
+# the Kubernetes Deployment does and compares its answers with the checkout's (tools/image/check.py).
+# image-deps: podman, runc and debootstrap, the OS packages, installed when neither a docker
+# daemon nor podman is there, as root or through sudo.
+IMAGE ?= ssp-serve:0.1.0
+.PHONY: image image-test image-deps
+image-deps:
+	@docker info >/dev/null 2>&1 || { command -v podman >/dev/null 2>&1 && \
+	  command -v runc >/dev/null 2>&1 && command -v debootstrap >/dev/null 2>&1; } || { \
+	  SUDO=; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
+	  $$SUDO apt-get install -y -qq --no-install-recommends podman runc debootstrap >/dev/null; }
+
+image: install image-deps
+	$(BIN)/python -m tools.image.build --tag $(IMAGE) $(IMAGE_ARGS)
+
+image-test: image
+	$(BIN)/python -m tools.image.check --tag $(IMAGE) $(IMAGE_TEST_ARGS)
+test: image-test
+
 # The tests in TEST_WORKERS processes (pytest-xdist), each test file in one of them (its module
 # fixtures, e.g. one server for the file, are started once), handed out in the order of
 # collection (tests/conftest.py puts the longest files first); TEST_WORKERS=0: one process.
