@@ -81,9 +81,10 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     try:
         yield
     finally:
+        registry.stop_loading()  # the models not loaded yet stay unloaded
         await stop_grpc(grpc_server, app.state.settings.shutdown_timeout_s)
         if loader is not None:
-            await loader  # a thread cannot be interrupted; loading finishes first
+            await loader  # a thread cannot be interrupted: the model it is loading finishes
         registry.close()
         metrics.mark_process_dead(os.getpid(), app.state.settings.prometheus_multiproc_dir)
 

@@ -117,6 +117,7 @@ class ModelRegistry:
         self.error: str | None = None
         self._lock = threading.Lock()
         self._load_lock = threading.Lock()  # one loading pass at a time (start-up, reloads)
+        self._stopping = threading.Event()  # shutdown: load no further model
         self._stamps: dict[str, tuple[Any, ...]] = {}
         metrics.READY.set(0)
 
@@ -162,6 +163,9 @@ class ModelRegistry:
                 log.info("ready: default model %s (%d more to load)", s.default_model,
                          len(self.pending))
                 for name in list(self.pending):
+                    if self._stopping.is_set():
+                        log.info("shutting down: %d models not loaded", len(self.pending))
+                        return
                     self._load_safely(name)
                 self.complete = True
                 log.info("all models loaded: %s", ", ".join(self.models))
@@ -170,6 +174,12 @@ class ModelRegistry:
                 self.error = f"{type(e).__name__}: {e}"
                 self.pending = []
                 log.error("model loading failed: %s", self.error)
+
+    def stop_loading(self) -> None:
+        """Shutdown: a :meth:`load_all` in progress returns after the model it is loading now
+        (a thread cannot be interrupted) instead of loading every other one first; a SIGTERM
+        soon after start-up then exits in about one model's load time, not all of them."""
+        self._stopping.set()
 
     def _load_safely(self, name: str) -> bool:
         """:meth:`_load_one`, logging instead of raising (a broken extra model must not take

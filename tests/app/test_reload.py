@@ -62,6 +62,36 @@ def test_default_model_is_ready_while_the_others_load(model_store: Path, monkeyp
         assert c.get("/v1/models").json()["loading"] == []
 
 
+def test_shutdown_while_loading_stops_after_the_model_in_progress(model_store: Path,
+                                                                  monkeypatch) -> None:
+    """SIGTERM soon after start-up (the image as PID 1, a pod rolled out): the lifespan's end
+    waits for the model being loaded, not for every other one (issue 26: 18 s in the image)."""
+    loading, stopped = [], threading.Event()
+    real_load, real_stop = ModelRegistry._load_one, ModelRegistry.stop_loading
+
+    def held_others(self: ModelRegistry, name: str) -> None:
+        if name != self.settings.default_model:
+            loading.append(name)
+            assert stopped.wait(20), "shutdown never asked the loader to stop"
+        real_load(self, name)
+
+    def stop(self: ModelRegistry) -> None:
+        real_stop(self)
+        stopped.set()  # only now may the model in progress finish
+
+    monkeypatch.setattr(ModelRegistry, "_load_one", held_others)
+    monkeypatch.setattr(ModelRegistry, "stop_loading", stop)
+    app = create_app(make_settings(model_store, background_load=True, load_models="*"))
+    with TestClient(app, raise_server_exceptions=False) as c:
+        _wait(lambda: c.get("/readyz").status_code == 200)
+        _wait(lambda: len(loading) == 1)
+        t0 = time.monotonic()
+    assert time.monotonic() - t0 < 10
+    registry = app.state.registry
+    assert loading == ["ssp-lost"], "a model was loaded after shutdown began"
+    assert sorted(registry.models) == ["ssp-all", "ssp-lost"] and not registry.complete
+
+
 def test_reload_picks_up_new_changed_and_removed_models(tmp_path: Path, model_store: Path
                                                         ) -> None:
     store = _store(tmp_path, model_store)
