@@ -32,19 +32,22 @@ WORKDIR /src
 COPY pyproject.toml constraints.txt README.md ./
 RUN pip install ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} -c constraints.txt torch \
  && python -c "import torch; assert not torch.version.cuda, 'CUDA torch installed: ' + torch.__version__"
-COPY ssp ./ssp
-COPY app ./app
-COPY ssp_client ./ssp_client
-# The project itself (not editable), then what the service never loads: torch's C++ headers,
-# test binaries and test libraries, pip and setuptools, the test packages' byte code.
-RUN pip install -c constraints.txt . \
+# The other runtime dependencies (pyproject.toml's, no extra), then what the service never
+# loads: torch's C++ headers, test binaries and test libraries, the packages' tests.
+RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" >/tmp/requirements.txt \
+ && pip install -c constraints.txt -r /tmp/requirements.txt \
  && python -c "import torch; assert not torch.version.cuda, 'CUDA torch installed: ' + torch.__version__" \
  && SITE=$(python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])") \
  && rm -rf "$SITE/torch/include" "$SITE/torch/test" "$SITE/torch/share/cmake" \
            "$SITE"/torch/lib/lib*test*.so "$SITE/torch/lib/libbackend_with_compiler.so" \
            "$SITE/torch/lib/libaoti_custom_ops.so" \
  && find "$SITE/torch/bin" -mindepth 1 ! -name torch_shm_manager -exec rm -rf {} + \
- && find "$SITE" -depth -type d -name tests -exec rm -rf {} + \
+ && find "$SITE" -depth -type d -name tests -exec rm -rf {} +
+# The project itself (not editable; a code change rebuilds from here), then pip and setuptools.
+COPY ssp ./ssp
+COPY app ./app
+COPY ssp_client ./ssp_client
+RUN pip install --no-deps -c constraints.txt . \
  && pip uninstall -y -q pip setuptools wheel
 
 # ---- the image: the virtual environment, the models, a non-root user ---------------------

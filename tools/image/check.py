@@ -1,0 +1,309 @@
+"""``make image-test``: run the built image as deploy/k8s/deployment.yaml runs it and check it
+against the checkout.
+
+    python -m tools.image.check [--tag ssp-serve:0.1.0] [--update-docs] [--report FILE]
+
+What the Deployment says is what the container gets: its image (must be ``--tag``), its user
+(``runAsUser:runAsGroup``), a read-only root filesystem, every capability dropped, no privilege
+escalation, a tmpfs on each ``emptyDir`` mount (``/tmp``, the metrics directory
+``PROMETHEUS_MULTIPROC_DIR``), the API keys' folder mounted read-only (here a key file made for
+the test, with one ``predict,read`` key) and its environment; only ``PORT`` and
+``SSP_GRPC_PORT`` are free ports instead (podman runs on the host's network). Then:
+
+1. the startup probe's path (``/readyz``) answers 200: the time from ``run`` is the time to
+   ready (at most ``--ready-limit-s``, 10 s); the liveness path answers, and the readiness
+   probe's gRPC health check says SERVING;
+2. PID 1 is ``python -m app`` as the Deployment's uid, and the root filesystem refuses writes;
+3. a ``/predict`` of four scenes and a binary ``/v2`` infer answer what the same requests to a
+   ``python -m app`` of this checkout answer (``make serve``, the default model only), to 1e-4
+   m; a gRPC ModelInfer answers what the image's ``/v2`` does;
+4. ``/metrics`` counts those requests and ``ssp_ready`` is 1;
+5. the image's ``HEALTHCHECK`` command, run in the container, exits 0;
+6. SIGTERM: the container exits with status 0 within ``--stop-limit-s`` (10 s).
+
+Any failure: exit 1 with the reason and the container's log. The numbers go to ``--report``
+(JSON, default build/image/report.json), with the build's (build/image/build.json) when there;
+``--update-docs`` writes them into docs/operations.md ("The image").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import yaml
+from tritonclient.utils import InferenceServerException
+
+from tools.image import traffic
+from tools.image.engine import Engine, EngineError, detect
+
+REPO = Path(__file__).resolve().parents[2]
+DEPLOYMENT = REPO / "deploy" / "k8s" / "deployment.yaml"
+DOCS = REPO / "docs" / "operations.md"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def deployment() -> tuple[dict, dict]:
+    """(pod spec, the container) of the Deployment."""
+    pod = yaml.safe_load(DEPLOYMENT.read_text())["spec"]["template"]["spec"]
+    (c,) = pod["containers"]
+    return pod, c
+
+
+def run_options(pod: dict, c: dict, env: dict[str, str], keys_dir: Path) -> list[str]:
+    """``run`` options for what the Deployment asks of the container (see module)."""
+    sc, psc = c["securityContext"], pod["securityContext"]
+    if not (sc["readOnlyRootFilesystem"] and psc["runAsNonRoot"]):
+        raise AssertionError("the Deployment must run read-only and non-root")
+    opts = ["--user", f"{psc['runAsUser']}:{psc['runAsGroup']}", "--read-only"]
+    opts += [f"--cap-drop={cap}" for cap in sc["capabilities"]["drop"]]
+    if not sc["allowPrivilegeEscalation"]:
+        opts += ["--security-opt", "no-new-privileges"]
+    volumes = {v["name"]: v for v in pod["volumes"]}
+    for m in c["volumeMounts"]:
+        v = volumes[m["name"]]
+        if "emptyDir" in v:
+            size = v["emptyDir"].get("sizeLimit", "64Mi").replace("Mi", "m")
+            opts += ["--tmpfs", f"{m['mountPath']}:rw,size={size},mode=1777"]
+        elif "secret" in v:
+            opts += ["-v", f"{keys_dir}:{m['mountPath']}:ro"]
+        else:
+            raise AssertionError(f"volume {m['name']}: no stand-in for it in the test")
+    for k, v in env.items():
+        opts += ["-e", f"{k}={v}"]
+    return opts
+
+
+def wait_ready(url: str, limit_s: float, alive) -> float:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < limit_s:
+        if not alive():
+            raise AssertionError(f"{url}: the server exited before it was ready")
+        try:
+            if httpx.get(url, timeout=2).status_code == 200:
+                return time.monotonic() - t0
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    raise AssertionError(f"{url}: not ready within {limit_s:.0f} s")
+
+
+def start_checkout(keys_file: Path, mp_dir: Path) -> tuple[subprocess.Popen, str]:
+    """``python -m app`` of this checkout (``make serve``), the default model only."""
+    port = free_port()
+    env = {**os.environ, "HOST": "127.0.0.1", "PORT": str(port), "SSP_GRPC_PORT": "0",
+           "SSP_LOAD_MODELS": traffic.MODEL, "SSP_API_KEYS_FILE": str(keys_file),
+           "PROMETHEUS_MULTIPROC_DIR": str(mp_dir), "SSP_WORKERS": "1",
+           "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "app"], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return proc, f"127.0.0.1:{port}"
+
+
+def grpc_serving(target: str) -> bool:
+    import grpc
+
+    from app.grpc_front.health import SERVING, encode_status
+
+    with grpc.insecure_channel(target) as ch:
+        check = ch.unary_unary("/grpc.health.v1.Health/Check")
+        return check(b"", timeout=10) == encode_status(SERVING)
+
+
+def metric(text: str, name: str, **labels: str) -> float:
+    from prometheus_client.parser import text_string_to_metric_families
+
+    total = 0.0
+    for fam in text_string_to_metric_families(text):
+        for s in fam.samples:
+            if s.name == name and all(s.labels.get(k) == v for k, v in labels.items()):
+                total += s.value
+    return total
+
+
+def check_image(engine: Engine, name: str, tag: str, a: argparse.Namespace, log) -> dict:
+    pod, c = deployment()
+    if c["image"] != tag:
+        raise AssertionError(f"deploy/k8s runs {c['image']}, this test {tag}")
+    uid = pod["securityContext"]["runAsUser"]
+    env = {e["name"]: str(e["value"]) for e in c["env"]}
+    http_port, grpc_port = free_port(), free_port()
+    env.update(PORT=str(http_port), SSP_GRPC_PORT=str(grpc_port))
+    key = secrets.token_urlsafe(24)
+    headers = {"Authorization": f"Bearer {key}"}
+    out: dict = {"tag": tag, "engine": engine.name, "workers": int(env["SSP_WORKERS"])}
+    with tempfile.TemporaryDirectory(prefix="ssp-image-") as tmp:
+        keys_dir = Path(tmp, "keys")
+        keys_dir.mkdir()
+        keys_file = keys_dir / Path(env["SSP_API_KEYS_FILE"]).name
+        from app.auth import key_digest
+
+        keys_file.write_text(f"image-test predict,read {key_digest(key)}\n")
+        os.chmod(keys_dir, 0o755)
+        keys_file.chmod(0o644)  # the container's uid reads it
+        proc, local = start_checkout(keys_file, Path(tmp, "metrics"))
+        try:
+            wait_ready(f"http://{local}/readyz", 120, lambda: proc.poll() is None)
+            log(f"checkout server ready on {local}")
+            want_predict = traffic.predict_arrays(traffic.predict(f"http://{local}", headers))
+            want_v2 = traffic.v2_binary_infer(local, headers)
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(30)
+
+        opts = run_options(pod, c, env, keys_dir)
+        engine("run", "-d", "--name", name, *engine.run_opts, *opts, tag, timeout=120)
+        base, image = f"http://127.0.0.1:{http_port}", f"127.0.0.1:{http_port}"
+
+        def running() -> bool:
+            r = engine("inspect", "--format", "{{.State.Running}}", name, check=False,
+                       timeout=30)
+            return r.stdout.strip() == "true"
+
+        startup = c["startupProbe"]["httpGet"]["path"]
+        out["ready_s"] = round(wait_ready(base + startup, a.ready_limit_s, running), 2)
+        log(f"image ready in {out['ready_s']} s ({startup})")
+        live = c["livenessProbe"]["httpGet"]["path"]
+        if httpx.get(base + live, timeout=5).status_code != 200:
+            raise AssertionError(f"liveness {live} does not answer 200")
+        # the readiness probe: gRPC health SERVING (each worker answers for itself, and the
+        # second may still be warming up its default model)
+        t_run = time.monotonic() - out["ready_s"]
+        while not grpc_serving(f"127.0.0.1:{grpc_port}"):
+            if time.monotonic() - t_run > a.ready_limit_s:
+                raise AssertionError(f"the readiness probe's gRPC health check is not SERVING "
+                                     f"within {a.ready_limit_s:.0f} s")
+            time.sleep(0.1)
+        out["grpc_ready_s"] = round(time.monotonic() - t_run, 2)
+
+        pid1 = engine("exec", name, "cat", "/proc/1/cmdline", timeout=30).stdout
+        if pid1.split("\0")[:3] != ["python", "-m", "app"]:
+            raise AssertionError(f"PID 1 is {pid1!r}, not python -m app")
+        who = engine("exec", name, "id", "-u", timeout=30).stdout.strip()
+        if who != str(uid):
+            raise AssertionError(f"the container runs as uid {who}, the Deployment says {uid}")
+        if engine("exec", name, "touch", "/srv/ssp/x", check=False, timeout=30).returncode == 0:
+            raise AssertionError("the root filesystem is writable")
+
+        got = traffic.predict_arrays(traffic.predict(base, headers))
+        out["predict_max_diff"] = traffic.compare("/predict", got, want_predict)
+        got_v2 = traffic.v2_binary_infer(image, headers)
+        out["v2_max_diff"] = traffic.compare("/v2 binary infer", got_v2, want_v2)
+        got_grpc = traffic.grpc_infer(f"127.0.0.1:{grpc_port}", headers)
+        out["grpc_max_diff"] = traffic.compare("gRPC ModelInfer", got_grpc, got_v2)
+        log(f"answers match the checkout: /predict {out['predict_max_diff']:.2g}, /v2 "
+            f"{out['v2_max_diff']:.2g}, gRPC vs /v2 {out['grpc_max_diff']:.2g}")
+
+        text = httpx.get(base + "/metrics", timeout=30).text
+        n = metric(text, "ssp_requests_total", endpoint="/predict", code="200")
+        if n < 1 or metric(text, "ssp_ready") < 1:
+            raise AssertionError(f"/metrics: {n:g} /predict counted, ssp_ready "
+                                 f"{metric(text, 'ssp_ready'):g}")
+
+        hc = json.loads(engine("image", "inspect", "--format", "{{json .Config.Healthcheck}}",
+                               tag, timeout=30).stdout)
+        if not hc or hc["Test"][0] != "CMD":
+            raise AssertionError(f"the image's HEALTHCHECK is {hc}")
+        engine("exec", name, *hc["Test"][1:], timeout=30)  # raises when it fails
+        out["all_models_loaded"] = httpx.get(base + "/readyz?all=true",
+                                             timeout=5).status_code == 200
+
+        t0 = time.monotonic()
+        engine("kill", "--signal", "TERM", name, timeout=30)
+        try:
+            status = engine("wait", name, timeout=a.stop_limit_s).stdout.strip()
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"still running {a.stop_limit_s:.0f} s after SIGTERM") from None
+        out["sigterm_exit_s"] = round(time.monotonic() - t0, 2)
+        if status != "0":
+            raise AssertionError(f"exit status {status} after SIGTERM")
+        log(f"SIGTERM: exit 0 in {out['sigterm_exit_s']} s")
+    return out
+
+
+def machine() -> str:
+    cpu = next((line.split(":", 1)[1].strip() for line in
+                Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), "unknown CPU")
+    mem = int(Path("/proc/meminfo").read_text().split()[1]) / 2**20
+    return f"{os.cpu_count()} cores of {cpu}, {mem:.0f} GiB"
+
+
+def docs_block(r: dict) -> str:
+    b = r.get("build") or {}
+    cold = (f"; the Debian base made first in {b['base_made_s']:.0f} s" if b.get("base_made_s")
+            else "")
+    built = (f"built by {b['engine']} from `{b['base']}` in {b['total_s']:.0f} s{cold}"
+             if b else "build not measured")
+    return (f"Measured by `make image-test` on {r['date']} ({r['machine']}, {r['engine']}): "
+            f"image **{r['size_bytes'] / 1e9:.2f} GB** ({built}); **ready {r['ready_s']:.1f} s** "
+            f"after `run` ({r['workers']} workers, as the Deployment); /predict, /v2 and gRPC "
+            f"answers within {max(r['predict_max_diff'], r['v2_max_diff']):.1g} m of the "
+            f"checkout's; **exit 0 {r['sigterm_exit_s']:.1f} s after SIGTERM** (all models "
+            f"loaded by then: {'yes' if r['all_models_loaded'] else 'no'}).")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--tag", default="ssp-serve:0.1.0")
+    p.add_argument("--ready-limit-s", type=float, default=10.0)
+    p.add_argument("--stop-limit-s", type=float, default=10.0)
+    p.add_argument("--report", type=Path, default=REPO / "build" / "image" / "report.json")
+    p.add_argument("--update-docs", action="store_true", help="write docs/operations.md's block")
+    a = p.parse_args(argv)
+
+    def log(msg: str) -> None:
+        print(f"image-test: {msg}", file=sys.stderr, flush=True)
+
+    name = f"ssp-image-test-{os.getpid()}"
+    engine = None
+    try:
+        engine = detect()
+        if not engine.has_image(a.tag):
+            raise EngineError(f"no image {a.tag}: `make image` builds it")
+        load = os.getloadavg()[0]  # what else the machine was doing, for the report
+        r = check_image(engine, name, a.tag, a, log)
+        r["load_before"] = round(load, 2)
+        r["size_bytes"] = engine.image_size(a.tag)
+    except (AssertionError, EngineError, subprocess.TimeoutExpired, OSError, httpx.HTTPError,
+            InferenceServerException) as e:
+        print(f"image-test: FAILED: {e}", file=sys.stderr)
+        if engine is not None:
+            logs = engine("logs", "--tail", "40", name, check=False, timeout=30)
+            print((logs.stdout + logs.stderr).strip(), file=sys.stderr)
+        return 1
+    finally:
+        if engine is not None:
+            engine("rm", "-f", name, check=False, timeout=60)
+    build_json = a.report.parent / "build.json"
+    r.update(machine=machine(), date=time.strftime("%Y-%m-%d", time.gmtime()),
+             build=json.loads(build_json.read_text()) if build_json.is_file() else None)
+    a.report.parent.mkdir(parents=True, exist_ok=True)
+    a.report.write_text(json.dumps(r, indent=1) + "\n")
+    log(f"passed: {r['size_bytes'] / 1e9:.3f} GB, ready {r['ready_s']} s, "
+        f"SIGTERM exit {r['sigterm_exit_s']} s")
+    if a.update_docs:
+        sys.path.insert(0, str(REPO / "loadtest"))
+        from sweep import update_docs
+
+        update_docs(DOCS, docs_block(r), block="image")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
