@@ -89,8 +89,9 @@ def run_options(pod: dict, c: dict, env: dict[str, str], keys_dir: Path) -> list
     return opts
 
 
-def wait_ready(url: str, limit_s: float, alive) -> float:
-    t0 = time.monotonic()
+def wait_ready(url: str, limit_s: float, alive, t0: float | None = None) -> float:
+    """Seconds from ``t0`` (default now) until ``url`` answers 200."""
+    t0 = time.monotonic() if t0 is None else t0
     while time.monotonic() - t0 < limit_s:
         if not alive():
             raise AssertionError(f"{url}: the server exited before it was ready")
@@ -167,6 +168,7 @@ def check_image(engine: Engine, name: str, tag: str, a: argparse.Namespace, log)
             proc.wait(30)
 
         opts = run_options(pod, c, env, keys_dir)
+        t_run = time.monotonic()
         engine("run", "-d", "--name", name, *engine.run_opts, *opts, tag, timeout=120)
         base, image = f"http://127.0.0.1:{http_port}", f"127.0.0.1:{http_port}"
 
@@ -176,14 +178,13 @@ def check_image(engine: Engine, name: str, tag: str, a: argparse.Namespace, log)
             return r.stdout.strip() == "true"
 
         startup = c["startupProbe"]["httpGet"]["path"]
-        out["ready_s"] = round(wait_ready(base + startup, a.ready_limit_s, running), 2)
+        out["ready_s"] = round(wait_ready(base + startup, a.ready_limit_s, running, t_run), 2)
         log(f"image ready in {out['ready_s']} s ({startup})")
         live = c["livenessProbe"]["httpGet"]["path"]
         if httpx.get(base + live, timeout=5).status_code != 200:
             raise AssertionError(f"liveness {live} does not answer 200")
         # the readiness probe: gRPC health SERVING (each worker answers for itself, and the
         # second may still be warming up its default model)
-        t_run = time.monotonic() - out["ready_s"]
         while not grpc_serving(f"127.0.0.1:{grpc_port}"):
             if time.monotonic() - t_run > a.ready_limit_s:
                 raise AssertionError(f"the readiness probe's gRPC health check is not SERVING "
