@@ -1,7 +1,9 @@
 # ssp-serve on Kubernetes (docs/operations.md): the Dockerfile's image, 2 worker processes x 1
 # torch thread on 2 CPUs (the threading rule), read-only root filesystem, metrics added up
 # across the workers in an emptyDir.
-#   docker build -t ssp-serve:0.1.0 . && kubectl apply -k deploy/k8s
+#   make image (or docker build -t ssp-serve:0.1.0 .) && kubectl apply -k deploy/k8s
+# `make image-test` runs that image with this container's user, probes, read-only root
+# filesystem, emptyDirs and environment (docs/operations.md, "The image").
 apiVersion: apps/v1
 kind: Deployment
 metadata:
