@@ -251,11 +251,13 @@ def docs_block(r: dict) -> str:
             else "")
     built = (f"built by {b['engine']} from `{b['base']}` in {b['total_s']:.0f} s{cold}"
              if b else "build not measured")
-    return (f"Measured by `make image-test` on {r['date']} ({r['machine']}, {r['engine']}): "
-            f"image **{r['size_bytes'] / 1e9:.2f} GB** ({built}); **ready {r['ready_s']:.1f} s** "
-            f"after `run` ({r['workers']} workers, as the Deployment); /predict, /v2 and gRPC "
-            f"answers within {max(r['predict_max_diff'], r['v2_max_diff']):.1g} m of the "
-            f"checkout's; **exit 0 {r['sigterm_exit_s']:.1f} s after SIGTERM** (all models "
+    return (f"Measured by `make image-test` on {r['date']}, commit {r['commit']} "
+            f"({r['machine']}, {r['engine']}; load average {r['load_before']:.1f} when it "
+            f"started): image **{r['size_bytes'] / 1e9:.2f} GB** ({built}); **ready "
+            f"{r['ready_s']:.1f} s** after `run`, gRPC health SERVING at {r['grpc_ready_s']:.1f} s "
+            f"({r['workers']} workers, as the Deployment); /predict and /v2 answers the "
+            f"checkout's to {max(r['predict_max_diff'], r['v2_max_diff']):.1g} m (tolerance "
+            f"{traffic.TOL_M:g}); **exit 0 {r['sigterm_exit_s']:.1f} s after SIGTERM** (all models "
             f"loaded by then: {'yes' if r['all_models_loaded'] else 'no'}).")
 
 
@@ -292,7 +294,10 @@ def main(argv: list[str] | None = None) -> int:
         if engine is not None:
             engine("rm", "-f", name, check=False, timeout=60)
     build_json = a.report.parent / "build.json"
-    r.update(machine=machine(), date=time.strftime("%Y-%m-%d", time.gmtime()),
+    commit = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=REPO,
+                            capture_output=True, text=True).stdout.strip()
+    r.update(machine=machine(), date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+             commit=commit or "unknown",
              build=json.loads(build_json.read_text()) if build_json.is_file() else None)
     a.report.parent.mkdir(parents=True, exist_ok=True)
     a.report.write_text(json.dumps(r, indent=1) + "\n")
