@@ -66,6 +66,10 @@ def test_run_options_are_what_the_deployment_asks(tmp_path: Path) -> None:
     assert tmpfs == {"/tmp", "/run/ssp-metrics"}
     assert f"{tmp_path}:/etc/ssp-serve/keys:ro" in opts
     assert "PORT=1234" in opts
+    res = c["resources"]  # the kubelet's mapping: shares = 1024 x the CPU request
+    assert f"--cpu-shares={round(1024 * check.cpus(res['requests']['cpu']))}" in opts
+    assert f"--memory={check.mebibytes(res['limits']['memory'])}m" in opts
+    assert check.mebibytes("2Gi") == 2048 and check.cpus("500m") == 0.5
 
     writable = copy.deepcopy(c)
     writable["securityContext"]["readOnlyRootFilesystem"] = False

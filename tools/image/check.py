@@ -5,7 +5,8 @@ against the checkout.
 
 What the Deployment says is what the container gets: its image (must be ``--tag``), its user
 (``runAsUser:runAsGroup``), a read-only root filesystem, every capability dropped, no privilege
-escalation, a tmpfs on each ``emptyDir`` mount (``/tmp``, the metrics directory
+escalation, its CPU request as CPU shares and its CPU and memory limits, a tmpfs on each
+``emptyDir`` mount (``/tmp``, the metrics directory
 ``PROMETHEUS_MULTIPROC_DIR``), the API keys' folder mounted read-only (here a key file made for
 the test, with one ``predict,read`` key) and its environment; only ``PORT`` and
 ``SSP_GRPC_PORT`` are free ports instead (podman runs on the host's network). Then:
@@ -74,6 +75,7 @@ def run_options(pod: dict, c: dict, env: dict[str, str], keys_dir: Path) -> list
     opts += [f"--cap-drop={cap}" for cap in sc["capabilities"]["drop"]]
     if not sc["allowPrivilegeEscalation"]:
         opts += ["--security-opt", "no-new-privileges"]
+    opts += resource_options(c["resources"])
     volumes = {v["name"]: v for v in pod["volumes"]}
     for m in c["volumeMounts"]:
         v = volumes[m["name"]]
@@ -87,6 +89,26 @@ def run_options(pod: dict, c: dict, env: dict[str, str], keys_dir: Path) -> list
     for k, v in env.items():
         opts += ["-e", f"{k}={v}"]
     return opts
+
+
+def cpus(q: str) -> float:
+    return float(q[:-1]) / 1000 if q.endswith("m") else float(q)
+
+
+def mebibytes(q: str) -> int:
+    units = {"Mi": 1, "Gi": 1024}
+    if q[-2:] not in units:
+        raise AssertionError(f"memory {q!r}: expected Mi or Gi")
+    return int(float(q[:-2]) * units[q[-2:]])
+
+
+def resource_options(res: dict) -> list[str]:
+    """The container's resources as the kubelet applies them: the CPU request as CPU shares
+    (1024 per CPU, what a pod's cgroup gets, so the machine's other processes weigh against it
+    as against a pod), the CPU and memory limits as limits."""
+    return [f"--cpu-shares={round(1024 * cpus(res['requests']['cpu']))}",
+            f"--cpus={cpus(res['limits']['cpu']):g}",
+            f"--memory={mebibytes(res['limits']['memory'])}m"]
 
 
 def wait_ready(url: str, limit_s: float, alive, t0: float | None = None) -> float:

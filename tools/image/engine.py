@@ -2,7 +2,8 @@
 
 docker when its daemon answers, else podman (root, the OCI runtime runc). On these machines
 podman needs the host's network (no network back end for containers) and explicit limits of open
-files and processes (its defaults are refused): those options go on every ``build`` and ``run``.
+files and processes (its defaults are refused): those options go on every ``build`` and ``run``;
+a container's cgroup is made beside the machine's other processes (see :func:`detect`).
 podman builds in Docker's image format, the only one that keeps the ``HEALTHCHECK``.
 """
 
@@ -72,6 +73,9 @@ def detect() -> Engine:
     glob: tuple[str, ...] = (podman,)
     if shutil.which("runc"):
         glob += ("--runtime", "runc")
+    # --cgroup-parent=/: the container's cgroup beside the machine's other processes (podman's
+    # default parent is one shared group of weight 1024), so its CPU shares (the Deployment's
+    # CPU request, tools/image/check.py) weigh against them as a pod's cgroup does on a node.
     return Engine("podman", glob,
                   build_opts=("--network", "host", "--format", "docker", *LIMITS),
-                  run_opts=("--network", "host", *LIMITS))
+                  run_opts=("--network", "host", "--cgroup-parent=/", *LIMITS))
