@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tools.image import check, traffic
+from tools.image import check, cpu, traffic
 from tools.image.build import local_path, pip_build_args
 from tools.image.engine import Engine
 
@@ -120,3 +120,21 @@ def test_compare_fails_on_any_difference_beyond_the_tolerance() -> None:
         traffic.compare("x", flipped, a)
     with pytest.raises(AssertionError, match="outputs"):
         traffic.compare("x", {"positions": a["positions"]}, a)
+
+
+def test_time_limits_are_judged_unless_other_work_took_the_cores() -> None:
+    notes: list[str] = []
+    assert check.judge("/readyz", 9.9, 10, others=1.5, log=notes.append) and not notes
+    assert not check.judge("/readyz", 12.0, 10, others=cpu.BUSY_CORES + 0.1, log=notes.append)
+    assert "not judged" in notes[0]
+    with pytest.raises(AssertionError, match="not ready within 10 s"):
+        check.judge("/readyz", 10.5, 10, others=cpu.BUSY_CORES - 0.1, log=notes.append)
+
+
+def test_cpu_accounting_reads_this_machine() -> None:
+    import os
+
+    before, mine = cpu.machine_busy_s(), cpu.cgroup_cpu_s(os.getpid())
+    sum(i * i for i in range(2_000_000))  # some CPU of this process
+    assert cpu.machine_busy_s() > before and cpu.cgroup_cpu_s(os.getpid()) > mine
+    assert cpu.others_cores(cpu.machine_busy_s() + 100, 0.0, 1.0) == 0.0  # never negative

@@ -12,8 +12,10 @@ the test, with one ``predict,read`` key) and its environment; only ``PORT`` and
 ``SSP_GRPC_PORT`` are free ports instead (podman runs on the host's network). Then:
 
 1. the startup probe's path (``/readyz``) answers 200: the time from ``run`` is the time to
-   ready (at most ``--ready-limit-s``, 10 s); the liveness path answers, and the readiness
-   probe's gRPC health check says SERVING;
+   ready, at most ``--ready-limit-s`` (10 s), and so for the readiness probe's gRPC health
+   check (SERVING); the liveness path answers. Where other processes kept more than half a
+   core busy during the start (:mod:`tools.image.cpu`) a time over the limit is reported, not
+   failed (up to 60 s);
 2. PID 1 is ``python -m app`` as the Deployment's uid, and the root filesystem refuses writes;
 3. a ``/predict`` of four scenes and a binary ``/v2`` infer answer what the same requests to a
    ``python -m app`` of this checkout answer (``make serve``, the default model only), to 1e-4
@@ -45,12 +47,13 @@ import httpx
 import yaml
 from tritonclient.utils import InferenceServerException
 
-from tools.image import traffic
+from tools.image import cpu, traffic
 from tools.image.engine import Engine, EngineError, detect
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOYMENT = REPO / "deploy" / "k8s" / "deployment.yaml"
 DOCS = REPO / "docs" / "operations.md"
+READY_CAP_S = 60.0  # however loaded the machine: a start this slow fails
 
 
 def free_port() -> int:
@@ -89,6 +92,21 @@ def run_options(pod: dict, c: dict, env: dict[str, str], keys_dir: Path) -> list
     for k, v in env.items():
         opts += ["-e", f"{k}={v}"]
     return opts
+
+
+def judge(what: str, took_s: float, limit_s: float, others: float, log) -> bool:
+    """Whether ``took_s`` was held to ``limit_s``: AssertionError beyond it, unless the rest of
+    the machine kept more than :data:`cpu.BUSY_CORES` busy meanwhile (then only a warning: the
+    time is not the image's to judge; CI's machine is idle)."""
+    if took_s <= limit_s:
+        return True
+    if others > cpu.BUSY_CORES:
+        log(f"WARNING: {what} after {took_s:.1f} s, over the {limit_s:.0f} s limit, but other "
+            f"processes kept {others:.2f} cores busy meanwhile: not judged (run it on an idle "
+            f"machine)")
+        return False
+    raise AssertionError(f"{what}: not ready within {limit_s:.0f} s ({took_s:.1f} s, the rest "
+                         f"of the machine {others:.2f} cores busy)")
 
 
 def cpus(q: str) -> float:
@@ -190,6 +208,7 @@ def check_image(engine: Engine, name: str, tag: str, a: argparse.Namespace, log)
             proc.wait(30)
 
         opts = run_options(pod, c, env, keys_dir)
+        busy_before = cpu.machine_busy_s()
         t_run = time.monotonic()
         engine("run", "-d", "--name", name, *engine.run_opts, *opts, tag, timeout=120)
         base, image = f"http://127.0.0.1:{http_port}", f"127.0.0.1:{http_port}"
@@ -200,19 +219,28 @@ def check_image(engine: Engine, name: str, tag: str, a: argparse.Namespace, log)
             return r.stdout.strip() == "true"
 
         startup = c["startupProbe"]["httpGet"]["path"]
-        out["ready_s"] = round(wait_ready(base + startup, a.ready_limit_s, running, t_run), 2)
-        log(f"image ready in {out['ready_s']} s ({startup})")
+        out["ready_s"] = round(wait_ready(base + startup, READY_CAP_S, running, t_run), 2)
+        pid = int(engine("inspect", "--format", "{{.State.Pid}}", name, timeout=30).stdout)
+        out["container_cpu_s"] = round(cpu.cgroup_cpu_s(pid), 2)
+        out["others_cores"] = round(cpu.others_cores(busy_before, out["container_cpu_s"],
+                                                     out["ready_s"]), 2)
+        log(f"image ready in {out['ready_s']} s ({startup}; the container used "
+            f"{out['container_cpu_s']} CPU-s, the rest of the machine kept "
+            f"{out['others_cores']:.2f} cores busy meanwhile)")
+        out["ready_judged"] = judge("/readyz", out["ready_s"], a.ready_limit_s,
+                                    out["others_cores"], log)
         live = c["livenessProbe"]["httpGet"]["path"]
         if httpx.get(base + live, timeout=5).status_code != 200:
             raise AssertionError(f"liveness {live} does not answer 200")
         # the readiness probe: gRPC health SERVING (each worker answers for itself, and the
         # second may still be warming up its default model)
         while not grpc_serving(f"127.0.0.1:{grpc_port}"):
-            if time.monotonic() - t_run > a.ready_limit_s:
+            if time.monotonic() - t_run > READY_CAP_S:
                 raise AssertionError(f"the readiness probe's gRPC health check is not SERVING "
-                                     f"within {a.ready_limit_s:.0f} s")
+                                     f"within {READY_CAP_S:.0f} s")
             time.sleep(0.1)
         out["grpc_ready_s"] = round(time.monotonic() - t_run, 2)
+        judge("gRPC SERVING", out["grpc_ready_s"], a.ready_limit_s, out["others_cores"], log)
 
         pid1 = engine("exec", name, "cat", "/proc/1/cmdline", timeout=30).stdout
         if pid1.split("\0")[:3] != ["python", "-m", "app"]:
@@ -273,14 +301,17 @@ def docs_block(r: dict) -> str:
             else "")
     built = (f"built by {b['engine']} from `{b['base']}` in {b['total_s']:.0f} s{cold}"
              if b else "build not measured")
+    diff = max(r["predict_max_diff"], r["v2_max_diff"])
     return (f"Measured by `make image-test` on {r['date']}, commit {r['commit']} "
             f"({r['machine']}, {r['engine']}; load average {r['load_before']:.1f} when it "
-            f"started): image **{r['size_bytes'] / 1e9:.2f} GB** ({built}); **ready "
-            f"{r['ready_s']:.1f} s** after `run`, gRPC health SERVING at {r['grpc_ready_s']:.1f} s "
-            f"({r['workers']} workers, as the Deployment); /predict and /v2 answers the "
-            f"checkout's to {max(r['predict_max_diff'], r['v2_max_diff']):.1g} m (tolerance "
-            f"{traffic.TOL_M:g}); **exit 0 {r['sigterm_exit_s']:.1f} s after SIGTERM** (all models "
-            f"loaded by then: {'yes' if r['all_models_loaded'] else 'no'}).")
+            f"started): image **{r['size_bytes'] / 1e9:.2f} GB** ({built}); "
+            f"**ready {r['ready_s']:.1f} s** after `run`, gRPC health SERVING at "
+            f"{r['grpc_ready_s']:.1f} s ({r['workers']} workers, as the Deployment; other "
+            f"processes kept {r['others_cores']:.2f} of the {os.cpu_count()} cores busy "
+            f"meanwhile{'' if r['ready_judged'] else ', so the 10 s limit was not judged'}); "
+            f"/predict and /v2 answers the checkout's to {diff:.1g} m (tolerance "
+            f"{traffic.TOL_M:g}); **exit 0 {r['sigterm_exit_s']:.1f} s after SIGTERM** (all "
+            f"models loaded by then: {'yes' if r['all_models_loaded'] else 'no'}).")
 
 
 def main(argv: list[str] | None = None) -> int:
