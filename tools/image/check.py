@@ -16,7 +16,8 @@ the test, with one ``predict,read`` key) and its environment; only ``PORT`` and
    check (SERVING); the liveness path answers. Where other processes kept more than half a
    core busy during the start (:mod:`tools.image.cpu`) a time over the limit is reported, not
    failed (up to 60 s);
-2. PID 1 is ``python -m app`` as the Deployment's uid, and the root filesystem refuses writes;
+2. PID 1 is ``python -m app`` as the Deployment's uid, the root filesystem refuses writes, and
+   there is no compiler, pip, pip cache or pytest in the image;
 3. a ``/predict`` of four scenes and a binary ``/v2`` infer answer what the same requests to a
    ``python -m app`` of this checkout answer (``make serve``, the default model only), to 1e-4
    m; a gRPC ModelInfer answers what the image's ``/v2`` does;
@@ -250,6 +251,12 @@ def check_image(engine: Engine, name: str, tag: str, a: argparse.Namespace, log)
             raise AssertionError(f"the container runs as uid {who}, the Deployment says {uid}")
         if engine("exec", name, "touch", "/srv/ssp/x", check=False, timeout=30).returncode == 0:
             raise AssertionError("the root filesystem is writable")
+        extra = engine("exec", name, "sh", "-c", "for p in gcc cc pip pytest; do command -v $p; "
+                       "done; ls -d /root/.cache/pip 2>/dev/null; python -c 'import pytest'",
+                       check=False, timeout=30)
+        if extra.stdout.strip() or extra.returncode == 0:
+            raise AssertionError(f"the image has a compiler, pip, a pip cache or test "
+                                 f"packages: {extra.stdout.strip() or 'pytest imports'}")
 
         got = traffic.predict_arrays(traffic.predict(base, headers))
         out["predict_max_diff"] = traffic.compare("/predict", got, want_predict)
