@@ -12,6 +12,8 @@ from pathlib import Path
 from pydantic import AliasChoices, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from ssp.core.tiling import DEFAULT_MARGIN_M
+
 
 class Settings(BaseSettings):
     """All tunables of the service (see docs/service.md for the table)."""
@@ -65,7 +67,7 @@ class Settings(BaseSettings):
                                                                "may need, all scenes together "
                                                                "(the area it covers).")
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1, description="Request body limit (413).")
-    window_margin_m: float = Field(3.0, ge=0, lt=12.8,
+    window_margin_m: float = Field(DEFAULT_MARGIN_M, ge=0, lt=12.8,
                                    description="Distance kept between an agent's last position "
                                                "and its window edge (m).")
 

@@ -85,6 +85,12 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--scale-aug", type=float, default=0.0,
                    help="agent read-out: scale each training window about its centre by a "
                         "random factor in [1 - x, 1 + x] (speeds and distances alike)")
+    p.add_argument("--init", default=None,
+                   help="agent read-out: start from the weights of an exported model directory "
+                        "(fine-tuning, e.g. model_store/ssp-all); --resume takes precedence")
+    p.add_argument("--ethucy-share", type=float, default=0.5,
+                   help="agent read-out on the world / lodo-* splits: the share of each epoch's "
+                        "windows drawn from ETH/UCY (the rest equally from each OpenTraj dataset)")
     p.add_argument("--no-context", action="store_true",
                    help="agent read-out without dense features (the agent-only ablation)")
     p.add_argument("--seed", type=int, default=0)

@@ -25,13 +25,17 @@ from pathlib import Path
 import numpy as np
 
 from ssp.core.constants import OBS_STEPS, SEQ_LEN
+from ssp.core.geometry import DEFAULT_SPEC, RasterSpec, Window
+from ssp.data import opentraj
 from ssp.data.ethucy import (
+    REPO_ROOT,
     SPLITS,
     data_dir,
     load_recording,
     load_splits,
     recording_name,
     recording_view,
+    view_window,
 )
 
 log = logging.getLogger(__name__)
@@ -51,7 +55,11 @@ class SceneWindow:
         agent_ids: ``[M]`` int64 agent ids as in the file.
         tracks: ``[M, 20, 2]`` float64 world positions in metres, NaN where the agent is not
             listed at that step. Steps 0..7 are observed, 8..19 are the future.
-        eval_mask: ``[M]`` bool, the agent is present in all 20 steps (protocol agent).
+        eval_mask: ``[M]`` bool, the agent is present in all 20 steps (protocol agent) and, in a
+            tiled window, predicted from it.
+        window: the raster window's placement, or None for the fixed window of ``view``.
+        assigned: ``[M]`` bool, the agents predicted from this window (None: all of them);
+            the others are context only (a tiled window's neighbours).
     """
 
     recording: str
@@ -61,6 +69,8 @@ class SceneWindow:
     agent_ids: np.ndarray
     tracks: np.ndarray
     eval_mask: np.ndarray
+    window: Window | None = None
+    assigned: np.ndarray | None = None
 
     @property
     def obs(self) -> np.ndarray:
@@ -111,6 +121,17 @@ def _window_counts(present: np.ndarray, start: int, stop: int) -> np.ndarray:
     return c[s + stop] - c[s + start]
 
 
+def placement(w: SceneWindow, root: str | Path | None = None, spec: RasterSpec = DEFAULT_SPEC
+              ) -> Window:
+    """The raster window ``w`` is drawn in: its own (a tiled window), else its view's."""
+    return w.window if w.window is not None else view_window(w.view, root, spec)
+
+
+def predicted(w: SceneWindow, rows: np.ndarray) -> np.ndarray:
+    """``rows [M]`` bool restricted to the agents predicted from ``w`` (its ``assigned``)."""
+    return rows if w.assigned is None else rows & w.assigned
+
+
 def windows_for_file(rel_path: str, root: str | Path | None = None, protocol: bool = True
                      ) -> list[SceneWindow]:
     """All windows of one trajectory file, in frame order.
@@ -124,7 +145,15 @@ def windows_for_file(rel_path: str, root: str | Path | None = None, protocol: bo
         list of :class:`SceneWindow` (tracks are fresh writable copies).
     """
     root_p = data_dir(root)
-    dense = _dense_cached(str((root_p / rel_path).resolve()))
+    return _file_windows(root_p / rel_path, rel_path, recording_name(rel_path),
+                         recording_view(rel_path, root_p), protocol)
+
+
+def _file_windows(path: Path, rel_path: str, recording: str, view: str, protocol: bool,
+                  contiguous: bool = False) -> list[SceneWindow]:
+    """:func:`windows_for_file` of a file at ``path``; ``contiguous`` keeps only windows whose
+    20 listed frames are 20 consecutive steps (no empty stretch of the recording inside)."""
+    dense = _dense_cached(str(path.resolve()))
     n_frames = len(dense.frames)
     if n_frames < SEQ_LEN:
         return []
@@ -137,8 +166,9 @@ def windows_for_file(rel_path: str, root: str | Path | None = None, protocol: bo
         at_last = dense.present[OBS_STEPS - 1: OBS_STEPS - 1 + len(full)]  # [W, A]
         has_fut = _window_counts(dense.present, OBS_STEPS, SEQ_LEN) > 0
         keep = (at_last & has_fut).any(1)
-    recording = recording_name(rel_path)
-    view = recording_view(rel_path, root_p)
+    if contiguous:
+        step = opentraj.FRAME_STEP
+        keep &= (dense.frames[SEQ_LEN - 1:] - dense.frames[:len(keep)]) == (SEQ_LEN - 1) * step
     out: list[SceneWindow] = []
     for s in np.nonzero(keep)[0]:
         idx = np.nonzero(listed[s])[0]
@@ -176,28 +206,65 @@ def windows_for_split(split: str, part: str = "test", root: str | Path | None = 
     return out
 
 
-TRAIN_SPLITS = (*SPLITS, "all")
+LODO_SPLITS = tuple(f"lodo-{d}" for d in opentraj.DATASETS)
+#: ``all``: the ETH/UCY files; ``world``: plus every OpenTraj dataset; ``lodo-<d>``: without d.
+TRAIN_SPLITS = (*SPLITS, "all", "world", *LODO_SPLITS)
+
+
+def pooled(split: str) -> bool:
+    """True for the splits trained on every ETH/UCY scene (``all``, ``world``, ``lodo-*``)."""
+    return split in ("all", "world") or split in LODO_SPLITS
+
+
+def opentraj_datasets(split: str) -> tuple[str, ...]:
+    """The OpenTraj datasets a split trains on."""
+    if split == "world":
+        return opentraj.DATASETS
+    if split in LODO_SPLITS:
+        return tuple(d for d in opentraj.DATASETS if d != split[len("lodo-"):])
+    return ()
+
+
+def opentraj_windows(name: str, part: str, protocol: bool) -> list[SceneWindow]:
+    """Tiled windows of one OpenTraj dataset's part (:func:`ssp.data.opentraj.tile_window`);
+    ``recording`` is ``<dataset>/<file stem>``."""
+    out: list[SceneWindow] = []
+    for rel in opentraj.dataset_files(name, part):
+        rec = f"{name}/{Path(rel).stem}"
+        for w in _file_windows(REPO_ROOT / rel, rel, rec, opentraj.VIEW, protocol, True):
+            out.extend(t for t in opentraj.tile_window(w)
+                       if (t.eval_mask.sum() >= 1 if protocol else True))
+    return out
+
+
+def source_of(w: SceneWindow) -> str:
+    """The dataset a window comes from: ``ethucy`` or the OpenTraj dataset's name."""
+    return w.recording.split("/")[0] if w.view == opentraj.VIEW else "ethucy"
 
 
 def split_files(split: str, part: str, root: Path | None = None) -> list[str]:
     """Files of a split part; ``all`` = union over the five splits' own recordings' train/val.
 
     For ``all`` (the production model) every recording's ``_train`` files are used for training
-    and its ``_val`` files for selection.
+    and its ``_val`` files for selection; ``world`` and ``lodo-*`` add their OpenTraj datasets'
+    files of the part (relative to the repository root).
     """
     splits = load_splits(root)
-    if split != "all":
+    if not pooled(split):
         return list(splits[split][part])
     files: set[str] = set()
     for s in SPLITS:
         files.update(splits[s][part])
-    return sorted(files)
+    extra = [f for d in opentraj_datasets(split) for f in opentraj.dataset_files(d, part)]
+    return sorted(files) + extra
 
 
 def load_windows(split: str, part: str, root: Path | None, protocol: bool) -> list[SceneWindow]:
-    if split != "all":
+    if not pooled(split):
         return windows_for_split(split, part, root=root, protocol=protocol)
     out: list[SceneWindow] = []
-    for f in split_files(split, part, root):
+    for f in split_files("all", part, root):
         out.extend(windows_for_file(f, root=root, protocol=protocol))
+    for d in opentraj_datasets(split):
+        out.extend(opentraj_windows(d, part, protocol))
     return out

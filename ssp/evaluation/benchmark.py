@@ -40,9 +40,9 @@ from ssp.core.baselines import constant_velocity, linear_fit
 from ssp.core.calibration import report as calibration_report
 from ssp.core.constants import OBS_STEPS, PRED_STEPS
 from ssp.core.geometry import DEFAULT_SPEC, RasterSpec
-from ssp.data.ethucy import SPLITS, data_dir, view_window
+from ssp.data.ethucy import SPLITS, data_dir
 from ssp.data.semantics import load_view_mask
-from ssp.data.windows import SceneWindow, load_windows, windows_for_split
+from ssp.data.windows import SceneWindow, load_windows, placement, pooled, windows_for_split
 
 log = logging.getLogger(__name__)
 
@@ -160,7 +160,7 @@ class ModelMethod:
                 has = ~fallback[i]
                 if not has.any():
                     continue
-                win = view_window(w.view, self.root, self.predictor.spec)
+                win = placement(w, self.root, self.predictor.spec)
                 items.append(WindowInput(win, w.obs[has], semantics=self._semantics(w.view)))
                 used.append((i, has))
             if not items:
@@ -312,7 +312,7 @@ def measure_metrics(predictor: StagedPredictor, split: str, root: str | Path | N
     """ADE/FDE of an exported model (``predictor``, loaded from its directory): the split's
     test files, or the val files for ``all`` (recorded as the manifest's ``metrics``)."""
     method = ModelMethod(predictor, root)
-    if split == "all":
+    if pooled(split):  # the ETH/UCY val files (what ssp-all has always been scored on)
         windows = load_windows("all", "val", data_dir(root), protocol=True)
         res = evaluate_windows(method, windows, label="all/val")
         return {"val_files": res}

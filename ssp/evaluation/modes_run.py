@@ -19,9 +19,9 @@ import numpy as np
 
 from ssp.contracts.predictor import StagedPredictor, WindowInput
 from ssp.core.constants import OBS_STEPS
-from ssp.data.ethucy import data_dir, view_window
+from ssp.data.ethucy import data_dir
 from ssp.data.semantics import load_view_mask
-from ssp.data.windows import SceneWindow, load_windows, windows_for_split
+from ssp.data.windows import SceneWindow, load_windows, placement, pooled, windows_for_split
 from ssp.evaluation.benchmark import interacting
 from ssp.evaluation.multimodal import mode_metrics, retemper
 
@@ -44,7 +44,7 @@ def collect_modes(predictor: StagedPredictor, windows: list[SceneWindow], k: int
             has = np.isfinite(w.tracks[:, OBS_STEPS - 1]).all(-1)
             if uses_sem and w.view not in masks:
                 masks[w.view] = load_view_mask(w.view)
-            items.append(WindowInput(view_window(w.view, r, predictor.spec), w.obs[has],
+            items.append(WindowInput(placement(w, r, predictor.spec), w.obs[has],
                                      masks.get(w.view), modes=k))
             used.append(has)
         out = predictor.predict(items)
@@ -65,7 +65,7 @@ def collect_modes(predictor: StagedPredictor, windows: list[SceneWindow], k: int
 def split_windows(split: str, root: str | Path | None = None) -> tuple[str, list[SceneWindow]]:
     """``(part, windows)`` a model of ``split`` is scored on: the test files' protocol windows,
     the val files' for ``all``."""
-    if split == "all":
+    if pooled(split):  # the ETH/UCY val files
         return "val_files", load_windows("all", "val", data_dir(root), protocol=True)
     return "test", windows_for_split(split, "test", data_dir(root), protocol=True)
 

@@ -107,7 +107,7 @@ def tune_decoder(model: SSPNet, split: str, n_windows: int = 150, seed: int = 0,
 
 
 def default_name(meta: dict[str, Any]) -> str:
-    if meta["split"] == "all":
+    if meta["split"] in ("all", "world"):
         return "ssp-all"
     if meta.get("readout") == "agent":
         return f"ssp-{meta['split']}"

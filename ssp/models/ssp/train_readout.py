@@ -38,13 +38,26 @@ import torch
 
 from ssp.core.constants import OBS_STEPS, PRED_STEPS
 from ssp.core.geometry import DEFAULT_SPEC, dihedral_array, dihedral_pixels
-from ssp.data.ethucy import data_dir, view_window
-from ssp.data.windows import SceneWindow, load_windows, split_files
+from ssp.data.ethucy import data_dir
+from ssp.data.windows import (
+    SceneWindow,
+    load_windows,
+    placement,
+    predicted,
+    split_files,
+)
+from ssp.models.ssp.mixing import (
+    epoch_order,
+    load_init,
+    source_array,
+    val_by_source,
+    validate_sources,
+)
 from ssp.models.ssp.network import NetConfig
 from ssp.models.ssp.raster import rasterize
 from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet, gaussian_nll
 from ssp.models.ssp.train import view_masks
-from ssp.training.loop import git_commit, resume_state, save_epoch, subsample
+from ssp.training.loop import git_commit, resume_state, save_epoch
 
 log = logging.getLogger(__name__)
 
@@ -71,13 +84,13 @@ def make_track_sample(w: SceneWindow, masks: dict[str, np.ndarray], k: int = 0,
     """Rasterise one window (optionally under a square symmetry, and scaled by ``scale`` about
     the window centre: speeds and distances alike) and list its agents."""
     spec = DEFAULT_SPEC
-    px = view_window(w.view).world_to_pixel(w.tracks)  # [M, 20, 2]
+    px = placement(w).world_to_pixel(w.tracks)  # [M, 20, 2]
     if scale != 1.0:
         px = spec.size / 2 + (px - spec.size / 2) * scale
     if k or flip:
         px = dihedral_pixels(px, k, flip, spec.size)
     occ = rasterize(px[:, :OBS], spec)
-    rows = predicted_rows(px[:, :OBS])
+    rows = predicted(w, predicted_rows(px[:, :OBS]))
     sem = masks.get(w.view)
     if sem is None:
         sem = np.zeros((5, spec.size, spec.size), np.uint8)
@@ -137,8 +150,8 @@ def predict_windows(model: ReadoutNet, windows: list[SceneWindow], masks: dict[s
                 occ, sem, tr, _, _ = collate_tracks(samples)
                 pos, cov = model(occ, sem, tr)
                 for j, w in enumerate(chunk):
-                    win = view_window(w.view)
-                    rows = predicted_rows(w.tracks[:, :OBS])
+                    win = placement(w)
+                    rows = predicted(w, predicted_rows(w.tracks[:, :OBS]))
                     ev = w.eval_mask
                     pred = np.repeat(w.tracks[:, OBS - 1:OBS], PRED, axis=1)
                     c = np.full((len(ev), PRED, 3), np.nan)
@@ -190,15 +203,15 @@ def _run_meta(args: argparse.Namespace, cfg: NetConfig, rcfg: ReadoutConfig, roo
         "git_commit": git_commit(), "lr": args.lr, "batch_size": args.batch_size,
         "nll_weight": args.nll_weight, "epoch_windows": args.epoch_windows,
         "max_minutes": args.max_minutes, "scale_aug": args.scale_aug, "bf16": args.bf16,
+        "ethucy_share": getattr(args, "ethucy_share", None),
     }
 
 
 def _batches(rng: np.random.Generator, train_w: list[SceneWindow], masks: dict[str, np.ndarray],
-             args: argparse.Namespace) -> Iterator[list[TrackSample]]:
-    """One epoch's batches of augmented samples, drawn from ``rng`` lazily (batch by batch)."""
-    order = rng.permutation(len(train_w))
-    if args.epoch_windows:
-        order = order[: args.epoch_windows]
+             args: argparse.Namespace, sources: np.ndarray) -> Iterator[list[TrackSample]]:
+    """One epoch's batches of augmented samples, drawn from ``rng`` lazily (batch by batch);
+    the windows by :func:`ssp.models.ssp.mixing.epoch_order`."""
+    order = epoch_order(rng, sources, args.epoch_windows, getattr(args, "ethucy_share", 0.5))
     for bi in range(len(order) // args.batch_size):
         idx = order[bi * args.batch_size:(bi + 1) * args.batch_size]
         yield [make_track_sample(train_w[i], masks, k=int(rng.integers(4)),
@@ -243,8 +256,12 @@ def train_readout(args: argparse.Namespace) -> Path:
     masks = view_masks(args.variant == "i4")
     if masks and args.scale_aug:
         raise ValueError("--scale-aug rescales tracks but not the semantic maps: not with i4")
+    init = load_init(model, args.init) if getattr(args, "init", None) else None
     train_w = load_windows(args.split, "train", root, protocol=False)
-    val_w = subsample(load_windows(args.split, "val", root, protocol=True), args.val_windows)
+    sources = source_array(train_w)
+    val_groups = val_by_source(load_windows(args.split, "val", root, protocol=True),
+                               args.val_windows)
+    val_w = [w for ws in val_groups.values() for w in ws]
     log.info("split %s: %d train windows, %d val windows; agent read-out %s (context %s); "
              "%d params", args.split, len(train_w), len(val_w), args.variant, rcfg.context,
              sum(p.numel() for p in model.parameters()))
@@ -252,13 +269,15 @@ def train_readout(args: argparse.Namespace) -> Path:
     epoch0, step, best, history, elapsed0 = resume_state(
         state_path if args.resume else None, model, opt, sched)
     meta = _run_meta(args, cfg, rcfg, root)
+    if init:
+        meta["init"] = init
     t_start = time.time() - elapsed0
 
     def over_budget() -> bool:
         return bool(args.max_minutes) and (time.time() - t_start) / 60 > args.max_minutes
 
     def end_epoch(epoch: int, train_parts: dict[str, float]) -> float:
-        val = validate(model, val_w, masks)
+        val = validate_sources(lambda ws: validate(model, ws, masks), val_groups)
         rec = {"epoch": epoch, "step": step, "elapsed_min": (time.time() - t_start) / 60,
                "lr": opt.param_groups[0]["lr"], "train": train_parts, "val": val}
         history.append(rec)
@@ -276,7 +295,7 @@ def train_readout(args: argparse.Namespace) -> Path:
         sums: dict[str, float] = {}
         done = 0
         for samples in _batches(np.random.default_rng(args.seed + epoch + 1), train_w, masks,
-                                args):
+                                args, sources):
             loss, parts = _step(model, opt, samples, args)
             step += 1
             done += 1
