@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import ablation_table  # noqa: E402  (scripts/ablation_table.py)
 import calibration_families  # noqa: E402  (scripts/calibration_families.py)
 import calibration_tails  # noqa: E402  (scripts/calibration_tails.py)
+import lodo_table  # noqa: E402  (scripts/lodo_table.py)
 import modes_table  # noqa: E402  (scripts/modes_table.py)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -190,6 +191,9 @@ def main() -> None:
                                              rows["cv"]))
     if modes_table.JSON.is_file():
         print_modes(json.loads(modes_table.JSON.read_text()))
+    if lodo_table.JSON.is_file():
+        print(f"\n{lodo_table.SECTION}\n\n{lodo_table.BEGIN}\n"
+              f"{lodo_table.render(json.loads(lodo_table.JSON.read_text()))}\n{lodo_table.END}")
 
 
 MODES_DESIGN = """

@@ -34,6 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: The commit whose model_store/ssp-all is "today's" model (ETH/UCY only).
 BASELINE_COMMIT = "440a3e8"
 BEGIN, END = "<!-- lodo-table -->", "<!-- /lodo-table -->"
+SECTION = "## <a id=\"lodo\"></a>Scenes outside ETH/UCY: leave one dataset out (issue 28)"
+JSON = ROOT / "docs" / "lodo.json"
 KEYS = ("ade", "fde", "windows", "agents")
 log = logging.getLogger("lodo_table")
 
@@ -135,7 +137,8 @@ def datasets_table(index: dict[str, Any]) -> list[str]:
     return out
 
 
-def render(data: dict[str, Any], index: dict[str, Any]) -> str:
+def render(data: dict[str, Any], index: dict[str, Any] | None = None) -> str:
+    index = index or opentraj.load_index()
     ev = data["ethucy_val"]
     b, n = ev["baseline"], ev["ssp_all"]
     lines = [
@@ -174,8 +177,7 @@ def render(data: dict[str, Any], index: dict[str, Any]) -> str:
 def write_block(doc: Path, block: str) -> None:
     text = doc.read_text()
     if BEGIN not in text:
-        text = (text.rstrip("\n") + "\n\n## Scenes outside ETH/UCY: leave one dataset out\n\n"
-                f"{BEGIN}\n{END}\n")
+        text = text.rstrip("\n") + f"\n\n{SECTION}\n\n{BEGIN}\n{END}\n"
     head, rest = text.split(BEGIN, 1)
     tail = rest.split(END, 1)[1]
     doc.write_text(f"{head}{BEGIN}\n{block}\n{END}{tail}")
@@ -184,7 +186,7 @@ def write_block(doc: Path, block: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=Path, default=ROOT / "runs")
-    ap.add_argument("--json", type=Path, default=ROOT / "docs" / "lodo.json")
+    ap.add_argument("--json", type=Path, default=JSON)
     ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "accuracy.md")
     ap.add_argument("--from-json", action="store_true", help="only rewrite the doc block")
     args = ap.parse_args(argv)

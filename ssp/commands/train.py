@@ -88,6 +88,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--init", default=None,
                    help="agent read-out: start from the weights of an exported model directory "
                         "(fine-tuning, e.g. model_store/ssp-all); --resume takes precedence")
+    p.add_argument("--obs-noise", type=float, default=0.0,
+                   help="agent read-out: Gaussian noise on the observed positions, its standard "
+                        "deviation drawn per window in [0, x] metres (a tracker's jitter)")
     p.add_argument("--ethucy-share", type=float, default=0.5,
                    help="agent read-out on the world / lodo-* splits: the share of each epoch's "
                         "windows drawn from ETH/UCY (the rest equally from each OpenTraj dataset)")

@@ -3,7 +3,8 @@
 and fine-tuning from an exported model.
 
 * Sampling: an epoch draws ``--epoch-windows`` windows, a share ``--ethucy-share`` of them from
-  ETH/UCY and the rest equally from each OpenTraj dataset (uniformly within a dataset), so the
+  ETH/UCY and the rest equally from each OpenTraj dataset (uniformly within a dataset, with
+  replacement), so the
   large datasets do not crowd out the small ones. A split of one source (ETH/UCY only) keeps the
   plain random permutation.
 * Validation: each source's val windows are subsampled on their own (``--val-windows`` for
@@ -48,8 +49,9 @@ def epoch_order(rng: np.random.Generator, sources: np.ndarray, epoch_windows: in
     counts = {s: int((sources == s).sum()) for s in names}
     p = np.array([share[s] / counts[s] for s in sources.tolist()])
     p /= p.sum()
-    size = epoch_windows or n
-    return rng.choice(n, size=size, replace=size > int((p > 0).sum()), p=p)
+    # with replacement: a small dataset keeps its share even when an epoch needs more of its
+    # windows than it has
+    return rng.choice(n, size=epoch_windows or n, replace=True, p=p)
 
 
 def source_array(windows: list[SceneWindow]) -> np.ndarray:

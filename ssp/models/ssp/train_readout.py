@@ -80,11 +80,15 @@ def predicted_rows(obs: np.ndarray) -> np.ndarray:
 
 
 def make_track_sample(w: SceneWindow, masks: dict[str, np.ndarray], k: int = 0,
-                      flip: bool = False, scale: float = 1.0) -> TrackSample:
+                      flip: bool = False, scale: float = 1.0,
+                      jitter_m: np.ndarray | None = None) -> TrackSample:
     """Rasterise one window (optionally under a square symmetry, and scaled by ``scale`` about
-    the window centre: speeds and distances alike) and list its agents."""
+    the window centre: speeds and distances alike; ``jitter_m [M, 8, 2]`` is added to the
+    observed positions only, the way a tracker's noise is) and list its agents."""
     spec = DEFAULT_SPEC
     px = placement(w).world_to_pixel(w.tracks)  # [M, 20, 2]
+    if jitter_m is not None:
+        px[:, :OBS] += jitter_m / spec.resolution
     if scale != 1.0:
         px = spec.size / 2 + (px - spec.size / 2) * scale
     if k or flip:
@@ -98,6 +102,16 @@ def make_track_sample(w: SceneWindow, masks: dict[str, np.ndarray], k: int = 0,
         sem = dihedral_array(sem, k, flip)
     return TrackSample(occ, sem, px[rows, :OBS].astype(np.float32),
                        px[rows, OBS:].astype(np.float32), w.eval_mask[rows])
+
+
+def jitter_draw(rng: np.random.Generator, w: SceneWindow, args: argparse.Namespace
+                ) -> np.ndarray | None:
+    """Observation noise for one window (``--obs-noise X``): Gaussian, one standard deviation
+    drawn in ``[0, X]`` metres per window; None (and no draw) when X is 0."""
+    amount = getattr(args, "obs_noise", 0.0)
+    if not amount:
+        return None
+    return rng.normal(0.0, rng.uniform(0.0, amount), (w.n_agents, OBS, 2))
 
 
 def scale_draw(rng: np.random.Generator, amount: float) -> float:
@@ -204,6 +218,7 @@ def _run_meta(args: argparse.Namespace, cfg: NetConfig, rcfg: ReadoutConfig, roo
         "nll_weight": args.nll_weight, "epoch_windows": args.epoch_windows,
         "max_minutes": args.max_minutes, "scale_aug": args.scale_aug, "bf16": args.bf16,
         "ethucy_share": getattr(args, "ethucy_share", None),
+        "obs_noise": getattr(args, "obs_noise", 0.0),
     }
 
 
@@ -216,7 +231,8 @@ def _batches(rng: np.random.Generator, train_w: list[SceneWindow], masks: dict[s
         idx = order[bi * args.batch_size:(bi + 1) * args.batch_size]
         yield [make_track_sample(train_w[i], masks, k=int(rng.integers(4)),
                                  flip=bool(rng.integers(2)),
-                                 scale=scale_draw(rng, args.scale_aug)) for i in idx]
+                                 scale=scale_draw(rng, args.scale_aug),
+                                 jitter_m=jitter_draw(rng, train_w[i], args)) for i in idx]
 
 
 def _step(model: ReadoutNet, opt: torch.optim.Optimizer, samples: list[TrackSample],

@@ -1,0 +1,48 @@
+"""scripts/lodo_table.py: the table it renders from its JSON and the block it writes into a doc."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("lodo_table", REPO / "scripts" / "lodo_table.py")
+assert _spec is not None and _spec.loader is not None
+lodo_table = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(lodo_table)
+
+
+def _m(ade: float) -> dict:
+    return {"ade": ade, "fde": 2 * ade, "windows": 10, "agents": 20}
+
+
+DATA = {"baseline_commit": "abc", "ssp_all_split": "world",
+        "datasets": {"gc": {"cv": _m(1.0), "baseline": _m(1.05), "lodo": _m(0.8),
+                            "ssp_all": _m(0.7)},
+                     "citr": {"cv": _m(0.5), "baseline": _m(0.5), "ssp_all": _m(0.4)}},
+        "ethucy_val": {"baseline": {"ade": 0.437, "fde": 0.953},
+                       "ssp_all": {"ade": 0.430, "fde": 0.940}}}
+
+
+def test_render_rows_and_percentages() -> None:
+    text = lodo_table.render(DATA)
+    gc = next(ln for ln in text.splitlines() if ln.startswith("| gc |"))
+    assert "1.000 / 2.000" in gc and "0.800 / 1.600" in gc
+    assert "-20.0 %" in gc  # LODO vs CV
+    assert "-23.8 %" in gc  # LODO vs the previous ssp-all (0.8 / 1.05)
+    citr = next(ln for ln in text.splitlines() if ln.startswith("| citr |"))
+    assert "not trained" in citr
+    assert "| shipped ssp-all (ETH/UCY + OpenTraj) | 0.430 | 0.940 |" in text
+    for name in lodo_table.opentraj.DATASETS:  # the datasets section lists every dataset
+        assert f"| {name} (" in text
+
+
+def test_write_block_replaces_only_the_block(tmp_path: Path) -> None:
+    doc = tmp_path / "a.md"
+    doc.write_text("# title\n\nkept\n")
+    lodo_table.write_block(doc, "first-block")
+    lodo_table.write_block(doc, "second-block")
+    text = doc.read_text()
+    assert text.startswith("# title\n\nkept\n")
+    assert text.count(lodo_table.BEGIN) == 1
+    assert "second-block" in text and "first-block" not in text
