@@ -189,3 +189,32 @@ def test_observation_noise_moves_only_the_observed_steps() -> None:
     np.testing.assert_allclose(noisy.tracks - clean.tracks, jit / DEFAULT_SPEC.resolution,
                                atol=1e-3)
     assert jitter_draw(np.random.default_rng(0), w, argparse.Namespace(obs_noise=0.0)) is None
+
+
+def test_fine_tuning_from_an_export_with_the_trunk_frozen() -> None:
+    """--init copies an exported model's weights; --freeze-trunk steps move the agent head only."""
+    import argparse
+
+    import torch
+
+    from ssp.models.ssp.mixing import load_init
+    from ssp.models.ssp.network import NetConfig
+    from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet
+    from ssp.models.ssp.train_readout import _step
+
+    torch.manual_seed(0)
+    net = ReadoutNet(NetConfig(variant="i3"), ReadoutConfig())
+    rec = load_init(net, REPO / "model_store" / "ssp-all")
+    scripted = torch.jit.load(str(REPO / "model_store" / "ssp-all" / "model.pt"))
+    ref = scripted.state_dict()
+    assert all(torch.equal(v, ref[k]) for k, v in net.state_dict().items())
+    assert len(rec["sha256"]) == 64
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    opt = torch.optim.AdamW(net.agent_head.parameters(), lr=1e-2)
+    tiles = opentraj.tile_window(_window(np.array([[0.0, 0.0], [2.0, 1.0], [4.0, -1.0]])))
+    _step(net, opt, [make_track_sample(t, {}) for t in tiles],
+          argparse.Namespace(bf16=False, nll_weight=0.2, freeze_trunk=True))
+    after = net.state_dict()
+    head = {f"agent_head.{k}" for k, p in net.agent_head.named_parameters() if p.grad is not None}
+    assert head and all(not torch.equal(after[k], before[k]) for k in head)
+    assert all(torch.equal(after[k], before[k]) for k in after if not k.startswith("agent_head."))

@@ -88,6 +88,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--init", default=None,
                    help="agent read-out: start from the weights of an exported model directory "
                         "(fine-tuning, e.g. model_store/ssp-all); --resume takes precedence")
+    p.add_argument("--freeze-trunk", action="store_true",
+                   help="agent read-out: train the agent head only, the dense trunk frozen at "
+                        "--init's weights (a third of a full step's cost)")
     p.add_argument("--obs-noise", type=float, default=0.0,
                    help="agent read-out: Gaussian noise on the observed positions, its standard "
                         "deviation drawn per window in [0, x] metres (a tracker's jitter)")

@@ -219,6 +219,7 @@ def _run_meta(args: argparse.Namespace, cfg: NetConfig, rcfg: ReadoutConfig, roo
         "max_minutes": args.max_minutes, "scale_aug": args.scale_aug, "bf16": args.bf16,
         "ethucy_share": getattr(args, "ethucy_share", None),
         "obs_noise": getattr(args, "obs_noise", 0.0),
+        "freeze_trunk": getattr(args, "freeze_trunk", False),
     }
 
 
@@ -240,7 +241,9 @@ def _step(model: ReadoutNet, opt: torch.optim.Optimizer, samples: list[TrackSamp
     """One optimiser step on a batch; returns the loss and its parts."""
     occ, sem, tr, fut, _ = collate_tracks(samples)
     # bf16 autocast (--bf16) for the dense trunk only; the agent head runs in fp32
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+    # --freeze-trunk: the dense trunk runs without gradients (its weights stay the --init's)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16), \
+            torch.set_grad_enabled(not getattr(args, "freeze_trunk", False)):
         feats = model.features(occ, sem)
     pos, cov = model.agent_head(feats.float(), tr)
     loss, parts = readout_loss(pos, cov, fut, DEFAULT_SPEC.resolution, args.nll_weight)
@@ -267,7 +270,8 @@ def train_readout(args: argparse.Namespace) -> Path:
     cfg = NetConfig(variant=args.variant, enc_channels=args.channels, dec_channels=args.channels)
     rcfg = ReadoutConfig(context=not args.no_context)
     model = ReadoutNet(cfg, rcfg)
-    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
+    params = (model.agent_head if getattr(args, "freeze_trunk", False) else model).parameters()
+    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=args.lr_step, gamma=args.lr_gamma)
     masks = view_masks(args.variant == "i4")
     if masks and args.scale_aug:
