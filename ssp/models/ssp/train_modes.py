@@ -42,7 +42,7 @@ from ssp.models.ssp.network import NetConfig
 from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet, to_heading
 from ssp.models.ssp.train import view_masks
 from ssp.models.ssp.train_readout import collate_tracks, make_track_sample, scale_draw
-from ssp.training.loop import Run, base_meta, fit, run_log, seed_everything
+from ssp.training.loop import Run, base_meta, fit, run_log, seed_everything, subsample
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +110,9 @@ def features(out: Path, net: ReadoutNet, args: argparse.Namespace, root: Path
         d = torch.load(path, weights_only=False)
         return d["train"], d["val"]
     masks = view_masks(net.cfg.variant == "i4")
-    train_w = load_windows(args.split, "train", root, protocol=False)
+    # --train-windows: a fixed random subset (the world split has four times ETH/UCY's windows)
+    train_w = subsample(load_windows(args.split, "train", root, protocol=False),
+                        getattr(args, "train_windows", 0), args.seed)
     val_w = load_windows(args.split, "val", root, protocol=True)
     rng = np.random.default_rng(args.seed)
     passes = [compute_rows(net, train_w, masks, None if p == 0 else rng, args.scale_aug)
@@ -233,7 +235,8 @@ def train_modes(args: argparse.Namespace) -> Path:
                          "state": {k: v.clone() for k, v in net.state_dict().items()}},
                 "nll_weight": args.nll_weight, "ce_weight": args.ce_weight,
                 "aug_passes": args.aug_passes, "scale_aug": args.scale_aug,
-                "max_minutes": args.max_minutes, "train_rows": len(train["h"])}
+                "max_minutes": args.max_minutes, "train_rows": len(train["h"]),
+                "train_windows": getattr(args, "train_windows", 0)}
         run = Run(out, head, opt, sched, meta, args.seed, args.epochs,
                   args.max_minutes).start(args.resume)
         n = len(train["h"])
@@ -271,6 +274,9 @@ def add_modes_arguments(p: argparse.ArgumentParser) -> None:
                    help="modes: the exported agent read-out model whose trunk and read-out "
                         "are frozen (e.g. model_store/ssp-eth)")
     p.add_argument("--components", type=int, default=20, help="modes: mixture components")
+    p.add_argument("--train-windows", type=int, default=0,
+                   help="modes: a fixed random subset of this many train windows for the "
+                        "features (0 = all)")
     p.add_argument("--rank", type=int, default=8, help="modes: basis trajectories")
     p.add_argument("--aug-passes", type=int, default=1,
                    help="modes: passes over the train windows for the features (the first "
