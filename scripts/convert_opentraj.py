@@ -8,10 +8,11 @@ Reads the files straight out of a clone (bare or not) of crowdbotp/OpenTraj with
 homography, as stated in ``CONVERSIONS``), splits tracks at gaps longer than ``max_gap_s``,
 resamples each piece linearly onto a 0.4 s grid (frame step 10), splits the data into train /
 val / test (by recording, or by time with a 20-step gap between parts; a track cut at a part
-boundary leaves each part with its own piece under its own id, so no track crosses parts),
-writes one four-column file per recording part (``frame agent x y``, cm precision) and
-``index.json``, checks the walking speeds (:func:`ssp.data.opentraj.walking_speed`) and draws
-``docs/opentraj/<dataset>.png`` (a few tracks).
+boundary leaves each part with its own piece under its own id, so no track crosses parts;
+Edinburgh's duplicated tracks are dropped), writes one four-column file per recording part
+(``frame agent x y``, cm precision) and ``index.json``, checks the walking speeds
+(:func:`ssp.data.opentraj.walking_speed`) and draws ``docs/opentraj/<dataset>.png`` (a few
+tracks).
 """
 
 from __future__ import annotations
@@ -91,6 +92,24 @@ def resample(tracks: list[Track], max_gap_s: float) -> list[tuple[int, np.ndarra
             g = np.arange(k0, k1 + 1) * STEP_S
             out.append((k0, np.stack([np.interp(g, tt, pp[:, 0]), np.interp(g, tt, pp[:, 1])], 1)))
     return out
+
+
+def drop_duplicates(pieces: list[tuple[int, np.ndarray]], tol_m: float = 0.05
+                    ) -> list[tuple[int, np.ndarray]]:
+    """Pieces without the tracker's duplicates: a piece within ``tol_m`` of an earlier kept
+    piece at a quarter or more of its steps is dropped (Edinburgh lists some targets twice)."""
+    seen: dict[int, list[np.ndarray]] = {}
+    out = []
+    for k0, xy in sorted(pieces, key=lambda p: -len(p[1])):
+        steps = k0 + np.arange(len(xy))
+        dup = sum(any(np.linalg.norm(q - p) < tol_m for q in seen.get(int(k), ()))
+                  for k, p in zip(steps, xy, strict=True))
+        if dup * 4 >= len(xy):
+            continue
+        out.append((k0, xy))
+        for k, p in zip(steps, xy, strict=True):
+            seen.setdefault(int(k), []).append(p)
+    return sorted(out, key=lambda p: p[0])
 
 
 def cut(pieces: list[tuple[int, np.ndarray]], lo: int, hi: int) -> list[tuple[int, np.ndarray]]:
@@ -192,16 +211,19 @@ def read_citr(src: Source) -> Iterator[tuple[str, str | None, list[Track]]]:
         yield exp.replace("/", "_"), part, tracks_from_rows(np.concatenate(rows))
 
 
-READERS = {"edinburgh": (read_edinburgh, 1.2), "gc": (read_gc, 1.7),
-           "wildtrack": (read_wildtrack, 1.1), "hermes": (read_hermes, 0.5),
-           "citr": (read_citr, 0.5)}
+# dataset -> (reader, max_gap_s, drop duplicated tracks)
+READERS = {"edinburgh": (read_edinburgh, 1.2, True), "gc": (read_gc, 1.7, False),
+           "wildtrack": (read_wildtrack, 1.1, False), "hermes": (read_hermes, 0.5, False),
+           "citr": (read_citr, 0.5, False)}
 
 CONVERSIONS = {
     "edinburgh": {
         "title": "Edinburgh Informatics Forum", "source": "datasets/Edinburgh/annotations",
         "conversion": "overhead camera, pixels x 0.0247 m (24.7 mm per pixel, the dataset's "
                       "README); time = frame / 9 (about 9 frames per second, the README)",
-        "kept": "days 01Jul and 01Aug (01Sep is not in the clone); each split by time",
+        "kept": "days 01Jul and 01Aug (01Sep is not in the clone), each split by time; a "
+                "track within 5 cm of a longer one at a quarter of its steps or more (the tracker "
+                "lists some targets twice) dropped",
         "licence": "University of Edinburgh Informatics Forum Pedestrian Database "
                    "(B. Majecka, 2009); no licence text in OpenTraj, cite the database"},
     "gc": {
@@ -251,11 +273,13 @@ def write_part(name: str, rec: str, part: str, pieces: list, out: Path) -> tuple
 
 def convert(name: str, src: Source, out: Path) -> dict:
     """Convert one dataset; returns its ``index.json`` entry."""
-    reader, max_gap = READERS[name]
+    reader, max_gap, dedupe = READERS[name]
     parts: dict[str, list[str]] = {"train": [], "val": [], "test": []}
     stats = {"rows": 0, "tracks": 0}
     for rec, part, tracks in reader(src):
         pieces = resample(tracks, max_gap)
+        if dedupe:
+            pieces = drop_duplicates(pieces)
         split = {part: pieces} if part else by_time(pieces)
         for p, pcs in split.items():
             if not pcs:
