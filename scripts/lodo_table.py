@@ -6,17 +6,19 @@
 For every converted OpenTraj dataset (:mod:`ssp.data.opentraj`), on the protocol windows of its
 *test* part tiled as the service tiles a request without a ``scene_id``: constant velocity, the
 previous production model (``ssp-all`` of ``BASELINE_COMMIT``, trained on ETH/UCY only), the
-LODO model ``runs/lodo-<dataset>`` (trained on ETH/UCY and the other OpenTraj datasets,
-selected on their val parts; exported on the fly into ``runs/lodo-<dataset>/export``) and the
-shipped ``model_store/ssp-all`` (trained on all of them, so not held out). Every model runs as
-the service runs it (:class:`ssp.evaluation.benchmark.ModelMethod`). The numbers go to
-``docs/lodo.json``; each LODO run's manifest (without weights), history and log to
-``docs/lodo/lodo-<dataset>/``; the tables to docs/accuracy.md between ``BEGIN`` and ``END``.
+LODO model ``runs/lodo-<dataset>/best.pt`` (trained on ETH/UCY and the other OpenTraj datasets,
+selected on their val parts; run eagerly, :class:`EagerMethod`) and the shipped
+``model_store/ssp-all`` (trained on all of them, so not held out). The exported models run as
+the service runs them (:class:`ssp.evaluation.benchmark.ModelMethod`). Scores are cached in
+``runs/lodo-cache.json`` by the weights' hash. The numbers go to ``docs/lodo.json``; each LODO
+run's training record (no weights), history and log to ``docs/lodo/lodo-<dataset>/``; the
+tables to docs/accuracy.md between ``BEGIN`` and ``END``.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
 import shutil
@@ -24,11 +26,18 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch
+
+from ssp.core.geometry import DEFAULT_SPEC
 from ssp.data import opentraj
 from ssp.data.windows import opentraj_windows
 from ssp.evaluation.benchmark import ModelMethod, cv_method, evaluate_windows
-from ssp.models.ssp.export import export_readout
+from ssp.models.ssp.network import NetConfig
+from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet
+from ssp.models.ssp.train_readout import predict_windows
 from ssp.registry import load_predictor
+from ssp.training.loop import subsample
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The commit whose model_store/ssp-all is "today's" model (ETH/UCY only).
@@ -53,49 +62,84 @@ def baseline_dir(runs: Path) -> Path:
     return out
 
 
-def lodo_dir(runs: Path, name: str) -> Path:
-    """The exported LODO model of ``name`` (exported from ``best.pt`` when missing)."""
-    run = runs / f"lodo-{name}"
-    out = run / "export"
-    if not (out / "model.pt").exists() or (out / "model.pt").stat().st_mtime < \
-            (run / "best.pt").stat().st_mtime:
-        export_readout(run / "best.pt", out, name=f"lodo-{name}", evaluate_metrics=False)
-    return out
+class EagerMethod:
+    """A LODO run's ``best.pt`` run eagerly (:func:`ssp.models.ssp.train_readout.predict_windows`:
+    the same windows, agents and raster as the exported model; no export needed), constant
+    velocity for the agents it does not predict."""
+
+    def __init__(self, checkpoint: Path) -> None:
+        ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        self.net = ReadoutNet(NetConfig.from_dict(ck["meta"]["net"]),
+                              ReadoutConfig.from_dict(ck["meta"]["readout_cfg"]),
+                              DEFAULT_SPEC.size)
+        self.net.load_state_dict(ck["model"])
+        self.net.eval()
+
+    def __call__(self, windows: list) -> list[np.ndarray]:
+        preds = cv_method(windows)
+        for p, w, r in zip(preds, windows, predict_windows(self.net, windows, {}), strict=True):
+            p[w.eval_mask] = r[0]
+        return preds
 
 
-def score(model_dir: Path | None, windows: list) -> dict[str, Any]:
-    method = cv_method if model_dir is None else ModelMethod(load_predictor(model_dir))
-    res = evaluate_windows(method, windows)
-    return {k: res[k] for k in KEYS}
+def file_sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def score(model: Path | None, windows: list, cache: dict[str, Any], key: str
+          ) -> dict[str, Any]:
+    """ADE / FDE of constant velocity (``model`` None), an exported model directory (run as the
+    service runs it) or a LODO run's ``best.pt``; cached under ``key`` + the weights' hash."""
+    if model is None:
+        method: Any = cv_method
+        tag = "cv"
+    elif model.is_dir():
+        method, tag = ModelMethod(load_predictor(model)), file_sha(model / "model.pt")
+    else:
+        method, tag = EagerMethod(model), file_sha(model)
+    full = f"{key}:{tag}:{opentraj.load_index().get('opentraj_commit')}"
+    if full not in cache:
+        res = evaluate_windows(method, windows)
+        cache[full] = {k: res[k] for k in KEYS}
+    return cache[full]
 
 
 def keep_records(runs: Path, name: str, docs: Path) -> None:
-    """A LODO run's manifest (no weights), history and log into ``docs/lodo/lodo-<name>``."""
+    """A LODO run's training record (meta of ``best.pt``, no weights), history and log into
+    ``docs/lodo/lodo-<name>``."""
     run = runs / f"lodo-{name}"
     out = docs / "lodo" / f"lodo-{name}"
     out.mkdir(parents=True, exist_ok=True)
-    for src, dst in ((run / "export" / "manifest.json", "manifest.json"),
-                     (run / "history.json", "history.json"), (run / "train.log", "train.log")):
+    ck = torch.load(run / "best.pt", map_location="cpu", weights_only=False)
+    record = {"name": f"lodo-{name}", "epoch": ck.get("epoch"), "val": ck.get("val"),
+              "best_sha256": file_sha(run / "best.pt"), "meta": ck["meta"]}
+    (out / "training.json").write_text(json.dumps(record, indent=1) + "\n")
+    for src in (run / "history.json", run / "train.log"):
         if src.exists():
-            shutil.copyfile(src, out / dst)
+            shutil.copyfile(src, out / src.name)
 
 
-def measure(runs: Path, docs: Path) -> dict[str, Any]:
+def measure(runs: Path, docs: Path, n_windows: int) -> dict[str, Any]:
     base = baseline_dir(runs)
     new = ROOT / "model_store" / "ssp-all"
+    cache_path = runs / "lodo-cache.json"
+    cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
     rows: dict[str, Any] = {}
     for name in opentraj.DATASETS:
-        ws = opentraj_windows(name, "test", protocol=True)
-        row = {"cv": score(None, ws), "baseline": score(base, ws)}
-        if (runs / f"lodo-{name}" / "best.pt").exists():
-            row["lodo"] = score(lodo_dir(runs, name), ws)
+        ws = subsample(opentraj_windows(name, "test", protocol=True), n_windows)
+        key = f"{name}/{n_windows}"
+        row = {"cv": score(None, ws, cache, key), "baseline": score(base, ws, cache, key)}
+        best = runs / f"lodo-{name}" / "best.pt"
+        if best.exists():
+            row["lodo"] = score(best, ws, cache, key)
             keep_records(runs, name, docs)
-        row["ssp_all"] = score(new, ws)
+        row["ssp_all"] = score(new, ws, cache, key)
         rows[name] = row
+        cache_path.write_text(json.dumps(cache, indent=1))
         log.info("%s: %s", name, json.dumps(row))
     mb = json.loads((base / "manifest.json").read_text())
     mn = json.loads((new / "manifest.json").read_text())
-    return {"baseline_commit": BASELINE_COMMIT, "datasets": rows,
+    return {"baseline_commit": BASELINE_COMMIT, "datasets": rows, "test_windows": n_windows,
             "ethucy_val": {"baseline": mb["metrics"]["val_files"],
                            "ssp_all": mn["metrics"]["val_files"]},
             "ssp_all_training": {k: mn["training"].get(k) for k in ("command", "epoch", "val")},
@@ -144,8 +188,11 @@ def render(data: dict[str, Any], index: dict[str, Any] | None = None) -> str:
     lines = [
         "Generated by `PYTHONPATH=$PWD .venv/bin/python scripts/lodo_table.py` (numbers in "
         "`docs/lodo.json`). Metres; protocol windows (agents present in all 20 steps) of each "
-        "dataset's test part, tiled the way the service tiles a request without a `scene_id` "
-        "(no scene map); every model run as the service runs it.", "",
+        "dataset's test part (a fixed random subset of "
+        f"{data.get('test_windows') or 'all'} windows where there are more), tiled the way the "
+        "service tiles a request without a `scene_id` (no scene map); the exported models run "
+        "as the service runs them, the LODO models (`runs/lodo-<dataset>/best.pt`, records in "
+        "`docs/lodo/`) eagerly on the same windows.", "",
         f"The shipped `ssp-all` is trained (split `{data.get('ssp_all_split')}`) on the ETH/UCY "
         "train files and the train parts of all the OpenTraj datasets below, fine-tuned from "
         f"the previous `ssp-all` (commit {data['baseline_commit']}, ETH/UCY only) and "
@@ -189,12 +236,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=JSON)
     ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "accuracy.md")
     ap.add_argument("--from-json", action="store_true", help="only rewrite the doc block")
+    ap.add_argument("--windows", type=int, default=200,
+                    help="a fixed random subset of each test part's windows (0 = all)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     if args.from_json:
         data = json.loads(args.json.read_text())
     else:
-        data = measure(args.runs, args.doc.parent)
+        data = measure(args.runs, args.doc.parent, args.windows)
         args.json.write_text(json.dumps(data, indent=1) + "\n")
     write_block(args.doc, render(data, opentraj.load_index()))
     return 0
