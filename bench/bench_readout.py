@@ -3,11 +3,13 @@
 the agent head alone at 1 and 1024 agents (the per-agent cost the dense trunk does not have).
 
     .venv/bin/python bench/bench_readout.py [--model model_store/ssp-all] [--threads 1]
-        [--repeats 30]
+        [--repeats 30] [--int8]
 
 With ``--model`` the shipped TorchScript file is timed (its head is rebuilt from the manifest's
 config for the head-only rows, random weights: the cost does not depend on them); without, a
-fresh I3 read-out network. Prints JSON lines and a markdown table. Run it on an otherwise idle
+fresh I3 read-out network. ``--int8`` adds the head with its second and third linear layers
+dynamically quantized (qint8, fbgemm: ``torch.ao.quantization.quantize_dynamic``; the first
+layer is applied in two parts and stays fp32; docs/performance.md has its accuracy). Prints JSON lines and a markdown table. Run it on an otherwise idle
 machine.
 """
 
@@ -37,6 +39,7 @@ def main() -> None:
     ap.add_argument("--model", default=None, help="a model directory with the agent read-out")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--int8", action="store_true", help="also time the int8 head")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.model:
@@ -51,7 +54,12 @@ def main() -> None:
         name = "untrained i3"
     scripted.eval()
     net = ReadoutNet(cfg, rcfg).eval()
-    head = torch.jit.script(net.agent_head)
+    heads = {"agent head (TorchScript)": torch.jit.script(net.agent_head)}
+    if args.int8:
+        torch.backends.quantized.engine = "fbgemm"
+        q = torch.ao.quantization.quantize_dynamic(net.agent_head, {"mlp.2", "mlp.4"},
+                                                   dtype=torch.qint8)
+        heads["agent head int8 (TorchScript)"] = torch.jit.script(q)
     rows = []
     g = torch.Generator().manual_seed(1)
     with torch.inference_mode():
@@ -63,21 +71,24 @@ def main() -> None:
             rows.append({"part": "forward (TorchScript)", "batch": b, "agents": n, "ms": ms})
         feats = net.features((torch.rand(1, 8, 256, 256, generator=g) > 0.99).float(),
                              torch.zeros(1, 5, 256, 256))
-        for n in (1, 1024):
-            tr = _tracks(1, n)
-            rows.append({"part": "agent head (TorchScript)", "batch": 1, "agents": n,
-                         "ms": median_ms(lambda t=tr: head(feats, t), args.repeats * 3, 5)})
+        for part, head in heads.items():
+            for n in (1, 1024):
+                tr = _tracks(1, n)
+                rows.append({"part": part, "batch": 1, "agents": n, "ms": median_ms(
+                    lambda t=tr, h=head: h(feats, t), args.repeats * 3, 5)})
     for r in rows:
         print(json.dumps({"model": name, "threads": args.threads, **r}))
-    head_1 = next(r["ms"] for r in rows if r["part"].startswith("agent") and r["agents"] == 1)
-    head_n = next(r["ms"] for r in rows if r["part"].startswith("agent") and r["agents"] == 1024)
+    added = {part: next(r["ms"] for r in rows if r["part"] == part and r["agents"] == 1024)
+             - next(r["ms"] for r in rows if r["part"] == part and r["agents"] == 1)
+             for part in heads}
     print(f"\n{name}, {args.threads} thread(s), torch {torch.__version__}, "
           f"{platform.processor() or platform.machine()}\n")
     print("| part | batch | agents | ms |")
     print("|---|---|---|---|")
     for r in rows:
         print(f"| {r['part']} | {r['batch']} | {r['agents']} | {r['ms']:.2f} |")
-    print(f"\nagent head: 1023 more agents add {head_n - head_1:.2f} ms")
+    for part, ms in added.items():
+        print(f"\n{part}: 1023 more agents add {ms:.2f} ms")
 
 
 if __name__ == "__main__":
