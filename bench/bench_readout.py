@@ -9,8 +9,8 @@ With ``--model`` the shipped TorchScript file is timed (its head is rebuilt from
 config for the head-only rows, random weights: the cost does not depend on them); without, a
 fresh I3 read-out network. ``--int8`` adds the head with its second and third linear layers
 dynamically quantized (qint8, fbgemm: ``torch.ao.quantization.quantize_dynamic``; the first
-layer is applied in two parts and stays fp32; docs/performance.md has its accuracy). Prints JSON lines and a markdown table. Run it on an otherwise idle
-machine.
+layer is applied in two parts and stays fp32; docs/performance.md has its accuracy). Prints
+JSON lines and a markdown table. Run it on an otherwise idle machine.
 """
 
 from __future__ import annotations
