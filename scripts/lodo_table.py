@@ -31,7 +31,8 @@ import torch
 
 from ssp.core.geometry import DEFAULT_SPEC
 from ssp.data import opentraj
-from ssp.data.windows import opentraj_windows
+from ssp.data.ethucy import data_dir
+from ssp.data.windows import load_windows, opentraj_windows
 from ssp.evaluation.benchmark import ModelMethod, cv_method, evaluate_windows
 from ssp.models.ssp.network import NetConfig
 from ssp.models.ssp.readout import ReadoutConfig, ReadoutNet
@@ -119,11 +120,21 @@ def keep_records(runs: Path, name: str, docs: Path) -> None:
             shutil.copyfile(src, out / src.name)
 
 
+def world_record(best: Path) -> dict[str, Any]:
+    """The world run's kept epoch, its val numbers per source and its command line."""
+    ck = torch.load(best, map_location="cpu", weights_only=False)
+    return {"epoch": ck.get("epoch"), "val": ck.get("val"),
+            "command": ck["meta"].get("command"), "best_sha256": file_sha(best)}
+
+
 def measure(runs: Path, docs: Path, n_windows: int) -> dict[str, Any]:
     base = baseline_dir(runs)
     new = ROOT / "model_store" / "ssp-all"
     cache_path = runs / "lodo-cache.json"
     cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
+    mn = json.loads((new / "manifest.json").read_text())
+    # a world run that is not (yet) the shipped ssp-all is scored as a candidate beside it
+    world, shipped_world = runs / "world" / "best.pt", mn.get("split") == "world"
     rows: dict[str, Any] = {}
     for name in opentraj.DATASETS:
         ws = subsample(opentraj_windows(name, "test", protocol=True), n_windows)
@@ -134,14 +145,20 @@ def measure(runs: Path, docs: Path, n_windows: int) -> dict[str, Any]:
             row["lodo"] = score(best, ws, cache, key)
             keep_records(runs, name, docs)
         row["ssp_all"] = score(new, ws, cache, key)
+        if world.exists() and not shipped_world:
+            row["world"] = score(world, ws, cache, key)
         rows[name] = row
         cache_path.write_text(json.dumps(cache, indent=1))
         log.info("%s: %s", name, json.dumps(row))
     mb = json.loads((base / "manifest.json").read_text())
-    mn = json.loads((new / "manifest.json").read_text())
+    ethucy_val = {"baseline": mb["metrics"]["val_files"], "ssp_all": mn["metrics"]["val_files"]}
+    if "world" in next(iter(rows.values())):
+        val = load_windows("all", "val", data_dir(), protocol=True)
+        ethucy_val["world"] = score(world, val, cache, "ethucy-val")
+        cache_path.write_text(json.dumps(cache, indent=1))
+        ethucy_val["world_training"] = world_record(world)
     return {"baseline_commit": BASELINE_COMMIT, "datasets": rows, "test_windows": n_windows,
-            "ethucy_val": {"baseline": mb["metrics"]["val_files"],
-                           "ssp_all": mn["metrics"]["val_files"]},
+            "ethucy_val": ethucy_val,
             "ssp_all_training": {k: mn["training"].get(k) for k in ("command", "epoch", "val")},
             "ssp_all_split": mn.get("split"),
             "ssp_all_modes": mn.get("modes", {}).get("val")}
@@ -152,20 +169,52 @@ def pct(a: float, b: float) -> str:
 
 
 def lodo_table(data: dict[str, Any]) -> list[str]:
-    out = ["| held-out dataset | windows | agents | CV ADE / FDE | previous ssp-all (ETH/UCY) "
-           "ADE / FDE | LODO model ADE / FDE | LODO vs CV (ADE) | LODO vs previous ssp-all | "
-           "shipped ssp-all (not held out) ADE / FDE |",
-           "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    world = any("world" in r for r in data["datasets"].values())
+    shipped = "shipped ssp-all (not held out)" if data.get("ssp_all_split") == "world" else \
+        "shipped ssp-all (ETH/UCY only)"
+    head = ("| held-out dataset | windows | agents | CV ADE / FDE | previous ssp-all (ETH/UCY) "
+            "ADE / FDE | LODO model ADE / FDE | LODO vs CV (ADE) | LODO vs previous ssp-all | "
+            f"{shipped} ADE / FDE |")
+    rule = "|---|---:|---:|---:|---:|---:|---:|---:|---:|"
+    if world:
+        head += " world model (not held out) ADE / FDE | world vs CV (ADE) |"
+        rule += "---:|---:|"
+    out = [head, rule]
     for name, r in data["datasets"].items():
         cv, b, s = r["cv"], r["baseline"], r["ssp_all"]
         lo = r.get("lodo")
         lcell = f"{lo['ade']:.3f} / {lo['fde']:.3f}" if lo else "not trained"
-        out.append(f"| {name} | {cv['windows']} | {cv['agents']} | {cv['ade']:.3f} / "
-                   f"{cv['fde']:.3f} | {b['ade']:.3f} / {b['fde']:.3f} | {lcell} | "
-                   f"{pct(lo['ade'], cv['ade']) if lo else '-'} | "
-                   f"{pct(lo['ade'], b['ade']) if lo else '-'} | "
-                   f"{s['ade']:.3f} / {s['fde']:.3f} |")
+        line = (f"| {name} | {cv['windows']} | {cv['agents']} | {cv['ade']:.3f} / "
+                f"{cv['fde']:.3f} | {b['ade']:.3f} / {b['fde']:.3f} | {lcell} | "
+                f"{pct(lo['ade'], cv['ade']) if lo else '-'} | "
+                f"{pct(lo['ade'], b['ade']) if lo else '-'} | "
+                f"{s['ade']:.3f} / {s['fde']:.3f} |")
+        if world:
+            w = r["world"]
+            line += f" {w['ade']:.3f} / {w['fde']:.3f} | {pct(w['ade'], cv['ade'])} |"
+        out.append(line)
     return out
+
+
+def training_text(data: dict[str, Any]) -> str:
+    """How the shipped ssp-all and the LODO models were trained (and the world candidate, when
+    it is not the shipped model)."""
+    lodo = ("Each LODO model is fine-tuned from the previous `ssp-all` (commit "
+            f"{data['baseline_commit']}, ETH/UCY only, which never saw any OpenTraj data) on the "
+            "ETH/UCY train files and the train parts of the other OpenTraj datasets, selected on "
+            "the mean of the ETH/UCY and OpenTraj val parts' ADEs (`scripts/train_world.sh`).")
+    if data.get("ssp_all_split") == "world":
+        return (f"The shipped `ssp-all` is trained (split `world`) the same way on all of them. "
+                f"{lodo}")
+    ev = data["ethucy_val"]
+    text = (f"The shipped `ssp-all` is still the ETH/UCY-only model (split "
+            f"`{data.get('ssp_all_split')}`). {lodo}")
+    if "world" in ev:
+        text += (" The world model (`runs/world`, split `world`: the same fine-tune on all of "
+                 "them, epoch " f"{ev['world_training'].get('epoch')} kept) is not shipped: "
+                 f"on the ETH/UCY val files it scores {ev['world']['ade']:.3f} m ADE against the "
+                 f"shipped model's {ev['ssp_all']['ade']:.3f}, and issue 28 asks for no worse.")
+    return text
 
 
 def datasets_table(index: dict[str, Any]) -> list[str]:
@@ -185,6 +234,8 @@ def render(data: dict[str, Any], index: dict[str, Any] | None = None) -> str:
     index = index or opentraj.load_index()
     ev = data["ethucy_val"]
     b, n = ev["baseline"], ev["ssp_all"]
+    shipped_world = data.get("ssp_all_split") == "world"
+    trained_on = "ETH/UCY + OpenTraj" if shipped_world else "ETH/UCY only"
     lines = [
         "Generated by `PYTHONPATH=$PWD .venv/bin/python scripts/lodo_table.py` (numbers in "
         "`docs/lodo.json`). Metres; protocol windows (agents present in all 20 steps) of each "
@@ -193,17 +244,14 @@ def render(data: dict[str, Any], index: dict[str, Any] | None = None) -> str:
         "service tiles a request without a `scene_id` (no scene map); the exported models run "
         "as the service runs them, the LODO models (`runs/lodo-<dataset>/best.pt`, records in "
         "`docs/lodo/`) eagerly on the same windows.", "",
-        f"The shipped `ssp-all` is trained (split `{data.get('ssp_all_split')}`) on the ETH/UCY "
-        "train files and the train parts of all the OpenTraj datasets below, fine-tuned from "
-        f"the previous `ssp-all` (commit {data['baseline_commit']}, ETH/UCY only) and "
-        "selected on the mean of the ETH/UCY and OpenTraj val parts' ADEs. Each LODO model "
-        "is fine-tuned the same way without its held-out dataset (the previous `ssp-all` "
-        "never saw any OpenTraj data).", "",
+        training_text(data), "",
         *lodo_table(data), "",
         "ETH/UCY val files (the production model's selection files, 690 protocol windows):", "",
         "| model | ADE | FDE |", "|---|---:|---:|",
         f"| previous ssp-all (ETH/UCY only) | {b['ade']:.3f} | {b['fde']:.3f} |",
-        f"| shipped ssp-all (ETH/UCY + OpenTraj) | {n['ade']:.3f} | {n['fde']:.3f} |", "",
+        f"| shipped ssp-all ({trained_on}) | {n['ade']:.3f} | {n['fde']:.3f} |",
+        *([f"| world model (ETH/UCY + OpenTraj, not shipped) | {ev['world']['ade']:.3f} | "
+           f"{ev['world']['fde']:.3f} |"] if "world" in ev and not shipped_world else []), "",
         "### The OpenTraj datasets", "",
         "Converted by `scripts/convert_opentraj.py` from crowdbotp/OpenTraj (commit "
         f"`{index.get('opentraj_commit', '?')[:10]}`) into `data/opentraj/<dataset>/` "

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The production read-out on ETH/UCY plus the converted OpenTraj datasets (split `world`, shipped as
+# The read-out on ETH/UCY plus the converted OpenTraj datasets (split `world`, the candidate for
 # model_store/ssp-all) and its leave-one-dataset-out runs (splits `lodo-<dataset>`, scored by
 # scripts/lodo_table.py), all fine-tuned the same way from the ETH/UCY-only ssp-all (--init): the
 # agent head only (--freeze-trunk), two chains at a time on the 2-core machine, one thread each,

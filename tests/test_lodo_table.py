@@ -46,3 +46,20 @@ def test_write_block_replaces_only_the_block(tmp_path: Path) -> None:
     assert text.startswith("# title\n\nkept\n")
     assert text.count(lodo_table.BEGIN) == 1
     assert "second-block" in text and "first-block" not in text
+
+
+def test_render_world_candidate_beside_an_eth_ucy_only_ssp_all() -> None:
+    data = {**DATA, "ssp_all_split": "all",
+            "datasets": {k: {**v, "world": _m(0.9)} for k, v in DATA["datasets"].items()},
+            "ethucy_val": {**DATA["ethucy_val"], "world": {"ade": 0.45, "fde": 0.99},
+                           "world_training": {"epoch": 16}}}
+    text = lodo_table.render(data)
+    gc = next(ln for ln in text.splitlines() if ln.startswith("| gc |"))
+    assert gc.endswith("| 0.900 / 1.800 | -10.0 % |")  # the world model vs CV (1.0)
+    assert "world model (not held out)" in text and "shipped ssp-all (ETH/UCY only)" in text
+    assert "| world model (ETH/UCY + OpenTraj, not shipped) | 0.450 | 0.990 |" in text
+    assert "scores 0.450 m ADE against the shipped model's 0.430" in text
+    assert "| shipped ssp-all (ETH/UCY only) | 0.430 | 0.940 |" in text
+    # shipped as the world model: no candidate column, the shipped row says what it saw
+    shipped = lodo_table.render(DATA)
+    assert "world vs CV" not in shipped and "not shipped" not in shipped
