@@ -178,119 +178,147 @@ def metric(text: str, name: str, **labels: str) -> float:
     return total
 
 
+def checkout_answers(keys_dir: Path, key: str, env: dict, headers: dict, tmp: str,
+                     log) -> tuple[dict, dict]:
+    """The key file the container mounts, and what this checkout's ``python -m app`` answers
+    to the test's ``/predict`` and binary ``/v2`` requests (the reference)."""
+    from app.auth import key_digest
+
+    keys_dir.mkdir()
+    keys_file = keys_dir / Path(env["SSP_API_KEYS_FILE"]).name
+    keys_file.write_text(f"image-test predict,read {key_digest(key)}\n")
+    os.chmod(keys_dir, 0o755)
+    keys_file.chmod(0o644)  # the container's uid reads it
+    proc, local = start_checkout(keys_file, Path(tmp, "metrics"))
+    try:
+        wait_ready(f"http://{local}/readyz", 120, lambda: proc.poll() is None)
+        log(f"checkout server ready on {local}")
+        return (traffic.predict_arrays(traffic.predict(f"http://{local}", headers)),
+                traffic.v2_binary_infer(local, headers))
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(30)
+
+
+def check_start(engine: Engine, name: str, c: dict, ports: tuple[int, int], t_run: float,
+                busy_before: float, a: argparse.Namespace, out: dict, log) -> None:
+    """The probes as the Deployment has them: startup (``/readyz``, timed and judged against
+    the machine's other load), liveness, and readiness (gRPC health SERVING)."""
+    http_port, grpc_port = ports
+    base = f"http://127.0.0.1:{http_port}"
+
+    def running() -> bool:
+        r = engine("inspect", "--format", "{{.State.Running}}", name, check=False, timeout=30)
+        return r.stdout.strip() == "true"
+
+    startup = c["startupProbe"]["httpGet"]["path"]
+    out["ready_s"] = round(wait_ready(base + startup, READY_CAP_S, running, t_run), 2)
+    pid = int(engine("inspect", "--format", "{{.State.Pid}}", name, timeout=30).stdout)
+    out["container_cpu_s"] = round(cpu.cgroup_cpu_s(pid), 2)
+    out["others_cores"] = round(cpu.others_cores(busy_before, out["container_cpu_s"],
+                                                 out["ready_s"]), 2)
+    log(f"image ready in {out['ready_s']} s ({startup}; the container used "
+        f"{out['container_cpu_s']} CPU-s, the rest of the machine kept "
+        f"{out['others_cores']:.2f} cores busy meanwhile)")
+    out["ready_judged"] = judge("/readyz", out["ready_s"], a.ready_limit_s,
+                                out["others_cores"], log)
+    live = c["livenessProbe"]["httpGet"]["path"]
+    if httpx.get(base + live, timeout=5).status_code != 200:
+        raise AssertionError(f"liveness {live} does not answer 200")
+    # the readiness probe: gRPC health SERVING (each worker answers for itself, and the
+    # second may still be warming up its default model)
+    while not grpc_serving(f"127.0.0.1:{grpc_port}"):
+        if time.monotonic() - t_run > READY_CAP_S:
+            raise AssertionError(f"the readiness probe's gRPC health check is not SERVING "
+                                 f"within {READY_CAP_S:.0f} s")
+        time.sleep(0.1)
+    out["grpc_ready_s"] = round(time.monotonic() - t_run, 2)
+    judge("gRPC SERVING", out["grpc_ready_s"], a.ready_limit_s, out["others_cores"], log)
+
+
+def check_process(engine: Engine, name: str, uid: int) -> None:
+    """PID 1, its uid, a read-only root, and nothing of the build stage in the image."""
+    pid1 = engine("exec", name, "cat", "/proc/1/cmdline", timeout=30).stdout
+    if pid1.split("\0")[:3] != ["python", "-m", "app"]:
+        raise AssertionError(f"PID 1 is {pid1!r}, not python -m app")
+    who = engine("exec", name, "id", "-u", timeout=30).stdout.strip()
+    if who != str(uid):
+        raise AssertionError(f"the container runs as uid {who}, the Deployment says {uid}")
+    if engine("exec", name, "touch", "/srv/ssp/x", check=False, timeout=30).returncode == 0:
+        raise AssertionError("the root filesystem is writable")
+    extra = engine("exec", name, "sh", "-c", "for p in gcc cc pip pytest; do command -v $p; "
+                   "done; ls -d /root/.cache/pip 2>/dev/null; python -c 'import pytest'",
+                   check=False, timeout=30)
+    if extra.stdout.strip() or extra.returncode == 0:
+        raise AssertionError(f"the image has a compiler, pip, a pip cache or test "
+                             f"packages: {extra.stdout.strip() or 'pytest imports'}")
+
+
+def check_answers(ports: tuple[int, int], headers: dict, want: tuple[dict, dict], out: dict,
+                  log) -> None:
+    """The image's ``/predict`` and ``/v2`` against the checkout's, its gRPC against its
+    ``/v2``, and its ``/metrics`` counting what it answered."""
+    http_port, grpc_port = ports
+    base = f"http://127.0.0.1:{http_port}"
+    got = traffic.predict_arrays(traffic.predict(base, headers))
+    out["predict_max_diff"] = traffic.compare("/predict", got, want[0])
+    got_v2 = traffic.v2_binary_infer(f"127.0.0.1:{http_port}", headers)
+    out["v2_max_diff"] = traffic.compare("/v2 binary infer", got_v2, want[1])
+    got_grpc = traffic.grpc_infer(f"127.0.0.1:{grpc_port}", headers)
+    out["grpc_max_diff"] = traffic.compare("gRPC ModelInfer", got_grpc, got_v2)
+    log(f"answers match the checkout: /predict {out['predict_max_diff']:.2g}, /v2 "
+        f"{out['v2_max_diff']:.2g}, gRPC vs /v2 {out['grpc_max_diff']:.2g}")
+    text = httpx.get(base + "/metrics", timeout=30).text
+    n = metric(text, "ssp_requests_total", endpoint="/predict", code="200")
+    if n < 1 or metric(text, "ssp_ready") < 1:
+        raise AssertionError(f"/metrics: {n:g} /predict counted, ssp_ready "
+                             f"{metric(text, 'ssp_ready'):g}")
+
+
+def check_stop(engine: Engine, name: str, tag: str, http_port: int,
+               a: argparse.Namespace, out: dict, log) -> None:
+    """The image's HEALTHCHECK command passes in the container, then SIGTERM: exit 0 within
+    the limit."""
+    hc = json.loads(engine("image", "inspect", "--format", "{{json .Config.Healthcheck}}",
+                           tag, timeout=30).stdout)
+    if not hc or hc["Test"][0] != "CMD":
+        raise AssertionError(f"the image's HEALTHCHECK is {hc}")
+    engine("exec", name, *hc["Test"][1:], timeout=30)  # raises when it fails
+    out["all_models_loaded"] = httpx.get(f"http://127.0.0.1:{http_port}/readyz?all=true",
+                                         timeout=5).status_code == 200
+    t0 = time.monotonic()
+    engine("kill", "--signal", "TERM", name, timeout=30)
+    try:
+        status = engine("wait", name, timeout=a.stop_limit_s).stdout.strip()
+    except subprocess.TimeoutExpired:
+        raise AssertionError(f"still running {a.stop_limit_s:.0f} s after SIGTERM") from None
+    out["sigterm_exit_s"] = round(time.monotonic() - t0, 2)
+    if status != "0":
+        raise AssertionError(f"exit status {status} after SIGTERM")
+    log(f"SIGTERM: exit 0 in {out['sigterm_exit_s']} s")
+
+
 def check_image(engine: Engine, name: str, tag: str, a: argparse.Namespace, log) -> dict:
     pod, c = deployment()
     if c["image"] != tag:
         raise AssertionError(f"deploy/k8s runs {c['image']}, this test {tag}")
-    uid = pod["securityContext"]["runAsUser"]
     env = {e["name"]: str(e["value"]) for e in c["env"]}
-    http_port, grpc_port = free_port(), free_port()
-    env.update(PORT=str(http_port), SSP_GRPC_PORT=str(grpc_port))
+    ports = free_port(), free_port()
+    env.update(PORT=str(ports[0]), SSP_GRPC_PORT=str(ports[1]))
     key = secrets.token_urlsafe(24)
     headers = {"Authorization": f"Bearer {key}"}
     out: dict = {"tag": tag, "engine": engine.name, "workers": int(env["SSP_WORKERS"])}
     with tempfile.TemporaryDirectory(prefix="ssp-image-") as tmp:
         keys_dir = Path(tmp, "keys")
-        keys_dir.mkdir()
-        keys_file = keys_dir / Path(env["SSP_API_KEYS_FILE"]).name
-        from app.auth import key_digest
-
-        keys_file.write_text(f"image-test predict,read {key_digest(key)}\n")
-        os.chmod(keys_dir, 0o755)
-        keys_file.chmod(0o644)  # the container's uid reads it
-        proc, local = start_checkout(keys_file, Path(tmp, "metrics"))
-        try:
-            wait_ready(f"http://{local}/readyz", 120, lambda: proc.poll() is None)
-            log(f"checkout server ready on {local}")
-            want_predict = traffic.predict_arrays(traffic.predict(f"http://{local}", headers))
-            want_v2 = traffic.v2_binary_infer(local, headers)
-        finally:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(30)
-
+        want = checkout_answers(keys_dir, key, env, headers, tmp, log)
         opts = run_options(pod, c, env, keys_dir)
         busy_before = cpu.machine_busy_s()
         t_run = time.monotonic()
         engine("run", "-d", "--name", name, *engine.run_opts, *opts, tag, timeout=120)
-        base, image = f"http://127.0.0.1:{http_port}", f"127.0.0.1:{http_port}"
-
-        def running() -> bool:
-            r = engine("inspect", "--format", "{{.State.Running}}", name, check=False,
-                       timeout=30)
-            return r.stdout.strip() == "true"
-
-        startup = c["startupProbe"]["httpGet"]["path"]
-        out["ready_s"] = round(wait_ready(base + startup, READY_CAP_S, running, t_run), 2)
-        pid = int(engine("inspect", "--format", "{{.State.Pid}}", name, timeout=30).stdout)
-        out["container_cpu_s"] = round(cpu.cgroup_cpu_s(pid), 2)
-        out["others_cores"] = round(cpu.others_cores(busy_before, out["container_cpu_s"],
-                                                     out["ready_s"]), 2)
-        log(f"image ready in {out['ready_s']} s ({startup}; the container used "
-            f"{out['container_cpu_s']} CPU-s, the rest of the machine kept "
-            f"{out['others_cores']:.2f} cores busy meanwhile)")
-        out["ready_judged"] = judge("/readyz", out["ready_s"], a.ready_limit_s,
-                                    out["others_cores"], log)
-        live = c["livenessProbe"]["httpGet"]["path"]
-        if httpx.get(base + live, timeout=5).status_code != 200:
-            raise AssertionError(f"liveness {live} does not answer 200")
-        # the readiness probe: gRPC health SERVING (each worker answers for itself, and the
-        # second may still be warming up its default model)
-        while not grpc_serving(f"127.0.0.1:{grpc_port}"):
-            if time.monotonic() - t_run > READY_CAP_S:
-                raise AssertionError(f"the readiness probe's gRPC health check is not SERVING "
-                                     f"within {READY_CAP_S:.0f} s")
-            time.sleep(0.1)
-        out["grpc_ready_s"] = round(time.monotonic() - t_run, 2)
-        judge("gRPC SERVING", out["grpc_ready_s"], a.ready_limit_s, out["others_cores"], log)
-
-        pid1 = engine("exec", name, "cat", "/proc/1/cmdline", timeout=30).stdout
-        if pid1.split("\0")[:3] != ["python", "-m", "app"]:
-            raise AssertionError(f"PID 1 is {pid1!r}, not python -m app")
-        who = engine("exec", name, "id", "-u", timeout=30).stdout.strip()
-        if who != str(uid):
-            raise AssertionError(f"the container runs as uid {who}, the Deployment says {uid}")
-        if engine("exec", name, "touch", "/srv/ssp/x", check=False, timeout=30).returncode == 0:
-            raise AssertionError("the root filesystem is writable")
-        extra = engine("exec", name, "sh", "-c", "for p in gcc cc pip pytest; do command -v $p; "
-                       "done; ls -d /root/.cache/pip 2>/dev/null; python -c 'import pytest'",
-                       check=False, timeout=30)
-        if extra.stdout.strip() or extra.returncode == 0:
-            raise AssertionError(f"the image has a compiler, pip, a pip cache or test "
-                                 f"packages: {extra.stdout.strip() or 'pytest imports'}")
-
-        got = traffic.predict_arrays(traffic.predict(base, headers))
-        out["predict_max_diff"] = traffic.compare("/predict", got, want_predict)
-        got_v2 = traffic.v2_binary_infer(image, headers)
-        out["v2_max_diff"] = traffic.compare("/v2 binary infer", got_v2, want_v2)
-        got_grpc = traffic.grpc_infer(f"127.0.0.1:{grpc_port}", headers)
-        out["grpc_max_diff"] = traffic.compare("gRPC ModelInfer", got_grpc, got_v2)
-        log(f"answers match the checkout: /predict {out['predict_max_diff']:.2g}, /v2 "
-            f"{out['v2_max_diff']:.2g}, gRPC vs /v2 {out['grpc_max_diff']:.2g}")
-
-        text = httpx.get(base + "/metrics", timeout=30).text
-        n = metric(text, "ssp_requests_total", endpoint="/predict", code="200")
-        if n < 1 or metric(text, "ssp_ready") < 1:
-            raise AssertionError(f"/metrics: {n:g} /predict counted, ssp_ready "
-                                 f"{metric(text, 'ssp_ready'):g}")
-
-        hc = json.loads(engine("image", "inspect", "--format", "{{json .Config.Healthcheck}}",
-                               tag, timeout=30).stdout)
-        if not hc or hc["Test"][0] != "CMD":
-            raise AssertionError(f"the image's HEALTHCHECK is {hc}")
-        engine("exec", name, *hc["Test"][1:], timeout=30)  # raises when it fails
-        out["all_models_loaded"] = httpx.get(base + "/readyz?all=true",
-                                             timeout=5).status_code == 200
-
-        t0 = time.monotonic()
-        engine("kill", "--signal", "TERM", name, timeout=30)
-        try:
-            status = engine("wait", name, timeout=a.stop_limit_s).stdout.strip()
-        except subprocess.TimeoutExpired:
-            raise AssertionError(f"still running {a.stop_limit_s:.0f} s after SIGTERM") from None
-        out["sigterm_exit_s"] = round(time.monotonic() - t0, 2)
-        if status != "0":
-            raise AssertionError(f"exit status {status} after SIGTERM")
-        log(f"SIGTERM: exit 0 in {out['sigterm_exit_s']} s")
+        check_start(engine, name, c, ports, t_run, busy_before, a, out, log)
+        check_process(engine, name, pod["securityContext"]["runAsUser"])
+        check_answers(ports, headers, want, out, log)
+        check_stop(engine, name, tag, ports[0], a, out, log)
     return out
 
 
