@@ -47,6 +47,8 @@ BEGIN, END = "<!-- lodo-table -->", "<!-- /lodo-table -->"
 SECTION = "## <a id=\"lodo\"></a>Scenes outside ETH/UCY: leave one dataset out (issue 28)"
 JSON = ROOT / "docs" / "lodo.json"
 KEYS = ("ade", "fde", "windows", "agents")
+#: Issue 28: a LODO model's ADE at least this share below constant velocity's.
+TARGET_BELOW_CV = 0.10
 log = logging.getLogger("lodo_table")
 
 
@@ -105,14 +107,14 @@ def score(model: Path | None, windows: list, cache: dict[str, Any], key: str
     return cache[full]
 
 
-def keep_records(runs: Path, name: str, docs: Path) -> None:
-    """A LODO run's training record (meta of ``best.pt``, no weights), history and log into
-    ``docs/lodo/lodo-<name>``."""
-    run = runs / f"lodo-{name}"
-    out = docs / "lodo" / f"lodo-{name}"
+def keep_records(runs: Path, run_name: str, docs: Path) -> None:
+    """A run's training record (meta of ``best.pt``, no weights), history and log into
+    ``docs/lodo/<run_name>`` (``lodo-<dataset>``, or ``world`` for the world candidate)."""
+    run = runs / run_name
+    out = docs / "lodo" / run_name
     out.mkdir(parents=True, exist_ok=True)
     ck = torch.load(run / "best.pt", map_location="cpu", weights_only=False)
-    record = {"name": f"lodo-{name}", "epoch": ck.get("epoch"), "val": ck.get("val"),
+    record = {"name": run_name, "epoch": ck.get("epoch"), "val": ck.get("val"),
               "best_sha256": file_sha(run / "best.pt"), "meta": ck["meta"]}
     (out / "training.json").write_text(json.dumps(record, indent=1) + "\n")
     for src in (run / "history.json", run / "train.log"):
@@ -143,7 +145,7 @@ def measure(runs: Path, docs: Path, n_windows: int) -> dict[str, Any]:
         best = runs / f"lodo-{name}" / "best.pt"
         if best.exists():
             row["lodo"] = score(best, ws, cache, key)
-            keep_records(runs, name, docs)
+            keep_records(runs, f"lodo-{name}", docs)
         row["ssp_all"] = score(new, ws, cache, key)
         if world.exists() and not shipped_world:
             row["world"] = score(world, ws, cache, key)
@@ -157,6 +159,7 @@ def measure(runs: Path, docs: Path, n_windows: int) -> dict[str, Any]:
         ethucy_val["world"] = score(world, val, cache, "ethucy-val")
         cache_path.write_text(json.dumps(cache, indent=1))
         ethucy_val["world_training"] = world_record(world)
+        keep_records(runs, "world", docs)
     return {"baseline_commit": BASELINE_COMMIT, "datasets": rows, "test_windows": n_windows,
             "ethucy_val": ethucy_val,
             "ssp_all_training": {k: mn["training"].get(k) for k in ("command", "epoch", "val")},
@@ -169,13 +172,16 @@ def pct(a: float, b: float) -> str:
 
 
 def lodo_table(data: dict[str, Any]) -> list[str]:
+    """The LODO table; the shipped ``ssp-all`` gets a column of its own once it is not the
+    previous model, a world candidate that is not shipped gets one too."""
     world = any("world" in r for r in data["datasets"].values())
-    shipped = "shipped ssp-all (not held out)" if data.get("ssp_all_split") == "world" else \
-        "shipped ssp-all (ETH/UCY only)"
+    shipped = data.get("ssp_all_split") == "world"
     head = ("| held-out dataset | windows | agents | CV ADE / FDE | previous ssp-all (ETH/UCY) "
-            "ADE / FDE | LODO model ADE / FDE | LODO vs CV (ADE) | LODO vs previous ssp-all | "
-            f"{shipped} ADE / FDE |")
-    rule = "|---|---:|---:|---:|---:|---:|---:|---:|---:|"
+            "ADE / FDE | LODO model ADE / FDE | LODO vs CV (ADE) | LODO vs previous ssp-all |")
+    rule = "|---|---:|---:|---:|---:|---:|---:|---:|"
+    if shipped:
+        head += " shipped ssp-all (not held out) ADE / FDE |"
+        rule += "---:|"
     if world:
         head += " world model (not held out) ADE / FDE | world vs CV (ADE) |"
         rule += "---:|---:|"
@@ -187,13 +193,27 @@ def lodo_table(data: dict[str, Any]) -> list[str]:
         line = (f"| {name} | {cv['windows']} | {cv['agents']} | {cv['ade']:.3f} / "
                 f"{cv['fde']:.3f} | {b['ade']:.3f} / {b['fde']:.3f} | {lcell} | "
                 f"{pct(lo['ade'], cv['ade']) if lo else '-'} | "
-                f"{pct(lo['ade'], b['ade']) if lo else '-'} | "
-                f"{s['ade']:.3f} / {s['fde']:.3f} |")
+                f"{pct(lo['ade'], b['ade']) if lo else '-'} |")
+        if shipped:
+            line += f" {s['ade']:.3f} / {s['fde']:.3f} |"
         if world:
             w = r["world"]
             line += f" {w['ade']:.3f} / {w['fde']:.3f} | {pct(w['ade'], cv['ade'])} |"
         out.append(line)
     return out
+
+
+def target_text(data: dict[str, Any]) -> str:
+    """Where issue 28's target stands: every held-out dataset at least 10 % below CV."""
+    gains = {n: 1.0 - r["lodo"]["ade"] / r["cv"]["ade"] for n, r in data["datasets"].items()
+             if "lodo" in r}
+    met = [n for n, g in gains.items() if g >= TARGET_BELOW_CV]
+    if not gains:
+        return "No LODO model trained yet."
+    return (f"Target: every held-out dataset's ADE at least {TARGET_BELOW_CV:.0%} below CV: "
+            f"{'met' if len(met) == len(data['datasets']) else 'not met'} "
+            f"({len(met)} of {len(data['datasets'])} datasets; LODO vs CV "
+            f"{-max(gains.values()):+.1%} to {-min(gains.values()):+.1%} in ADE).")
 
 
 def training_text(data: dict[str, Any]) -> str:
@@ -235,7 +255,6 @@ def render(data: dict[str, Any], index: dict[str, Any] | None = None) -> str:
     ev = data["ethucy_val"]
     b, n = ev["baseline"], ev["ssp_all"]
     shipped_world = data.get("ssp_all_split") == "world"
-    trained_on = "ETH/UCY + OpenTraj" if shipped_world else "ETH/UCY only"
     lines = [
         "Generated by `PYTHONPATH=$PWD .venv/bin/python scripts/lodo_table.py` (numbers in "
         "`docs/lodo.json`). Metres; protocol windows (agents present in all 20 steps) of each "
@@ -245,11 +264,12 @@ def render(data: dict[str, Any], index: dict[str, Any] | None = None) -> str:
         "as the service runs them, the LODO models (`runs/lodo-<dataset>/best.pt`, records in "
         "`docs/lodo/`) eagerly on the same windows.", "",
         training_text(data), "",
-        *lodo_table(data), "",
+        *lodo_table(data), "", target_text(data), "",
         "ETH/UCY val files (the production model's selection files, 690 protocol windows):", "",
         "| model | ADE | FDE |", "|---|---:|---:|",
         f"| previous ssp-all (ETH/UCY only) | {b['ade']:.3f} | {b['fde']:.3f} |",
-        f"| shipped ssp-all ({trained_on}) | {n['ade']:.3f} | {n['fde']:.3f} |",
+        *([f"| shipped ssp-all (ETH/UCY + OpenTraj) | {n['ade']:.3f} | {n['fde']:.3f} |"]
+          if shipped_world else []),
         *([f"| world model (ETH/UCY + OpenTraj, not shipped) | {ev['world']['ade']:.3f} | "
            f"{ev['world']['fde']:.3f} |"] if "world" in ev and not shipped_world else []), "",
         "### The OpenTraj datasets", "",

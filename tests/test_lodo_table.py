@@ -56,10 +56,22 @@ def test_render_world_candidate_beside_an_eth_ucy_only_ssp_all() -> None:
     text = lodo_table.render(data)
     gc = next(ln for ln in text.splitlines() if ln.startswith("| gc |"))
     assert gc.endswith("| 0.900 / 1.800 | -10.0 % |")  # the world model vs CV (1.0)
-    assert "world model (not held out)" in text and "shipped ssp-all (ETH/UCY only)" in text
+    assert "world model (not held out)" in text
+    assert "shipped ssp-all (not held out)" not in text  # it is the previous model
     assert "| world model (ETH/UCY + OpenTraj, not shipped) | 0.450 | 0.990 |" in text
     assert "scores 0.450 m ADE against the shipped model's 0.430" in text
-    assert "| shipped ssp-all (ETH/UCY only) | 0.430 | 0.940 |" in text
-    # shipped as the world model: no candidate column, the shipped row says what it saw
+    # shipped as the world model: its own column and row, no candidate
     shipped = lodo_table.render(DATA)
     assert "world vs CV" not in shipped and "not shipped" not in shipped
+    assert "shipped ssp-all (not held out)" in shipped
+
+
+def test_target_line_counts_the_datasets_at_least_ten_percent_below_cv() -> None:
+    # gc's LODO model is 20 % below CV, citr has none: 1 of 2
+    assert "not met (1 of 2 datasets; LODO vs CV -20.0% to -20.0% in ADE)" in \
+        lodo_table.target_text(DATA)
+    near = {**DATA, "datasets": {"gc": {**DATA["datasets"]["gc"], "lodo": _m(0.905)}}}
+    assert "not met (0 of 1" in lodo_table.target_text(near)  # 9.5 % below CV
+    both = {**DATA, "datasets": {"gc": DATA["datasets"]["gc"]}}
+    assert lodo_table.target_text(both).startswith(
+        "Target: every held-out dataset's ADE at least 10% below CV: met (1 of 1")
