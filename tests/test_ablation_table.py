@@ -2,17 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-# scripts/ is not a package of the install: load the script by path
-_spec = importlib.util.spec_from_file_location("ablation_table",
-                                               REPO / "scripts" / "ablation_table.py")
-assert _spec is not None and _spec.loader is not None
-ablation_table = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(ablation_table)
+from script_modules import load_script
+
+ablation_table = load_script("scripts/ablation_table.py")
 
 COMMAND = ("ssp train --readout agent --split {s} --variant {v} --seed {seed} --epochs 4 "
            "--epoch-windows 1600 --val-windows 300 --batch-size 16 --out runs/x")

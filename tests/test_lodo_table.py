@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("lodo_table", REPO / "scripts" / "lodo_table.py")
-assert _spec is not None and _spec.loader is not None
-lodo_table = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(lodo_table)
+from script_modules import load_script
+
+lodo_table = load_script("scripts/lodo_table.py")
 
 
 def _m(ade: float) -> dict:

@@ -5,11 +5,11 @@ without a scene_id, and the sampling of the world / lodo-* splits."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
+from script_modules import load_script
 
 from ssp.core.constants import OBS_STEPS, PRED_STEPS
 from ssp.core.geometry import DEFAULT_SPEC
@@ -28,11 +28,7 @@ from ssp.models.ssp.mixing import epoch_order
 from ssp.models.ssp.train_readout import make_track_sample
 
 REPO = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("convert_opentraj",
-                                               REPO / "scripts" / "convert_opentraj.py")
-assert _spec is not None and _spec.loader is not None
-convert = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(convert)
+convert = load_script("scripts/convert_opentraj.py")
 
 INDEX = opentraj.load_index()
 NAMES = list(INDEX["datasets"])

@@ -2,22 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from script_modules import load_script
 
 from ssp.data.ethucy import load_recording
 from ssp.data.semantics import list_scene_bundles
 
 REPO = Path(__file__).resolve().parents[1]
-# tools/ is scripts, not a package of the install: load the script by path
-_spec = importlib.util.spec_from_file_location("build_replay", REPO / "tools" / "build_replay.py")
-assert _spec is not None and _spec.loader is not None
-build_replay = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(build_replay)
+build_replay = load_script("tools/build_replay.py")
 REPLAY_FILE, build_scene = build_replay.REPLAY_FILE, build_replay.build_scene
 busiest_start, encode = build_replay.busiest_start, build_replay.encode
 STORE = REPO / "model_store"
