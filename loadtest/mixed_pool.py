@@ -21,9 +21,11 @@ import numpy as np
 import payloads
 
 KINDS = ("json", "binary", "grpc")
-# gRPC status -> the HTTP status the run counts it as (the service's own mapping, app.errors)
+# gRPC status -> the HTTP status the run counts it as: the inverse of the service's mapping
+# (app.grpc_front.servicer.CODES), RESOURCE_EXHAUSTED (its 413 and 429) counted as shed, like 503
 GRPC_AS_HTTP = {"OK": 200, "UNAVAILABLE": 503, "RESOURCE_EXHAUSTED": 503,
-                "INVALID_ARGUMENT": 400, "NOT_FOUND": 404, "DEADLINE_EXCEEDED": 504}
+                "INVALID_ARGUMENT": 400, "UNAUTHENTICATED": 401, "PERMISSION_DENIED": 403,
+                "NOT_FOUND": 404, "DEADLINE_EXCEEDED": 504}
 
 
 @dataclass

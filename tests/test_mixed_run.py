@@ -123,3 +123,11 @@ def test_a_short_real_run_answers_everything_and_matches_alone(tmp_path, data_ro
     kinds = {row.split(",")[2] for row in rows[1:]}
     assert kinds == {"json", "binary", "grpc"}, kinds  # every protocol answered 200
     assert "errors" in (out / "summary.md").read_text()
+
+
+def test_grpc_statuses_counted_as_the_service_maps_them() -> None:
+    from app.grpc_front.servicer import CODES
+
+    for status, code in CODES.items():  # every code the service sends is counted, not as 500
+        counted = mixed_pool.GRPC_AS_HTTP[code.name]
+        assert counted == status or (code.name == "RESOURCE_EXHAUSTED" and counted == 503)
