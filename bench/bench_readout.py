@@ -3,14 +3,16 @@
 the agent head alone at 1 and 1024 agents (the per-agent cost the dense trunk does not have).
 
     .venv/bin/python bench/bench_readout.py [--model model_store/ssp-all] [--threads 1]
-        [--repeats 30] [--int8]
+        [--repeats 30] [--int8] [--profile]
 
 With ``--model`` the shipped TorchScript file is timed (its head is rebuilt from the manifest's
 config for the head-only rows, random weights: the cost does not depend on them); without, a
 fresh I3 read-out network. ``--int8`` adds the head with its second and third linear layers
 dynamically quantized (qint8, fbgemm: ``torch.ao.quantization.quantize_dynamic``; the first
-layer is applied in two parts and stays fp32; docs/performance.md has its accuracy). Prints
-JSON lines and a markdown table. Run it on an otherwise idle machine.
+layer is applied in two parts and stays fp32; docs/performance.md has its accuracy).
+``--profile`` adds ``torch.profiler``'s table of the eager fp32 head at 1024 agents (20 calls,
+operators by self CPU time). Prints JSON lines and a markdown table. Run it on an otherwise idle
+machine.
 """
 
 from __future__ import annotations
@@ -34,12 +36,24 @@ def _tracks(b: int, n: int) -> torch.Tensor:
     return start + vel * torch.arange(8, dtype=torch.float32).view(1, 1, 8, 1)
 
 
+def _profile(net: ReadoutNet, feats: torch.Tensor, tracks: torch.Tensor, calls: int = 20) -> str:
+    """``torch.profiler``'s operator table of ``calls`` eager head calls (after 5 warm-ups)."""
+    for _ in range(5):
+        net.agent_head(feats, tracks)
+    with torch.profiler.profile() as prof:
+        for _ in range(calls):
+            net.agent_head(feats, tracks)
+    return prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=None, help="a model directory with the agent read-out")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--int8", action="store_true", help="also time the int8 head")
+    ap.add_argument("--profile", action="store_true",
+                    help="also profile the eager head at 1024 agents (torch.profiler)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.model:
@@ -76,6 +90,8 @@ def main() -> None:
                 tr = _tracks(1, n)
                 rows.append({"part": part, "batch": 1, "agents": n, "ms": median_ms(
                     lambda t=tr, h=head: h(feats, t), args.repeats * 3, 5)})
+        if args.profile:
+            print(_profile(net, feats, _tracks(1, 1024)))
     for r in rows:
         print(json.dumps({"model": name, "threads": args.threads, **r}))
     added = {part: next(r["ms"] for r in rows if r["part"] == part and r["agents"] == 1024)
