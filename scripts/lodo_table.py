@@ -129,14 +129,15 @@ def world_record(best: Path) -> dict[str, Any]:
             "command": ck["meta"].get("command"), "best_sha256": file_sha(best)}
 
 
-def measure(runs: Path, docs: Path, n_windows: int) -> dict[str, Any]:
+def measure(runs: Path, docs: Path, n_windows: int, world_run: str = "world"
+            ) -> dict[str, Any]:
     base = baseline_dir(runs)
     new = ROOT / "model_store" / "ssp-all"
     cache_path = runs / "lodo-cache.json"
     cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
     mn = json.loads((new / "manifest.json").read_text())
     # a world run that is not (yet) the shipped ssp-all is scored as a candidate beside it
-    world, shipped_world = runs / "world" / "best.pt", mn.get("split") == "world"
+    world, shipped_world = runs / world_run / "best.pt", mn.get("split") == "world"
     rows: dict[str, Any] = {}
     for name in opentraj.DATASETS:
         ws = subsample(opentraj_windows(name, "test", protocol=True), n_windows)
@@ -158,8 +159,8 @@ def measure(runs: Path, docs: Path, n_windows: int) -> dict[str, Any]:
         val = load_windows("all", "val", data_dir(), protocol=True)
         ethucy_val["world"] = score(world, val, cache, "ethucy-val")
         cache_path.write_text(json.dumps(cache, indent=1))
-        ethucy_val["world_training"] = world_record(world)
-        keep_records(runs, "world", docs)
+        ethucy_val["world_training"] = {"run": world_run, **world_record(world)}
+        keep_records(runs, world_run, docs)
     return {"baseline_commit": BASELINE_COMMIT, "datasets": rows, "test_windows": n_windows,
             "ethucy_val": ethucy_val,
             "ssp_all_training": {k: mn["training"].get(k) for k in ("command", "epoch", "val")},
@@ -230,8 +231,9 @@ def training_text(data: dict[str, Any]) -> str:
     text = (f"The shipped `ssp-all` is still the ETH/UCY-only model (split "
             f"`{data.get('ssp_all_split')}`). {lodo}")
     if "world" in ev:
-        text += (" The world model (`runs/world`, split `world`: the same fine-tune on all of "
-                 "them, epoch " f"{ev['world_training'].get('epoch')} kept) is not shipped: "
+        wt = ev["world_training"]
+        text += (f" The world model (`runs/{wt.get('run', 'world')}`, split `world`: the same "
+                 f"fine-tune on all of them, epoch {wt.get('epoch')} kept) is not shipped: "
                  f"on the ETH/UCY val files it scores {ev['world']['ade']:.3f} m ADE against the "
                  f"shipped model's {ev['ssp_all']['ade']:.3f}, and issue 28 asks for no worse.")
     return text
@@ -301,6 +303,8 @@ def write_block(doc: Path, block: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=Path, default=ROOT / "runs")
+    ap.add_argument("--world", default="world",
+                    help="the run under --runs scored as the world candidate (runs/<world>)")
     ap.add_argument("--json", type=Path, default=JSON)
     ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "accuracy.md")
     ap.add_argument("--from-json", action="store_true", help="only rewrite the doc block")
@@ -311,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.from_json:
         data = json.loads(args.json.read_text())
     else:
-        data = measure(args.runs, args.doc.parent, args.windows)
+        data = measure(args.runs, args.doc.parent, args.windows, args.world)
         args.json.write_text(json.dumps(data, indent=1) + "\n")
     write_block(args.doc, render(data, opentraj.load_index()))
     return 0

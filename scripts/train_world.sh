@@ -6,18 +6,21 @@
 # every run resumable (--resume continues runs/<split>/last.pt; raise MINUTES to train on).
 # Budgets are wall-clock minutes per run, checked every step.
 # Usage: scripts/train_world.sh [split ...]   (default: world and the five lodo-* as two chains)
-#   MINUTES (20) per run, INIT (model_store/ssp-all), SEED (0), EXTRA (more `ssp train` flags)
+#   MINUTES (20) per run, INIT (model_store/ssp-all), SEED (0), LR (3e-4), TAG (run suffix),
+#   EXTRA (more `ssp train` flags)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MINUTES=${MINUTES:-20}
 INIT=${INIT:-model_store/ssp-all}
 SEED=${SEED:-0}
+LR=${LR:-3e-4}
+TAG=${TAG:-}
 mkdir -p runs
 train() {  # split
-  local out="runs/$1"
+  local out="runs/$1${TAG}"
   env PYTHONPATH=. .venv/bin/python -m ssp.cli train --readout agent --split "$1" \
     --variant i3 --init "$INIT" --freeze-trunk --seed "$SEED" --epochs 40 \
-    --epoch-windows 1600 --val-windows 300 --batch-size 16 --lr 3e-4 --lr-step 8 \
+    --epoch-windows 1600 --val-windows 300 --batch-size 16 --lr "$LR" --lr-step 8 \
     --lr-gamma 0.5 --nll-weight 0.2 --scale-aug 0.15 --threads 1 --max-minutes "$MINUTES" \
     --no-progress --resume --out "$out" ${EXTRA:-} > "$out.out" 2>&1
 }

@@ -57,6 +57,9 @@ def test_render_world_candidate_beside_an_eth_ucy_only_ssp_all() -> None:
     assert "shipped ssp-all (not held out)" not in text  # it is the previous model
     assert "| world model (ETH/UCY + OpenTraj, not shipped) | 0.450 | 0.990 |" in text
     assert "scores 0.450 m ADE against the shipped model's 0.430" in text
+    assert "(`runs/world`, split `world`" in text  # the run it came from (default: world)
+    data["ethucy_val"]["world_training"]["run"] = "world-v2"
+    assert "(`runs/world-v2`, split `world`" in lodo_table.render(data)
     # shipped as the world model: its own column and row, no candidate
     shipped = lodo_table.render(DATA)
     assert "world vs CV" not in shipped and "not shipped" not in shipped
