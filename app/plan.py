@@ -19,9 +19,10 @@ from app.limits import MAX_ERRORS, mode_errors, speed_errors, window_error
 from app.schemas import PredictRequest
 from app.settings import Settings
 from app.store import Scene, ServedModel
-from app.tiling import Histories, TooManyWindows, plan_windows, resample_flat, window_members
+from app.tiling import Histories, resample_flat
 from ssp.contracts.predictor import ALL_OUTPUTS, WindowInput
 from ssp.core.geometry import Window
+from ssp.core.tiling import TooManyWindows, plan_windows, window_members
 
 
 class PlanError(ValueError):

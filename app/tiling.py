@@ -10,7 +10,7 @@ Two steps, both vectorised over agents:
    and the newest ``obs_steps`` are used.
 2. :func:`plan_windows` covers the agents' last positions with 25.6 m windows and
    :func:`window_members` lists each window's agents; both live in :mod:`ssp.core.tiling` (shared
-   with training and evaluation on scenes without a map) and are re-exported here.
+   with training and evaluation on scenes without a map).
 """
 
 from __future__ import annotations
@@ -19,8 +19,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from ssp.core.tiling import TooManyWindows, WindowPlan, plan_windows, window_members
 
 _T_EPS = 1e-5  # s: a grid time this close before the first timestamp still counts as observed
 
@@ -229,7 +227,4 @@ def resample_reference(positions: np.ndarray, timestamps: np.ndarray | None, ste
     out[grid < t[0] - _T_EPS] = np.nan
     return out
 
-__all__ = [
-    "Histories", "TooManyWindows", "WindowPlan", "plan_windows", "resample_flat",
-    "resample_histories", "resample_reference", "window_members",
-]
+__all__ = ["Histories", "resample_flat", "resample_histories", "resample_reference"]

@@ -20,8 +20,8 @@ import payloads  # noqa: E402
 import sweep  # noqa: E402
 
 from app.schemas import PredictRequest  # noqa: E402
-from app.tiling import plan_windows  # noqa: E402
 from ssp.core.geometry import RasterSpec  # noqa: E402
+from ssp.core.tiling import plan_windows  # noqa: E402
 
 COUNTS = (1, 4, 21, 64, 256, 1024)
 

@@ -21,10 +21,11 @@ from app.pipeline import (
     reason_chain_lost,
 )
 from app.schemas import MAX_ABS_COORD_M
-from app.tiling import _T_EPS, Histories, TooManyWindows, WindowPlan
+from app.tiling import _T_EPS, Histories
 from ssp.contracts.predictor import WindowOutput
 from ssp.core.calibration import CONFIDENCE_RADIUS_M, VAR_FLOOR_M2
 from ssp.core.geometry import DEFAULT_SPEC, RasterSpec, Window
+from ssp.core.tiling import TooManyWindows, WindowPlan
 from ssp.core.tracks import last_two
 from ssp.models.ssp.raster import _KERNELS, diamond_kernel
 

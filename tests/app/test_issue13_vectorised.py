@@ -17,6 +17,7 @@ from app import limits, oip_tracks, pipeline, tiling
 from app.tiling import Histories
 from ssp.contracts.predictor import StagedPredictor, WindowOutput
 from ssp.core import calibration
+from ssp.core import tiling as core_tiling
 from ssp.core.geometry import RasterSpec, Window
 from ssp.models.ssp.raster import rasterize
 
@@ -76,7 +77,7 @@ def test_window_members_as_before(seed: int) -> None:
     tracks[rng.random((n, 8)) < 0.05, 0] = np.nan  # one coordinate only
     window = Window(float(rng.uniform(-5, 5)), float(rng.uniform(-5, 5)))
     for assigned in (rng.random(n) < 0.5, np.ones(n, bool), np.zeros(n, bool)):
-        _same(tiling.window_members(window, tracks, assigned),
+        _same(core_tiling.window_members(window, tracks, assigned),
               before.window_members(window, tracks, assigned))
 
 
@@ -87,7 +88,7 @@ def test_plan_windows_as_before(seed: int) -> None:
     for extent in (5.0, 19.0, 60.0, 200.0):
         pts = rng.uniform(-extent / 2, extent / 2, (int(rng.integers(1, 500)), 2))
         pts[: len(pts) // 3, 1] = 7.25  # a line of agents (span 0 on one axis)
-        got, want = tiling.plan_windows(pts, spec, 3.0), before.plan_windows(pts, spec, 3.0)
+        got, want = core_tiling.plan_windows(pts, spec, 3.0), before.plan_windows(pts, spec, 3.0)
         _same(got.assign, want.assign)
         assert got.windows == want.windows
 

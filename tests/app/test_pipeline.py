@@ -22,8 +22,9 @@ from app.limits import MAX_ERRORS, error
 from app.pipeline import PlanError, ScenePlan, plan_request, plan_scenes
 from app.schemas import PredictRequest
 from app.store import Scene
-from app.tiling import Histories, TooManyWindows
+from app.tiling import Histories
 from ssp.core.geometry import RasterSpec, Window
+from ssp.core.tiling import TooManyWindows
 
 SPEC = RasterSpec()  # 25.6 m windows, diamond reach 10 px = 1 m
 K = np.arange(1, 13, dtype=np.float64)  # future steps 1..12

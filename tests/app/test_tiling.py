@@ -8,15 +8,9 @@ import warnings
 import numpy as np
 import pytest
 
-from app.tiling import (
-    TooManyWindows,
-    plan_windows,
-    resample_flat,
-    resample_histories,
-    resample_reference,
-    window_members,
-)
+from app.tiling import resample_flat, resample_histories, resample_reference
 from ssp.core.geometry import RasterSpec, Window
+from ssp.core.tiling import TooManyWindows, plan_windows, window_members
 
 SPEC = RasterSpec()
 STEP, OBS = 0.4, 8
